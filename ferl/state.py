@@ -145,3 +145,15 @@ class RawState:
     def objects(self) -> np.ndarray:
         """(n, 2, 3) object centres (slot a, slot b)."""
         return self.vector[:, OBJECTS].reshape(-1, 2, 3)
+
+
+def make_states_torch(q: "torch.Tensor", objects: "torch.Tensor") -> "torch.Tensor":
+    """Differentiable twin of ``make_states``: q (..., 7), objects (6,) or (..., 6) -> (..., 97)."""
+    import torch
+
+    from ferl.robot.fk import fk_torch
+
+    rot, pos = fk_torch(q)
+    batch = q.shape[:-1]
+    objects = torch.as_tensor(objects, dtype=q.dtype, device=q.device).expand(batch + (6,))
+    return torch.cat([q, rot.reshape(batch + (63,)), pos.reshape(batch + (21,)), objects], dim=-1)

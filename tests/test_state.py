@@ -46,3 +46,15 @@ def test_subspaces_select_the_paper_indices():
 def test_bad_states_are_rejected(bad, match):
     with pytest.raises(ValueError, match=match):
         RawState(bad)
+
+
+def test_torch_states_equal_numpy_states():
+    import torch
+
+    q = np.random.default_rng(3).uniform(-7, 7, size=(4, 6, 7))
+    objects = np.array([-0.2, -0.5, 0.6, -0.8, 0.0, 0.0])
+    from ferl.state import make_states_torch
+
+    st = make_states_torch(torch.tensor(q), torch.tensor(objects))
+    assert st.shape == (4, 6, 97)
+    assert np.allclose(st.numpy(), make_states(q, objects), atol=1e-12)
