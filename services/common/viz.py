@@ -1,0 +1,428 @@
+"""Rerun logging shared by every service: one recording id per session, one ``.rrd`` per service.
+
+``init_rerun(service, session, mode)`` returns a :class:`Viz`. With ``mode="save"`` it streams to
+``<recordings_dir>/<session>/<service>.rrd``; with ``"connect"`` to a running viewer (gRPC); with
+``"off"`` every method returns at once. All services of a session use the same application id
+(``ferl``) and the same recording id (:func:`recording_id`), so ``rerun recordings/<session>/*.rrd``
+shows them as ONE recording.
+
+Entity layout (the blueprint from :func:`blueprint` lays these out):
+
+| entity | content | time |
+|---|---|---|
+| ``world/scene/{table,mount,legs,cabinet}`` | furniture boxes/capsules | static |
+| ``world/objects/<label>`` | object transform; geometry on ``.../geom`` (static) | ``sim_time``/``step`` |
+| ``world/arm/link_k`` | link transform (world frame); capsule on ``.../geom`` (static) | ``sim_time``/``step`` |
+| ``world/ee_path`` | EE path line strip | ``sim_time``/``step`` |
+| ``world/traces/<feature>/<trace_id>`` | EE path of a trace, segments coloured by order (+ points) | ``sim_time`` |
+| ``training/<feature>/loss`` | scalar loss per epoch | ``train_iter`` |
+| ``features/<name>/learned``, ``.../ground_truth`` | point cloud coloured by value (+ ``value``) | ``train_iter`` |
+| ``events/<service>`` | text log of notable events | any |
+
+Times: every ``log_*`` method takes the times it is logged at as keywords; unspecified timelines
+are not set (the stream's time is reset per call, so one service's timelines never leak into
+another kind of data).
+"""
+
+from __future__ import annotations
+
+import re
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from ferl.robot.jaco import JOINTS, N_JOINTS
+from ferl.robot.mjcf import HAND_LENGTH, LINK_RADII, OBJECT_SHIFT
+from ferl.state import EE_POSITION, STATE_DIM
+from ferl.world import scene as sc
+from ferl.world.scene import Scene
+
+APPLICATION_ID = "ferl"
+MODES = ("save", "connect", "off")
+SIM_TIME = "sim_time"
+"""Simulator clock (s, a duration timeline): state, arm, objects, traces."""
+STEP = "step"
+"""Simulator step / state sequence number (sequence timeline)."""
+TRAIN_ITER = "train_iter"
+"""Training epoch of a feature learner (sequence timeline)."""
+DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
+DEFAULT_FEATURES = ("laptop", "table")
+"""Features the blueprint has field views for before any field is logged."""
+RECORDING_NAMESPACE = uuid.UUID("4b6f1f0e-2a7c-5d1e-9f3a-6e0c7a1b2d34")
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+_TRACE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:-]*$")
+
+# A few anchors of matplotlib's viridis; values in between are interpolated linearly.
+_VIRIDIS = np.array(
+    [[68, 1, 84], [72, 40, 120], [62, 74, 137], [49, 104, 142], [38, 130, 142],
+     [31, 158, 137], [53, 183, 121], [109, 205, 89], [180, 222, 44], [253, 231, 37]],
+    dtype=float,
+)
+
+
+class RerunConfigError(ValueError):
+    """A Rerun option (mode, session, service, url) is invalid; the message names it."""
+
+
+def check_name(what: str, value: str) -> str:
+    """A session/service/feature name usable in paths and entity paths (letters, digits, ``_.-``)."""
+    if not isinstance(value, str) or not _NAME.match(value):
+        raise RerunConfigError(f"{what}: expected letters, digits, '_', '.', '-' (not starting with a symbol), got {value!r}")
+    return value
+
+
+def recording_id(session: str) -> str:
+    """The recording id every service of ``session`` logs to (a UUID derived from the name)."""
+    return str(uuid.uuid5(RECORDING_NAMESPACE, check_name("session", session)))
+
+
+def recording_path(recordings_dir: str | Path, session: str, service: str) -> Path:
+    """``<recordings_dir>/<session>/<service>.rrd``."""
+    return Path(recordings_dir) / check_name("session", session) / f"{check_name('service', service)}.rrd"
+
+
+@dataclass(frozen=True)
+class RerunConfig:
+    """How a service logs to Rerun (the ``--rerun`` family of CLI options)."""
+
+    mode: str = "save"
+    """``save`` (to ``recordings_dir``), ``connect`` (to a viewer at ``url``) or ``off``."""
+    recordings_dir: Path = Path("recordings")
+    """Root of the session folders (``save`` mode)."""
+    url: str = DEFAULT_URL
+    """gRPC URL of a running viewer (``connect`` mode), ``rerun+http://host:port/proxy``."""
+    features: tuple[str, ...] = DEFAULT_FEATURES
+    """Features that get field views in the blueprint from the start."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise RerunConfigError(f"rerun mode: expected one of {MODES}, got {self.mode!r}")
+        object.__setattr__(self, "recordings_dir", Path(self.recordings_dir))
+        if not re.match(r"^rerun(\+https?)?://[^/]+/proxy$", str(self.url)):
+            raise RerunConfigError(f"rerun url: expected rerun+http://HOST:PORT/proxy, got {self.url!r}")
+        object.__setattr__(self, "features", tuple(check_name("feature", f) for f in self.features))
+
+
+def colormap(values: np.ndarray, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
+    """(n, 3) uint8 viridis colours of ``values`` scaled from [vmin, vmax] (default: their range)."""
+    v = np.asarray(values, dtype=float).reshape(-1)
+    finite = v[np.isfinite(v)]
+    lo = float(vmin) if vmin is not None else (float(finite.min()) if finite.size else 0.0)
+    hi = float(vmax) if vmax is not None else (float(finite.max()) if finite.size else 1.0)
+    t = np.clip((v - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.full(v.shape, 0.5)
+    t = np.nan_to_num(t, nan=0.0) * (len(_VIRIDIS) - 1)
+    grid = np.arange(len(_VIRIDIS))
+    rgb = np.stack([np.interp(t, grid, _VIRIDIS[:, c]) for c in range(3)], axis=-1)
+    return np.round(rgb).astype(np.uint8)
+
+
+def _quat_z_to(d: np.ndarray) -> np.ndarray:
+    """Quaternion (x, y, z, w) rotating +z onto unit vector ``d``."""
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(np.dot(z, d))
+    if c < -1.0 + 1e-9:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    axis = np.cross(z, d)
+    q = np.array([axis[0], axis[1], axis[2], 1.0 + c])
+    return q / np.linalg.norm(q)
+
+
+def _capsule(a, b) -> tuple[np.ndarray, float, np.ndarray]:
+    """(translation, length, quaternion xyzw) of a Rerun capsule from point ``a`` to ``b``."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    d = b - a
+    length = float(np.linalg.norm(d))
+    quat = _quat_z_to(d / length) if length > 0 else np.array([0.0, 0.0, 0.0, 1.0])
+    return a, length, quat
+
+
+def link_capsules() -> list[tuple[np.ndarray, float, float, np.ndarray]]:
+    """Per link k (its own frame): (start, length, radius, quaternion) of the MuJoCo model's capsule."""
+    out = []
+    for k in range(N_JOINTS):
+        end = JOINTS[k + 1].origin_xyz if k + 1 < N_JOINTS else (0.0, 0.0, -HAND_LENGTH)
+        start, length, quat = _capsule((0.0, 0.0, 0.0), end)
+        out.append((start, length, LINK_RADII[k], quat))
+    return out
+
+
+def blueprint(features: tuple[str, ...] = DEFAULT_FEATURES):
+    """World (arm, objects, traces) and training loss on the left; learned vs GT field per feature on the right."""
+    import rerun.blueprint as rrb
+
+    field_tabs = [
+        rrb.Horizontal(
+            rrb.Spatial3DView(name=f"{f}: learned", origin="/",
+                              contents=[f"/features/{f}/learned/**", "/world/scene/**"]),
+            rrb.Spatial3DView(name=f"{f}: ground truth", origin="/",
+                              contents=[f"/features/{f}/ground_truth/**", "/world/scene/**"]),
+            name=f"feature {f}",
+        )
+        for f in features
+    ]
+    right = rrb.Tabs(*field_tabs, name="Feature fields") if field_tabs else rrb.TextLogView(origin="/events")
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(name="World", origin="/world"),
+                rrb.TimeSeriesView(name="Training loss", origin="/training"),
+                row_shares=[3, 1],
+            ),
+            rrb.Vertical(right, rrb.TextLogView(name="Events", origin="/events"), row_shares=[4, 1]),
+            column_shares=[1, 1],
+        ),
+        collapse_panels=True,
+    )
+
+
+@dataclass
+class Viz:
+    """A service's handle on its Rerun recording (a no-op when ``recording`` is None, i.e. mode ``off``)."""
+
+    service: str
+    session: str
+    mode: str
+    recording: object | None = None
+    """The ``rerun.RecordingStream`` (None when off)."""
+    path: Path | None = None
+    """The ``.rrd`` file in ``save`` mode."""
+    features: list[str] = field(default_factory=list)
+    _arm_geometry_logged: bool = False
+    _closed: bool = False
+
+    @property
+    def enabled(self) -> bool:
+        return self.recording is not None and not self._closed
+
+    # -- time -------------------------------------------------------------------------------------
+    def _at(self, sim_time: float | None = None, step: int | None = None, train_iter: int | None = None) -> None:
+        rec = self.recording
+        rec.reset_time()
+        if sim_time is not None:
+            rec.set_time(SIM_TIME, duration=float(sim_time))
+        if step is not None:
+            rec.set_time(STEP, sequence=int(step))
+        if train_iter is not None:
+            rec.set_time(TRAIN_ITER, sequence=int(train_iter))
+
+    # -- world ------------------------------------------------------------------------------------
+    def log_static_scene(self, scene: Scene) -> None:
+        """Furniture (static boxes/capsules) and the scene's objects at time 0."""
+        if not self.enabled:
+            return
+        import rerun as rr
+
+        rec = self.recording
+        rec.reset_time()
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("world/scene/mount", rr.Boxes3D(centers=[sc.MOUNT_CENTER], half_sizes=[sc.MOUNT_HALF],
+                                                colors=[(80, 80, 80)], fill_mode="solid"), static=True)
+        rec.log("world/scene/table", rr.Boxes3D(centers=[sc.TABLE_CENTER], half_sizes=[sc.TABLE_HALF],
+                                                colors=[(153, 115, 77)], fill_mode="solid"), static=True)
+        rec.log("world/scene/cabinet", rr.Boxes3D(centers=[sc.CABINET_CENTER], half_sizes=[sc.CABINET_HALF],
+                                                  colors=[(178, 178, 153)], fill_mode="solid"), static=True)
+        legs = np.asarray(sc.LEG_CENTERS, dtype=float)
+        rec.log(
+            "world/scene/legs",
+            rr.Capsules3D(translations=legs - [0.0, 0.0, sc.LEG_HALF_LENGTH], lengths=[2 * sc.LEG_HALF_LENGTH] * len(legs),
+                          radii=[sc.LEG_RADIUS] * len(legs), colors=[(128, 102, 77)]),
+            static=True,
+        )
+        for label in ("human", "laptop", "object1", "object2"):
+            rec.log(f"world/objects/{label}/geom", _object_geometry(rr, label), static=True)
+        self.log_objects(scene, sim_time=0.0, step=0)
+
+    def log_objects(self, objects: Scene | Mapping[str, np.ndarray], *, sim_time: float | None = None,
+                    step: int | None = None) -> None:
+        """Object centres: a Scene, or {label: xyz centre as stored in the raw state}."""
+        if not self.enabled:
+            return
+        import rerun as rr
+
+        if isinstance(objects, Scene):
+            objects = dict(zip(objects.labels, (objects.object_a, objects.object_b)))
+        self._at(sim_time, step)
+        for label, centre in objects.items():
+            c = np.asarray(centre, dtype=float).reshape(3)
+            if label != "human":
+                c = c + np.asarray(OBJECT_SHIFT)
+            self.recording.log(f"world/objects/{check_name('object label', label)}", rr.Transform3D(translation=c))
+
+    def log_arm(self, rot: np.ndarray, pos: np.ndarray, *, sim_time: float | None = None, step: int | None = None) -> None:
+        """Link transforms (world frame) of one state: rot (7, 3, 3), pos (7, 3); geometry once, static."""
+        if not self.enabled:
+            return
+        import rerun as rr
+
+        rot, pos = np.asarray(rot, dtype=float), np.asarray(pos, dtype=float)
+        if rot.shape != (N_JOINTS, 3, 3) or pos.shape != (N_JOINTS, 3):
+            raise ValueError(f"log_arm: expected rot (7, 3, 3) and pos (7, 3), got {rot.shape} and {pos.shape}")
+        rec = self.recording
+        if not self._arm_geometry_logged:
+            rec.reset_time()
+            for k, (start, length, radius, quat) in enumerate(link_capsules()):
+                shade = (64, 64, 77) if k % 2 == 0 else (153, 153, 166)
+                rec.log(f"world/arm/link_{k + 1}/geom",
+                        rr.Capsules3D(translations=[start], lengths=[length], radii=[radius], quaternions=[quat],
+                                      colors=[shade]), static=True)
+            self._arm_geometry_logged = True
+        self._at(sim_time, step)
+        for k in range(N_JOINTS):
+            rec.log(f"world/arm/link_{k + 1}", rr.Transform3D(translation=pos[k], mat3x3=rot[k]))
+
+    def log_state(self, state: np.ndarray, *, sim_time: float | None = None, step: int | None = None) -> None:
+        """Arm and objects of one raw state (97,)."""
+        s = np.asarray(state, dtype=float).reshape(-1)
+        if s.shape != (STATE_DIM,):
+            raise ValueError(f"log_state: expected a ({STATE_DIM},) raw state, got shape {s.shape}")
+        self.log_arm(s[7:70].reshape(7, 3, 3), s[70:91].reshape(7, 3), sim_time=sim_time, step=step)
+
+    def log_ee_path(self, points: np.ndarray, *, sim_time: float | None = None, step: int | None = None,
+                    entity: str = "world/ee_path") -> None:
+        """The EE path so far (or a recent window), points (n, 3), as one line strip."""
+        if not self.enabled:
+            return
+        import rerun as rr
+
+        p = _points(points, "log_ee_path: points")
+        self._at(sim_time, step)
+        self.recording.log(entity, rr.LineStrips3D([p], radii=[0.004], colors=[(230, 60, 60)]))
+
+    def log_trace(self, trace_id: str, states: np.ndarray, *, feature: str = "unknown",
+                  sim_time: float | None = None, step: int | None = None) -> None:
+        """A captured trace: EE positions of states (n, 97) (or points (n, 3)) as segments coloured by order."""
+        if not self.enabled:
+            return
+        import rerun as rr
+
+        if not isinstance(trace_id, str) or not _TRACE_ID.match(trace_id):
+            raise ValueError(f"log_trace: trace_id must be letters, digits, '_.:-', got {trace_id!r}")
+        s = np.asarray(states, dtype=float)
+        p = _points(s[:, EE_POSITION] if s.ndim == 2 and s.shape[1] == STATE_DIM else s, "log_trace: states")
+        if len(p) < 2:
+            raise ValueError(f"log_trace: a trace needs at least 2 states, got {len(p)}")
+        order = np.arange(len(p)) / (len(p) - 1)
+        colors = colormap(order[::-1], 0.0, 1.0)  # yellow = start (high feature value), purple = end (low)
+        segments = np.stack([p[:-1], p[1:]], axis=1)
+        self._at(sim_time, step)
+        base = f"world/traces/{check_name('feature', feature)}/{trace_id.replace(':', '_')}"
+        self.recording.log(base, rr.LineStrips3D(segments, radii=[0.005], colors=colors[:-1]))
+        self.recording.log(f"{base}/states", rr.Points3D(p, radii=[0.008], colors=colors))
+
+    # -- learning ---------------------------------------------------------------------------------
+    def log_training_progress(self, feature: str, epoch: int, loss: float, *, train_iter: int | None = None) -> None:
+        """One epoch's loss of ``feature`` at ``train_iter`` (default: the epoch)."""
+        if not self.enabled:
+            return
+        import rerun as rr
+
+        self._at(train_iter=epoch if train_iter is None else train_iter)
+        self.recording.log(f"training/{check_name('feature', feature)}/loss", rr.Scalars(float(loss)))
+
+    def log_feature_field(self, name: str, points: np.ndarray, values: np.ndarray, gt: np.ndarray | None = None, *,
+                          train_iter: int | None = None, sim_time: float | None = None) -> None:
+        """Point cloud of ``points`` (n, 3) coloured by the learned ``values`` (n,), and beside it the GT."""
+        if not self.enabled:
+            return
+        import rerun as rr
+
+        check_name("feature", name)
+        p = _points(points, "log_feature_field: points")
+        v = np.asarray(values, dtype=float).reshape(-1)
+        if v.shape != (len(p),):
+            raise ValueError(f"log_feature_field: values must have shape ({len(p)},), got {np.shape(values)}")
+        if name not in self.features:
+            self.features.append(name)
+            self.recording.send_blueprint(blueprint(tuple(self.features)))
+        self._at(sim_time=sim_time, train_iter=train_iter)
+        self.recording.log(f"features/{name}/learned",
+                           rr.Points3D(p, radii=[0.012], colors=colormap(v)), rr.AnyValues(value=v))
+        if gt is not None:
+            g = np.asarray(gt, dtype=float).reshape(-1)
+            if g.shape != (len(p),):
+                raise ValueError(f"log_feature_field: gt must have shape ({len(p)},), got {np.shape(gt)}")
+            self.recording.log(f"features/{name}/ground_truth",
+                               rr.Points3D(p, radii=[0.012], colors=colormap(g)), rr.AnyValues(value=g))
+
+    def log_event(self, text: str, *, level: str = "INFO", sim_time: float | None = None,
+                  step: int | None = None, train_iter: int | None = None) -> None:
+        """A line in this service's event log."""
+        if not self.enabled:
+            return
+        import rerun as rr
+
+        self._at(sim_time, step, train_iter)
+        self.recording.log(f"events/{self.service}", rr.TextLog(str(text), level=level))
+
+    # -- lifetime ---------------------------------------------------------------------------------
+    def flush(self) -> None:
+        if self.enabled:
+            self.recording.flush(timeout_sec=10.0)
+
+    def close(self) -> None:
+        """Flush and close the file or connection (idempotent)."""
+        if self.recording is None or self._closed:
+            return
+        try:
+            self.recording.flush(timeout_sec=10.0)
+        finally:
+            self.recording.disconnect()
+            self._closed = True
+
+    def __enter__(self) -> "Viz":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _object_geometry(rr, label: str):
+    if label == "human":
+        return rr.Capsules3D(translations=[(0, 0, -0.45)], lengths=[0.9], radii=[0.18], colors=[(230, 178, 153, 160)])
+    if label == "laptop":
+        return rr.Boxes3D(half_sizes=[sc.LAPTOP_HALF], colors=[(26, 26, 26)], fill_mode="solid")
+    colour = (51, 102, 230) if label == "object1" else (230, 77, 51)
+    return rr.Capsules3D(translations=[(0, 0, 0)], lengths=[0.12], radii=[0.04], colors=[colour])
+
+
+def _points(points: np.ndarray, what: str) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float32)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{what}: expected shape (n, 3), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{what}: contains non-finite values")
+    return p
+
+
+def init_rerun(service: str, session: str, mode: str = "save", recordings_dir: str | Path = "recordings", *,
+               url: str = DEFAULT_URL, features: tuple[str, ...] = DEFAULT_FEATURES) -> Viz:
+    """Open ``service``'s Rerun stream for ``session`` (see the module docstring for the modes)."""
+    config = RerunConfig(mode=mode, recordings_dir=Path(recordings_dir), url=url, features=tuple(features))
+    return open_viz(service, session, config)
+
+
+def open_viz(service: str, session: str, config: RerunConfig) -> Viz:
+    """:func:`init_rerun` from a :class:`RerunConfig`."""
+    check_name("service", service)
+    rid = recording_id(session)
+    if config.mode == "off":
+        return Viz(service, session, "off")
+    import rerun as rr
+
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid)
+    bp = blueprint(config.features)
+    path = None
+    if config.mode == "save":
+        path = recording_path(config.recordings_dir, session, service)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rec.save(path, default_blueprint=bp)
+    else:
+        rec.connect_grpc(config.url, default_blueprint=bp)
+    rec.send_recording_name(f"ferl {session}")
+    viz = Viz(service, session, config.mode, rec, path, list(config.features))
+    viz.log_event(f"{service} joined session {session} (recording {rid})")
+    return viz

@@ -1,0 +1,207 @@
+"""Rerun logging (services/common/viz.py) written to real .rrd files and read back with rerun's API."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ferl.robot.fk import fk
+from ferl.state import EE_POSITION, make_states
+from ferl.world.sampling import sample_realistic_configs
+from ferl.world.scene import DEFAULT_SCENE
+from services.common import viz as V
+from services.common.rrd import read_rrd, read_session, read_values
+
+ROOT = Path(__file__).resolve().parents[1]
+N_STATES = 40
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory) -> Path:
+    """A session 'demo' logged by two services: 'sim' (scene, arm, EE path) and 'feature-learner'."""
+    root = tmp_path_factory.mktemp("recordings")
+    q = sample_realistic_configs(N_STATES, 1)
+    rot, pos = fk(q)
+    with V.init_rerun("sim", "demo", "save", root) as sim:
+        sim.log_static_scene(DEFAULT_SCENE)
+        for i in range(N_STATES):
+            sim.log_arm(rot[i], pos[i], sim_time=0.01 * i, step=i)
+        sim.log_ee_path(pos[:, -1], sim_time=0.01 * N_STATES, step=N_STATES)
+    states = make_states(q, DEFAULT_SCENE.objects)
+    field_q = sample_realistic_configs(10_000, 2)
+    _, field_pos = fk(field_q)
+    points = field_pos[:, -1]
+    with V.init_rerun("feature-learner", "demo", "save", root) as learner:
+        learner.log_trace("trace-0", states[:30], feature="laptop", sim_time=0.3)
+        for epoch in range(4):
+            learner.log_training_progress("laptop", epoch, 1.0 / (epoch + 1))
+        learner.log_feature_field("laptop", points, points[:, 2], gt=-points[:, 2], train_iter=4)
+    return root / "demo"
+
+
+def test_each_service_saves_its_own_file_and_all_share_one_recording_id(session):
+    assert sorted(p.name for p in session.glob("*.rrd")) == ["feature-learner.rrd", "sim.rrd"]
+    summary = read_session(session)
+    assert summary.application_ids == {"ferl"}
+    assert summary.recording_ids == {V.recording_id("demo")}
+    assert summary.complete
+    assert summary.blueprints == 2  # each file carries the default blueprint
+
+
+def test_arm_links_are_transforms_per_state_with_static_geometry(session):
+    s = read_rrd(session / "sim.rrd")
+    for k in range(1, 8):
+        link = f"world/arm/link_{k}"
+        assert s.count(link, "Transform3D:translation") == N_STATES
+        assert s.count(link, "Transform3D:mat3x3") == N_STATES
+        assert {"sim_time", "step"} <= s.entities[f"/{link}"].timelines
+        geom = s.entities[f"/{link}/geom"]
+        assert geom.static and geom.rows == 1 and "Capsules3D:lengths" in geom.components
+
+
+def test_logged_link_transform_is_the_forward_kinematics_of_the_state(session):
+    q = sample_realistic_configs(N_STATES, 1)
+    _, pos = fk(q)
+    logged = np.array(read_values(session / "sim.rrd", "world/arm/link_7", "Transform3D:translation")).reshape(-1, 3)
+    np.testing.assert_allclose(logged, pos[:, -1], atol=1e-6)
+
+
+def test_static_scene_and_objects(session):
+    s = read_rrd(session / "sim.rrd")
+    for part in ("table", "mount", "cabinet", "legs"):
+        assert s.entities[f"/world/scene/{part}"].static
+    assert s.entities["/world/scene/legs"].max_instances["Capsules3D:lengths"] == 4
+    laptop = np.array(read_values(session / "sim.rrd", "world/objects/laptop", "Transform3D:translation"))
+    np.testing.assert_allclose(laptop.reshape(3), np.add(DEFAULT_SCENE.object_b, (0, 0, -0.1016)), atol=1e-6)
+    assert s.has("world/objects/human/geom") and s.has("world/ee_path")
+
+
+def test_trace_is_a_strip_of_segments_coloured_by_order(session):
+    s = read_rrd(session / "feature-learner.rrd")
+    strip = s.entities["/world/traces/laptop/trace-0"]
+    assert strip.max_instances["LineStrips3D:strips"] == 29  # 30 states -> 29 coloured segments
+    assert s.points("world/traces/laptop/trace-0/states") == 30
+    colours = read_values(session / "feature-learner.rrd", "world/traces/laptop/trace-0/states", "Points3D:colors")[0]
+    assert colours[0] != colours[-1]  # start and end of the trace differ in colour
+
+
+def test_feature_field_has_10000_points_learned_beside_ground_truth(session):
+    s = read_rrd(session / "feature-learner.rrd")
+    assert s.points("features/laptop/learned") == 10_000
+    assert s.points("features/laptop/ground_truth") == 10_000
+    values = read_values(session / "feature-learner.rrd", "features/laptop/learned", "value")[0]
+    gt = read_values(session / "feature-learner.rrd", "features/laptop/ground_truth", "value")[0]
+    np.testing.assert_allclose(values, -gt, atol=1e-9)
+    assert "train_iter" in s.entities["/features/laptop/learned"].timelines
+
+
+def test_training_loss_is_a_time_series_on_train_iter(session):
+    losses = read_values(session / "feature-learner.rrd", "training/laptop/loss", "Scalars:scalars")
+    np.testing.assert_allclose(np.concatenate(losses), [1.0, 0.5, 1 / 3, 0.25])
+
+
+def test_off_mode_writes_nothing_and_accepts_every_call(tmp_path):
+    v = V.init_rerun("sim", "quiet", "off", tmp_path)
+    assert not v.enabled
+    v.log_static_scene(DEFAULT_SCENE)
+    v.log_feature_field("laptop", np.zeros((3, 3)), np.zeros(3))
+    v.close()
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [({"mode": "spawn"}, "rerun mode"), ({"session": "../x"}, "session"), ({"service": ""}, "service"),
+     ({"mode": "connect", "url": "http://localhost:9876"}, "rerun url")],
+)
+def test_bad_configuration_is_rejected_naming_the_field(tmp_path, kwargs, field):
+    args = {"service": "sim", "session": "s", "mode": "save", "recordings_dir": tmp_path} | kwargs
+    with pytest.raises(V.RerunConfigError, match=field):
+        V.init_rerun(**args)
+
+
+def test_bad_arrays_are_rejected_naming_the_argument(tmp_path):
+    with V.init_rerun("sim", "s", "save", tmp_path) as v:
+        with pytest.raises(ValueError, match="log_arm"):
+            v.log_arm(np.zeros((6, 3, 3)), np.zeros((6, 3)))
+        with pytest.raises(ValueError, match="values"):
+            v.log_feature_field("laptop", np.zeros((5, 3)), np.zeros(4))
+
+
+def test_colormap_spans_its_range():
+    c = V.colormap(np.array([0.0, 0.5, 1.0]))
+    assert c.dtype == np.uint8 and c.shape == (3, 3)
+    assert tuple(c[0]) == (68, 1, 84) and tuple(c[-1]) == (253, 231, 37)
+    assert tuple(V.colormap(np.array([2.0, 2.0]))[0]) == tuple(V.colormap(np.array([0.5]), 0, 1)[0])
+
+
+def test_recording_survives_a_killed_writer(tmp_path):
+    """A service killed with SIGKILL leaves an .rrd without footer that still reads back."""
+    script = textwrap.dedent(
+        f"""
+        import sys, time, numpy as np
+        sys.path.insert(0, {str(ROOT)!r})
+        from services.common.viz import init_rerun
+        v = init_rerun("sim", "crash", "save", {str(tmp_path)!r})
+        for i in range(20):
+            v.log_ee_path(np.random.rand(5, 3), sim_time=i * 0.01, step=i)
+        v.flush()
+        print("flushed", flush=True)
+        time.sleep(60)
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "flushed"
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    s = read_rrd(tmp_path / "crash" / "sim.rrd")
+    assert not s.complete
+    assert s.count("world/ee_path", "LineStrips3D:strips") == 20
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_connect_mode_streams_to_a_running_rerun_server(tmp_path):
+    """Start the rerun binary itself (not the Python wrapper) as a gRPC server that saves what it gets."""
+    import rerun_cli
+
+    binary = Path(rerun_cli.__file__).parent / "rerun"
+    port = _free_port()
+    out = tmp_path / "viewer.rrd"
+    server = subprocess.Popen([str(binary), "--bind", "127.0.0.1", "--port", str(port), "--save", str(out)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ | {"RUST_LOG": "warn"})
+    try:
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                assert time.monotonic() < deadline, "rerun server did not start listening"
+                time.sleep(0.05)
+        with V.init_rerun("feature-learner", "live", "connect", url=f"rerun+http://127.0.0.1:{port}/proxy") as v:
+            v.log_feature_field("table", np.random.default_rng(0).random((500, 3)), np.arange(500.0))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not (out.exists() and read_rrd(out).points("features/table/learned")):
+            time.sleep(0.1)
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.wait(10)
+    s = read_rrd(out)
+    assert s.recording_ids == {V.recording_id("live")}
+    assert s.points("features/table/learned") == 500
