@@ -1,0 +1,205 @@
+"""A learned feature: network + input subspace + min/max normaliser, saved as ONE safetensors file.
+
+File format (schema ``ferl.learned_feature``, version ``1.0``): a safetensors file whose tensors
+are the network's ``state_dict`` (float32) and whose header metadata holds ``format``,
+``schema_version`` and ``model``: UTF-8 JSON with feature name, subspace name and indices,
+hidden sizes, normaliser, training config, seed, provenance (trace names and files), the
+subspace-heuristic record and the per-epoch training loss. No pickle. Readers accept any minor
+version of the same major; anything else raises :class:`BadModel` naming the file.
+
+Three levels, as in reward-learning libraries: :meth:`LearnedFeature.forward` (torch, with
+gradients, for the planner), :meth:`predict_th` (torch, no gradients) and :meth:`predict` (numpy).
+Outputs are normalised by the min / max of the network over its training states, so they lie in
+[0, 1] on the training data (and roughly so elsewhere).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ferl.features.network import FeatureNet
+from ferl.state import STATE_DIM
+
+SCHEMA = "ferl.learned_feature"
+SCHEMA_VERSION = "1.0"
+
+
+class BadModel(ValueError):
+    """A learned-feature file is truncated, corrupt, of another schema version, or not a model."""
+
+
+@dataclass(eq=False)
+class LearnedFeature:
+    """A trained feature network phi_psi with everything needed to use and reproduce it."""
+
+    net: FeatureNet
+    """The network on the input subspace (un-normalised output)."""
+    space: str
+    """Name of the input subspace (``ferl.state.SUBSPACES``)."""
+    indices: tuple[int, ...]
+    """Raw-state indices of the subspace (stored, so a file is self-contained)."""
+    normaliser: tuple[float, float]
+    """(min, max) of the network's output over all training states."""
+    feature: str = ""
+    """Name of the feature taught by the traces."""
+    config: dict[str, Any] = field(default_factory=dict)
+    """The training configuration (``dataclasses.asdict(TrainConfig)``)."""
+    seed: int = 0
+    provenance: dict[str, Any] = field(default_factory=dict)
+    """Trace names and files, numbers of traces, states and tuples."""
+    heuristic: dict[str, Any] | None = None
+    """Record of the subspace heuristic (App. B.3) when it chose ``space``; else None."""
+    history: list[float] = field(default_factory=list)
+    """Mean training loss per epoch of the final training."""
+
+    def __post_init__(self) -> None:
+        self.indices = tuple(int(i) for i in self.indices)
+        if len(self.indices) != self.net.input_dim:
+            raise ValueError(f"indices: {len(self.indices)} indices for a network of input size {self.net.input_dim}")
+        if any(not 0 <= i < STATE_DIM for i in self.indices):
+            raise ValueError(f"indices: must lie in [0, {STATE_DIM}), got {self.indices}")
+        lo, hi = (float(v) for v in self.normaliser)
+        if not (np.isfinite(lo) and np.isfinite(hi)) or hi < lo:
+            raise ValueError(f"normaliser: expected finite (min, max) with min <= max, got {self.normaliser}")
+        self.normaliser = (lo, hi)
+        self._index = torch.tensor(self.indices, dtype=torch.long)
+        self.net.eval()
+
+    # ---- evaluation ----------------------------------------------------------------------
+    def _select(self, states: torch.Tensor) -> torch.Tensor:
+        if states.shape[-1] != STATE_DIM:
+            raise ValueError(f"states: expected last dimension {STATE_DIM}, got shape {tuple(states.shape)}")
+        p = next(self.net.parameters())
+        return states.index_select(-1, self._index.to(states.device)).to(p.dtype)
+
+    def raw(self, states: torch.Tensor) -> torch.Tensor:
+        """(..., 97) -> (...) un-normalised network output (differentiable)."""
+        return self.net(self._select(states))
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        """(..., 97) -> (...) normalised feature values, differentiable w.r.t. ``states``; dtype of ``states``."""
+        lo, hi = self.normaliser
+        y = (self.raw(states) - lo) / max(hi - lo, 1e-12)
+        return y.to(states.dtype) if states.dtype.is_floating_point else y
+
+    __call__ = forward
+
+    def predict_th(self, states: torch.Tensor) -> torch.Tensor:
+        """Normalised values without gradients."""
+        with torch.no_grad():
+            return self.forward(states)
+
+    def predict(self, states: np.ndarray) -> np.ndarray:
+        """(n, 97) numpy -> (n,) float64 normalised values."""
+        a = np.asarray(states, dtype=np.float64)
+        if a.ndim < 1 or a.shape[-1] != STATE_DIM:
+            raise ValueError(f"states: expected shape (..., {STATE_DIM}), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("states: contains NaN or infinite values")
+        return self.predict_th(torch.from_numpy(a)).numpy().astype(np.float64)
+
+    # ---- persistence -----------------------------------------------------------------------
+    def _model_meta(self) -> dict[str, Any]:
+        return {
+            "feature": self.feature,
+            "space": self.space,
+            "indices": list(self.indices),
+            "input_dim": self.net.input_dim,
+            "hidden": list(self.net.hidden),
+            "standardise": self.net.standardise,
+            "normaliser": list(self.normaliser),
+            "config": self.config,
+            "seed": self.seed,
+            "provenance": self.provenance,
+            "heuristic": self.heuristic,
+            "history": list(self.history),
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write one self-contained safetensors file, durably (temp file, fsync, rename)."""
+        from safetensors.torch import save
+
+        path = Path(path)
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.net.state_dict().items()}
+        meta = {"format": SCHEMA, "schema_version": SCHEMA_VERSION, "model": json.dumps(self._model_meta())}
+        data = save(tensors, metadata=meta)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "LearnedFeature":
+        """Read a file written by :meth:`save`; raises :class:`BadModel` naming the file and problem."""
+        from safetensors.torch import load
+
+        path = Path(path)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise BadModel(f"{path}: no such file") from None
+        except OSError as exc:
+            raise BadModel(f"{path}: cannot be read ({exc})") from None
+        if len(data) < 8:
+            raise BadModel(f"{path}: truncated or not a learned-feature file ({len(data)} bytes)")
+        n = int.from_bytes(data[:8], "little")
+        if n > len(data) - 8:
+            raise BadModel(f"{path}: truncated or not a learned-feature file (header of {n} bytes, file of {len(data)})")
+        try:
+            header = json.loads(data[8 : 8 + n].decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise BadModel(f"{path}: not a learned-feature file (no safetensors header)") from None
+        meta = header.get("__metadata__") if isinstance(header, dict) else None
+        if not isinstance(meta, dict) or meta.get("format") != SCHEMA:
+            got = meta.get("format") if isinstance(meta, dict) else None
+            raise BadModel(f"{path}: format is {got!r}, expected {SCHEMA!r} (not a learned-feature file)")
+        version = str(meta.get("schema_version", ""))
+        if version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
+            raise BadModel(f"{path}: schema_version {version!r} is not supported (this reader: {SCHEMA_VERSION})")
+        try:
+            m = json.loads(meta["model"])
+            net = FeatureNet(int(m["input_dim"]), tuple(int(h) for h in m["hidden"]), bool(m.get("standardise", False)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BadModel(f"{path}: model metadata is malformed ({type(exc).__name__}: {exc})") from None
+        try:
+            tensors = load(data)
+        except Exception as exc:  # safetensors raises its own error type for corrupt data
+            raise BadModel(f"{path}: truncated or corrupt tensor data ({exc})") from None
+        try:
+            net.load_state_dict(tensors, strict=True)
+        except RuntimeError as exc:
+            raise BadModel(f"{path}: weights do not match the model description ({exc})") from None
+        for k, v in net.state_dict().items():
+            if not torch.all(torch.isfinite(v)):
+                raise BadModel(f"{path}: tensor {k!r} contains NaN or infinite values")
+        try:
+            return cls(
+                net=net,
+                space=str(m["space"]),
+                indices=tuple(m["indices"]),
+                normaliser=tuple(m["normaliser"]),
+                feature=str(m.get("feature", "")),
+                config=dict(m.get("config") or {}),
+                seed=int(m.get("seed", 0)),
+                provenance=dict(m.get("provenance") or {}, file=str(path)),
+                heuristic=m.get("heuristic"),
+                history=[float(x) for x in m.get("history", [])],
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BadModel(f"{path}: model metadata is malformed ({type(exc).__name__}: {exc})") from None

@@ -1,0 +1,504 @@
+"""Feature learning via feature traces (Alg. 1, App. C.1): ``learn_feature``.
+
+Training, as in the paper and its reference code: all tuples (ordered + equivalence, each
+equivalence tuple repeated ``equiv_repeat`` = 5 times) are shuffled every epoch and cut into
+batches of ``batch_size`` = 32 tuples (the last batch may be smaller); each batch is one Adam step
+(lr 1e-3, L2 weight decay 1e-3, torch's ``Adam`` semantics) on the batch's mean per-tuple loss,
+``mean(ordered terms + lambda * equivalence terms)`` (Eq. 6, :mod:`ferl.features.loss`).
+
+* lambda: the paper's 10. (The reference weighs equivalence tuples 1 + 10 = 11 in a
+  ``BCEWithLogitsLoss`` with target 0.5, which is half of Eq. 5's term: 5.5 in Eq. 6's units.)
+* Normaliser: min / max of the network over all training states, tracked at the start of every
+  epoch (paper; the reference does this only when relative values are used) and used as the
+  feature range of the relative values (App. A); recomputed after the last epoch for the model.
+* Speed: per step the network is evaluated ONCE per unique state referenced by the batch (about
+  55 of the 64 states), and the tuples gather from it. The default ``trainer="fast"`` runs this
+  step as a hand-written float32 NumPy forward / backward of :class:`FeatureNet` plus one fused
+  Adam kernel, with every epoch's batch plan (unique states, +-1 incidence matrices, loss
+  coefficients) precomputed vectorised; ``trainer="torch"`` runs the same steps with autograd and
+  ``torch.optim.Adam`` (the specification the fast path is tested against). Evaluating all
+  ~300 unique states per step instead was measured slower (5x the matrix work).
+* Determinism: all randomness comes from ``seed`` (network init via a local ``torch.Generator``,
+  shuffles via NumPy generators); no global RNG state is read or changed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ferl.features.learned import LearnedFeature
+from ferl.features.network import LEAKY_SLOPE, FeatureNet, make_net
+from ferl.features.pairs import TupleDataset, _check_traces
+from ferl.features.traces import FeatureTrace, InvalidTrace
+from ferl.state import HEURISTIC_SPLIT, SUBSPACES
+
+SPACES = tuple(SUBSPACES) + ("auto",)
+TRAINERS = ("fast", "torch")
+Progress = Callable[[dict], None]
+
+# purposes of derived seeds (SeedSequence spawn keys)
+_INIT, _SHUFFLE, _SPLIT = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters of feature learning (App. C.1 defaults)."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes (paper: 2 x 64; the reference config: 3 x 128)."""
+    epochs: int = 100
+    """Epochs K over all tuples."""
+    batch_size: int = 32
+    """Tuples per Adam step."""
+    lr: float = 1e-3
+    weight_decay: float = 1e-3
+    """L2 weight decay added to the gradient (torch ``Adam(weight_decay=...)``)."""
+    equiv_repeat: int = 5
+    """Copies of each equivalence tuple in the dataset (data augmentation, App. C.1)."""
+    lam: float = 10.0
+    """lambda of Eq. 6 (paper 10; see the module docstring for the reference's 11)."""
+    space: str = "36d"
+    """Input subspace (``ferl.state.SUBSPACES``) or ``"auto"`` for the heuristic of App. B.3."""
+    normalise_every_epoch: bool = True
+    """Track the min/max normaliser every epoch (paper); False: once, from the initial network."""
+    heuristic_epochs: int = 10
+    """Epochs per candidate subspace in the heuristic."""
+    heuristic_candidates: tuple[str, ...] = HEURISTIC_SPLIT
+    """Candidate subspaces of the heuristic (paper: the 9-D orientation and 27-D position halves of 36d)."""
+    standardise_inputs: bool = False
+    """Standardise network inputs with the training states' mean / std (not in the paper)."""
+    trainer: str = "fast"
+    """``"fast"`` (NumPy kernel + fused Adam) or ``"torch"`` (autograd; same steps)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", tuple(self.hidden))
+        object.__setattr__(self, "heuristic_candidates", tuple(self.heuristic_candidates))
+        if not self.hidden or not all(isinstance(h, int) and h > 0 for h in self.hidden):
+            raise ValueError(f"hidden: expected positive layer sizes, got {self.hidden!r}")
+        for f in ("epochs", "batch_size", "equiv_repeat"):
+            v = getattr(self, f)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{f}: expected a positive integer, got {v!r}")
+        if not isinstance(self.heuristic_epochs, int) or self.heuristic_epochs < 1:
+            raise ValueError(f"heuristic_epochs: expected a positive integer, got {self.heuristic_epochs!r}")
+        for f in ("lr", "weight_decay", "lam"):
+            v = getattr(self, f)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (f == "lr" and v == 0):
+                raise ValueError(f"{f}: expected a finite non-negative number{' > 0' if f == 'lr' else ''}, got {v!r}")
+        if self.space not in SPACES:
+            raise ValueError(f"space: expected one of {SPACES}, got {self.space!r}")
+        if len(self.heuristic_candidates) < 2 or any(c not in SUBSPACES for c in self.heuristic_candidates):
+            raise ValueError(f"heuristic_candidates: expected 2+ names from {tuple(SUBSPACES)}, got {self.heuristic_candidates!r}")
+        if self.trainer not in TRAINERS:
+            raise ValueError(f"trainer: expected one of {TRAINERS}, got {self.trainer!r}")
+
+
+def derive_seed(seed: int, purpose: int, index: int = 0) -> int:
+    """An independent 63-bit seed for (``seed``, purpose, index)."""
+    return int(np.random.SeedSequence(seed, spawn_key=(purpose, index)).generate_state(2, np.uint64)[0] >> np.uint64(1))
+
+
+# ---------------------------------------------------------------------------------------------
+# Batch plans: per epoch, everything a step needs, computed vectorised.
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class EpochPlan:
+    """The batches of one epoch: unique states per batch and how tuples index them."""
+
+    starts: np.ndarray
+    """(nb + 1,) offsets into ``unique``: batch b uses ``unique[starts[b]:starts[b+1]]``."""
+    unique: np.ndarray
+    """Concatenated unique state indices of every batch."""
+    ia: np.ndarray
+    """(nb, B) local index (into the batch's unique states) of each tuple's first element."""
+    ib: np.ndarray
+    valid: np.ndarray
+    """(nb, B) bool: a real tuple (False for the padding of the last batch)."""
+    is_eq: np.ndarray
+    """(nb, B) bool equivalence tuple."""
+    offdiff: np.ndarray
+    """(nb, B) ``c_a - c_b`` relative-value coefficients (times the range gives the logit shift)."""
+    count: np.ndarray
+    """(nb,) tuples per batch."""
+
+    @property
+    def n_batches(self) -> int:
+        return len(self.count)
+
+
+def plan_epoch(data: TupleDataset, perm: np.ndarray, batch_size: int) -> EpochPlan:
+    """Cut the permuted tuples into batches and find each batch's unique states (no Python loop)."""
+    tuples, is_eq, offs = data.tuples, data.is_equivalence, data.offsets
+    n = len(perm)
+    nb = -(-n // batch_size)
+    pad = nb * batch_size - n
+    sentinel = len(data.states)
+    ids = np.concatenate([tuples[perm], np.full((pad, 2), sentinel, np.int64)]).reshape(nb, 2 * batch_size)
+    order = np.argsort(ids, axis=1, kind="stable")
+    srt = np.take_along_axis(ids, order, axis=1)
+    first = np.ones_like(srt, dtype=bool)
+    first[:, 1:] = srt[:, 1:] != srt[:, :-1]
+    first &= srt != sentinel
+    rank = np.cumsum(first, axis=1) - 1
+    local = np.empty_like(rank)
+    np.put_along_axis(local, order, rank, axis=1)
+    local = local.reshape(nb, batch_size, 2)
+    counts_u = first.sum(axis=1)
+    valid = np.zeros(nb * batch_size, bool)
+    valid[:n] = True
+
+    def full(x, fill):
+        out = np.full(nb * batch_size, fill, dtype=np.asarray(x).dtype)
+        out[:n] = x
+        return out.reshape(nb, batch_size)
+
+    return EpochPlan(
+        starts=np.concatenate([[0], np.cumsum(counts_u)]),
+        unique=srt[first],
+        ia=np.where(valid.reshape(nb, -1), local[..., 0], 0),
+        ib=np.where(valid.reshape(nb, -1), local[..., 1], 0),
+        valid=valid.reshape(nb, batch_size),
+        is_eq=full(is_eq[perm], False),
+        offdiff=full(offs[perm, 0] - offs[perm, 1], 0.0),
+        count=np.minimum(batch_size, n - np.arange(nb) * batch_size),
+    )
+
+
+def tuple_losses(d: np.ndarray, is_eq: np.ndarray, lam: float) -> np.ndarray:
+    """Per-tuple loss of Eq. 6 from logits ``d``: softplus(-d), or lam (softplus(-d) + softplus(d))."""
+    sp_neg = np.logaddexp(0.0, -d)
+    return np.where(is_eq, lam * (sp_neg + np.logaddexp(0.0, d)), sp_neg)
+
+
+# ---------------------------------------------------------------------------------------------
+# The fast kernel: FeatureNet forward / backward in float32 NumPy, fused Adam.
+# ---------------------------------------------------------------------------------------------
+_F32 = np.float32
+
+
+class _FusedAdam:
+    """torch.optim.Adam (L2 weight decay, bias-corrected) on one flat float32 vector, in place."""
+
+    def __init__(self, theta: np.ndarray, grad: np.ndarray, lr: float, weight_decay: float,
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+        self.theta, self.grad = theta, grad
+        self.m = np.zeros_like(theta)
+        self.v = np.zeros_like(theta)
+        self.step = 0
+        self.lr, self.wd, self.betas, self.eps = lr, weight_decay, betas, eps
+        self._t = [[torch.from_numpy(a)] for a in (theta, grad, self.m, self.v)]
+        self._fused = getattr(torch, "_fused_adam_", None)
+        self._steps: list[list[torch.Tensor]] = []
+
+    def reserve(self, n: int) -> None:
+        """Pre-create the step-count tensors of the next ``n`` steps (saves a tensor per step)."""
+        have = len(self._steps)
+        self._steps.extend([torch.tensor(float(t))] for t in range(have + 1, self.step + n + 1))
+
+    def __call__(self) -> None:
+        self.step += 1
+        b1, b2 = self.betas
+        if self._fused is not None:
+            if self.step > len(self._steps):
+                self.reserve(1)
+            p, g, m, v = self._t
+            self._fused(p, g, m, v, [], self._steps[self.step - 1], lr=self.lr, beta1=b1, beta2=b2,
+                        weight_decay=self.wd, eps=self.eps, amsgrad=False, maximize=False)
+            return
+        g = self.grad  # NumPy fallback, same formula as torch's single-tensor Adam
+        g += _F32(self.wd) * self.theta
+        self.m *= _F32(b1)
+        self.m += _F32(1 - b1) * g
+        self.v *= _F32(b2)
+        self.v += _F32(1 - b2) * g * g
+        bc1, bc2 = 1 - b1**self.step, 1 - b2**self.step
+        denom = np.sqrt(self.v) / _F32(math.sqrt(bc2)) + _F32(self.eps)
+        self.theta -= _F32(self.lr / bc1) * self.m / denom
+
+
+class MLPKernel:
+    """A :class:`FeatureNet`'s weights as one flat float32 vector with (in, out) matrix views."""
+
+    def __init__(self, net: FeatureNet) -> None:
+        dims = (net.input_dim,) + tuple(net.hidden) + (1,)
+        sizes = [(a * b, b) for a, b in zip(dims[:-1], dims[1:])]
+        n = sum(w + b for w, b in sizes)
+        self.theta = np.zeros(n, _F32)
+        self.grad = np.zeros(n, _F32)
+        self.W, self.b, self.gW, self.gb = [], [], [], []
+        o = 0
+        for (a, b_) in zip(dims[:-1], dims[1:]):
+            for arr, W_list, b_list in ((self.theta, self.W, self.b), (self.grad, self.gW, self.gb)):
+                W_list.append(arr[o : o + a * b_].reshape(a, b_))
+                b_list.append(arr[o + a * b_ : o + a * b_ + b_])
+            o += a * b_ + b_
+        self.w_last, self.gw_last = self.W[-1][:, 0], self.gW[-1][:, 0]
+        self.n_hidden = len(dims) - 2
+        self.load_from(net)
+
+    def load_from(self, net: FeatureNet) -> None:
+        with torch.no_grad():
+            for k, layer in enumerate(net.layers):
+                self.W[k][...] = layer.weight.detach().numpy().T
+                self.b[k][...] = layer.bias.detach().numpy()
+
+    def store_to(self, net: FeatureNet) -> None:
+        with torch.no_grad():
+            for k, layer in enumerate(net.layers):
+                layer.weight.copy_(torch.from_numpy(np.ascontiguousarray(self.W[k].T)))
+                layer.bias.copy_(torch.from_numpy(self.b[k].copy()))
+
+    def values(self, X: np.ndarray) -> np.ndarray:
+        """Forward only: (n, d) float32 -> (n,) float32."""
+        x = X
+        for k in range(self.n_hidden):
+            h = x @ self.W[k]
+            h += self.b[k]
+            x = np.maximum(h, h * _F32(LEAKY_SLOPE))
+        return np.logaddexp(_F32(0), x @ self.w_last + self.b[-1][0])
+
+
+class _Run:
+    """Training state of one network: net, kernel / optimiser, shuffle RNG, normaliser."""
+
+    def __init__(self, net: FeatureNet, X: np.ndarray, config: TrainConfig, rng: np.random.Generator) -> None:
+        self.net, self.config, self.rng = net, config, rng
+        self.X = np.ascontiguousarray(X, dtype=_F32)
+        if config.trainer == "fast":
+            self.kernel = MLPKernel(net)
+            self.adam = _FusedAdam(self.kernel.theta, self.kernel.grad, config.lr, config.weight_decay)
+        else:
+            self.net.train()
+            self.opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+            self.Xt = torch.from_numpy(self.X)
+        self.history: list[float] = []
+
+    # values of all given rows (no grad), float64
+    def values(self, X: np.ndarray | None = None) -> np.ndarray:
+        X = self.X if X is None else np.ascontiguousarray(X, dtype=_F32)
+        if self.config.trainer == "fast":
+            return self.kernel.values(X).astype(np.float64)
+        with torch.no_grad():
+            return self.net(torch.from_numpy(X)).double().numpy()
+
+    def normaliser(self, rows: np.ndarray | None = None) -> tuple[float, float]:
+        v = self.values(None if rows is None else self.X[rows])
+        return float(v.min()), float(v.max())
+
+    def sync(self) -> FeatureNet:
+        if self.config.trainer == "fast":
+            self.kernel.store_to(self.net)
+        self.net.eval()
+        return self.net
+
+    def train(self, data: TupleDataset, epochs: int, phase: str, space: str, progress: Progress | None,
+              state_rows: np.ndarray | None = None) -> None:
+        """``epochs`` epochs over ``data`` (whose state indices are rows of ``self.X`` via ``state_rows``)."""
+        cfg = self.config
+        rows = np.arange(len(data.states)) if state_rows is None else state_rows
+        X = self.X[rows]
+        value_range = None
+        for epoch in range(epochs):
+            if value_range is None or cfg.normalise_every_epoch:
+                lo, hi = self.normaliser(rows)
+                value_range = hi - lo
+            perm = self.rng.permutation(data.n_tuples)
+            plan = plan_epoch(data, perm, cfg.batch_size)
+            if cfg.trainer == "fast":
+                d = self._epoch_fast(X, plan, value_range)
+            else:
+                d = self._epoch_torch(X, plan, value_range)
+            losses = tuple_losses(d, plan.is_eq, cfg.lam)
+            batch_means = np.where(plan.valid, losses, 0.0).sum(1) / plan.count
+            loss = float(batch_means.mean())
+            self.history.append(loss)
+            if progress is not None:
+                progress({"phase": phase, "space": space, "epoch": epoch + 1, "epochs": epochs, "loss": loss,
+                          "range": value_range})
+
+    def _epoch_fast(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
+        """One epoch of Adam steps with the NumPy kernel; returns the (nb, B) logits seen."""
+        cfg, k = self.config, self.kernel
+        nb, B = plan.ia.shape
+        lam = cfg.lam
+        # dL/dd = A * sigmoid(d) + C per tuple (batch mean): ordered (s - 1)/n, equiv lam (2s - 1)/n
+        scale = (1.0 / plan.count)[:, None] * plan.valid
+        A = (np.where(plan.is_eq, 2 * lam, 1.0) * scale).astype(_F32)
+        C = (np.where(plan.is_eq, -lam, -1.0) * scale).astype(_F32)
+        shift = (plan.offdiff * value_range).astype(_F32)
+        use_shift = bool(np.any(shift))
+        # +-1 incidence matrices M[b, u, t]: d = phi @ M, dphi = M @ dd
+        M = np.zeros((nb, 2 * B, B), _F32)
+        bi, ti = np.nonzero(plan.valid)
+        flat_a = (bi * 2 * B + plan.ia[bi, ti]) * B + ti
+        flat_b = (bi * 2 * B + plan.ib[bi, ti]) * B + ti
+        Mf = M.reshape(-1)  # flat_a (and flat_b) hold no duplicates: one entry per tuple
+        Mf[flat_a] += 1
+        Mf[flat_b] -= 1
+        Xall = X[plan.unique]
+        D = np.zeros((nb, B), _F32)
+        starts = plan.starts.tolist()
+        W, b, gW, gb = k.W, k.b, k.gW, k.gb
+        w_last, gw_last, b_last, gb_last = k.w_last, k.gw_last, b[-1], gb[-1]
+        nh = k.n_hidden
+        ones = np.ones(2 * B, _F32)
+        one, slope, rest = _F32(0), _F32(LEAKY_SLOPE), _F32(1 - LEAKY_SLOPE)
+        adam = self.adam
+        adam.reserve(nb)
+        for j in range(nb):
+            u0, u1 = starts[j], starts[j + 1]
+            nu = u1 - u0
+            x = Xall[u0:u1]
+            acts, slopes = [x], []
+            for layer in range(nh):  # leaky ReLU as h * s, s = 0.01 + 0.99 [h > 0]
+                h = x @ W[layer]
+                h += b[layer]
+                s = (h > one).astype(_F32)
+                s *= rest
+                s += slope
+                h *= s
+                x = h
+                acts.append(x)
+                slopes.append(s)
+            z = x @ w_last
+            z += b_last
+            phi = np.logaddexp(one, z)  # softplus
+            Mb = M[j, :nu]
+            d = phi @ Mb
+            if use_shift:
+                d += shift[j]
+            D[j] = d
+            gd = A[j] / (np.exp(-d) + _F32(1))  # A * sigmoid(d) + C
+            gd += C[j]
+            gz = Mb @ gd
+            gz *= -np.expm1(-phi)  # softplus' = sigmoid(z) = 1 - exp(-softplus(z))
+            np.dot(acts[nh].T, gz, out=gw_last)
+            gb_last[0] = ones[:nu] @ gz
+            g = gz[:, None] * w_last
+            for layer in range(nh - 1, -1, -1):
+                g *= slopes[layer]
+                np.dot(acts[layer].T, g, out=gW[layer])
+                np.dot(ones[:nu], g, out=gb[layer])
+                if layer:
+                    g = g @ W[layer].T
+            adam()
+        return D.astype(np.float64)
+
+    def _epoch_torch(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
+        """The same epoch with autograd and torch.optim.Adam (the specification of the fast path)."""
+        cfg, net, opt = self.config, self.net, self.opt
+        nb, B = plan.ia.shape
+        Xt = torch.from_numpy(X)
+        D = np.zeros((nb, B))
+        for j in range(nb):
+            n = int(plan.count[j])
+            u = torch.from_numpy(plan.unique[plan.starts[j] : plan.starts[j + 1]])
+            phi = net(Xt[u])
+            ia = torch.from_numpy(plan.ia[j, :n])
+            ib = torch.from_numpy(plan.ib[j, :n])
+            d = phi[ia] - phi[ib] + torch.from_numpy(plan.offdiff[j, :n] * value_range).float()
+            eq = torch.from_numpy(plan.is_eq[j, :n])
+            per = torch.where(eq, cfg.lam * (F.softplus(-d) + F.softplus(d)), F.softplus(-d))
+            loss = per.mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            D[j, :n] = d.detach().double().numpy()
+        return D
+
+
+# ---------------------------------------------------------------------------------------------
+# learn_feature
+# ---------------------------------------------------------------------------------------------
+def check_traces(traces: Sequence[FeatureTrace], feature: str) -> list[FeatureTrace]:
+    """Validate the traces for learning ``feature``; raises InvalidTrace / ValueError naming the problem."""
+    if not isinstance(feature, str) or not feature:
+        raise ValueError(f"feature: expected a non-empty name, got {feature!r}")
+    traces = _check_traces(traces)
+    for i, t in enumerate(traces):
+        if t.feature and t.feature != feature:
+            raise InvalidTrace(f"traces[{i}] ({t.name!r}) teaches feature {t.feature!r}, not {feature!r}")
+    return traces
+
+
+def new_run(space: str, states: np.ndarray, config: TrainConfig, init_seed: int, shuffle_seed: int) -> _Run:
+    """A freshly initialised network on ``space`` and its training state for ``states`` (u, 97)."""
+    sub = SUBSPACES[space]
+    X = sub(states).astype(np.float64)
+    net = make_net(sub.dim, config.hidden, init_seed, standardise=config.standardise_inputs)
+    if config.standardise_inputs:
+        mean, std = X.mean(0), X.std(0)
+        net.set_standardisation(torch.from_numpy(mean).float(), torch.from_numpy(std).float())
+        X = (X - mean) / net.input_std.double().numpy()
+    return _Run(net, X, config, np.random.default_rng(shuffle_seed))
+
+
+def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig = TrainConfig(), seed: int = 0,
+                  space: str | None = None, progress: Progress | None = None) -> LearnedFeature:
+    """Learn the feature ``feature`` from feature traces (Alg. 1); ``space`` overrides ``config.space``.
+
+    ``space="auto"`` first runs the subspace heuristic (App. B.3, :mod:`ferl.features.subspace`)
+    and continues training its chosen network on all traces. ``progress`` receives one dict per
+    epoch: ``{phase, space, epoch, epochs, loss, range}``.
+    """
+    traces = check_traces(traces, feature)
+    if not isinstance(config, TrainConfig):
+        raise ValueError(f"config: expected a TrainConfig, got {type(config).__name__}")
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
+    seed = int(seed)
+    space = config.space if space is None else space
+    if space not in SPACES:
+        raise ValueError(f"space: expected one of {SPACES}, got {space!r}")
+    config = dataclasses.replace(config, space=space)
+    data = TupleDataset.from_traces(traces, config.equiv_repeat)
+    heuristic = None
+    if space == "auto":
+        from ferl.features.subspace import select_subspace
+
+        result, run = select_subspace(traces, config, seed, progress=progress, data=data)
+        heuristic = result.to_dict()
+        chosen = result.chosen
+    else:
+        chosen = space
+        run = new_run(space, data.states, config, derive_seed(seed, _INIT), derive_seed(seed, _SHUFFLE))
+    run.train(data, config.epochs, "train", chosen, progress)
+    lo, hi = run.normaliser()
+    net = run.sync()
+    return LearnedFeature(
+        net=net,
+        space=chosen,
+        indices=SUBSPACES[chosen].indices,
+        normaliser=(lo, hi),
+        feature=feature,
+        config=_config_dict(config),
+        seed=seed,
+        provenance=_provenance(traces, data),
+        heuristic=heuristic,
+        history=list(run.history[-config.epochs :]),
+    )
+
+
+def _config_dict(config: TrainConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(config)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def _provenance(traces: list[FeatureTrace], data: TupleDataset) -> dict[str, Any]:
+    return {
+        "traces": [t.name for t in traces],
+        "trace_files": [t.provenance.get("file") or t.provenance.get("source") for t in traces],
+        "trace_lengths": [len(t) for t in traces],
+        "relative_values": [[t.v0, t.vn] for t in traces],
+        "n_traces": len(traces),
+        "n_states": int(len(data.states)),
+        "n_ordered": int(len(data.ordered)),
+        "n_equivalence": int(len(data.equivalence)),
+    }
