@@ -1,0 +1,1 @@
+"""Long-running Zenoh services around ``ferl`` (each ``python -m services.<name>`` / ``ferl serve <name>``)."""

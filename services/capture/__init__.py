@@ -1,0 +1,1 @@
+"""The trace-capture service: ``python -m services.capture`` / ``ferl serve capture``."""

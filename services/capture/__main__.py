@@ -1,0 +1,285 @@
+"""``ferl serve capture``: segments the state stream into feature traces and stores them durably.
+
+Subscribes to ``ferl/<session>/sim/state`` and ``ferl/<session>/capture/cmd`` (record / stop /
+discard / configure, in arrival order with the states). Traces are cut explicitly between record
+and stop, or automatically from rest to rest (``--no-auto`` turns that off), trimmed and resampled
+(:mod:`ferl.capture`), written with ``ferl.io.format.save_trace`` (fsync + atomic rename) to
+``<recordings>/<session>/traces/<id>.npz`` and only then announced on
+``ferl/<session>/capture/trace/<id>`` and acknowledged on ``.../capture/ack``. The queryable
+``ferl/<session>/capture/traces`` replies with every stored trace (``?feature=NAME``, ``?id=ID``)
+or a ``trace-index`` (``?index``), so late joiners catch up, also across restarts. Sequence-number
+gaps are counted, logged durably to ``logs/capture.jsonl`` and kept in each trace's provenance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import re
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from ferl.capture import CaptureConfig, CaptureError, GapDetector, Segment, Segmenter, make_trace
+from ferl.features.traces import FeatureTrace
+from ferl.io.format import BadFile, load_trace, save_trace
+from services.common import codec, messages
+from services.common.codec import Message
+from services.common.keys import BadName, check_name
+from services.common.service import ConfigError, ServiceContext, run_service
+
+_ID = re.compile(r"^(\d{4,})-")
+
+
+@dataclass(frozen=True)
+class CaptureServiceConfig:
+    capture: CaptureConfig
+    feature: str = ""
+    auto: bool = True
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    d = CaptureConfig()
+    p.add_argument("--feature", default="", help="feature of automatic traces until a record/configure names one")
+    p.add_argument("--no-auto", action="store_true", help="only explicit record/stop traces")
+    p.add_argument("--n-states", type=int, default=d.n_states, help="states per trace after resampling")
+    p.add_argument("--space", default=d.space, choices=("joint", "ee"), help="arc length used for resampling")
+    p.add_argument("--rest-speed", type=float, default=d.rest_speed, help="still below this joint speed (rad/s)")
+    p.add_argument("--move-speed", type=float, default=d.move_speed, help="an automatic trace starts above this (rad/s)")
+    p.add_argument("--rest-time", type=float, default=d.rest_time, help="seconds still that end an automatic trace")
+    p.add_argument("--min-path", type=float, default=d.min_path, help="shortest automatic trace (arc length)")
+
+
+def configure(args: argparse.Namespace) -> CaptureServiceConfig:
+    try:
+        if args.feature:
+            check_name("--feature", args.feature)
+        cap = CaptureConfig(n_states=args.n_states, space=args.space, rest_speed=args.rest_speed,
+                            move_speed=args.move_speed, rest_time=args.rest_time, min_path=args.min_path)
+    except (ValueError, BadName) as exc:
+        raise ConfigError(str(exc).replace("CaptureConfig.", "--").replace("_", "-")) from None
+    return CaptureServiceConfig(capture=cap, feature=args.feature, auto=not args.no_auto)
+
+
+class TraceStore:
+    """The session's stored traces: durable files + the encoded announcement of each (thread-safe)."""
+
+    def __init__(self, session_dir: Path, log: Any):
+        self.session_dir = session_dir
+        self.dir = session_dir / "traces"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.log = log
+        self._lock = threading.Lock()
+        self._messages: dict[str, bytes] = {}
+        self._index: dict[str, dict[str, Any]] = {}
+        self._next = 1
+        self.bad_files = 0
+        for p in sorted(self.dir.glob("*.npz")):
+            m = _ID.match(p.stem)
+            if m:
+                self._next = max(self._next, int(m.group(1)) + 1)
+            try:
+                tr = load_trace(p)
+            except BadFile as exc:
+                self.bad_files += 1
+                log.warning("bad-trace-file", path=str(p), error=str(exc))
+                continue
+            self._add(p.stem, tr, tr.provenance.get("stored_at"))
+
+    def _add(self, trace_id: str, trace: FeatureTrace, stored_at: float | None) -> bytes:
+        rel = f"traces/{trace_id}.npz"
+        prov = {k: v for k, v in trace.provenance.items() if k != "file"}
+        tr = FeatureTrace(states=trace.states, v0=trace.v0, vn=trace.vn, feature=trace.feature, name=trace.name,
+                          timestamps=trace.timestamps, provenance=prov)
+        payload = messages.encode_trace(tr, trace_id, rel, stored_at=stored_at)
+        with self._lock:
+            self._messages[trace_id] = payload
+            self._index[trace_id] = {"id": trace_id, "feature": tr.feature, "source": prov.get("source", "file"),
+                                     "n": len(tr), "path": rel, "v0": tr.v0, "vn": tr.vn,
+                                     "stored_at": stored_at if stored_at is not None else 0.0}
+        return payload
+
+    def new_id(self, feature: str) -> str:
+        with self._lock:
+            n = self._next
+            self._next += 1
+        return f"{n:04d}-{feature or 'trace'}"
+
+    def store(self, trace_id: str, trace: FeatureTrace) -> tuple[bytes, Path]:
+        """Write durably, then return the announcement payload (call this BEFORE announcing)."""
+        path = self.dir / f"{trace_id}.npz"
+        stored_at = time.time()
+        trace = FeatureTrace(states=trace.states, v0=trace.v0, vn=trace.vn, feature=trace.feature, name=trace_id,
+                             timestamps=trace.timestamps, provenance=dict(trace.provenance, stored_at=stored_at))
+        save_trace(path, trace)
+        return self._add(trace_id, trace, stored_at), path
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._index)
+
+    def reply(self, params: dict[str, str]) -> Iterable[bytes]:
+        """Replies of the capture/traces queryable for the query ``params``."""
+        with self._lock:
+            ids = sorted(self._index)
+            if "id" in params:
+                ids = [i for i in ids if i == params["id"]]
+            if "feature" in params:
+                ids = [i for i in ids if self._index[i]["feature"] == params["feature"]]
+            if "index" in params:
+                return [codec.encode("trace-index", {"traces": [self._index[i] for i in ids]})]
+            return [self._messages[i] for i in ids]
+
+
+class Latency:
+    """Publish -> receive latency of state messages (a window of the last 100,000)."""
+
+    def __init__(self) -> None:
+        self.values: deque = deque(maxlen=100_000)
+        self._lock = threading.Lock()
+
+    def add(self, seconds: float) -> None:
+        with self._lock:
+            self.values.append(seconds)
+
+    def summary(self) -> dict[str, Any]:
+        with self._lock:
+            v = np.array(self.values)
+        if v.size == 0:
+            return {"n": 0}
+        return {"n": int(v.size), "median_ms": float(np.median(v) * 1e3), "p99_ms": float(np.percentile(v, 99) * 1e3),
+                "max_ms": float(v.max() * 1e3)}
+
+
+def body(ctx: ServiceContext) -> int:
+    cfg: CaptureServiceConfig = ctx.config
+    bus, keys, log = ctx.bus, ctx.bus.keys, ctx.log
+    store = TraceStore(ctx.session_dir, log)
+    if store.bad_files:
+        ctx.counters.inc("bad_files", store.bad_files)
+    seg = Segmenter(cfg.capture, auto=cfg.auto, feature=cfg.feature)
+    gaps = GapDetector()
+    latency = Latency()
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    ack_pub = bus.publisher(keys.capture_ack, "trace-ack")
+
+    def on_state(msg: Message, key: str) -> None:
+        latency.add(time.time() - float(msg.fields["wall_time"]))
+        inbox.put(("state", msg))
+
+    def ack(event: str, trace_id: str = "", cmd_id: int = -1, **extra: Any) -> None:
+        ack_pub.put({"event": event, "id": trace_id, "cmd_id": cmd_id, "by": ctx.service, "instance": bus.instance,
+                     **{k: v for k, v in extra.items() if v is not None}})
+
+    def finish(segment: Segment, cmd_id: int = -1) -> None:
+        trace_id = store.new_id(segment.feature)
+        try:
+            trace = make_trace(segment, cfg.capture, trace_id, {"session": ctx.options.session, "sim": gaps.source})
+        except CaptureError as exc:
+            ctx.counters.inc("traces.rejected")
+            log.warning("trace-rejected", source=segment.source, samples=len(segment), reason=str(exc))
+            ack("rejected", "", cmd_id, reason=str(exc), feature=segment.feature)
+            return
+        payload, path = store.store(trace_id, trace)  # durable first ...
+        log.event("trace-stored", durable=True, id=trace_id, feature=trace.feature, source=segment.source,
+                  n=len(trace), path=str(path), gaps=len(segment.gaps))
+        bus.put_encoded(keys.trace(trace_id), "trace", payload)  # ... then announced
+        ctx.counters.inc("traces.stored")
+        ack("stored", trace_id, cmd_id, feature=trace.feature, path=f"traces/{trace_id}.npz")
+        if ctx.viz is not None:
+            ctx.viz.log_trace(trace_id, trace.states, feature=trace.feature or "unknown",
+                              sim_time=float(trace.timestamps[-1]) if trace.timestamps is not None else None)
+
+    def on_command(msg: Message) -> None:
+        f = msg.fields
+        action, cmd_id = f["action"], int(f.get("id", -1))
+        try:
+            if action == "record":
+                seg.record(f.get("feature"), f.get("v0"), f.get("vn"))
+                ack("recording", "", cmd_id, feature=seg.recording_feature)
+            elif action == "stop":
+                finish(seg.stop(f.get("v0"), f.get("vn")), cmd_id)
+            elif action == "discard":
+                n = seg.discard()
+                ack("discarded", "", cmd_id, reason=f"{n} samples dropped")
+            elif action == "configure":
+                if "feature" in f:
+                    seg.feature = f["feature"]
+                if "auto" in f:
+                    seg.auto = bool(f["auto"])
+                ack("configured", "", cmd_id, feature=seg.feature)
+            log.info("capture-command", action=action, id=cmd_id)
+        except CaptureError as exc:
+            bus.reject(keys.capture_cmd, exc, reason="invalid-command")
+            ack("rejected", "", cmd_id, reason=str(exc))
+
+    def on_state_msg(msg: Message) -> None:
+        f = msg.fields
+        ok, gap = gaps.push(int(f["seq"]), str(f["instance"]), float(f["sim_time"]))
+        if gap is not None:
+            if gap.kind == "restart":
+                ctx.counters.inc("restarts")
+            else:
+                ctx.counters.inc("gaps")
+                ctx.counters.inc("lost", gap.missing)
+            log.event("gap", "warning", durable=True, **gap.to_dict(), sim=f["instance"])
+            seg.note_gap(gap)
+        if not ok:
+            ctx.counters.inc("out_of_order")
+            return
+        for segment in seg.push(messages.sample(msg)):
+            finish(segment)
+
+    bus.subscribe(keys.sim_state, "state", on_state)
+    bus.subscribe(keys.capture_cmd, "capture-command", lambda msg, key: inbox.put(("cmd", msg)))
+    bus.serve(keys.capture_traces, lambda key, params: store.reply(params))
+    ctx.info.update({"traces": len(store), "dir": str(store.dir)})
+    log.info("store", traces=len(store), dir=str(store.dir))
+    ctx.ready()
+
+    def step(item: tuple[str, Message]) -> None:
+        kind, msg = item
+        if kind == "state":
+            on_state_msg(msg)
+        else:
+            on_command(msg)
+
+    last_info = 0.0
+    while not ctx.stop.is_set():
+        try:
+            item = inbox.get(timeout=0.1)
+        except queue.Empty:
+            item = None
+        if item is not None:
+            step(item)
+        now = time.monotonic()
+        if now - last_info > 0.5:
+            ctx.info.update({"traces": len(store), "recording": seg.recording, "tracking": seg.tracking,
+                             "auto": seg.auto, "feature": seg.feature, "last_seq": gaps.last_seq,
+                             "latency": latency.summary(), "ignored": seg.ignored})
+            last_info = now
+    while True:  # drain what arrived before the stop
+        try:
+            step(inbox.get_nowait())
+        except queue.Empty:
+            break
+    if seg.recording:
+        log.warning("recording-abandoned", samples=seg.recording_samples)
+    ctx.info.update({"traces": len(store), "last_seq": gaps.last_seq, "latency": latency.summary(),
+                     "config": asdict(cfg.capture)})
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("capture", argv, description="segment the state stream into durably stored feature traces",
+                       add_arguments=add_arguments, configure=configure, body=body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

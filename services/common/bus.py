@@ -1,0 +1,329 @@
+"""Zenoh plumbing shared by the services: configuration, typed publishers/subscribers, queries, liveliness.
+
+* :class:`BusConfig` — peer (default: embedded, no router; one process ``--listen``s, the others
+  ``--connect``) or client (through a router). Multicast scouting is off unless asked for.
+* :class:`Bus` — one zenoh session of one service instance. Publishers use
+  ``CongestionControl.BLOCK`` and reliable transport (a plain ``put`` may drop under load);
+  subscriptions decode with :mod:`services.common.codec` and count + log every rejected message
+  (``rejected.<reason>``) instead of raising; :meth:`Bus.announce` declares the instance's
+  liveliness token and :meth:`Bus.wait_for` waits for another service's token (no sleeps).
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+import traceback
+import uuid
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Mapping
+
+import zenoh
+
+from services.common import codec
+from services.common.codec import CodecError, Message
+from services.common.keys import Keys, check_name
+from services.common.log import Logger
+
+MODES = ("peer", "client")
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where a peer with no --listen/--connect listens (the hub of a one-machine session)."""
+_PROTOCOLS = ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws", "unixpipe")
+
+
+class BusError(ValueError):
+    """The bus cannot be configured or opened (bad endpoint, port in use, router unreachable)."""
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free right now on ``host``."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def loopback_endpoint(port: int | None = None) -> str:
+    """``tcp/127.0.0.1:<port>`` (a free port when none is given)."""
+    return f"tcp/127.0.0.1:{free_port() if port is None else int(port)}"
+
+
+def _check_endpoint(what: str, ep: str) -> str:
+    if not isinstance(ep, str) or "/" not in ep or ep.split("/", 1)[0] not in _PROTOCOLS or not ep.split("/", 1)[1]:
+        raise BusError(f"{what}: expected an endpoint like tcp/127.0.0.1:7447, got {ep!r}")
+    return ep
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How a service joins the zenoh network."""
+
+    mode: str = "peer"
+    """``peer`` (embedded network, no router) or ``client`` (through a router)."""
+    listen: tuple[str, ...] = ()
+    """Endpoints to listen on (peer mode). A peer with neither listen nor connect listens on DEFAULT_ENDPOINT."""
+    connect: tuple[str, ...] = ()
+    """Endpoints to connect to (the listening peer, or the router in client mode)."""
+    multicast_scouting: bool = False
+    """UDP multicast discovery; off so that tests and CI never find strangers' sessions."""
+    connect_timeout: float = 10.0
+    """Client mode: how long to retry reaching the router before failing (s)."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise BusError(f"mode: expected one of {MODES}, got {self.mode!r}")
+        object.__setattr__(self, "listen", tuple(_check_endpoint("listen", e) for e in self.listen))
+        object.__setattr__(self, "connect", tuple(_check_endpoint("connect", e) for e in self.connect))
+        if self.mode == "client" and not self.connect:
+            raise BusError("mode client: give the router's endpoint with --connect (e.g. tcp/router:7447)")
+        if self.mode == "client" and self.listen:
+            raise BusError("mode client: a client cannot --listen; use --mode peer or drop --listen")
+        if not self.connect_timeout > 0:
+            raise BusError(f"connect_timeout: expected a positive number of seconds, got {self.connect_timeout!r}")
+
+    def zenoh_config(self) -> zenoh.Config:
+        c = zenoh.Config()
+        c.insert_json5("mode", json.dumps(self.mode))
+        c.insert_json5("scouting/multicast/enabled", json.dumps(bool(self.multicast_scouting)))
+        if self.mode == "peer":
+            listen = list(self.listen) or (["tcp/127.0.0.1:0"] if self.connect else [DEFAULT_ENDPOINT])
+            c.insert_json5("listen/endpoints", json.dumps(listen))
+        if self.connect:
+            c.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.mode == "client":
+            c.insert_json5("connect/timeout_ms", json.dumps(int(self.connect_timeout * 1000)))
+        return c
+
+
+class Counters:
+    """Thread-safe named counters (reported in service-status messages)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._values: dict[str, float] = {}
+
+    def inc(self, name: str, n: float = 1) -> None:
+        with self._lock:
+            self._values[name] = self._values.get(name, 0) + n
+
+    def set(self, name: str, value: float) -> None:
+        with self._lock:
+            self._values[name] = value
+
+    def get(self, name: str, default: float = 0) -> float:
+        with self._lock:
+            return self._values.get(name, default)
+
+    def snapshot(self) -> dict[str, float]:
+        with self._lock:
+            return dict(self._values)
+
+
+class Publisher:
+    """Publishes messages of one schema on one key, reliably (BLOCK: waits instead of dropping)."""
+
+    def __init__(self, bus: "Bus", key: str, schema: str, *, express: bool = False,
+                 priority: zenoh.Priority | None = None):
+        codec.schema(schema)
+        self.bus, self.key, self.schema = bus, key, schema
+        kw: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK,
+                              "reliability": zenoh.Reliability.RELIABLE, "express": express}
+        if priority is not None:
+            kw["priority"] = priority
+        self._pub = bus.zenoh.declare_publisher(key, **kw)
+
+    def put(self, fields: Mapping[str, Any] | None = None, arrays: Mapping[str, Any] | None = None) -> int:
+        """Encode and send; returns the payload size in bytes."""
+        payload = codec.encode(self.schema, fields, arrays)
+        self.put_bytes(payload)
+        return len(payload)
+
+    def put_bytes(self, payload: bytes) -> None:
+        self._pub.put(payload)
+        self.bus.counters.inc(f"published.{self.schema}")
+
+    @property
+    def matching(self) -> bool:
+        """Whether a subscriber matches this publisher now."""
+        return bool(self._pub.matching_status.matching)
+
+    def wait_matching(self, timeout: float = 10.0) -> bool:
+        """Wait until some subscriber matches (so the first messages are not sent to nobody)."""
+        deadline = time.monotonic() + timeout
+        while not self.matching:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Bus:
+    """The zenoh session of one service instance, with its keys, counters and logger."""
+
+    def __init__(self, config: BusConfig, session: str, service: str, instance: str | None = None,
+                 log: Logger | None = None, counters: Counters | None = None):
+        self.config = config
+        self.keys = Keys(session)
+        self.service = check_name("service", service)
+        self.instance = check_name("instance", instance or f"{socket.gethostname()}-{uuid.uuid4().hex[:8]}")
+        self.log = log or Logger(service, session, self.instance)
+        self.counters = counters or Counters()
+        self._reject_logged: dict[str, int] = {}
+        self._token: Any = None
+        self._entities: list[Any] = []
+        try:
+            self.zenoh = zenoh.open(config.zenoh_config())
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot open the zenoh session ({config.mode}, listen={list(config.listen)}, "
+                           f"connect={list(config.connect)}): {exc}") from None
+        self._closed = False
+
+    # --- sending -------------------------------------------------------------------------------
+    def publisher(self, key: str, schema: str, **kw: Any) -> Publisher:
+        pub = Publisher(self, key, schema, **kw)
+        self._entities.append(pub)
+        return pub
+
+    def put(self, key: str, schema: str, fields: Mapping[str, Any] | None = None,
+            arrays: Mapping[str, Any] | None = None) -> None:
+        """One reliable put (BLOCK) without declaring a publisher."""
+        self.put_encoded(key, schema, codec.encode(schema, fields, arrays))
+
+    def put_encoded(self, key: str, schema: str, payload: bytes) -> None:
+        """One reliable put (BLOCK) of an already encoded ``schema`` message."""
+        self.zenoh.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.counters.inc(f"published.{schema}")
+
+    # --- receiving -----------------------------------------------------------------------------
+    def reject(self, key: str, error: CodecError | Exception, reason: str | None = None) -> None:
+        """Count and log a rejected message (the first 20 per reason, then every 1000th)."""
+        reason = reason or getattr(error, "reason", "malformed")
+        self.counters.inc("rejected")
+        self.counters.inc(f"rejected.{reason}")
+        n = self._reject_logged.get(reason, 0) + 1
+        self._reject_logged[reason] = n
+        if n <= 20 or n % 1000 == 0:
+            self.log.warning("rejected", key=str(key), reason=reason, error=str(error), count=n)
+
+    def subscribe(self, key: str, schema: str | Iterable[str], callback: Callable[[Message, str], None]) -> Any:
+        """Call ``callback(message, key)`` for each valid message on ``key``; reject the rest (counted)."""
+        expect = schema if isinstance(schema, str) else tuple(schema)
+        label = expect if isinstance(expect, str) else "|".join(expect)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            k = str(sample.key_expr)
+            try:
+                msg = codec.decode(sample.payload, expect)
+            except CodecError as exc:
+                self.reject(k, exc)
+                return
+            self.counters.inc(f"received.{msg.schema}")
+            try:
+                callback(msg, k)
+            except Exception as exc:  # a bad message must never kill the zenoh thread
+                self.counters.inc("errors.handler")
+                self.log.error("handler-error", key=k, schema=label, error=f"{type(exc).__name__}: {exc}",
+                               traceback=traceback.format_exc(limit=5))
+
+        sub = self.zenoh.declare_subscriber(key, on_sample)
+        self._entities.append(sub)
+        return sub
+
+    def serve(self, key: str, handler: Callable[[str, dict[str, str]], Iterable[bytes]]) -> Any:
+        """A queryable on ``key``: ``handler(key, parameters)`` yields encoded replies (any number)."""
+
+        def on_query(query: zenoh.Query) -> None:
+            params = {k: v for k, v in dict(query.parameters).items()}
+            self.counters.inc("queries")
+            try:
+                for payload in handler(str(query.key_expr), params):
+                    query.reply(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            except Exception as exc:
+                self.counters.inc("errors.query")
+                self.log.error("query-error", key=str(query.selector), error=f"{type(exc).__name__}: {exc}")
+                query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+            finally:
+                query.drop()
+
+        q = self.zenoh.declare_queryable(key, on_query)
+        self._entities.append(q)
+        return q
+
+    def query(self, selector: str, schema: str | Iterable[str] | None = None, timeout: float = 10.0) -> list[Message]:
+        """Every reply to ``selector`` (no consolidation), decoded; bad replies are rejected and counted."""
+        out: list[Message] = []
+        replies = self.zenoh.get(selector, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE,
+                                 target=zenoh.QueryTarget.ALL)
+        for reply in replies:
+            if reply.ok is None:
+                self.counters.inc("rejected.query-error")
+                self.log.warning("query-error", selector=selector, error=reply.err.payload.to_bytes().decode(errors="replace"))
+                continue
+            try:
+                out.append(codec.decode(reply.ok.payload, schema))
+            except CodecError as exc:
+                self.reject(str(reply.ok.key_expr), exc)
+        return out
+
+    # --- liveliness ----------------------------------------------------------------------------
+    def announce(self) -> None:
+        """Declare this instance alive (``ferl/<session>/alive/<service>/<instance>``)."""
+        if self._token is None:
+            self._token = self.zenoh.liveliness().declare_token(self.keys.alive(self.service, self.instance))
+
+    def withdraw(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
+    def alive(self, service: str | None = None, timeout: float = 2.0) -> list[tuple[str, str]]:
+        """(service, instance) of every live instance (of ``service``) right now."""
+        out = []
+        for reply in self.zenoh.liveliness().get(self.keys.alive_pattern(service), timeout=timeout):
+            if reply.ok is not None:
+                parts = str(reply.ok.key_expr).split("/")
+                out.append((parts[-2], parts[-1]))
+        return sorted(out)
+
+    def wait_for(self, service: str, timeout: float = 30.0) -> list[str]:
+        """Instances of ``service`` once at least one is alive; [] after ``timeout`` seconds."""
+        found: set[str] = set()
+        event = threading.Event()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                found.add(str(sample.key_expr).rsplit("/", 1)[-1])
+                event.set()
+
+        sub = self.zenoh.liveliness().declare_subscriber(self.keys.alive_pattern(service), on_token, history=True)
+        try:
+            event.wait(timeout)
+        finally:
+            sub.undeclare()
+        return sorted(found)
+
+    # --- lifetime ------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Withdraw the token, undeclare everything and close the session (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.withdraw()
+        finally:
+            for e in reversed(self._entities):
+                try:
+                    e.undeclare()
+                except Exception:
+                    pass
+            self.zenoh.close()
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

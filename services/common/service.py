@@ -1,0 +1,311 @@
+"""The runner every service uses: common CLI options, signals, bus, status, session folder, clean exit.
+
+``run_service(name, argv, description=..., add_arguments=..., configure=..., body=...)``:
+
+1. parses the common options (:func:`add_common_arguments`) plus the service's own; a bad value
+   exits with code 2 and ``<service>: error: <what is wrong>`` (``configure(args)`` may raise
+   ``ValueError`` to report one);
+2. opens the log (stderr + ``<recordings>/<session>/logs/<service>.jsonl``), the bus and the
+   session folder (``config.json`` with schema versions and each service's configuration);
+3. waits for ``--wait-for`` services (liveliness), opens Rerun through ``services.common.viz``
+   unless ``--rerun off``, starts the status heartbeat (``ferl/<session>/status/<service>``,
+   also a queryable);
+4. calls ``body(ctx)``, which declares its subscriptions, calls ``ctx.ready()`` (liveliness token)
+   and loops until ``ctx.stop`` is set by SIGINT/SIGTERM;
+5. publishes the final status, closes Rerun, the bus and the log; returns body's exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import json
+import os
+import signal
+import socket
+import sys
+import tempfile
+import threading
+import time
+import traceback
+from dataclasses import asdict, dataclass, field, is_dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from services.common import codec
+from services.common.bus import Bus, BusConfig, BusError, Counters
+from services.common.keys import BadName, check_name
+from services.common.log import LEVELS, Logger
+
+RERUN_MODES = ("save", "connect", "off")
+EXIT_CONFIG = 2
+EXIT_FAILURE = 1
+
+
+class ConfigError(ValueError):
+    """A service option is invalid; the message names the option."""
+
+
+@dataclass(frozen=True)
+class ServiceOptions:
+    """The options every service takes."""
+
+    service: str
+    session: str = "default"
+    bus: BusConfig = field(default_factory=BusConfig)
+    rerun: str = "save"
+    rerun_url: str | None = None
+    recordings: Path = Path("recordings")
+    instance: str = ""
+    status_period: float = 1.0
+    wait_for: tuple[str, ...] = ()
+    wait_timeout: float = 30.0
+    log_level: str = "info"
+
+    @property
+    def session_dir(self) -> Path:
+        return self.recordings / self.session
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("common service options")
+    g.add_argument("--session", default="default", help="session name: key prefix ferl/<session>/ and recordings/<session>/")
+    g.add_argument("--mode", default="peer", choices=("peer", "client"), help="zenoh mode (peer: embedded, no router)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to: the listening peer or the router (repeatable)")
+    g.add_argument("--multicast-scouting", action="store_true", help="enable UDP multicast discovery (off by default)")
+    g.add_argument("--rerun", default="save", choices=RERUN_MODES,
+                   help="save to <recordings>/<session>/<service>.rrd, connect to a viewer, or off")
+    g.add_argument("--rerun-url", default=None, help="viewer URL for --rerun connect (rerun+http://HOST:PORT/proxy)")
+    g.add_argument("--recordings", default="recordings", metavar="DIR", help="root folder of session recordings")
+    g.add_argument("--instance", default="", help="instance id (default: <host>-<pid>)")
+    g.add_argument("--status-period", type=float, default=1.0, metavar="S", help="seconds between status messages")
+    g.add_argument("--wait-for", action="append", default=[], metavar="SERVICE",
+                   help="wait until SERVICE is alive before starting (repeatable)")
+    g.add_argument("--wait-timeout", type=float, default=30.0, metavar="S", help="how long --wait-for waits")
+    g.add_argument("--log-level", default="info", choices=LEVELS)
+
+
+def options_from_args(service: str, args: argparse.Namespace) -> ServiceOptions:
+    """Validated :class:`ServiceOptions`; raises ConfigError naming the bad option."""
+    try:
+        check_name("--session", args.session)
+        instance = check_name("--instance", args.instance or f"{socket.gethostname()}-{os.getpid()}")
+        for s in args.wait_for:
+            check_name("--wait-for", s)
+    except BadName as exc:
+        raise ConfigError(str(exc)) from None
+    try:
+        bus = BusConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect),
+                        multicast_scouting=args.multicast_scouting)
+    except BusError as exc:
+        raise ConfigError(str(exc)) from None
+    if not args.status_period > 0:
+        raise ConfigError(f"--status-period: expected a positive number of seconds, got {args.status_period}")
+    if not args.wait_timeout > 0:
+        raise ConfigError(f"--wait-timeout: expected a positive number of seconds, got {args.wait_timeout}")
+    if args.rerun_url is not None and args.rerun != "connect":
+        raise ConfigError("--rerun-url: only used with --rerun connect")
+    return ServiceOptions(service=service, session=args.session, bus=bus, rerun=args.rerun, rerun_url=args.rerun_url,
+                          recordings=Path(args.recordings), instance=instance, status_period=args.status_period,
+                          wait_for=tuple(args.wait_for), wait_timeout=args.wait_timeout, log_level=args.log_level)
+
+
+def _jsonable(value: Any) -> Any:
+    if is_dataclass(value) and not isinstance(value, type):
+        return _jsonable(asdict(value))
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    tolist = getattr(value, "tolist", None)
+    return tolist() if callable(tolist) else str(value)
+
+
+def write_session_config(session_dir: Path, service: str, config: dict[str, Any]) -> Path:
+    """Merge ``service``'s entry into ``<session_dir>/config.json`` (locked, atomic, durable)."""
+    session_dir.mkdir(parents=True, exist_ok=True)
+    path = session_dir / "config.json"
+    with open(session_dir / ".config.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        data: dict[str, Any] = {}
+        if path.exists():
+            try:
+                data = json.loads(path.read_text())
+            except json.JSONDecodeError:
+                data = {}
+        data.setdefault("session", session_dir.name)
+        data.setdefault("created", time.time())
+        data["schema_versions"] = codec.schema_versions()
+        data["framing_version"] = codec.FRAMING_VERSION
+        from ferl.io.format import SCHEMA_VERSION as TRACE_FORMAT_VERSION
+
+        data["trace_format_version"] = TRACE_FORMAT_VERSION
+        data.setdefault("services", {})[service] = _jsonable(config)
+        fd, tmp = tempfile.mkstemp(dir=session_dir, prefix=".config.", suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            json.dump(data, fh, indent=2, sort_keys=True)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    return path
+
+
+class ServiceContext:
+    """What a service body gets: options, its own config, bus, log, stop event, Rerun handle, status."""
+
+    def __init__(self, options: ServiceOptions, args: argparse.Namespace, config: Any, bus: Bus, log: Logger,
+                 stop: threading.Event, viz: Any):
+        self.options, self.args, self.config = options, args, config
+        self.bus, self.log, self.stop, self.viz = bus, log, stop, viz
+        self.service = options.service
+        self.session_dir = options.session_dir
+        self.info: dict[str, Any] = {}
+        """Service-specific status details (sent in every status message's ``info``)."""
+        self.state = "starting"
+        self.started = time.monotonic()
+        self._status_pub = bus.publisher(bus.keys.status(options.service), "service-status")
+        bus.serve(bus.keys.status(options.service), lambda key, params: [self._status_payload()])
+
+    @property
+    def counters(self) -> Counters:
+        return self.bus.counters
+
+    def _status_payload(self) -> bytes:
+        return codec.encode("service-status", {
+            "service": self.service, "instance": self.bus.instance, "session": self.options.session,
+            "pid": os.getpid(), "state": self.state, "uptime": time.monotonic() - self.started,
+            "wall_time": time.time(), "counters": self.counters.snapshot(), "info": _jsonable(self.info)})
+
+    def publish_status(self, state: str | None = None) -> None:
+        if state is not None:
+            self.state = state
+        self._status_pub.put_bytes(self._status_payload())
+
+    def ready(self) -> None:
+        """Declare the liveliness token (others' ``wait_for`` returns) and publish status ``ready``."""
+        self.bus.announce()
+        self.publish_status("ready")
+        self.log.info("ready")
+
+    def sleep(self, seconds: float) -> bool:
+        """Sleep unless stopped; False once the service should stop."""
+        return not self.stop.wait(seconds)
+
+
+def _open_viz(options: ServiceOptions, log: Logger) -> Any:
+    if options.rerun == "off":
+        return None
+    from services.common import viz
+
+    kw = {"url": options.rerun_url} if options.rerun_url else {}
+    handle = viz.init_rerun(options.service, options.session, options.rerun, options.recordings, **kw)
+    log.info("rerun", mode=options.rerun, path=str(getattr(handle, "path", "") or ""), url=options.rerun_url)
+    return handle
+
+
+def run_service(service: str, argv: list[str] | None, *, description: str,
+                add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+                configure: Callable[[argparse.Namespace], Any] | None = None,
+                body: Callable[[ServiceContext], int | None]) -> int:
+    """Run one service to completion; returns its exit code (see the module docstring)."""
+    prog = f"ferl serve {service}"
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    if add_arguments is not None:
+        add_arguments(parser)
+    add_common_arguments(parser)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2), message already printed
+        return int(exc.code or 0)
+    try:
+        options = options_from_args(service, args)
+        config = configure(args) if configure is not None else None
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"{prog}: error: {msg}", file=sys.stderr)
+        return EXIT_CONFIG
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+
+    log = Logger(service, options.session, options.instance, level=options.log_level)
+    try:
+        log.open_file(options.session_dir / "logs" / f"{service}.jsonl")
+    except OSError as exc:
+        print(f"{prog}: error: --recordings: cannot write {options.session_dir}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    log.info("starting", pid=os.getpid(), mode=options.bus.mode, listen=list(options.bus.listen),
+             connect=list(options.bus.connect), rerun=options.rerun, argv=list(argv if argv is not None else sys.argv[1:]))
+    try:
+        bus = Bus(options.bus, options.session, service, options.instance, log)
+    except BusError as exc:
+        log.error("bus-error", error=str(exc))
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        log.close()
+        return EXIT_CONFIG
+    viz = None
+    ctx: ServiceContext | None = None
+    rc = EXIT_FAILURE
+    heartbeat: threading.Thread | None = None
+    try:
+        ctx = ServiceContext(options, args, config, bus, log, stop, None)
+        write_session_config(options.session_dir, service, {
+            "instance": options.instance, "pid": os.getpid(), "started": time.time(),
+            "argv": list(argv if argv is not None else sys.argv[1:]), "options": options, "config": config})
+        ctx.publish_status("starting")
+        for other in options.wait_for:
+            log.info("waiting-for", target=other, timeout=options.wait_timeout)
+            if not bus.wait_for(other, options.wait_timeout) and not stop.is_set():
+                raise ConfigError(f"--wait-for: service {other!r} did not appear within {options.wait_timeout} s")
+        viz = _open_viz(options, log)
+        ctx.viz = viz
+
+        def beat() -> None:
+            while not stop.wait(options.status_period):
+                try:
+                    ctx.publish_status()
+                except Exception as exc:  # the bus may be closing
+                    log.warning("status-error", error=str(exc))
+
+        heartbeat = threading.Thread(target=beat, name="status", daemon=True)
+        heartbeat.start()
+        rc = int(body(ctx) or 0)
+    except ConfigError as exc:
+        log.error("config-error", error=str(exc))
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        rc = EXIT_CONFIG
+    except Exception as exc:
+        log.error("crashed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
+        print(f"{prog}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        rc = EXIT_FAILURE
+    finally:
+        stop.set()
+        if heartbeat is not None:
+            heartbeat.join(timeout=2.0)
+        try:
+            if ctx is not None:
+                ctx.publish_status("stopped" if rc == 0 else "failed")
+        except Exception:
+            pass
+        if viz is not None:
+            try:
+                viz.close()
+            except Exception as exc:
+                log.warning("rerun-close-error", error=str(exc))
+        bus.close()
+        log.info("stopped", rc=rc, counters=bus.counters.snapshot())
+        log.close()
+    return rc

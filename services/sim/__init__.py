@@ -1,0 +1,1 @@
+"""The simulator service: ``python -m services.sim`` / ``ferl serve sim``."""
