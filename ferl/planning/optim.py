@@ -1,0 +1,177 @@
+"""Batched bound-constrained minimisers for many independent small problems at once.
+
+``fun(x, idx)`` returns the objectives (n,) of the problems ``idx`` (n,) at points ``x`` (n, D);
+problems never interact, so every step, line search and convergence test is per problem (a
+problem's result does not depend on the batch it is solved in, up to floating-point rounding).
+Both minimisers keep the best point seen per problem, so the returned history is non-increasing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+Objective = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class OptimResult:
+    """Best point and objective per problem, and the best objective after each iteration."""
+
+    x: torch.Tensor  # (N, D)
+    f: torch.Tensor  # (N,)
+    history: torch.Tensor  # (N, iterations)
+    initial: torch.Tensor  # (N,)
+    evaluations: int  # objective evaluations of single problems (a cost measure)
+
+
+def _project(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    return torch.maximum(torch.minimum(x, hi), lo)
+
+
+def _value_and_grad(fun: Objective, x: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    with torch.enable_grad():
+        xg = x.detach().requires_grad_(True)
+        f = fun(xg, idx)
+        (g,) = torch.autograd.grad(f.sum(), xg)
+    return f.detach(), g
+
+
+def _value(fun: Objective, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    with torch.no_grad():
+        return fun(x, idx)
+
+
+def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, iterations: int, *,
+          memory: int = 8, max_step: float = 0.5, first_step: float = 0.05, max_backtracks: int = 8,
+          c1: float = 1e-4, tol: float = 1e-9) -> OptimResult:
+    """Projected L-BFGS with a backtracking (Armijo) line search, batched over problems.
+
+    Bounds ``lo``/``hi`` (D,) are enforced by projection; variables held at a bound by the gradient
+    are left out of the quasi-Newton direction (a simple active set, as in L-BFGS-B). A step moves
+    no variable by more than ``max_step``; the first step (and any after a reset) is steepest
+    descent moving the largest variable by ``first_step``. A problem whose line search fails is
+    reset; after three failures in a row, or a decrease below ``tol``, it is converged and no longer
+    evaluated.
+    """
+    n, d = x0.shape
+    x = _project(x0.detach().clone(), lo, hi)
+    everyone = torch.arange(n)
+    f, g = _value_and_grad(fun, x, everyone)
+    evaluations = n
+    initial = f.clone()
+    history = torch.empty((n, iterations), dtype=f.dtype)
+    s_hist: list[torch.Tensor] = []
+    y_hist: list[torch.Tensor] = []
+    rho_hist: list[torch.Tensor] = []
+    gamma = torch.zeros(n, dtype=x.dtype)
+    pairs = torch.zeros(n, dtype=torch.long)
+    failures = torch.zeros(n, dtype=torch.long)
+    running = torch.isfinite(f)
+    for it in range(iterations):
+        idx = running.nonzero().flatten()
+        if len(idx) == 0:
+            history[:, it:] = f[:, None]
+            break
+        xi, gi = x[idx], g[idx]
+        held = ((xi <= lo) & (gi > 0)) | ((xi >= hi) & (gi < 0))
+        gm = gi.masked_fill(held, 0.0)
+        # two-loop recursion (pairs with rho = 0 are switched off)
+        qv = gm.clone()
+        alphas = []
+        for s_k, y_k, r_k in zip(reversed(s_hist), reversed(y_hist), reversed(rho_hist)):
+            a = r_k[idx] * (s_k[idx] * qv).sum(1)
+            qv = qv - a[:, None] * y_k[idx]
+            alphas.append(a)
+        r = gamma[idx, None] * qv
+        for (s_k, y_k, r_k), a in zip(zip(s_hist, y_hist, rho_hist), reversed(alphas)):
+            b = r_k[idx] * (y_k[idx] * r).sum(1)
+            r = r + s_k[idx] * (a - b)[:, None]
+        direction = (-r).masked_fill(held, 0.0)
+        steepest = -gm * (first_step / gm.abs().amax(1).clamp(min=1e-300))[:, None]
+        slope = (gm * direction).sum(1)
+        use_steepest = (pairs[idx] == 0) | ~(slope < 0) | ~torch.isfinite(slope)
+        direction = torch.where(use_steepest[:, None], steepest, direction)
+        big = direction.abs().amax(1)
+        direction = direction * torch.clamp(max_step / big.clamp(min=1e-300), max=1.0)[:, None]
+        # backtracking line search on the projected path
+        fi = f[idx]
+        alpha = torch.ones(len(idx), dtype=x.dtype)
+        xt = _project(xi + direction, lo, hi)
+        ft, gt = _value_and_grad(fun, xt, idx)
+        evaluations += len(idx)
+        ok = torch.isfinite(ft) & (ft <= fi + c1 * (gi * (xt - xi)).sum(1))
+        first_ok = ok.clone()
+        for _ in range(max_backtracks):
+            pend = (~ok).nonzero().flatten()
+            if len(pend) == 0:
+                break
+            alpha[pend] *= 0.5
+            xp = _project(xi[pend] + alpha[pend, None] * direction[pend], lo, hi)
+            fp = _value(fun, xp, idx[pend])
+            evaluations += len(pend)
+            okp = torch.isfinite(fp) & (fp <= fi[pend] + c1 * (gi[pend] * (xp - xi[pend])).sum(1))
+            xt[pend], ft[pend], ok[pend] = xp, fp, okp
+        late = (ok & ~first_ok).nonzero().flatten()
+        if len(late):
+            ft[late], gt[late] = _value_and_grad(fun, xt[late], idx[late])
+            evaluations += len(late)
+        # curvature pair
+        s_new = torch.where(ok[:, None], xt - xi, torch.zeros_like(xi))
+        y_new = torch.where(ok[:, None], (gt - gi).masked_fill(held, 0.0), torch.zeros_like(xi))
+        sy = (s_new * y_new).sum(1)
+        valid = ok & (sy > 1e-12 * (s_new * s_new).sum(1).clamp(min=1e-300).sqrt())
+        full = lambda v, fill=0.0: torch.full((n,) + v.shape[1:], fill, dtype=v.dtype).index_copy(0, idx, v)  # noqa: E731
+        s_hist.append(full(s_new))
+        y_hist.append(full(y_new))
+        rho_hist.append(full(torch.where(valid, 1.0 / sy.clamp(min=1e-300), torch.zeros_like(sy))))
+        if len(s_hist) > memory:
+            s_hist.pop(0), y_hist.pop(0), rho_hist.pop(0)
+        yy = (y_new * y_new).sum(1)
+        gamma[idx] = torch.where(valid, sy / yy.clamp(min=1e-300), gamma[idx])
+        pairs[idx] = torch.where(valid, pairs[idx] + 1, pairs[idx])
+        failed = idx[~ok]
+        if len(failed):  # reset the memory of problems whose line search failed
+            for r_k in rho_hist:
+                r_k[failed] = 0.0
+            pairs[failed] = 0
+        decrease = torch.where(ok, fi - ft, torch.zeros_like(fi))
+        failures[idx] = torch.where(ok, torch.zeros_like(failures[idx]), failures[idx] + 1)
+        x[idx] = torch.where(ok[:, None], xt, xi)
+        f[idx] = torch.where(ok, ft, fi)
+        g[idx] = torch.where(ok[:, None], gt, gi)
+        done = (failures[idx] >= 3) | (ok & (decrease <= tol * (1.0 + fi.abs())) & ~use_steepest)
+        running[idx[done]] = False
+        history[:, it] = f
+    return OptimResult(x=x, f=f, history=history, initial=initial, evaluations=evaluations)
+
+
+def adam(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, iterations: int, *,
+         lr: float = 0.1, lr_final: float = 0.02) -> OptimResult:
+    """Projected Adam with a cosine step-size decay, keeping the best iterate per problem."""
+    n = x0.shape[0]
+    everyone = torch.arange(n)
+    x = _project(x0.detach().clone(), lo, hi).requires_grad_(True)
+    f, g = _value_and_grad(fun, x.detach(), everyone)
+    best_f, best_x = f.clone(), x.detach().clone()
+    initial = f.clone()
+    history = torch.empty((n, iterations), dtype=f.dtype)
+    opt = torch.optim.Adam([x], lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(iterations, 1), eta_min=lr * lr_final)
+    for it in range(iterations):
+        x.grad = g
+        opt.step()
+        sched.step()
+        with torch.no_grad():
+            x.copy_(_project(x, lo, hi))
+        if it < iterations - 1:
+            f, g = _value_and_grad(fun, x.detach(), everyone)
+        else:
+            f = _value(fun, x.detach(), everyone)
+        better = f < best_f
+        best_f = torch.where(better, f, best_f)
+        best_x = torch.where(better[:, None], x.detach(), best_x)
+        history[:, it] = best_f
+    return OptimResult(x=best_x, f=best_f, history=history, initial=initial, evaluations=n * (iterations + 1))

@@ -1,0 +1,484 @@
+"""Batched, differentiable trajectory optimisation: the project's replacement for TrajOpt.
+
+The reference plans with TrajOpt (REFERENCE_NOTES §4): ``K = 5`` waypoints from the start to the
+goal over ``T = 20 s``, a joint-velocity cost with weight 0.22, every feature cost integrated along
+each segment and weighted by the segment's joint-space length, the table as a constraint, 50
+iterations from a straight-line seed, and the result upsampled to 41 waypoints (dt = 0.5 s).
+
+Here the same problem is solved by projected L-BFGS (or Adam) on the free waypoints, for many
+start/goal pairs and several initialisations at once (one batch of ``B * n_inits`` independent
+problems), with gradients through the torch forward kinematics (:mod:`ferl.planning.states`). The objective of a trajectory ``q_0 .. q_{T-1}`` is
+
+    J(q) = w_e (T-1)/(K-1) sum_t ||q_{t+1} - q_t||^2                      (efficiency)
+         + sum_t ||q_{t+1} - q_t|| (c(s_t) + c(s_{t+1})) / 2               (feature line integral)
+         + w_table sum_{t, links} max(0, z_min - z_link(s_t))^2           (table constraint)
+         [+ w_goal ||EE(q_{T-1}) - goal_xyz||                             (goal position, optional)]
+
+with ``c`` the per-state cost of the reward (``state_cost``) and ``z_min = TABLE_Z + margin``.
+The ``(T-1)/(K-1)`` factor makes the efficiency term the same number on the ``K`` waypoints
+(where it is exactly TrajOpt's ``joint_vel`` cost) and on any piecewise-linear upsampling of them;
+the feature term is a line integral and so is likewise (up to quadrature) resolution independent.
+The planner evaluates ``J`` on the upsampled trajectory, i.e. each feature cost is integrated with
+``(n_upsampled - 1)/(K - 1) = 10`` trapezoid steps per segment (the reference: 4 right-endpoint
+samples).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+
+from ferl.planning.optim import adam, lbfgs
+from ferl.planning.states import link_heights, make_states
+from ferl.robot.jaco import LIMITED, LOWER, N_JOINTS, UPPER
+from ferl.state import EE_POSITION, make_states as make_states_np
+from ferl.world.scene import TABLE_Z
+
+StateCost = Callable[[torch.Tensor], torch.Tensor]
+"""Raw states (..., T, 97) -> per-waypoint cost (..., T); differentiable (torch)."""
+
+TABLE_MODES = ("constraint", "barrier", "none")
+_LIMITED_IDX = np.flatnonzero(LIMITED)
+
+
+class PlannerInputError(ValueError):
+    """A planning problem or configuration that cannot be planned (names the field and the problem)."""
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Settings of the trajectory optimiser (defaults: the reference's TrajOpt problem)."""
+
+    horizon_s: float = 20.0
+    """Duration of the trajectory (s); waypoints are equally spaced in time."""
+    n_waypoints: int = 5
+    """Waypoints K of the optimised trajectory, *including* the fixed start and goal (the reference's
+    TrajOpt ``n_steps = 5``): K - 2 = 3 free waypoints (K - 1 when ``goal_xyz`` frees the goal)."""
+    n_upsampled: int = 41
+    """Waypoints of the returned trajectory (linear interpolation in joint space; dt = 0.5 s)."""
+    iterations: int = 50
+    """Optimiser iterations (L-BFGS: one line search, usually one cost + gradient evaluation)."""
+    optimizer: Literal["lbfgs", "adam"] = "lbfgs"
+    """``lbfgs``: projected L-BFGS with Armijo backtracking (:func:`ferl.planning.optim.lbfgs`);
+    ``adam``: projected Adam with cosine decay (slower to converge; kept for comparison)."""
+    memory: int = 8
+    """L-BFGS curvature pairs."""
+    max_step: float = 0.5
+    """L-BFGS: largest change of any joint angle in one step (rad)."""
+    lr: float = 0.1
+    """Adam step size (rad), decayed by a cosine schedule to ``lr * lr_final``."""
+    lr_final: float = 0.02
+    """Adam: final step size as a fraction of ``lr``."""
+    n_inits: int = 4
+    """Initialisations per problem: the straight line plus ``n_inits - 1`` smooth detours."""
+    init_std: float = 0.6
+    """Standard deviation (rad) of the detours' mid-trajectory joint offsets (also random shooting's)."""
+    efficiency_weight: float = 0.22
+    """Weight of the joint-velocity (efficiency) cost, TrajOpt's ``joint_vel`` coefficient."""
+    table_margin: float = 0.03
+    """Every link origin stays ``table_margin`` m above the table surface (``TABLE_Z``). The lowest
+    link origin of the published demonstrations is 4.5 cm above the table, so 3 cm admits them all."""
+    table: Literal["constraint", "barrier", "none"] = "constraint"
+    """``constraint``: exterior quadratic penalty ``table_weight * sum max(0, z_min - z)^2`` (smooth
+    enough for L-BFGS; at the optimum the violation is of the order of micrometres);
+    ``barrier``: a smooth one-sided barrier ``table_weight * s * softplus((z_min - z) / s)`` with
+    s = 5 mm, already active a few mm above the limit; ``none``: no table term. (TrajOpt's exact l1
+    penalty ``max(0, z_min - z)`` stalls gradient methods on the constraint boundary.)"""
+    table_weight: float = 1e4
+    """Penalty weight (constraint: per m^2 of violation; barrier: per m), per state and link."""
+    goal_weight: float = 35.0
+    """Weight of ``||EE - goal_xyz||`` when a goal position is given (TrajOpt's ``pos_coeffs``)."""
+    limit_tolerance: float = math.radians(1.0)
+    """Start/goal may exceed the hardware limits of joints 2, 4, 6 by this much (rad); some recorded
+    demonstrations end up to 0.33 deg outside. Free waypoints are always projected into the limits."""
+    dtype: Literal["float64", "float32"] = "float64"
+    """Precision of the optimisation (FK, features, gradients); returned costs are float64."""
+    seed: int = 0
+    """Seed of the perturbed initialisations (the same offsets for every problem)."""
+
+    def __post_init__(self) -> None:
+        def bad(name: str, msg: str) -> PlannerInputError:
+            return PlannerInputError(f"PlannerConfig.{name}: {msg}, got {getattr(self, name)!r}")
+
+        for name in ("n_waypoints", "n_upsampled", "iterations", "n_inits", "seed", "memory"):
+            if not isinstance(getattr(self, name), (int, np.integer)) or isinstance(getattr(self, name), bool):
+                raise bad(name, "expected an integer")
+        if self.n_waypoints < 2:
+            raise bad("n_waypoints", "expected at least 2 (start and goal)")
+        if self.n_upsampled < self.n_waypoints:
+            raise bad("n_upsampled", f"expected at least n_waypoints = {self.n_waypoints}")
+        if self.iterations < 0:
+            raise bad("iterations", "expected >= 0")
+        if self.n_inits < 1:
+            raise bad("n_inits", "expected >= 1")
+        for name in ("horizon_s", "lr", "lr_final", "max_step", "init_std", "efficiency_weight", "table_margin",
+                     "table_weight", "goal_weight", "limit_tolerance"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float, np.floating)) or not math.isfinite(v):
+                raise bad(name, "expected a finite number")
+        for name in ("horizon_s", "lr", "max_step"):
+            if getattr(self, name) <= 0:
+                raise bad(name, "expected > 0")
+        for name in ("lr_final", "init_std", "efficiency_weight", "table_weight", "goal_weight", "limit_tolerance"):
+            if getattr(self, name) < 0:
+                raise bad(name, "expected >= 0")
+        if self.memory < 1:
+            raise bad("memory", "expected >= 1")
+        if self.optimizer not in ("lbfgs", "adam"):
+            raise bad("optimizer", "expected 'lbfgs' or 'adam'")
+        if self.table not in TABLE_MODES:
+            raise bad("table", f"expected one of {TABLE_MODES}")
+        if self.dtype not in ("float64", "float32"):
+            raise bad("dtype", "expected 'float64' or 'float32'")
+
+    @property
+    def dt(self) -> float:
+        """Time between upsampled waypoints (s)."""
+        return self.horizon_s / (self.n_upsampled - 1)
+
+    @property
+    def z_min(self) -> float:
+        """Lowest allowed height of a link origin (m)."""
+        return TABLE_Z + self.table_margin
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return torch.float64 if self.dtype == "float64" else torch.float32
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Optimised trajectories of B planning problems (numpy, float64)."""
+
+    q: np.ndarray
+    """(B, n_upsampled, 7) joint angles, equally spaced in time over ``horizon_s``."""
+    states: np.ndarray
+    """(B, n_upsampled, 97) raw states of ``q`` with each problem's objects."""
+    cost: np.ndarray
+    """(B,) objective ``trajectory_cost`` of ``q`` (float64)."""
+    waypoints: np.ndarray
+    """(B, K, 7) the optimised waypoints (``q`` = ``upsample(waypoints)``)."""
+    history: np.ndarray
+    """(B, iterations) best cost found so far after each iteration (non-increasing)."""
+    initial_cost: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(B,) best cost among the initialisations, before the first step."""
+    feasible: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    """(B,) every link origin of every non-endpoint state at least ``z_min - 1 mm`` high."""
+    times: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(n_upsampled,) time of each waypoint of ``q`` (s)."""
+
+    def __len__(self) -> int:
+        return len(self.q)
+
+
+# ---------------------------------------------------------------------------------------------
+# Upsampling and the objective
+
+
+def interpolation_matrix(k: int, n: int) -> np.ndarray:
+    """(n, k) matrix M with ``M @ waypoints`` the linear-in-time upsampling of k waypoints to n."""
+    t = np.linspace(0.0, k - 1, n)
+    i0 = np.minimum(np.floor(t).astype(int), k - 2) if k > 1 else np.zeros(n, int)
+    frac = t - i0
+    m = np.zeros((n, k))
+    m[np.arange(n), i0] = 1.0 - frac
+    if k > 1:
+        m[np.arange(n), i0 + 1] += frac
+    return m
+
+
+def upsample(waypoints, n_upsampled: int = 41):
+    """Linear interpolation in joint space of waypoints (..., K, 7), equally spaced in time, to
+    (..., n_upsampled, 7); numpy in, numpy out; torch in, torch out (differentiable).
+
+    When ``(n_upsampled - 1)`` is a multiple of ``(K - 1)`` the waypoints are among the results.
+    """
+    if isinstance(waypoints, torch.Tensor):
+        if waypoints.ndim < 2 or waypoints.shape[-1] != N_JOINTS:
+            raise PlannerInputError(f"waypoints: expected shape (..., K, 7), got {tuple(waypoints.shape)}")
+        m = torch.as_tensor(interpolation_matrix(waypoints.shape[-2], n_upsampled), dtype=waypoints.dtype,
+                            device=waypoints.device)
+        return torch.matmul(m, waypoints)
+    w = np.asarray(waypoints, dtype=np.float64)
+    if w.ndim < 2 or w.shape[-1] != N_JOINTS:
+        raise PlannerInputError(f"waypoints: expected shape (..., K, 7), got {w.shape}")
+    return np.matmul(interpolation_matrix(w.shape[-2], n_upsampled), w)
+
+
+def efficiency_cost(q: torch.Tensor, config: PlannerConfig) -> torch.Tensor:
+    """w_e (T-1)/(K-1) sum_t ||q_{t+1} - q_t||^2 of q (..., T, 7) -> (...): TrajOpt's joint_vel cost."""
+    steps = q.shape[-2] - 1
+    scale = config.efficiency_weight * steps / (config.n_waypoints - 1)
+    return scale * ((q[..., 1:, :] - q[..., :-1, :]) ** 2).sum((-1, -2))
+
+
+def feature_cost(q: torch.Tensor, per_state: torch.Tensor) -> torch.Tensor:
+    """sum_t ||q_{t+1} - q_t|| (c_t + c_{t+1}) / 2: state costs (..., T) integrated along q (..., T, 7)."""
+    seg = torch.sqrt(((q[..., 1:, :] - q[..., :-1, :]) ** 2).sum(-1) + 1e-12)
+    return (seg * 0.5 * (per_state[..., 1:] + per_state[..., :-1])).sum(-1)
+
+
+def table_cost(states: torch.Tensor, config: PlannerConfig) -> torch.Tensor:
+    """Penalty of link origins below ``z_min`` over states (..., T, 97) -> (...)."""
+    if config.table == "none":
+        return states.new_zeros(states.shape[:-2])
+    violation = config.z_min - link_heights(states)
+    if config.table == "constraint":
+        pen = violation.clamp(min=0.0) ** 2
+    else:
+        s = 0.005
+        pen = s * torch.nn.functional.softplus(violation / s)
+    return config.table_weight * pen.sum((-1, -2))
+
+
+def goal_cost(states: torch.Tensor, goal_xyz: torch.Tensor, config: PlannerConfig) -> torch.Tensor:
+    """w_goal ||EE(q_{T-1}) - goal_xyz|| of states (..., T, 97) and targets (..., 3) -> (...)."""
+    d = states[..., -1, EE_POSITION] - goal_xyz
+    return config.goal_weight * torch.sqrt((d**2).sum(-1) + 1e-12)
+
+
+def _call_state_cost(state_cost: StateCost, states: torch.Tensor) -> torch.Tensor:
+    c = state_cost(states)
+    if not isinstance(c, torch.Tensor):
+        raise PlannerInputError(f"state_cost: expected a torch.Tensor, got {type(c).__name__}")
+    if c.shape != states.shape[:-1]:
+        raise PlannerInputError(
+            f"state_cost: states of shape {tuple(states.shape)} must give costs of shape "
+            f"{tuple(states.shape[:-1])}, got {tuple(c.shape)}")
+    return c.to(states.dtype)
+
+
+def cost_terms(q: torch.Tensor, states: torch.Tensor, state_cost: StateCost, config: PlannerConfig,
+               goal_xyz: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """The objective's terms (each (...,)) of trajectories q (..., T, 7) with their states (..., T, 97)."""
+    terms = {
+        "efficiency": efficiency_cost(q, config),
+        "features": feature_cost(q, _call_state_cost(state_cost, states)),
+        "table": table_cost(states, config),
+    }
+    if goal_xyz is not None:
+        terms["goal"] = goal_cost(states, goal_xyz, config)
+    return terms
+
+
+def trajectory_cost(q: torch.Tensor, state_cost: StateCost, objects, config: PlannerConfig = PlannerConfig(),
+                    goal_xyz=None) -> torch.Tensor:
+    """Objective J (see the module docstring) of trajectories q (B, T, 7) -> (B,); differentiable.
+
+    ``objects``: (6,) or (B, 6) object centres; ``goal_xyz``: optional (3,) or (B, 3) EE target.
+    """
+    if not isinstance(q, torch.Tensor):
+        raise PlannerInputError(f"q: expected a torch.Tensor, got {type(q).__name__}")
+    if q.ndim != 3 or q.shape[-1] != N_JOINTS or q.shape[1] < 2:
+        raise PlannerInputError(f"q: expected shape (B, T >= 2, 7), got {tuple(q.shape)}")
+    b = q.shape[0]
+    obj = _as_batch(objects, b, 6, "objects", q.dtype)[:, None, :]
+    states = make_states(q, obj)
+    gx = None if goal_xyz is None else _as_batch(goal_xyz, b, 3, "goal_xyz", q.dtype)
+    return sum(cost_terms(q, states, state_cost, config, gx).values())
+
+
+def _as_batch(x, b: int, width: int, name: str, dtype: torch.dtype) -> torch.Tensor:
+    t = torch.as_tensor(x, dtype=dtype)
+    if t.ndim == 1:
+        t = t.expand(b, width) if t.shape[0] == width else t
+    if t.shape != (b, width):
+        raise PlannerInputError(f"{name}: expected shape ({width},) or ({b}, {width}), got {tuple(t.shape)}")
+    if not torch.isfinite(t).all():
+        raise PlannerInputError(f"{name}: contains non-finite values")
+    return t
+
+
+# ---------------------------------------------------------------------------------------------
+# Problems, initialisations
+
+
+@dataclass(frozen=True)
+class _Problem:
+    start: np.ndarray  # (B, 7)
+    goal: np.ndarray  # (B, 7)
+    objects: np.ndarray  # (B, 6)
+    goal_xyz: np.ndarray | None  # (B, 3)
+
+
+def _check_configs(x, name: str, config: PlannerConfig) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64) if not isinstance(x, torch.Tensor) else x.detach().cpu().numpy().astype(np.float64)
+    if a.ndim == 1:
+        a = a[None]
+    if a.ndim != 2 or a.shape[1] != N_JOINTS or a.shape[0] < 1:
+        raise PlannerInputError(f"{name}: expected shape (7,) or (B, 7), got {np.shape(x)}")
+    bad = ~np.isfinite(a)
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise PlannerInputError(f"{name}: non-finite joint angle at problem {row}, joint {col + 1}")
+    tol = config.limit_tolerance
+    out = (a < LOWER - tol) | (a > UPPER + tol)
+    out[:, ~LIMITED] = False
+    if out.any():
+        row, col = np.argwhere(out)[0]
+        raise PlannerInputError(
+            f"{name}: joint {col + 1} of problem {row} is {math.degrees(a[row, col]):.2f} deg, outside its "
+            f"hardware limits [{math.degrees(LOWER[col]):.1f}, {math.degrees(UPPER[col]):.1f}] deg")
+    return a
+
+
+def _problem(start, goal, objects, goal_xyz, config: PlannerConfig) -> _Problem:
+    s = _check_configs(start, "start", config)
+    g = _check_configs(goal, "goal", config)
+    b = max(len(s), len(g))
+    if len(s) != len(g) and 1 not in (len(s), len(g)):
+        raise PlannerInputError(f"start and goal: different numbers of problems ({len(s)} and {len(g)})")
+    s, g = np.broadcast_to(s, (b, 7)).copy(), np.broadcast_to(g, (b, 7)).copy()
+    obj = _as_batch(objects, b, 6, "objects", torch.float64).numpy().copy()
+    gx = None if goal_xyz is None else _as_batch(goal_xyz, b, 3, "goal_xyz", torch.float64).numpy().copy()
+    return _Problem(s, g, obj, gx)
+
+
+def straight_line(start, goal, config: PlannerConfig = PlannerConfig()) -> np.ndarray:
+    """(B, K, 7) waypoints equally spaced on the joint-space segment from start to goal."""
+    p = _problem(start, goal, np.zeros(6), None, config)
+    a = np.linspace(0.0, 1.0, config.n_waypoints)[None, :, None]
+    return p.start[:, None, :] + a * (p.goal - p.start)[:, None, :]
+
+
+def detour_offsets(config: PlannerConfig) -> np.ndarray:
+    """(n_inits, K, 7) offsets added to the straight line: zero, then smooth bumps sin(pi t) d,
+    d ~ N(0, init_std^2 I) from ``config.seed``; the same for every problem (so a problem's plan does
+    not depend on the batch it is planned in)."""
+    rng = np.random.default_rng(config.seed)
+    d = rng.normal(0.0, config.init_std, size=(config.n_inits - 1, N_JOINTS))
+    bump = np.sin(np.pi * np.linspace(0.0, 1.0, config.n_waypoints))
+    bump[[0, -1]] = 0.0
+    offsets = bump[None, :, None] * d[:, None, :]
+    return np.concatenate([np.zeros((1, config.n_waypoints, N_JOINTS)), offsets])
+
+
+def _limits(dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """(7,) lower and upper bounds: hardware limits of joints 2, 4, 6, infinite for the others."""
+    lo = torch.where(torch.as_tensor(LIMITED), torch.as_tensor(LOWER, dtype=dtype), torch.tensor(-math.inf, dtype=dtype))
+    hi = torch.where(torch.as_tensor(LIMITED), torch.as_tensor(UPPER, dtype=dtype), torch.tensor(math.inf, dtype=dtype))
+    return lo, hi
+
+
+class _Evaluator:
+    """J of the free variables (n, D) of problems ``idx`` of the flattened (B * n_inits) batch."""
+
+    def __init__(self, problem: _Problem, n_inits: int, state_cost: StateCost, config: PlannerConfig):
+        dt = config.torch_dtype
+        self.config, self.state_cost = config, state_cost
+        k = config.n_waypoints
+        self.free_goal = problem.goal_xyz is not None
+        rep = lambda a: torch.as_tensor(np.repeat(a, n_inits, axis=0), dtype=dt)  # noqa: E731
+        self.start = rep(problem.start)[:, None, :]
+        self.goal = rep(problem.goal)[:, None, :]
+        self.objects = rep(problem.objects)[:, None, :]
+        self.goal_xyz = None if problem.goal_xyz is None else rep(problem.goal_xyz)
+        self.n_free = k - 1 if self.free_goal else k - 2
+        self.m = torch.as_tensor(interpolation_matrix(k, config.n_upsampled), dtype=dt)
+
+    def waypoints(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """(n, K, 7) waypoints of free variables x (n, n_free * 7)."""
+        parts = [self.start[idx], x.reshape(len(idx), self.n_free, N_JOINTS)]
+        if not self.free_goal:
+            parts.append(self.goal[idx])
+        return torch.cat(parts, dim=1)
+
+    def __call__(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        q = torch.matmul(self.m, self.waypoints(x, idx))  # (n, T, 7)
+        states = make_states(q, self.objects[idx])
+        gx = None if self.goal_xyz is None else self.goal_xyz[idx]
+        return sum(cost_terms(q, states, self.state_cost, self.config, gx).values())
+
+
+def _finish(problem: _Problem, waypoints: np.ndarray, history: np.ndarray, initial: np.ndarray,
+            state_cost: StateCost, config: PlannerConfig) -> Plan:
+    """Plan of the chosen (B, K, 7) waypoints, with states and cost in float64."""
+    q = upsample(waypoints, config.n_upsampled)
+    states = make_states_np(q, problem.objects[:, None, :])
+    c64 = replace(config, dtype="float64")
+    with torch.no_grad():
+        qt, st = torch.as_tensor(q), torch.as_tensor(states)
+        gx = None if problem.goal_xyz is None else torch.as_tensor(problem.goal_xyz)
+        cost = sum(cost_terms(qt, st, state_cost, c64, gx).values()).numpy()
+        heights = link_heights(st[:, 1:-1]).numpy()
+    feasible = np.all(heights >= config.z_min - 1e-3, axis=(-1, -2)) if config.table != "none" else np.ones(len(q), bool)
+    return Plan(q=q, states=states, cost=cost, waypoints=waypoints, history=history, initial_cost=initial,
+                feasible=feasible, times=np.linspace(0.0, config.horizon_s, config.n_upsampled))
+
+
+# ---------------------------------------------------------------------------------------------
+# The planner and a random-shooting baseline
+
+
+def plan(start, goal, state_cost: StateCost, objects, config: PlannerConfig = PlannerConfig(),
+         goal_xyz=None) -> Plan:
+    """Optimal trajectories from ``start`` to ``goal`` ((7,) or (B, 7) each) under ``state_cost``.
+
+    ``objects``: (6,) or (B, 6) object centres written into the states; ``goal_xyz``: optional EE
+    target (3,) or (B, 3), which frees the goal waypoint (initialised at ``goal``) and adds
+    ``goal_weight * ||EE - goal_xyz||``. All problems and their ``n_inits`` initialisations are
+    optimised together (one batch of B * n_inits independent problems); per problem the best
+    initialisation's best iterate is returned.
+    """
+    if not callable(state_cost):
+        raise PlannerInputError(f"state_cost: expected a callable, got {type(state_cost).__name__}")
+    problem = _problem(start, goal, objects, goal_xyz, config)
+    dt = config.torch_dtype
+    b, n_i = len(problem.start), config.n_inits
+    evaluate = _Evaluator(problem, n_i, state_cost, config)
+    init = straight_line(problem.start, problem.goal, config)[:, None] + detour_offsets(config)[None]
+    free = slice(1, 1 + evaluate.n_free)
+    x0 = torch.as_tensor(init[:, :, free].reshape(b * n_i, -1), dtype=dt)
+    lo, hi = (v.repeat(evaluate.n_free) for v in _limits(dt))
+    if config.optimizer == "lbfgs":
+        res = lbfgs(evaluate, x0, lo, hi, config.iterations, memory=config.memory, max_step=config.max_step)
+    else:
+        res = adam(evaluate, x0, lo, hi, config.iterations, lr=config.lr, lr_final=config.lr_final)
+    best = res.f.reshape(b, n_i)
+    pick = best.argmin(1)
+    flat = torch.arange(b) * n_i + pick
+    with torch.no_grad():
+        chosen = evaluate.waypoints(res.x[flat], flat).numpy().astype(np.float64)
+    history = res.history.reshape(b, n_i, -1).amin(1).numpy().astype(np.float64)
+    initial = res.initial.reshape(b, n_i).amin(1).numpy().astype(np.float64)
+    return _finish(problem, chosen, history, initial, state_cost, config)
+
+
+def random_shooting(start, goal, state_cost: StateCost, objects, config: PlannerConfig = PlannerConfig(),
+                    n_samples: int = 256, seed: int = 0, goal_xyz=None, std: float = 0.3) -> Plan:
+    """Baseline: per problem, the best of ``n_samples`` random trajectories: the straight line's free
+    waypoints plus independent N(0, std^2) offsets (rad), projected into the joint limits.
+
+    ``history`` (B, n_samples) holds the best cost after each sample; ``iterations`` is not used.
+    """
+    if not isinstance(n_samples, (int, np.integer)) or isinstance(n_samples, bool) or n_samples < 1:
+        raise PlannerInputError(f"n_samples: expected a positive integer, got {n_samples!r}")
+    if not (isinstance(std, (int, float)) and math.isfinite(std) and std >= 0):
+        raise PlannerInputError(f"std: expected a finite number >= 0, got {std!r}")
+    if not callable(state_cost):
+        raise PlannerInputError(f"state_cost: expected a callable, got {type(state_cost).__name__}")
+    problem = _problem(start, goal, objects, goal_xyz, config)
+    dt = config.torch_dtype
+    b = len(problem.start)
+    evaluate = _Evaluator(problem, n_samples, state_cost, config)
+    free = slice(1, 1 + evaluate.n_free)
+    noise = np.random.default_rng(seed).normal(0.0, std, size=(n_samples, evaluate.n_free, N_JOINTS))
+    base = straight_line(problem.start, problem.goal, config)[:, None, free]
+    x = torch.as_tensor((base + noise[None]).reshape(b * n_samples, -1), dtype=dt)
+    lo, hi = (v.repeat(evaluate.n_free) for v in _limits(dt))
+    x = torch.maximum(torch.minimum(x, hi), lo)
+    cost = torch.empty(b * n_samples, dtype=dt)
+    chunk = 2048
+    with torch.no_grad():
+        for i in range(0, b * n_samples, chunk):
+            idx = torch.arange(i, min(i + chunk, b * n_samples))
+            cost[idx] = evaluate(x[idx], idx)
+    cost = cost.reshape(b, n_samples)
+    history = np.minimum.accumulate(cost.numpy().astype(np.float64), axis=1)
+    flat = torch.arange(b) * n_samples + cost.argmin(1)
+    chosen = evaluate.waypoints(x[flat], flat).numpy().astype(np.float64)
+    return _finish(problem, chosen, history, history[:, 0].copy(), state_cost, config)

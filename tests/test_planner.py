@@ -1,0 +1,321 @@
+"""The trajectory optimiser (ferl.planning): the project's replacement for TrajOpt.
+
+Budget: about 20 s on a 2-core machine (small batches, short runs).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from ferl.features.ground_truth import laptop, table
+from ferl.planning import (
+    GroundTruthCost,
+    PlannerConfig,
+    PlannerInputError,
+    make_states,
+    parse_gt_spec,
+    plan,
+    random_shooting,
+    straight_line,
+    trajectory_cost,
+    upsample,
+)
+from ferl.planning.trajopt import cost_terms, efficiency_cost
+from ferl.robot.fk import fk
+from ferl.robot.jaco import LIMITED, LOWER, UPPER, within_limits
+from ferl.state import make_states as make_states_np
+from ferl.world.sampling import sample_within_limits
+from ferl.world.scene import DEFAULT_SCENE, TABLE_Z
+
+OBJECTS = DEFAULT_SCENE.objects
+TABLE_LAPTOP = parse_gt_spec("gt:table=1,laptop=1")
+QUICK = PlannerConfig(iterations=30, n_inits=2)
+
+
+def problems(n: int, seed: int = 0, min_ee_distance: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """n start/goal pairs within the joint limits, every link origin 5 cm above the planner's table
+    limit, end effectors at least ``min_ee_distance`` apart (as the paper's random pairs)."""
+    rng = np.random.default_rng(seed)
+    q = sample_within_limits(4000, rng)
+    _, pos = fk(q)
+    q = q[np.all(pos[..., 2] > PlannerConfig().z_min + 0.05, axis=-1)]
+    ee = fk(q)[1][:, -1]
+    starts, goals = [], []
+    i = 0
+    while len(starts) < n:
+        a, b = q[2 * i], q[2 * i + 1]
+        if np.linalg.norm(ee[2 * i] - ee[2 * i + 1]) > min_ee_distance:
+            starts.append(a)
+            goals.append(b)
+        i += 1
+    return np.array(starts), np.array(goals)
+
+
+@pytest.fixture(scope="module")
+def four():
+    return problems(4, seed=1)
+
+
+@pytest.fixture(scope="module")
+def planned(four):
+    start, goal = four
+    return plan(start, goal, TABLE_LAPTOP, OBJECTS, QUICK)
+
+
+# --- the objective ---------------------------------------------------------------------------
+
+
+def test_torch_states_equal_the_numpy_states():
+    q = np.random.default_rng(0).uniform(-7, 7, size=(3, 5, 7))
+    st = make_states(torch.tensor(q), torch.tensor(OBJECTS))
+    assert st.shape == (3, 5, 97)
+    np.testing.assert_allclose(st.numpy(), make_states_np(q, OBJECTS), atol=1e-12)
+
+
+def test_torch_states_gradient_matches_finite_differences():
+    q = torch.tensor(np.random.default_rng(1).uniform(-4, 4, size=(2, 3, 7)), requires_grad=True)
+    objects = torch.tensor(OBJECTS, requires_grad=True)
+    assert torch.autograd.gradcheck(make_states, (q, objects))
+
+
+@pytest.mark.parametrize("mode", ["constraint", "barrier"])
+def test_trajectory_cost_gradient_matches_finite_differences(mode):
+    cost = GroundTruthCost.from_weights({"table": 1.0, "laptop": 2.0, "coffee": 0.5, "human": 1.0})
+    config = PlannerConfig(table=mode, table_margin=0.3)  # a high table: some states violate it
+    start, goal = problems(2, seed=3)
+    q0 = upsample(straight_line(start, goal), 9) + np.random.default_rng(2).normal(0, 0.2, (2, 9, 7))
+    q = torch.tensor(q0, requires_grad=True)
+    z = make_states_np(q0, OBJECTS)[..., 72:91:3]
+    assert (z < config.z_min).any(), "the table term must be active for this check to mean something"
+    assert torch.autograd.gradcheck(lambda x: trajectory_cost(x, cost, OBJECTS, config), (q,))
+
+
+def test_efficiency_is_trajopts_joint_velocity_cost_at_any_upsampling():
+    interior = np.array([0, 1, 1, 1, 0])[None, :, None]
+    w = straight_line(*problems(2, seed=4)) + np.random.default_rng(0).normal(0, 0.3, (2, 5, 7)) * interior
+    on_waypoints = 0.22 * ((np.diff(w, axis=1)) ** 2).sum((1, 2))
+    for n in (5, 41, 81):
+        got = efficiency_cost(torch.tensor(upsample(w, n)), PlannerConfig()).numpy()
+        np.testing.assert_allclose(got, on_waypoints, rtol=1e-12)
+
+
+def test_feature_cost_is_a_line_integral_weighted_by_joint_space_length():
+    start, goal = problems(1, seed=5)
+    q = torch.tensor(upsample(straight_line(start, goal), 41))
+    states = make_states(q, torch.tensor(OBJECTS))
+    constant = cost_terms(q, states, lambda s: torch.ones(s.shape[:-1], dtype=s.dtype), PlannerConfig())
+    assert constant["features"].item() == pytest.approx(np.linalg.norm(goal - start), rel=1e-9)
+
+
+def test_upsample_is_linear_and_keeps_the_waypoints():
+    w = np.random.default_rng(0).normal(size=(3, 5, 7))
+    up = upsample(w, 41)
+    assert up.shape == (3, 41, 7)
+    np.testing.assert_allclose(up[:, ::10], w, atol=1e-12)
+    np.testing.assert_allclose(up[:, 5], 0.5 * (w[:, 0] + w[:, 1]), atol=1e-12)
+    wt = torch.tensor(w, requires_grad=True)
+    upt = upsample(wt, 41)
+    np.testing.assert_allclose(upt.detach().numpy(), up, atol=1e-12)
+    upt.sum().backward()
+    assert wt.grad is not None
+
+
+# --- the optimiser ---------------------------------------------------------------------------
+
+
+def test_history_is_non_increasing_and_ends_at_the_returned_cost(planned):
+    h = planned.history
+    assert h.shape == (4, QUICK.iterations)
+    assert np.all(np.diff(h, axis=1) <= 1e-12)
+    assert np.all(h[:, 0] <= planned.initial_cost + 1e-12)
+    np.testing.assert_allclose(planned.cost, h[:, -1], rtol=1e-9)
+    assert np.all(planned.cost < planned.initial_cost), "the optimiser improved nothing"
+
+
+def test_plan_shapes_and_consistency(planned, four):
+    start, goal = four
+    assert planned.q.shape == (4, 41, 7) and planned.states.shape == (4, 41, 97)
+    assert planned.waypoints.shape == (4, 5, 7) and planned.times[-1] == 20.0
+    np.testing.assert_allclose(planned.q[:, 0], start, atol=1e-12)
+    np.testing.assert_allclose(planned.q[:, -1], goal, atol=1e-12)
+    np.testing.assert_allclose(planned.q, upsample(planned.waypoints, 41), atol=1e-12)
+    np.testing.assert_allclose(planned.states, make_states_np(planned.q, OBJECTS), atol=1e-12)
+    again = trajectory_cost(torch.tensor(planned.q), TABLE_LAPTOP, OBJECTS, QUICK).numpy()
+    np.testing.assert_allclose(planned.cost, again, rtol=1e-9)
+
+
+def test_joint_limits_are_respected():
+    """Start and goal at the limits of joints 2, 4, 6 with a cost pulling beyond them."""
+    start, goal = problems(3, seed=6)
+    start[:, LIMITED] = LOWER[LIMITED] + 0.01
+    goal[:, LIMITED] = UPPER[LIMITED] - 0.01
+    beyond = lambda s: -10.0 * (s[..., 1] + s[..., 3] + s[..., 5])  # noqa: E731  wants q2, q4, q6 large
+    result = plan(start, goal, beyond, OBJECTS, PlannerConfig(iterations=20, n_inits=2, table="none"))
+    assert within_limits(result.q).all()
+    assert np.isclose(result.waypoints[:, 1:-1][..., LIMITED], UPPER[LIMITED], atol=1e-9).any()
+
+
+def test_table_is_respected():
+    """The table feature pulls the arm down; no link origin goes below the table limit."""
+    start, goal = problems(3, seed=7)
+    config = PlannerConfig(iterations=40, n_inits=2)
+    result = plan(start, goal, parse_gt_spec("gt:table=5"), OBJECTS, config)
+    z = result.states[:, 1:-1, 72:91:3]
+    assert result.feasible.all()
+    assert z.min() >= config.z_min - 1e-3
+    assert z.min() < config.z_min + 0.02, "the table limit was never approached: the check means nothing"
+    assert (result.states[..., 88:91][..., 2] > TABLE_Z).all()
+
+
+@pytest.mark.parametrize("spec", ["gt:table=1,laptop=1", "gt:laptop=2,coffee=1", "gt:proxemics=1,table=0.5"])
+def test_beats_straight_line_and_random_shooting(spec):
+    start, goal = problems(5, seed=8)
+    cost = parse_gt_spec(spec)
+    config = PlannerConfig(iterations=40, n_inits=2)
+    result = plan(start, goal, cost, OBJECTS, config)
+    line = trajectory_cost(torch.tensor(upsample(straight_line(start, goal), 41)), cost, OBJECTS, config).numpy()
+    shooting = random_shooting(start, goal, cost, OBJECTS, config, n_samples=128, seed=0)
+    assert np.all(result.cost <= line + 1e-9)
+    assert np.all(result.cost <= shooting.cost + 1e-9)
+    assert result.cost.sum() < 0.95 * line.sum()
+
+
+def test_batched_equals_unbatched(four):
+    start, goal = four
+    objects = np.stack([OBJECTS, OBJECTS + [0, 0, 0, 0.2, 0.1, 0], OBJECTS, OBJECTS + [0, 0, 0, 0.1, -0.2, 0]])
+    batched = plan(start, goal, TABLE_LAPTOP, objects, QUICK)
+    for i in range(len(start)):
+        alone = plan(start[i], goal[i], TABLE_LAPTOP, objects[i], QUICK)
+        np.testing.assert_allclose(alone.cost, batched.cost[i : i + 1], rtol=1e-6)
+        np.testing.assert_allclose(alone.waypoints[0], batched.waypoints[i], atol=1e-4)
+
+
+def test_same_seed_same_plan_and_float32_is_close(four):
+    start, goal = four
+    a = plan(start, goal, TABLE_LAPTOP, OBJECTS, QUICK)
+    b = plan(start, goal, TABLE_LAPTOP, OBJECTS, QUICK)
+    np.testing.assert_array_equal(a.q, b.q)
+    f32 = plan(start, goal, TABLE_LAPTOP, OBJECTS, PlannerConfig(iterations=30, n_inits=2, dtype="float32"))
+    assert f32.q.dtype == np.float64 and f32.cost.dtype == np.float64
+    assert np.all(f32.cost <= 1.1 * a.cost + 0.02)
+
+
+def test_goal_position_as_a_soft_constraint():
+    start, goal = problems(2, seed=9)
+    target = fk(goal)[1][:, -1] + [0.05, -0.05, 0.03]
+    result = plan(start, goal, TABLE_LAPTOP, OBJECTS, PlannerConfig(iterations=60, n_inits=1), goal_xyz=target)
+    reached = result.states[:, -1, 88:91]
+    assert np.linalg.norm(reached - target, axis=1).max() < 0.02
+    np.testing.assert_allclose(result.q[:, 0], start, atol=1e-12)
+
+
+def test_random_shooting_history_and_limits():
+    start, goal = problems(2, seed=10)
+    rs = random_shooting(start, goal, TABLE_LAPTOP, OBJECTS, n_samples=16, seed=3, std=1.0)
+    assert rs.history.shape == (2, 16) and np.all(np.diff(rs.history, axis=1) <= 0)
+    assert within_limits(rs.q).all()
+    np.testing.assert_allclose(rs.cost, rs.history[:, -1], rtol=1e-9)
+
+
+# --- bad input -------------------------------------------------------------------------------
+
+GOOD = problems(1, seed=11)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(start=np.zeros(6)), "start: expected shape"),
+        (dict(goal=np.zeros((2, 3, 7))), "goal: expected shape"),
+        (dict(start=np.full(7, np.nan)), "start: non-finite"),
+        (dict(goal=np.r_[GOOD[1][0][:5], np.inf, 0.0]), "goal: non-finite joint angle at problem 0, joint 6"),
+        (dict(start=np.r_[0.0, 0.2, GOOD[0][0][2:]]), "start: joint 2 of problem 0 is 11.46 deg, outside"),
+        (dict(objects=np.zeros(5)), "objects: expected shape"),
+        (dict(objects=np.full(6, np.nan)), "objects: contains non-finite"),
+        (dict(start=np.stack([GOOD[0][0]] * 2), goal=np.stack([GOOD[1][0]] * 3)), "different numbers of problems"),
+        (dict(state_cost=lambda s: s[..., 0, 0]), "state_cost: states of shape"),
+        (dict(state_cost="table"), "state_cost: expected a callable"),
+        (dict(goal_xyz=np.zeros(2)), "goal_xyz: expected shape"),
+    ],
+)
+def test_bad_problems_are_rejected(kwargs, match):
+    args = dict(start=GOOD[0][0], goal=GOOD[1][0], state_cost=TABLE_LAPTOP, objects=OBJECTS,
+                config=PlannerConfig(iterations=2, n_inits=1))
+    args.update(kwargs)
+    with pytest.raises(PlannerInputError, match=match):
+        plan(**args)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(n_waypoints=1), "n_waypoints"),
+        (dict(n_upsampled=3), "n_upsampled"),
+        (dict(iterations=2.5), "iterations: expected an integer"),
+        (dict(lr=-1.0), "lr"),
+        (dict(table="wall"), "table: expected one of"),
+        (dict(efficiency_weight=math.nan), "efficiency_weight"),
+        (dict(optimizer="sgd"), "optimizer"),
+        (dict(dtype="float16"), "dtype"),
+    ],
+)
+def test_bad_configs_are_rejected(kwargs, match):
+    with pytest.raises(PlannerInputError, match=f"PlannerConfig.{match}"):
+        PlannerConfig(**kwargs)
+
+
+def test_bad_reward_specs_are_rejected():
+    with pytest.raises(KeyError, match="unknown ground-truth feature 'fridge'"):
+        parse_gt_spec("gt:fridge=1")
+    with pytest.raises(PlannerInputError, match="weight of 'table' is not a number"):
+        parse_gt_spec("gt:table=heavy")
+    with pytest.raises(PlannerInputError, match="at least one"):
+        parse_gt_spec("gt:")
+
+
+def test_ground_truth_cost_is_the_weighted_normalised_sum():
+    s = torch.tensor(make_states_np(sample_within_limits(10, 0), OBJECTS))
+    got = parse_gt_spec("gt:table=2,laptop=0.5")(s)
+    want = 2 * table(s) / 0.98 + 0.5 * laptop(s) / 0.3
+    torch.testing.assert_close(got, want)
+
+
+# --- the command line ------------------------------------------------------------------------
+
+
+def _fmt(q: np.ndarray) -> str:
+    return ",".join(f"{v:.6f}" for v in q)
+
+
+def test_cli_plans_under_a_ground_truth_spec(tmp_path):
+    start, goal = GOOD
+    out = tmp_path / "plan.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "ferl.cli.main", "plan", "--reward", "gt:table=1,laptop=1", "--start", _fmt(start[0]),
+         "--goal", _fmt(goal[0]), "--iterations", "10", "--inits", "1", "--out", str(out)],
+        capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert np.array(result["q"]).shape == (41, 7)
+    np.testing.assert_allclose(result["q"][0], start[0], atol=1e-5)
+    assert result["cost"] <= result["initial_cost"] and result["config"]["iterations"] == 10
+    assert json.loads(out.read_text()) == result
+
+
+def test_cli_reports_bad_input_cleanly():
+    proc = subprocess.run(
+        [sys.executable, "-m", "ferl.cli.main", "plan", "--reward", "gt:table=1", "--start", "1,2,3",
+         "--goal", _fmt(GOOD[1][0])], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert "ferl plan: error: start: expected 7 comma-separated numbers, got 3" in proc.stderr
+    proc = subprocess.run(
+        [sys.executable, "-m", "ferl.cli.main", "plan", "--reward", "no/such/reward.json", "--start",
+         _fmt(GOOD[0][0]), "--goal", _fmt(GOOD[1][0])], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "reward: no such file" in proc.stderr
