@@ -104,6 +104,8 @@ class LearnedFeature:
             raise ValueError(f"states: expected shape (..., {STATE_DIM}), got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError("states: contains NaN or infinite values")
+        if not a.flags.writeable:
+            a = a.copy()
         return self.predict_th(torch.from_numpy(a)).numpy().astype(np.float64)
 
     # ---- persistence -----------------------------------------------------------------------
@@ -197,7 +199,7 @@ class LearnedFeature:
                 feature=str(m.get("feature", "")),
                 config=dict(m.get("config") or {}),
                 seed=int(m.get("seed", 0)),
-                provenance=dict(m.get("provenance") or {}, file=str(path)),
+                provenance=dict(m.get("provenance") or {}, model_file=str(path)),
                 heuristic=m.get("heuristic"),
                 history=[float(x) for x in m.get("history", [])],
             )

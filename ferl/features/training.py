@@ -24,6 +24,7 @@ batches of ``batch_size`` = 32 tuples (the last batch may be smaller); each batc
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -440,6 +441,18 @@ def new_run(space: str, states: np.ndarray, config: TrainConfig, init_seed: int,
     return _Run(net, X, config, np.random.default_rng(shuffle_seed))
 
 
+@contextlib.contextmanager
+def flush_denormals():
+    """Flush float32 subnormals to zero while training (Adam's second moments underflow into them
+    and make every step several times slower). Restores the default (off) afterwards."""
+    on = torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if on:
+            torch.set_flush_denormal(False)
+
+
 def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig = TrainConfig(), seed: int = 0,
                   space: str | None = None, progress: Progress | None = None) -> LearnedFeature:
     """Learn the feature ``feature`` from feature traces (Alg. 1); ``space`` overrides ``config.space``.
@@ -460,17 +473,18 @@ def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig 
     config = dataclasses.replace(config, space=space)
     data = TupleDataset.from_traces(traces, config.equiv_repeat)
     heuristic = None
-    if space == "auto":
-        from ferl.features.subspace import select_subspace
+    with flush_denormals():
+        if space == "auto":
+            from ferl.features.subspace import select_subspace
 
-        result, run = select_subspace(traces, config, seed, progress=progress, data=data)
-        heuristic = result.to_dict()
-        chosen = result.chosen
-    else:
-        chosen = space
-        run = new_run(space, data.states, config, derive_seed(seed, _INIT), derive_seed(seed, _SHUFFLE))
-    run.train(data, config.epochs, "train", chosen, progress)
-    lo, hi = run.normaliser()
+            result, run = select_subspace(traces, config, seed, progress=progress, data=data)
+            heuristic = result.to_dict()
+            chosen = result.chosen
+        else:
+            chosen = space
+            run = new_run(space, data.states, config, derive_seed(seed, _INIT), derive_seed(seed, _SHUFFLE))
+        run.train(data, config.epochs, "train", chosen, progress)
+        lo, hi = run.normaliser()
     net = run.sync()
     return LearnedFeature(
         net=net,

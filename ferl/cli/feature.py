@@ -1,0 +1,122 @@
+"""``ferl feature learn`` / ``ferl feature predict``: learn a feature from traces, evaluate a model.
+
+* ``ferl feature learn --traces PATH --feature NAME [--n-traces N] [--seed S] [--space SPACE]
+  [--epochs E] --out MODEL``: PATH is a trace file or directory in the project's format, or an
+  original dataset pickle ``*.p`` (read with the restricted importer and reversed to high -> low).
+* ``ferl feature predict MODEL --states FILE.npz --out FILE.npy``: ``states`` (n, 97) in the
+  published layout -> normalised feature values (n,) float64.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from ferl.features.traces import FeatureTrace
+from ferl.state import SUBSPACES, check_states
+
+
+SPACES = tuple(SUBSPACES) + ("auto",)  # = ferl.features.training.SPACES, without importing torch here
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("feature", help="learn a feature from feature traces; evaluate a learned feature")
+    fsub = p.add_subparsers(dest="feature_command", metavar="ACTION", required=True)
+    learn = fsub.add_parser("learn", help="learn one feature from feature traces (Alg. 1)")
+    learn.add_argument("--traces", required=True, help="trace file or directory (ferl format) or an original traces_*.p")
+    learn.add_argument("--feature", required=True, help="name of the feature the traces teach")
+    learn.add_argument("--n-traces", type=int, default=None, help="use only the first N traces (default: all)")
+    learn.add_argument("--seed", type=int, default=0)
+    learn.add_argument("--space", choices=SPACES, default="36d", help="input subspace; auto = heuristic of App. B.3")
+    learn.add_argument("--epochs", type=int, default=None, help="epochs (default 100, App. C.1)")
+    learn.add_argument("--out", required=True, help="output model file (.safetensors)")
+    learn.add_argument("--quiet", action="store_true", help="no per-epoch progress on stderr")
+    learn.set_defaults(func=_learn)
+    pred = fsub.add_parser("predict", help="evaluate a learned feature on states")
+    pred.add_argument("model", help="learned feature file")
+    pred.add_argument("--states", required=True, help=".npz with an array 'states' (n, 97)")
+    pred.add_argument("--out", required=True, help="output .npy of normalised values (n,)")
+    pred.set_defaults(func=_predict)
+
+
+def read_traces(path: str | Path, feature: str) -> list[FeatureTrace]:
+    """Traces from a ferl trace file / directory, or from an original dataset pickle (``*.p``)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"--traces: {path}: no such file or directory")
+    if path.is_file() and path.suffix == ".p":
+        from ferl.io.dataset import read_dataset_traces
+
+        return read_dataset_traces(path, feature)
+    from ferl.io.format import load_traces
+
+    traces = load_traces(path, feature)
+    if not traces:
+        raise ValueError(f"--traces: {path}: no traces of feature {feature!r}")
+    return traces
+
+
+def _learn(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import torch
+
+    from ferl.features.training import TrainConfig, learn_feature
+
+    torch.set_num_threads(1)
+    traces = read_traces(args.traces, args.feature)
+    if args.n_traces is not None:
+        if args.n_traces < 1 or args.n_traces > len(traces):
+            raise ValueError(f"--n-traces: expected 1..{len(traces)}, got {args.n_traces}")
+        traces = traces[: args.n_traces]
+    config = TrainConfig(space=args.space)
+    if args.epochs is not None:
+        config = dataclasses.replace(config, epochs=args.epochs)
+    t0 = time.perf_counter()
+
+    def progress(d: dict) -> None:
+        if args.quiet or "epoch" not in d:
+            return
+        if d["epoch"] == d["epochs"] or d["epoch"] % 10 == 0 or d["phase"] != "train":
+            print(f"[{d['phase']} {d['space']}] epoch {d['epoch']}/{d['epochs']} loss {d['loss']:.4f}",
+                  file=sys.stderr, flush=True)
+
+    model = learn_feature(traces, args.feature, config, seed=args.seed, progress=progress)
+    out = model.save(args.out)
+    summary = {"model": str(out), "feature": model.feature, "space": model.space, "traces": len(traces),
+               "tuples": model.provenance["n_ordered"] + model.provenance["n_equivalence"],
+               "seconds": round(time.perf_counter() - t0, 3)}
+    if model.heuristic:
+        summary["heuristic_losses"] = model.heuristic["losses"]
+    print(json.dumps(summary))
+    return 0
+
+
+def _predict(args: argparse.Namespace) -> int:
+    from ferl.features.learned import LearnedFeature
+
+    model = LearnedFeature.load(args.model)
+    path = Path(args.states)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "states" not in z.files:
+                raise KeyError(f"--states: {path}: no array 'states' (found {z.files})")
+            states = z["states"]
+    except FileNotFoundError:
+        raise FileNotFoundError(f"--states: {path}: no such file") from None
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:  # ValueError: not a zip, taken as pickle
+        raise ValueError(f"--states: {path}: not a readable .npz ({exc})") from None
+    states = check_states(states, f"--states {path}: states")
+    values = model.predict(states)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.save(out, values)
+    print(json.dumps({"out": str(out), "n": int(len(values)), "min": float(values.min()) if len(values) else None,
+                      "max": float(values.max()) if len(values) else None}))
+    return 0
