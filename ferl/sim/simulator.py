@@ -3,7 +3,10 @@
 Control model: every arm joint has a position servo (``ferl.robot.mjcf``); commands move the
 servo *targets*. Velocity teleoperation integrates the targets (EE velocity through the damped
 pseudo-inverse of ``mj_jacBody`` at the targets), a trajectory interpolates them, a push applies a
-force at the EE (``mj_applyFT`` into ``qfrc_applied``). While any external force acts on the arm —
+force at the EE (``mj_applyFT`` into ``qfrc_applied``). Velocity commands ramp under an acceleration
+limit, and the controller adds feed-forward torques for the targets' motion (joint damping times
+their velocity, ``M(q)`` times their acceleration via ``mj_mulM``), so the arm tracks teleoperation
+without lag and stops without overshoot; trajectories get the damping term only. While any external force acts on the arm —
 a ``yield`` push or a mouse perturbation in the viewer (``xfrc_applied``) — the targets follow
 the arm, so it stays where it was moved (a compliant, gravity-compensated arm, like the JACO2 in
 the paper's kinesthetic teaching).
@@ -52,6 +55,8 @@ class SimConfig:
     """Teleoperation joint speed limit (rad/s, infinity norm; commands above it are scaled down)."""
     max_ee_speed: float = 0.5
     """EE teleoperation linear speed limit (m/s)."""
+    max_joint_accel: float = 3.0
+    """Teleoperation acceleration limit of the targets (rad/s^2): velocity commands ramp up and down."""
     ik_damping: float = 0.02
     """Damping of the Jacobian pseudo-inverse for EE teleoperation."""
     yield_to_external: bool = True
@@ -64,7 +69,7 @@ class SimConfig:
         object.__setattr__(self, "home", tuple(float(x) for x in h))
         if not isinstance(self.scene, Scene):
             raise ValueError(f"SimConfig.scene: expected a Scene, got {type(self.scene).__name__}")
-        for name in ("physics_rate", "max_joint_speed", "max_ee_speed", "ik_damping"):
+        for name in ("physics_rate", "max_joint_speed", "max_ee_speed", "max_joint_accel", "ik_damping"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"SimConfig.{name}: expected a positive number, got {v!r}")
@@ -155,7 +160,11 @@ class Simulator:
         """Commands applied, by kind."""
         self._jacp = np.zeros((3, self.model.nv))
         self._jacr = np.zeros((3, self.model.nv))
-        self._qfrc = np.zeros(self.model.nv)
+        self._damping = self.model.dof_damping[self.dof].copy()
+        self._ff = np.zeros(N_JOINTS)
+        self._acc = np.zeros(N_JOINTS)
+        self._accv = np.zeros(self.model.nv)
+        self._mv = np.zeros(self.model.nv)
         self._reset(np.asarray(config.home))
 
     # --- properties ----------------------------------------------------------------------------
@@ -175,14 +184,14 @@ class Simulator:
     @property
     def busy(self) -> bool:
         """A timed command is still running."""
-        return self._motion.kind != "hold" or self._push is not None
+        return self._motion.kind != "hold" or self._push is not None or bool(np.any(self._vel))
 
     # --- commands ------------------------------------------------------------------------------
     def apply(self, command: Command, cmd_id: int = -1) -> None:
         """Apply ``command`` now (at the current sim time); raises CommandError if it cannot run."""
         now = self.time
         if isinstance(command, JointTarget):
-            self._motion = _Motion()
+            self._hold()
             self._set_target(command.q)
         elif isinstance(command, JointVelocity):
             self._motion = _Motion("joint_velocity", now, now + command.duration, dq=self._clip_speed(command.dq))
@@ -206,7 +215,7 @@ class Simulator:
             torque = np.zeros(3) if command.torque is None else np.asarray(command.torque, dtype=float)
             self._push = _PushState(np.asarray(command.force, dtype=float), torque, now + command.duration, command.mode)
             if command.mode == "yield":
-                self._motion = _Motion()
+                self._hold()
         elif isinstance(command, SetObjects):
             o = np.asarray(command.objects)
             self.scene = Scene(tuple(o[:3]), tuple(o[3:]), command.labels or self.scene.labels)
@@ -215,7 +224,7 @@ class Simulator:
         elif isinstance(command, Reset):
             self._reset(np.asarray(self.config.home) if command.q is None else np.asarray(command.q))
         elif isinstance(command, Stop):
-            self._motion = _Motion()
+            self._hold()
             self._push = None
             self.data.qfrc_applied[:] = 0.0
             self._set_target(self.jaco.configuration(self.data))
@@ -225,7 +234,7 @@ class Simulator:
         self.applied[command.kind] = self.applied.get(command.kind, 0) + 1
 
     def _reset(self, q: np.ndarray) -> None:
-        self._motion = _Motion()
+        self._hold()
         self._push = None
         self.data.qfrc_applied[:] = 0.0
         self.data.xfrc_applied[:] = 0.0
@@ -237,6 +246,11 @@ class Simulator:
         q = np.asarray(q, dtype=float).copy()
         q[LIMITED] = np.clip(q[LIMITED], LOWER[LIMITED], UPPER[LIMITED])
         return q
+
+    def _hold(self) -> None:
+        """No motion command; the targets stop at once."""
+        self._motion = _Motion()
+        self._vel = np.zeros(N_JOINTS)
 
     def _set_target(self, q: np.ndarray) -> None:
         self.data.ctrl[:N_JOINTS] = self._clip_limits(q)
@@ -267,17 +281,41 @@ class Simulator:
 
     def _control(self) -> None:
         now, dt, m = self.time, self.dt, self._motion
-        if m.kind == "joint_velocity":
-            self._set_target(self.data.ctrl[:N_JOINTS] + m.dq * dt)
-        elif m.kind == "ee_velocity":
-            tgt = self.data.ctrl[:N_JOINTS].copy()
-            self._set_target(tgt + self._ee_joint_velocity(tgt, m.v) * dt)
-        elif m.kind == "trajectory":
+        self._ff = np.zeros(N_JOINTS)
+        self._acc = np.zeros(N_JOINTS)
+        if m.kind == "trajectory":
+            self._vel[:] = 0.0
             t = min(now + dt - m.start, float(m.times[-1]))
+            before = self.data.ctrl[:N_JOINTS].copy()
             self._set_target(np.array([np.interp(t, m.times, m.waypoints[:, k]) for k in range(N_JOINTS)]))
+            self._ff = (self.data.ctrl[:N_JOINTS] - before) / dt
+        elif m.kind != "hold" or np.any(self._vel):
+            # Teleoperation: the targets' velocity approaches the commanded one under an acceleration
+            # limit (ramps up and down smoothly; the servos do not overshoot a sudden stop).
+            tgt = self.data.ctrl[:N_JOINTS].copy()
+            if m.kind == "joint_velocity":
+                desired = m.dq
+            elif m.kind == "ee_velocity":
+                desired = self._ee_joint_velocity(tgt, m.v)
+            else:
+                desired = np.zeros(N_JOINTS)
+            a = self.config.max_joint_accel * dt
+            acc = np.clip(desired - self._vel, -a, a)
+            self._vel = self._vel + acc
+            self._set_target(tgt + self._vel * dt)
+            self._ff = self._vel
+            self._acc = acc / dt
         if m.kind != "hold" and now + dt >= m.end - 1e-12:
             self._motion = _Motion()
         self.data.qfrc_applied[:] = 0.0
+        # Velocity feed-forward: cancel the joint damping at the targets' velocity, so the arm tracks
+        # moving targets without lag (and without overshoot when they stop).
+        self.data.qfrc_applied[self.dof] = self._damping * self._ff
+        if np.any(self._acc):  # and the inertia at the targets' acceleration (ramps of teleoperation)
+            self._accv[:] = 0.0
+            self._accv[self.dof] = self._acc
+            mujoco.mj_mulM(self.model, self.data, self._mv, self._accv)
+            self.data.qfrc_applied[self.dof] += self._mv[self.dof]
         p = self._push
         if p is not None:
             mujoco.mj_applyFT(self.model, self.data, p.force, p.torque, self.data.xpos[self.ee_body].copy(),
@@ -286,6 +324,7 @@ class Simulator:
                 self._push = None
         yielding = (p is not None and p.mode == "yield") or (self.config.yield_to_external and self._external_on_arm())
         if yielding:
+            self._vel[:] = 0.0
             self._set_target(self.jaco.configuration(self.data))
 
     def step(self, n: int = 1) -> None:
@@ -297,10 +336,15 @@ class Simulator:
         if self._push is None:
             self.data.qfrc_applied[:] = 0.0
         mujoco.mj_kinematics(self.model, self.data)  # link poses of the new qpos (mj_step leaves them one step old)
+        mujoco.mj_comPos(self.model, self.data)  # and the Jacobians used for external torques
 
     def external_torques(self) -> np.ndarray:
-        """(7,) joint torques of the push and of ``xfrc_applied`` forces on the arm (at each body's COM)."""
-        q = self.data.qfrc_applied.copy()
+        """(7,) joint torques, at the current pose, of the push and of ``xfrc_applied`` forces on the arm (at each body's COM)."""
+        q = np.zeros(self.model.nv)
+        p = self._push
+        if p is not None:
+            mujoco.mj_applyFT(self.model, self.data, p.force, p.torque, self.data.xpos[self.ee_body].copy(),
+                              self.ee_body, q)
         for b in self.arm_body_ids:
             f = self.data.xfrc_applied[b]
             if np.any(f != 0.0):

@@ -241,7 +241,7 @@ class Bus:
             self.counters.inc("queries")
             try:
                 for payload in handler(str(query.key_expr), params):
-                    query.reply(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                    query.reply(key, payload)
             except Exception as exc:
                 self.counters.inc("errors.query")
                 self.log.error("query-error", key=str(query.selector), error=f"{type(exc).__name__}: {exc}")

@@ -1,0 +1,106 @@
+"""Running services as real processes (tests, benchmarks, ``ferl up``): start, wait, stop, kill.
+
+    with ServiceGroup() as group:
+        bus = Bus(BusConfig(listen=(ep := loopback_endpoint(),)), "s1", "tester")
+        sim = group.start("sim", "--session", "s1", "--connect", ep, "--rerun", "off")
+        bus.wait_for("sim", 20)
+        ...
+    # every process still running is terminated (then killed) on exit
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import IO
+
+
+class ServiceProcess:
+    """One ``python -m services.<name>`` child; stderr goes to a file (never a pipe that can fill)."""
+
+    def __init__(self, name: str, args: list[str], *, env: dict[str, str] | None = None, cwd: str | Path | None = None,
+                 stderr_path: str | Path | None = None):
+        self.name, self.args = name, list(args)
+        self._err_file: IO[bytes]
+        if stderr_path is None:
+            fd, path = tempfile.mkstemp(prefix=f"ferl-{name}-", suffix=".log")
+            self._err_file = os.fdopen(fd, "wb")
+            self.stderr_path = Path(path)
+        else:
+            self.stderr_path = Path(stderr_path)
+            self._err_file = open(self.stderr_path, "wb")
+        e = dict(os.environ)
+        e.setdefault("OMP_NUM_THREADS", "1")
+        e["PYTHONUNBUFFERED"] = "1"
+        e.update(env or {})
+        module = f"services.{name.replace('-', '_')}"
+        self.popen = subprocess.Popen([sys.executable, "-m", module, *self.args], stdout=subprocess.DEVNULL,
+                                      stderr=self._err_file, env=e, cwd=cwd)
+        self.pid = self.popen.pid
+
+    @property
+    def running(self) -> bool:
+        return self.popen.poll() is None
+
+    def signal(self, signum: int) -> None:
+        if self.running:
+            self.popen.send_signal(signum)
+
+    def stop(self, timeout: float = 15.0) -> int:
+        """SIGTERM and wait (SIGKILL after ``timeout``); returns the exit code."""
+        self.signal(signal.SIGTERM)
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            return self.popen.wait(5)
+
+    def kill(self) -> int:
+        """SIGKILL now (what a crash looks like to the others)."""
+        if self.running:
+            self.popen.kill()
+        return self.popen.wait(5)
+
+    def wait(self, timeout: float | None = None) -> int:
+        return self.popen.wait(timeout)
+
+    def stderr(self) -> str:
+        self._err_file.flush()
+        return self.stderr_path.read_text(errors="replace")
+
+    def close(self) -> None:
+        if self.running:
+            self.stop()
+        self._err_file.close()
+
+
+class ServiceGroup:
+    """Processes that are stopped together (terminate, then kill) when the group closes."""
+
+    def __init__(self, **defaults) -> None:
+        self.defaults = defaults
+        self.processes: list[ServiceProcess] = []
+
+    def start(self, name: str, *args: str, **kw) -> ServiceProcess:
+        p = ServiceProcess(name, list(args), **{**self.defaults, **kw})
+        self.processes.append(p)
+        return p
+
+    def close(self) -> None:
+        for p in reversed(self.processes):
+            p.signal(signal.SIGTERM)
+        for p in reversed(self.processes):
+            try:
+                p.close()
+            except Exception:
+                p.kill()
+
+    def __enter__(self) -> "ServiceGroup":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

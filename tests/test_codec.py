@@ -1,0 +1,205 @@
+"""The wire format: every schema round-trips, arrays travel as binary, bad messages are rejected by reason."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ferl.sim import EEVelocity, ExecuteTrajectory, Push, Simulator
+from ferl.features.traces import FeatureTrace
+from ferl.state import make_states
+from services.common import codec, messages
+from services.common.codec import (
+    CodecError,
+    MalformedMessage,
+    SchemaViolation,
+    UnknownSchema,
+    UnsupportedVersion,
+    WrongSchema,
+    decode,
+    encode,
+)
+from services.common.keys import KEY_TABLE, BadName, Keys
+
+SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"
+
+
+def _header(payload: bytes) -> dict:
+    (hlen,) = struct.unpack_from("<I", payload, 8)
+    return json.loads(payload[12:12 + hlen])
+
+
+def _reframe(payload: bytes, header: dict) -> bytes:
+    """The same array data behind a modified header (padding recomputed)."""
+    (hlen,) = struct.unpack_from("<I", payload, 8)
+    start = 12 + hlen + (-(12 + hlen)) % 8
+    text = json.dumps(header).encode()
+    return payload[:8] + struct.pack("<I", len(text)) + text + bytes((-(12 + len(text))) % 8) + payload[start:]
+
+
+@pytest.fixture(scope="module")
+def state_payload() -> bytes:
+    return messages.encode_state(Simulator().state(), 3, "sim-1", rate=100.0, physics_rate=500.0)
+
+
+def test_every_schema_file_is_named_and_versioned():
+    files = sorted(p.stem for p in SCHEMA_DIR.glob("*.json"))
+    assert files == sorted(codec.schemas())
+    for name in ("state", "command", "trace", "trace-ack", "learned-feature", "training-progress", "service-status"):
+        assert name in files
+    for s in codec.schemas().values():
+        assert s.document["$schema"].startswith("https://json-schema.org/draft/2020-12")
+        assert s.document["properties"]["schema"] == {"const": s.name}
+
+
+def test_readme_lists_every_key_and_schema():
+    readme = (SCHEMA_DIR / "README.md").read_text()
+    for key, schema, _, _ in KEY_TABLE:
+        assert f"| `{key}` | {schema} |" in readme
+    for name in codec.schemas():
+        assert f"[`{name}`]({name}.json)" in readme
+
+
+def test_state_round_trip_keeps_every_array_bit_exact(state_payload):
+    sim = Simulator()
+    s = sim.state()
+    msg = decode(state_payload, "state")
+    assert (msg.schema, msg.version) == ("state", codec.schema("state").version)
+    assert msg.fields["seq"] == 3 and msg.fields["instance"] == "sim-1"
+    back = messages.sim_state(msg)
+    for name in ("q", "dq", "tau", "tau_ext", "fingers", "rot", "pos", "objects"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(s, name))
+    np.testing.assert_allclose(messages.state_vector(msg), make_states(s.q, s.objects), atol=1e-12)
+
+
+def test_arrays_travel_as_binary_not_json(state_payload):
+    header = _header(state_payload)
+    assert header["arrays"]["rot"] == {"dtype": "<f8", "shape": [7, 3, 3], "offset": header["arrays"]["rot"]["offset"]}
+    text = json.dumps(header)
+    assert "0.77905" not in text  # no float of the state in the header
+    n_floats = 7 * 4 + 3 + 63 + 21 + 6
+    assert len(state_payload) < n_floats * 8 + len(text) + 12 + 8 * 9  # raw buffers + header, nothing more
+
+
+def test_decoded_arrays_are_read_only_copies(state_payload):
+    msg = decode(state_payload)
+    with pytest.raises(ValueError):
+        msg.arrays["q"][0] = 1.0
+
+
+@pytest.mark.parametrize("command", [
+    EEVelocity(v=(0.0, 0.1, 0.0), w=(0.0, 0.0, 0.5), duration=0.2),
+    ExecuteTrajectory(waypoints=np.tile(np.arange(7.0), (4, 1)), times=(0.5, 1.0, 1.5, 2.0)),
+    Push(force=(5.0, 0.0, 0.0), duration=0.3, mode="spring"),
+])
+def test_commands_round_trip(command):
+    back, cmd_id = messages.command(decode(messages.encode_command(command, 12), "command"))
+    assert cmd_id == 12 and type(back) is type(command)
+    for name in command.parts()[1]:
+        np.testing.assert_array_equal(getattr(back, name), getattr(command, name))
+    assert command.parts()[0] == back.parts()[0]
+
+
+def test_trace_round_trip_keeps_order_values_and_provenance():
+    q = np.linspace(np.zeros(7), np.full(7, 0.5), 30) + 3.0
+    tr = FeatureTrace(make_states(q, np.zeros(6)), v0=0.8, vn=0.1, feature="laptop", name="0001-laptop",
+                      timestamps=np.linspace(0, 2, 30), provenance={"source": "auto", "gaps": [], "start_seq": 4})
+    back = messages.trace(decode(messages.encode_trace(tr, "0001-laptop", "traces/0001-laptop.npz"), "trace"))
+    np.testing.assert_array_equal(back.states, tr.states)
+    np.testing.assert_array_equal(back.timestamps, tr.timestamps)
+    assert (back.v0, back.vn, back.feature) == (0.8, 0.1, "laptop")
+    assert back.provenance["start_seq"] == 4 and back.provenance["path"] == "traces/0001-laptop.npz"
+
+
+def test_other_message_types_encode_and_validate():
+    encode("trace-ack", {"event": "stored", "id": "0001-x", "by": "capture"})
+    encode("training-progress", {"name": "laptop", "phase": "training", "epoch": 3, "epochs": 100, "loss": 0.2})
+    encode("learned-feature", {"name": "laptop", "version": 1, "subspace": "27d", "n_traces": 10,
+                               "path": "features/laptop.safetensors", "format": "safetensors"},
+           {"model": np.frombuffer(b"\x00\x01\x02", dtype=np.uint8)})
+    encode("service-status", {"service": "sim", "instance": "a", "session": "s", "pid": 1, "state": "ready",
+                              "counters": {"rejected.malformed": 2}})
+    encode("capture-command", {"action": "configure", "auto": False})
+
+
+@pytest.mark.parametrize("payload, error", [
+    (b"", MalformedMessage),
+    (b"garbage", MalformedMessage),
+    (b"NOPE" + bytes(8), MalformedMessage),
+    (b"FERL\x01\x00\x00\x00" + struct.pack("<I", 10_000) + b"{}", MalformedMessage),
+    (b"FERL\x01\x00\x00\x00" + struct.pack("<I", 3) + b"{x}", MalformedMessage),
+    (b"FERL\x09\x00\x00\x00" + struct.pack("<I", 2) + b"{}", UnsupportedVersion),
+])
+def test_malformed_frames_are_rejected(payload, error):
+    with pytest.raises(error) as info:
+        decode(payload)
+    assert isinstance(info.value, CodecError)
+
+
+def test_unknown_major_version_is_rejected_but_a_newer_minor_is_accepted(state_payload):
+    h = _header(state_payload)
+    with pytest.raises(UnsupportedVersion, match="version '2.0'") as info:
+        decode(_reframe(state_payload, dict(h, version="2.0")))
+    assert info.value.reason == "version"
+    newer = dict(h, version="1.7", fields=dict(h["fields"], new_field="ignored"))
+    msg = decode(_reframe(state_payload, newer), "state")
+    assert msg.version == "1.7" and msg.fields["new_field"] == "ignored"
+
+
+def test_schema_violations_name_the_field(state_payload):
+    h = _header(state_payload)
+    no_seq = dict(h, fields={k: v for k, v in h["fields"].items() if k != "seq"})
+    with pytest.raises(SchemaViolation, match="missing required 'seq'"):
+        decode(_reframe(state_payload, no_seq))
+    bad_shape = json.loads(json.dumps(h))
+    bad_shape["arrays"]["q"]["shape"] = [6]
+    with pytest.raises(SchemaViolation, match=r"arrays\.q\.shape"):
+        decode(_reframe(state_payload, bad_shape))
+    with pytest.raises(SchemaViolation, match=r"fields\.seq"):
+        encode("state", dict(h["fields"], seq=-1))
+
+
+def test_arrays_past_the_end_or_non_finite_are_malformed(state_payload):
+    with pytest.raises(MalformedMessage, match="past the end"):
+        decode(state_payload[:-100])
+    s = Simulator().state()
+    fields = _header(messages.encode_state(s, 0, "x"))["fields"]
+    arrays = {k: getattr(s, k) for k in ("q", "dq", "tau", "tau_ext", "fingers", "rot", "pos", "objects")}
+    arrays["dq"] = np.full(7, np.nan)
+    with pytest.raises(MalformedMessage, match="NaN"):
+        decode(encode("state", fields, arrays))
+
+
+def test_unknown_and_unexpected_schemas_are_rejected(state_payload):
+    h = _header(state_payload)
+    with pytest.raises(UnknownSchema):
+        decode(_reframe(state_payload, dict(h, schema="weather")))
+    with pytest.raises(WrongSchema, match="expected a command message, got 'state'"):
+        decode(state_payload, "command")
+    with pytest.raises(UnknownSchema):
+        encode("weather", {})
+
+
+def test_command_schema_requires_the_arrays_of_each_kind():
+    with pytest.raises(SchemaViolation, match="missing required 'force'"):
+        encode("command", {"kind": "push", "duration": 1.0})
+    with pytest.raises(SchemaViolation, match="kind"):
+        encode("command", {"kind": "teleport"})
+    with pytest.raises(SchemaViolation):
+        encode("command", {"kind": "ee_velocity"}, {"v": np.zeros(4)})
+
+
+def test_keys_follow_the_documented_space():
+    k = Keys("demo")
+    assert k.sim_state == "ferl/demo/sim/state"
+    assert k.trace("0003-laptop") == "ferl/demo/capture/trace/0003-laptop"
+    assert k.feature_model("laptop") == "ferl/demo/feature/laptop/model"
+    assert k.status("capture") == "ferl/demo/status/capture"
+    assert k.alive("sim", "host-1") == "ferl/demo/alive/sim/host-1"
+    for bad in ("", "a/b", "*", "x y", "-x"):
+        with pytest.raises(BadName):
+            Keys(bad)
