@@ -135,39 +135,44 @@ class EpochPlan:
 
 
 def plan_epoch(data: TupleDataset, perm: np.ndarray, batch_size: int) -> EpochPlan:
-    """Cut the permuted tuples into batches and find each batch's unique states (no Python loop)."""
-    tuples, is_eq, offs = data.tuples, data.is_equivalence, data.offsets
-    n = len(perm)
-    nb = -(-n // batch_size)
-    pad = nb * batch_size - n
-    sentinel = len(data.states)
-    ids = np.concatenate([tuples[perm], np.full((pad, 2), sentinel, np.int64)]).reshape(nb, 2 * batch_size)
-    order = np.argsort(ids, axis=1, kind="stable")
-    srt = np.take_along_axis(ids, order, axis=1)
-    first = np.ones_like(srt, dtype=bool)
-    first[:, 1:] = srt[:, 1:] != srt[:, :-1]
-    first &= srt != sentinel
-    rank = np.cumsum(first, axis=1) - 1
-    local = np.empty_like(rank)
-    np.put_along_axis(local, order, rank, axis=1)
-    local = local.reshape(nb, batch_size, 2)
-    counts_u = first.sum(axis=1)
-    valid = np.zeros(nb * batch_size, bool)
-    valid[:n] = True
+    """Cut the permuted tuples into batches and find each batch's unique states (no Python loop).
 
-    def full(x, fill):
-        out = np.full(nb * batch_size, fill, dtype=np.asarray(x).dtype)
+    A (batches x states) presence bitmap gives each batch's unique states in ascending order and,
+    through its running count, the local index of every tuple element.
+    """
+    tuples = data.tuples
+    n, u = len(perm), len(data.states)
+    nb = -(-n // batch_size)
+    flat = np.zeros(nb * batch_size, bool)
+    flat[:n] = True
+    valid = flat.reshape(nb, batch_size)
+    ids = tuples[perm]  # (n, 2)
+    batch = np.arange(n) // batch_size
+    keys = batch[:, None] * u + ids  # (n, 2) positions in the bitmap
+    present = np.zeros(nb * u, bool)
+    present[keys.reshape(-1)] = True
+    where = np.flatnonzero(present)
+    unique = where % u
+    position = np.empty(nb * u, np.int64)
+    position[where] = np.arange(len(where))  # index of each present (batch, state) in ``unique``
+    starts = np.zeros(nb + 1, np.int64)
+    np.cumsum(present.reshape(nb, u).sum(1), out=starts[1:])
+    local = position[keys] - starts[batch][:, None]
+
+    def full(x, fill, dtype):
+        out = np.full(nb * batch_size, fill, dtype=dtype)
         out[:n] = x
         return out.reshape(nb, batch_size)
 
+    offs = data.offsets[perm]
     return EpochPlan(
-        starts=np.concatenate([[0], np.cumsum(counts_u)]),
-        unique=srt[first],
-        ia=np.where(valid.reshape(nb, -1), local[..., 0], 0),
-        ib=np.where(valid.reshape(nb, -1), local[..., 1], 0),
-        valid=valid.reshape(nb, batch_size),
-        is_eq=full(is_eq[perm], False),
-        offdiff=full(offs[perm, 0] - offs[perm, 1], 0.0),
+        starts=starts,
+        unique=unique,
+        ia=full(local[:, 0], 0, np.int64),
+        ib=full(local[:, 1], 0, np.int64),
+        valid=valid,
+        is_eq=full(data.is_equivalence[perm], False, bool),
+        offdiff=full(offs[:, 0] - offs[:, 1], 0.0, np.float64),
         count=np.minimum(batch_size, n - np.arange(nb) * batch_size),
     )
 
@@ -175,7 +180,7 @@ def plan_epoch(data: TupleDataset, perm: np.ndarray, batch_size: int) -> EpochPl
 def tuple_losses(d: np.ndarray, is_eq: np.ndarray, lam: float) -> np.ndarray:
     """Per-tuple loss of Eq. 6 from logits ``d``: softplus(-d), or lam (softplus(-d) + softplus(d))."""
     sp_neg = np.logaddexp(0.0, -d)
-    return np.where(is_eq, lam * (sp_neg + np.logaddexp(0.0, d)), sp_neg)
+    return np.where(is_eq, lam * (2.0 * sp_neg + d), sp_neg)  # softplus(d) = softplus(-d) + d
 
 
 # ---------------------------------------------------------------------------------------------
@@ -241,6 +246,11 @@ class MLPKernel:
                 b_list.append(arr[o + a * b_ : o + a * b_ + b_])
             o += a * b_ + b_
         self.w_last, self.gw_last = self.W[-1][:, 0], self.gW[-1][:, 0]
+        # [W_1; b_1] as one (d + 1, h_1) matrix (the layout stores b_1 right after W_1): inputs
+        # with a column of ones then need no separate bias add, and one matmul gives both gradients
+        d, h1 = dims[0], dims[1]
+        self.W1_aug = self.theta[: (d + 1) * h1].reshape(d + 1, h1)
+        self.gW1_aug = self.grad[: (d + 1) * h1].reshape(d + 1, h1)
         self.n_hidden = len(dims) - 2
         self.load_from(net)
 
@@ -305,6 +315,8 @@ class _Run:
         cfg = self.config
         rows = np.arange(len(data.states)) if state_rows is None else state_rows
         X = self.X[rows]
+        if cfg.trainer == "fast":
+            X_aug = np.concatenate([X, np.ones((len(X), 1), _F32)], axis=1)
         value_range = None
         for epoch in range(epochs):
             if value_range is None or cfg.normalise_every_epoch:
@@ -313,7 +325,7 @@ class _Run:
             perm = self.rng.permutation(data.n_tuples)
             plan = plan_epoch(data, perm, cfg.batch_size)
             if cfg.trainer == "fast":
-                d = self._epoch_fast(X, plan, value_range)
+                d = self._epoch_fast(X_aug, plan, value_range)
             else:
                 d = self._epoch_torch(X, plan, value_range)
             losses = tuple_losses(d, plan.is_eq, cfg.lam)
@@ -324,8 +336,29 @@ class _Run:
                 progress({"phase": phase, "space": space, "epoch": epoch + 1, "epochs": epochs, "loss": loss,
                           "range": value_range})
 
+    def _incidence(self, plan: EpochPlan) -> np.ndarray:
+        """(nb, 2B, B) +-1 incidence matrices M[b, u, t] (d = phi @ M, dphi = M @ dd), in a reused buffer."""
+        nb, B = plan.ia.shape
+        M = getattr(self, "_M", None)
+        if M is None or M.shape != (nb, 2 * B, B):
+            M = self._M = np.zeros((nb, 2 * B, B), _F32)
+            self._M_set: tuple[np.ndarray, ...] = ()
+        Mf = M.reshape(-1)
+        for idx in self._M_set:  # clear only what the previous epoch set
+            Mf[idx] = 0
+        bi, ti = np.nonzero(plan.valid)
+        flat_a = (bi * 2 * B + plan.ia[bi, ti]) * B + ti
+        flat_b = (bi * 2 * B + plan.ib[bi, ti]) * B + ti
+        Mf[flat_a] += 1  # no duplicates within flat_a (one entry per tuple); likewise flat_b
+        Mf[flat_b] -= 1
+        self._M_set = (flat_a, flat_b)
+        return M
+
     def _epoch_fast(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
-        """One epoch of Adam steps with the NumPy kernel; returns the (nb, B) logits seen."""
+        """One epoch of Adam steps with the NumPy kernel; returns the (nb, B) logits seen.
+
+        ``X`` carries a trailing column of ones (the first layer's bias is folded into its matrix).
+        """
         cfg, k = self.config, self.kernel
         nb, B = plan.ia.shape
         lam = cfg.lam
@@ -335,62 +368,66 @@ class _Run:
         C = (np.where(plan.is_eq, -lam, -1.0) * scale).astype(_F32)
         shift = (plan.offdiff * value_range).astype(_F32)
         use_shift = bool(np.any(shift))
-        # +-1 incidence matrices M[b, u, t]: d = phi @ M, dphi = M @ dd
-        M = np.zeros((nb, 2 * B, B), _F32)
-        bi, ti = np.nonzero(plan.valid)
-        flat_a = (bi * 2 * B + plan.ia[bi, ti]) * B + ti
-        flat_b = (bi * 2 * B + plan.ib[bi, ti]) * B + ti
-        Mf = M.reshape(-1)  # flat_a (and flat_b) hold no duplicates: one entry per tuple
-        Mf[flat_a] += 1
-        Mf[flat_b] -= 1
+        M = self._incidence(plan)
         Xall = X[plan.unique]
         D = np.zeros((nb, B), _F32)
         starts = plan.starts.tolist()
         W, b, gW, gb = k.W, k.b, k.gW, k.gb
-        w_last, gw_last, b_last, gb_last = k.w_last, k.gw_last, b[-1], gb[-1]
+        W0, gW0 = k.W1_aug, k.gW1_aug
+        w_last, gw_last, gb_last = k.w_last, k.gw_last, gb[-1]
+        b_last = b[-1][0:1]
         nh = k.n_hidden
         ones = np.ones(2 * B, _F32)
-        one, slope, rest = _F32(0), _F32(LEAKY_SLOPE), _F32(1 - LEAKY_SLOPE)
+        zero, one, slope, rest = _F32(0), _F32(1), _F32(LEAKY_SLOPE), _F32(1 - LEAKY_SLOPE)
+        exp, expm1, logaddexp, dot = np.exp, np.expm1, np.logaddexp, np.dot
         adam = self.adam
         adam.reserve(nb)
         for j in range(nb):
             u0, u1 = starts[j], starts[j + 1]
             nu = u1 - u0
             x = Xall[u0:u1]
-            acts, slopes = [x], []
-            for layer in range(nh):  # leaky ReLU as h * s, s = 0.01 + 0.99 [h > 0]
-                h = x @ W[layer]
+            # forward; leaky ReLU as h * s with s = 0.01 + 0.99 [h > 0] (s is kept for the backward)
+            h = x @ W0
+            s = (h > zero).astype(_F32)
+            s *= rest
+            s += slope
+            h *= s
+            acts, slopes = [x, h], [s]
+            for layer in range(1, nh):
+                h = h @ W[layer]
                 h += b[layer]
-                s = (h > one).astype(_F32)
+                s = (h > zero).astype(_F32)
                 s *= rest
                 s += slope
                 h *= s
-                x = h
-                acts.append(x)
+                acts.append(h)
                 slopes.append(s)
-            z = x @ w_last
+            z = h @ w_last
             z += b_last
-            phi = np.logaddexp(one, z)  # softplus
+            phi = logaddexp(zero, z)  # softplus
+            # loss gradient w.r.t. each state's value, through the incidence matrix
             Mb = M[j, :nu]
             d = phi @ Mb
             if use_shift:
                 d += shift[j]
             D[j] = d
-            gd = A[j] / (np.exp(-d) + _F32(1))  # A * sigmoid(d) + C
+            gd = A[j] / (exp(-d) + one)  # A * sigmoid(d) + C
             gd += C[j]
             gz = Mb @ gd
-            gz *= -np.expm1(-phi)  # softplus' = sigmoid(z) = 1 - exp(-softplus(z))
-            np.dot(acts[nh].T, gz, out=gw_last)
+            gz *= -expm1(-phi)  # softplus' = sigmoid(z) = 1 - exp(-softplus(z))
+            # backward
+            dot(h.T, gz, out=gw_last)
             gb_last[0] = ones[:nu] @ gz
             g = gz[:, None] * w_last
-            for layer in range(nh - 1, -1, -1):
+            for layer in range(nh - 1, 0, -1):
                 g *= slopes[layer]
-                np.dot(acts[layer].T, g, out=gW[layer])
-                np.dot(ones[:nu], g, out=gb[layer])
-                if layer:
-                    g = g @ W[layer].T
+                dot(acts[layer].T, g, out=gW[layer])
+                dot(ones[:nu], g, out=gb[layer])
+                g = g @ W[layer].T.copy()  # a contiguous copy multiplies faster than the transposed view
+            g *= slopes[0]
+            dot(x.T, g, out=gW0)  # weights and bias of layer 1
             adam()
-        return D.astype(np.float64)
+        return D
 
     def _epoch_torch(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
         """The same epoch with autograd and torch.optim.Adam (the specification of the fast path)."""

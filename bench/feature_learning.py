@@ -1,0 +1,176 @@
+"""Benchmark: the project's feature trainer vs naive trainers, same seeds, same batches.
+
+Task: the laptop feature from the first 10 real laptop traces (36-D, 2 x 64, 100 epochs, batch
+32; ~5,300 tuples, ~16,600 Adam steps). Trainers, all from the same initial network and the
+same shuffles (so they take the same steps up to float rounding):
+
+* ``ours``: ``ferl.features.training.learn_feature`` (NumPy kernel, one evaluation per unique state per step).
+* ``torch``: the same trainer with autograd + ``torch.optim.Adam`` (``TrainConfig(trainer="torch")``).
+* ``reference``: the reference's pipeline without its DataLoader: per step the network is run on
+  the 32 first and the 32 second states of the batch's tuples (each state evaluated once per
+  tuple it is in), loss of Eq. 6, autograd, ``torch.optim.Adam``.
+* ``naive``: a per-tuple trainer: per step a Python loop over the 32 tuples, each tuple's loss
+  from ``naive_tuple_loss`` (two forward passes per tuple), summed, autograd, ``torch.optim.Adam``.
+
+Quality: MSE_norm (``ferl.features.evaluation.mse_norm``) on the paper's 10,000 test states.
+Writes ``results/bench_feature_learning.json`` (with its config) and prints a table.
+
+    python bench/feature_learning.py [--dataset DIR] [--epochs 100] [--naive-epochs 100] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+from ferl.features.evaluation import mse_norm, random_predictions  # noqa: E402
+from ferl.features.ground_truth import ground_truth  # noqa: E402
+from ferl.features.learned import LearnedFeature  # noqa: E402
+from ferl.features.loss import naive_tuple_loss  # noqa: E402
+from ferl.features.network import make_net  # noqa: E402
+from ferl.features.pairs import TupleDataset  # noqa: E402
+from ferl.features.training import _INIT, _SHUFFLE, TrainConfig, derive_seed, flush_denormals, learn_feature  # noqa: E402
+from ferl.io.dataset import read_dataset_traces  # noqa: E402
+from ferl.state import SUBSPACES  # noqa: E402
+from ferl.world.sampling import test_states  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _batches(data: TupleDataset, rng: np.random.Generator, batch_size: int):
+    perm = rng.permutation(data.n_tuples)
+    for i in range(0, len(perm), batch_size):
+        yield perm[i : i + batch_size]
+
+
+def train_reference(data: TupleDataset, cfg: TrainConfig, seed: int, epochs: int, per_tuple: bool) -> tuple[LearnedFeature, int]:
+    """The reference's steps (network evaluated per tuple element); returns the model and its step count."""
+    sub = SUBSPACES[cfg.space]
+    X = torch.from_numpy(sub(data.states)).float()
+    net = make_net(sub.dim, cfg.hidden, derive_seed(seed, _INIT))
+    net.train()
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(derive_seed(seed, _SHUFFLE))
+    tuples, is_eq, offs = data.tuples, data.is_equivalence, data.offsets
+    steps = 0
+    for _ in range(epochs):
+        with torch.no_grad():
+            v = net(X)
+        value_range = float(v.max() - v.min())  # the paper's per-epoch normaliser (feature range)
+        for idx in _batches(data, rng, cfg.batch_size):
+            t, e, o = tuples[idx], is_eq[idx], offs[idx]
+            if per_tuple:
+                loss = sum(
+                    naive_tuple_loss(net, X[a], X[b], bool(q), cfg.lam, float(ca), float(cb), value_range)
+                    for (a, b), q, (ca, cb) in zip(t, e, o)
+                ) / len(idx)
+            else:
+                d = net(X[t[:, 0]]) - net(X[t[:, 1]]) + torch.from_numpy((o[:, 0] - o[:, 1]) * value_range).float()
+                eq = torch.from_numpy(e)
+                loss = torch.where(eq, cfg.lam * (F.softplus(-d) + F.softplus(d)), F.softplus(-d)).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            steps += 1
+    with torch.no_grad():
+        v = net(X)
+    net.eval()
+    model = LearnedFeature(net=net, space=cfg.space, indices=sub.indices, normaliser=(float(v.min()), float(v.max())),
+                           feature="laptop", seed=seed)
+    return model, steps
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", default=str(ROOT.parent / "shared" / "data" / "ferl-dataset"))
+    ap.add_argument("--epochs", type=int, default=100)
+    ap.add_argument("--naive-epochs", type=int, default=None,
+                    help="epochs for the per-tuple trainer (default: --epochs); fewer -> its time is also extrapolated")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--n-test", type=int, default=10000)
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs of our trainer (the best is reported)")
+    ap.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
+    ap.add_argument("--out", default=str(ROOT / "results" / "bench_feature_learning.json"))
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.epochs, args.naive_epochs, args.n_test, args.repeats = 2, 1, 500, 1
+    naive_epochs = args.epochs if args.naive_epochs is None else args.naive_epochs
+    torch.set_num_threads(1)
+
+    traces = read_dataset_traces(Path(args.dataset) / "traces_laptop.p")[:10]
+    cfg = TrainConfig(epochs=args.epochs, space="36d")
+    data = TupleDataset.from_traces(traces, cfg.equiv_repeat)
+    S = test_states(args.n_test, seed=0)
+    truth = ground_truth("laptop", S)
+    rand = random_predictions(cfg.space, S, cfg.hidden, n=10)
+    print(f"laptop, {len(traces)} traces, {len(data.states)} unique states, {data.n_tuples} tuples/epoch, "
+          f"36d, {cfg.hidden}, {args.epochs} epochs", file=sys.stderr)
+
+    rows = {}
+    times = []
+    for r in range(args.repeats):
+        t0 = time.perf_counter()
+        ours = learn_feature(traces, "laptop", cfg, seed=args.seed)
+        times.append(time.perf_counter() - t0)
+        print(f"ours run {r + 1}: {times[-1]:.3f} s", file=sys.stderr)
+    steps = -(-data.n_tuples // cfg.batch_size) * args.epochs
+    rows["ours"] = {"seconds": min(times), "all_seconds": times, "epochs": args.epochs, "steps": steps,
+                    "mse_norm": mse_norm(ours.predict(S), truth, rand)}
+
+    t0 = time.perf_counter()
+    m = learn_feature(traces, "laptop", dataclasses.replace(cfg, trainer="torch"), seed=args.seed)
+    rows["torch"] = {"seconds": time.perf_counter() - t0, "epochs": args.epochs, "steps": steps,
+                     "mse_norm": mse_norm(m.predict(S), truth, rand)}
+    print(f"torch: {rows['torch']['seconds']:.2f} s", file=sys.stderr)
+
+    for name, per_tuple, ep in (("reference", False, args.epochs), ("naive", True, naive_epochs)):
+        t0 = time.perf_counter()
+        with flush_denormals():
+            m, n_steps = train_reference(data, cfg, args.seed, ep, per_tuple)
+        sec = time.perf_counter() - t0
+        row = {"seconds": sec, "epochs": ep, "steps": n_steps, "mse_norm": mse_norm(m.predict(S), truth, rand)}
+        if ep != args.epochs:
+            row["seconds_extrapolated"] = sec * args.epochs / ep
+            row["note"] = f"ran {ep} of {args.epochs} epochs; time extrapolated linearly, mse_norm after {ep} epochs"
+        rows[name] = row
+        print(f"{name}: {sec:.2f} s for {ep} epochs", file=sys.stderr)
+
+    ours_s = rows["ours"]["seconds"]
+    for name, row in rows.items():
+        row["ratio_vs_ours"] = row.get("seconds_extrapolated", row["seconds"]) / ours_s
+    result = {
+        "config": {"script": "bench/feature_learning.py", "seed": args.seed, "feature": "laptop", "n_traces": len(traces),
+                   "space": cfg.space, "train_config": dataclasses.asdict(cfg), "n_test": args.n_test, "test_seed": 0,
+                   "n_random_nets": 10, "tuples_per_epoch": data.n_tuples, "unique_states": int(len(data.states)),
+                   "torch_threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
+                   "cpu_count": os.cpu_count(), "load_average": os.getloadavg()},
+        "results": rows,
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"{'trainer':10s} {'epochs':>6s} {'steps':>7s} {'seconds':>9s} {'x ours':>7s} {'MSE_norm':>9s}")
+    for name, row in rows.items():
+        sec = row.get("seconds_extrapolated", row["seconds"])
+        mark = "*" if "seconds_extrapolated" in row else " "
+        print(f"{name:10s} {row['epochs']:6d} {row['steps']:7d} {sec:8.2f}{mark} {row['ratio_vs_ours']:7.1f} {row['mse_norm']:9.4f}")
+    if any("seconds_extrapolated" in r for r in rows.values()):
+        print("* extrapolated to the full number of epochs from a shorter run")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
