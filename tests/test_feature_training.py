@@ -101,6 +101,10 @@ def test_subspace_heuristic_runs_for_few_traces_and_records_its_choice(n):
     assert h["chosen"] == m.space and m.space in ("9d", "27d")
     assert set(h["losses"]) == {"9d", "27d"} and all(np.isfinite(list(h["losses"].values())))
     assert h["losses"][h["chosen"]] == min(h["losses"].values())
+    for c in ("9d", "27d"):  # Eq. 6 mean = weighted mix of its parts; one trace -> no equivalence tuples
+        parts = (h["ordered_losses"][c], 10 * h["equivalence_losses"][c])
+        assert min(parts) - 1e-9 <= h["losses"][c] <= max(parts) + 1e-9
+        assert (h["equivalence_losses"][c] == 0.0) == (n == 1)
     assert h["split"] == ("interleaved" if n == 1 else "traces")
     assert len(h["test_traces"]) == max(1, n // 2) and h["epochs"] == 2
     assert m.net.input_dim == (9 if m.space == "9d" else 27)

@@ -13,6 +13,11 @@ involves a held-out trace (also with a training trace: do their starts / ends ag
 is interleaved: the even-indexed states form the training trace and the odd-indexed states the
 held-out trace (both still run high -> low over the whole range; needs >= 4 states). Relative
 values use the network's range over all trace states.
+
+Note (measured on the real coffee traces): with lambda = 10 and the 5x augmentation the
+equivalence terms dominate the mean held-out loss, so a nearly flat network (small output range,
+hence small start / end mismatches) can beat one that orders the held-out traces far better. The
+record keeps both parts (``ordered_losses``, ``equivalence_losses``) to make this visible.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from ferl.features.loss import total_loss
+from ferl.features.loss import loss_equiv, loss_ord, total_loss
 from ferl.features.pairs import TupleDataset, _ordered, equivalence_offsets
 from ferl.features.traces import FeatureTrace, InvalidTrace
 from ferl.features.training import (
@@ -49,6 +54,10 @@ class HeuristicResult:
     """Held-out FERL loss (Eq. 6, mean per tuple) per candidate."""
     train_losses: dict[str, float]
     """Last-epoch training loss per candidate."""
+    ordered_losses: dict[str, float]
+    """Held-out L_ord (Eq. 4) per candidate, mean per ordered tuple (log 2 = chance)."""
+    equivalence_losses: dict[str, float]
+    """Held-out L_equiv (Eq. 5) per candidate, mean per equivalence tuple (2 log 2 = perfect)."""
     split: str
     """``"traces"`` (half of the traces held out) or ``"interleaved"`` (N = 1: odd states held out)."""
     train_traces: tuple[str, ...]
@@ -60,6 +69,8 @@ class HeuristicResult:
             "chosen": self.chosen,
             "losses": dict(self.losses),
             "train_losses": dict(self.train_losses),
+            "ordered_losses": dict(self.ordered_losses),
+            "equivalence_losses": dict(self.equivalence_losses),
             "split": self.split,
             "train_traces": list(self.train_traces),
             "test_traces": list(self.test_traces),
@@ -116,7 +127,7 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
     train_data = TupleDataset.from_traces(train_traces, R)
     rows = _row_index(train_data.states, data.states)
 
-    losses, train_losses, runs = {}, {}, {}
+    losses, train_losses, ord_losses, eq_losses, runs = {}, {}, {}, {}, {}
     for ci, cand in enumerate(candidates):
         run = new_run(cand, data.states, config, derive_seed(seed, _INIT, 1 + ci), derive_seed(seed, _SHUFFLE, 1 + ci))
         run.train(train_data, config.heuristic_epochs, "heuristic", cand, progress, state_rows=rows)
@@ -124,6 +135,8 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
         value_range = float(values.max() - values.min())
         held_out = total_loss(values, test_ordered, test_eq, config.lam, test_off, value_range, reduction="mean")
         losses[cand] = float(held_out)
+        ord_losses[cand] = float(loss_ord(values, test_ordered, reduction="mean"))
+        eq_losses[cand] = float(loss_equiv(values, test_eq, test_off, value_range, reduction="mean")) if len(test_eq) else 0.0
         train_losses[cand] = run.history[-1]
         runs[cand] = run
         if progress is not None:
@@ -133,6 +146,8 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
         chosen=chosen,
         losses=losses,
         train_losses=train_losses,
+        ordered_losses=ord_losses,
+        equivalence_losses=eq_losses,
         split=split,
         train_traces=tuple(t.name for t in train_traces),
         test_traces=test_names,

@@ -19,7 +19,10 @@ batches of ``batch_size`` = 32 tuples (the last batch may be smaller); each batc
   ``torch.optim.Adam`` (the specification the fast path is tested against). Evaluating all
   ~300 unique states per step instead was measured slower (5x the matrix work).
 * Determinism: all randomness comes from ``seed`` (network init via a local ``torch.Generator``,
-  shuffles via NumPy generators); no global RNG state is read or changed.
+  shuffles via NumPy generators); no global RNG state is read or changed. Same seed -> bit-identical
+  weights on the same machine.
+* While training, float32 subnormals are flushed to zero (Adam's second moments underflow into
+  them, which made some runs 20x slower) and torch uses one thread; both are restored afterwards.
 """
 
 from __future__ import annotations
@@ -490,6 +493,17 @@ def flush_denormals():
             torch.set_flush_denormal(False)
 
 
+@contextlib.contextmanager
+def one_torch_thread():
+    """One torch thread for these tiny networks (two are many times slower); restores the setting."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig = TrainConfig(), seed: int = 0,
                   space: str | None = None, progress: Progress | None = None) -> LearnedFeature:
     """Learn the feature ``feature`` from feature traces (Alg. 1); ``space`` overrides ``config.space``.
@@ -510,7 +524,7 @@ def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig 
     config = dataclasses.replace(config, space=space)
     data = TupleDataset.from_traces(traces, config.equiv_repeat)
     heuristic = None
-    with flush_denormals():
+    with flush_denormals(), one_torch_thread():
         if space == "auto":
             from ferl.features.subspace import select_subspace
 
