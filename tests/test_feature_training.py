@@ -66,6 +66,17 @@ def test_epoch_plan_reconstructs_every_batch_of_the_permutation():
     assert not plan.valid[-1, plan.count[-1] :].any()
 
 
+def test_planning_an_epoch_in_chunks_takes_exactly_the_same_steps(monkeypatch):
+    import ferl.features.training as training
+
+    traces = synthetic_traces(3, 10)
+    whole = learn_feature(traces, "table", TINY, seed=4)
+    monkeypatch.setattr(training, "CHUNK_BATCHES", 2)  # 64-tuple chunks instead of 1024 batches
+    chunked = learn_feature(traces, "table", TINY, seed=4)
+    assert all(torch.equal(v, _weights(chunked)[k]) for k, v in _weights(whole).items())
+    assert chunked.history == whole.history
+
+
 def test_same_seed_same_weights_other_seed_other_weights_no_global_rng():
     traces = synthetic_traces(2)
     torch_state, np_state = torch.random.get_rng_state(), np.random.get_state()[1].copy()

@@ -81,7 +81,7 @@ def _learn(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
 
     def progress(d: dict) -> None:
-        if args.quiet or "epoch" not in d:
+        if args.quiet:
             return
         if d["epoch"] == d["epochs"] or d["epoch"] % 10 == 0 or d["phase"] != "train":
             print(f"[{d['phase']} {d['space']}] epoch {d['epoch']}/{d['epochs']} loss {d['loss']:.4f}",

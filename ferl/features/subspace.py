@@ -139,8 +139,6 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
         eq_losses[cand] = float(loss_equiv(values, test_eq, test_off, value_range, reduction="mean")) if len(test_eq) else 0.0
         train_losses[cand] = run.history[-1]
         runs[cand] = run
-        if progress is not None:
-            progress({"phase": "heuristic_result", "space": cand, "heldout_loss": losses[cand]})
     chosen = min(candidates, key=lambda c: (losses[c], candidates.index(c)))
     result = HeuristicResult(
         chosen=chosen,

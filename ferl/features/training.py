@@ -17,7 +17,7 @@ batches of ``batch_size`` = 32 tuples (the last batch may be smaller); each batc
   Adam kernel, with every epoch's batch plan (unique states, +-1 incidence matrices, loss
   coefficients) precomputed vectorised; ``trainer="torch"`` runs the same steps with autograd and
   ``torch.optim.Adam`` (the specification the fast path is tested against). Evaluating all
-  ~300 unique states per step instead was measured slower (5x the matrix work).
+  ~300 unique states per step instead was measured slower (4.5x the time in matrix products).
 * Determinism: all randomness comes from ``seed`` (network init via a local ``torch.Generator``,
   shuffles via NumPy generators); no global RNG state is read or changed. Same seed -> bit-identical
   weights on the same machine.
@@ -45,6 +45,8 @@ from ferl.state import HEURISTIC_SPLIT, SUBSPACES
 
 SPACES = tuple(SUBSPACES) + ("auto",)
 TRAINERS = ("fast", "torch")
+CHUNK_BATCHES = 1024
+"""Batches planned at a time (memory of a plan ~ CHUNK_BATCHES x (unique states + 8 kB))."""
 Progress = Callable[[dict], None]
 
 # purposes of derived seeds (SeedSequence spawn keys)
@@ -326,14 +328,17 @@ class _Run:
                 lo, hi = self.normaliser(rows)
                 value_range = hi - lo
             perm = self.rng.permutation(data.n_tuples)
-            plan = plan_epoch(data, perm, cfg.batch_size)
-            if cfg.trainer == "fast":
-                d = self._epoch_fast(X_aug, plan, value_range)
-            else:
-                d = self._epoch_torch(X, plan, value_range)
-            losses = tuple_losses(d, plan.is_eq, cfg.lam)
-            batch_means = np.where(plan.valid, losses, 0.0).sum(1) / plan.count
-            loss = float(batch_means.mean())
+            chunk = CHUNK_BATCHES * cfg.batch_size  # plans are built per chunk of batches (bounded memory)
+            batch_means = []
+            for c0 in range(0, len(perm), chunk):
+                plan = plan_epoch(data, perm[c0 : c0 + chunk], cfg.batch_size)
+                if cfg.trainer == "fast":
+                    d = self._steps_fast(X_aug, plan, value_range)
+                else:
+                    d = self._steps_torch(X, plan, value_range)
+                losses = tuple_losses(d, plan.is_eq, cfg.lam)
+                batch_means.append(np.where(plan.valid, losses, 0.0).sum(1) / plan.count)
+            loss = float(np.concatenate(batch_means).mean())
             self.history.append(loss)
             if progress is not None:
                 progress({"phase": phase, "space": space, "epoch": epoch + 1, "epochs": epochs, "loss": loss,
@@ -343,11 +348,11 @@ class _Run:
         """(nb, 2B, B) +-1 incidence matrices M[b, u, t] (d = phi @ M, dphi = M @ dd), in a reused buffer."""
         nb, B = plan.ia.shape
         M = getattr(self, "_M", None)
-        if M is None or M.shape != (nb, 2 * B, B):
-            M = self._M = np.zeros((nb, 2 * B, B), _F32)
+        if M is None or M.shape[0] < nb or M.shape[1:] != (2 * B, B):
+            M = self._M = np.zeros((max(nb, min(CHUNK_BATCHES, 64)), 2 * B, B), _F32)
             self._M_set: tuple[np.ndarray, ...] = ()
         Mf = M.reshape(-1)
-        for idx in self._M_set:  # clear only what the previous epoch set
+        for idx in self._M_set:  # clear only what the previous plan set
             Mf[idx] = 0
         bi, ti = np.nonzero(plan.valid)
         flat_a = (bi * 2 * B + plan.ia[bi, ti]) * B + ti
@@ -355,10 +360,10 @@ class _Run:
         Mf[flat_a] += 1  # no duplicates within flat_a (one entry per tuple); likewise flat_b
         Mf[flat_b] -= 1
         self._M_set = (flat_a, flat_b)
-        return M
+        return M[:nb]
 
-    def _epoch_fast(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
-        """One epoch of Adam steps with the NumPy kernel; returns the (nb, B) logits seen.
+    def _steps_fast(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
+        """The Adam steps of ``plan``'s batches with the NumPy kernel; returns the (nb, B) logits seen.
 
         ``X`` carries a trailing column of ones (the first layer's bias is folded into its matrix).
         """
@@ -432,8 +437,8 @@ class _Run:
             adam()
         return D
 
-    def _epoch_torch(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
-        """The same epoch with autograd and torch.optim.Adam (the specification of the fast path)."""
+    def _steps_torch(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
+        """The same steps with autograd and torch.optim.Adam (the specification of the fast path)."""
         cfg, net, opt = self.config, self.net, self.opt
         nb, B = plan.ia.shape
         Xt = torch.from_numpy(X)
