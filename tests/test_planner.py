@@ -135,7 +135,8 @@ def test_history_is_non_increasing_and_ends_at_the_returned_cost(planned):
     assert h.shape == (4, QUICK.iterations)
     assert np.all(np.diff(h, axis=1) <= 1e-12)
     assert np.all(h[:, 0] <= planned.initial_cost + 1e-12)
-    np.testing.assert_allclose(planned.cost, h[:, -1], rtol=1e-9)
+    # the history is in the optimisation's precision (float32 by default), the cost in float64
+    np.testing.assert_allclose(planned.cost, h[:, -1], rtol=1e-5)
     assert np.all(planned.cost < planned.initial_cost), "the optimiser improved nothing"
 
 
@@ -187,24 +188,45 @@ def test_beats_straight_line_and_random_shooting(spec):
     assert result.cost.sum() < 0.95 * line.sum()
 
 
-def test_batched_equals_unbatched(four):
+@pytest.mark.parametrize("dtype, rtol", [("float64", 1e-7), ("float32", 1e-3)])
+def test_batched_equals_unbatched(four, dtype, rtol):
+    """A problem's plan does not depend on the batch it is planned in (up to rounding)."""
     start, goal = four
     objects = np.stack([OBJECTS, OBJECTS + [0, 0, 0, 0.2, 0.1, 0], OBJECTS, OBJECTS + [0, 0, 0, 0.1, -0.2, 0]])
-    batched = plan(start, goal, TABLE_LAPTOP, objects, QUICK)
+    config = PlannerConfig(iterations=30, n_inits=2, dtype=dtype)
+    batched = plan(start, goal, TABLE_LAPTOP, objects, config)
     for i in range(len(start)):
-        alone = plan(start[i], goal[i], TABLE_LAPTOP, objects[i], QUICK)
-        np.testing.assert_allclose(alone.cost, batched.cost[i : i + 1], rtol=1e-6)
-        np.testing.assert_allclose(alone.waypoints[0], batched.waypoints[i], atol=1e-4)
+        alone = plan(start[i], goal[i], TABLE_LAPTOP, objects[i], config)
+        np.testing.assert_allclose(alone.cost, batched.cost[i : i + 1], rtol=rtol)
+        np.testing.assert_allclose(alone.waypoints[0], batched.waypoints[i], atol=1e-4 if dtype == "float64" else 2e-2)
 
 
-def test_same_seed_same_plan_and_float32_is_close(four):
+def test_same_seed_same_plan_and_float32_matches_float64(four):
     start, goal = four
     a = plan(start, goal, TABLE_LAPTOP, OBJECTS, QUICK)
     b = plan(start, goal, TABLE_LAPTOP, OBJECTS, QUICK)
     np.testing.assert_array_equal(a.q, b.q)
-    f32 = plan(start, goal, TABLE_LAPTOP, OBJECTS, PlannerConfig(iterations=30, n_inits=2, dtype="float32"))
-    assert f32.q.dtype == np.float64 and f32.cost.dtype == np.float64
-    assert np.all(f32.cost <= 1.1 * a.cost + 0.02)
+    f64 = plan(start, goal, TABLE_LAPTOP, OBJECTS, PlannerConfig(iterations=30, n_inits=2, dtype="float64"))
+    assert a.q.dtype == np.float64 and a.cost.dtype == np.float64
+    np.testing.assert_allclose(a.cost, f64.cost, rtol=0.02)
+
+
+def test_state_cost_sees_whole_trajectories_from_the_exact_start_to_the_exact_goal(four):
+    """The contract ferl.reward relies on to tell problems apart inside one planner call."""
+    start, goal = four
+    seen = []
+
+    def spy(states):
+        ends = states[..., [0, -1], 0:7].detach().double().numpy()
+        seen.append(ends.reshape(-1, 2, 7))
+        return TABLE_LAPTOP(states)
+
+    for dtype in ("float32", "float64"):
+        seen.clear()
+        plan(start, goal, spy, OBJECTS, PlannerConfig(iterations=5, n_inits=2, dtype=dtype))
+        ends = np.concatenate(seen)
+        keys = {tuple(np.r_[s, g].astype(dtype)) for s, g in zip(start, goal)}
+        assert all(tuple(e.reshape(-1).astype(dtype)) in keys for e in ends)
 
 
 def test_goal_position_as_a_soft_constraint():
@@ -221,7 +243,7 @@ def test_random_shooting_history_and_limits():
     rs = random_shooting(start, goal, TABLE_LAPTOP, OBJECTS, n_samples=16, seed=3, std=1.0)
     assert rs.history.shape == (2, 16) and np.all(np.diff(rs.history, axis=1) <= 0)
     assert within_limits(rs.q).all()
-    np.testing.assert_allclose(rs.cost, rs.history[:, -1], rtol=1e-9)
+    np.testing.assert_allclose(rs.cost, rs.history[:, -1], rtol=1e-5)
 
 
 # --- bad input -------------------------------------------------------------------------------

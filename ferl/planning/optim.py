@@ -45,16 +45,18 @@ def _value(fun: Objective, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 
 def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, iterations: int, *,
-          memory: int = 8, max_step: float = 0.5, first_step: float = 0.05, max_backtracks: int = 8,
-          c1: float = 1e-4, tol: float = 1e-9) -> OptimResult:
+          memory: int = 8, max_step: float = 0.5, first_step: float = 0.05, max_backtracks: int = 4,
+          c1: float = 1e-4, tol: float = 1e-9,
+          prune: Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor] | None = None) -> OptimResult:
     """Projected L-BFGS with a backtracking (Armijo) line search, batched over problems.
 
     Bounds ``lo``/``hi`` (D,) are enforced by projection; variables held at a bound by the gradient
     are left out of the quasi-Newton direction (a simple active set, as in L-BFGS-B). A step moves
-    no variable by more than ``max_step``; the first step (and any after a reset) is steepest
+    no variable by more than a per-problem radius (at most ``max_step``; doubled after a full step,
+    set to the accepted step after backtracking, so that kinks of the objective cost few trials); the first step (and any after a reset) is steepest
     descent moving the largest variable by ``first_step``. A problem whose line search fails is
-    reset; after three failures in a row, or a decrease below ``tol``, it is converged and no longer
-    evaluated.
+    reset; after three failures in a row, or a decrease below ``tol`` (relative), it is converged and
+    no longer evaluated. ``prune(iteration, f, running) -> running`` may stop further problems.
     """
     n, d = x0.shape
     x = _project(x0.detach().clone(), lo, hi)
@@ -70,6 +72,7 @@ def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
     pairs = torch.zeros(n, dtype=torch.long)
     failures = torch.zeros(n, dtype=torch.long)
     running = torch.isfinite(f)
+    radius = torch.full((n,), float(max_step), dtype=x.dtype)  # largest joint change of the next step
     for it in range(iterations):
         idx = running.nonzero().flatten()
         if len(idx) == 0:
@@ -95,25 +98,30 @@ def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
         use_steepest = (pairs[idx] == 0) | ~(slope < 0) | ~torch.isfinite(slope)
         direction = torch.where(use_steepest[:, None], steepest, direction)
         big = direction.abs().amax(1)
-        direction = direction * torch.clamp(max_step / big.clamp(min=1e-300), max=1.0)[:, None]
+        direction = direction * torch.clamp(radius[idx] / big.clamp(min=1e-300), max=1.0)[:, None]
         # backtracking line search on the projected path
         fi = f[idx]
-        alpha = torch.ones(len(idx), dtype=x.dtype)
         xt = _project(xi + direction, lo, hi)
         ft, gt = _value_and_grad(fun, xt, idx)
         evaluations += len(idx)
         ok = torch.isfinite(ft) & (ft <= fi + c1 * (gi * (xt - xi)).sum(1))
         first_ok = ok.clone()
-        for _ in range(max_backtracks):
-            pend = (~ok).nonzero().flatten()
-            if len(pend) == 0:
-                break
-            alpha[pend] *= 0.5
-            xp = _project(xi[pend] + alpha[pend, None] * direction[pend], lo, hi)
-            fp = _value(fun, xp, idx[pend])
-            evaluations += len(pend)
-            okp = torch.isfinite(fp) & (fp <= fi[pend] + c1 * (gi[pend] * (xp - xi[pend])).sum(1))
-            xt[pend], ft[pend], ok[pend] = xp, fp, okp
+        pend = (~ok).nonzero().flatten()
+        if len(pend):  # all backtracking steps alpha = 2^-1 .. 2^-max_backtracks in one evaluation
+            steps = 0.5 ** torch.arange(1, max_backtracks + 1, dtype=x.dtype)  # (S,)
+            n_p, n_s = len(pend), len(steps)
+            xp = _project(xi[pend][:, None] + steps[None, :, None] * direction[pend][:, None], lo, hi)  # (P, S, D)
+            fp = _value(fun, xp.reshape(n_p * n_s, d), idx[pend].repeat_interleave(n_s)).reshape(n_p, n_s)
+            evaluations += n_p * n_s
+            decrease = c1 * (gi[pend][:, None] * (xp - xi[pend][:, None])).sum(-1)
+            okp = torch.isfinite(fp) & (fp <= fi[pend][:, None] + decrease)
+            first = torch.where(okp.any(1), okp.to(torch.int8).argmax(1), torch.zeros_like(pend))
+            rows = torch.arange(n_p)
+            xt[pend], ft[pend], ok[pend] = xp[rows, first], fp[rows, first], okp.any(1)
+        # adapt the step radius: grow after a full step, shrink to what the line search accepted
+        taken = (xt - xi).abs().amax(1)
+        radius[idx] = torch.where(first_ok, (2.0 * radius[idx]).clamp(max=max_step),
+                                  torch.where(ok, taken.clamp(min=1e-6), 0.25 * radius[idx]))
         late = (ok & ~first_ok).nonzero().flatten()
         if len(late):
             ft[late], gt[late] = _value_and_grad(fun, xt[late], idx[late])
@@ -144,6 +152,8 @@ def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
         g[idx] = torch.where(ok[:, None], gt, gi)
         done = (failures[idx] >= 3) | (ok & (decrease <= tol * (1.0 + fi.abs())) & ~use_steepest)
         running[idx[done]] = False
+        if prune is not None:
+            running = prune(it, f, running)
         history[:, it] = f
     return OptimResult(x=x, f=f, history=history, initial=initial, evaluations=evaluations)
 

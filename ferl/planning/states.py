@@ -47,42 +47,29 @@ def _signed_permutations() -> tuple[tuple[tuple[int, float], ...], ...]:
 _PERM = _signed_permutations()
 _OFFSETS = tuple(tuple((j, float(v)) for j, v in enumerate(t) if v != 0.0) for t in joint_origins()[1])
 
-Entry = "torch.Tensor | float"
+def _pose(q: torch.Tensor) -> torch.Tensor:
+    """Component-major pose (84, M) of the M = prod(q.shape[:-1]) configurations: row
+    9(k-1) + 3i + j holds R_k[i, j] (row-major, as in the raw state), row 63 + 3(k-1) + i p_k[i].
 
-
-def _times(x, sign: float):
-    return (x if sign > 0 else -x) if isinstance(x, torch.Tensor) else x * sign
-
-
-def _chain(q: torch.Tensor) -> tuple[list, list]:
-    """Per link k: rotation columns cols[k][j][i] = R_k[i, j] and origin p[k][i], (M,) tensors for
-    the M = prod(q.shape[:-1]) configurations."""
-    qt = q.reshape(-1, N_JOINTS).T.contiguous()  # rows of one joint: contiguous operands below
-    cos, sin = torch.cos(qt).unbind(0), torch.sin(qt).unbind(0)
-    cols: list[list] = [[1.0 if i == j else 0.0 for i in range(3)] for j in range(3)]
-    p: list = [0.0, 0.0, 0.0]
-    rots, poss = [], []
+    The chain keeps the rotation as three columns, each a (3, M) tensor, so that ``R @ Rot(rpy_k)``
+    is a reordering with sign flips and ``R @ Rz(q_k)`` six (3, M) operations.
+    """
+    qt = q.reshape(-1, N_JOINTS).T.contiguous()  # (7, M): each joint's angles contiguous
+    m = qt.shape[1]
+    cos, sin = torch.cos(qt), torch.sin(qt)
+    eye = torch.eye(3, dtype=q.dtype, device=q.device)[:, :, None].expand(3, 3, m)
+    cols = [eye[:, 0], eye[:, 1], eye[:, 2]]  # cols[j] = R[:, j], (3, M)
+    p = torch.zeros((3, m), dtype=q.dtype, device=q.device)
+    rot_cols, positions = [], []
     for k in range(N_JOINTS):
         for j, t in _OFFSETS[k]:  # p_k = p_{k-1} + R_{k-1} t_k
-            p = [p[i] + cols[j][i] * t for i in range(3)]
-        perm = [[_times(cols[i][r], s) for r in range(3)] for (i, s) in _PERM[k]]  # R_{k-1} Rot(rpy_k)
+            p = p + cols[j] * t
+        c0, c1, c2 = (cols[i] if sign > 0 else -cols[i] for (i, sign) in _PERM[k])  # R_{k-1} Rot(rpy_k)
         c, s = cos[k], sin[k]
-        c0, c1 = perm[0], perm[1]
-        new0 = [c0[i] * c + c1[i] * s for i in range(3)]  # right-multiply by Rz(q_k)
-        new1 = [c1[i] * c - c0[i] * s for i in range(3)]
-        cols = [new0, new1, perm[2]]
-        rots.append(cols)
-        poss.append(p)
-    return rots, poss
-
-
-def _pose_columns(q: torch.Tensor) -> list[torch.Tensor]:
-    """The 63 rotation entries (row-major per link) and 21 origin coordinates, each (M,)."""
-    rots, poss = _chain(q)
-    like = rots[0][0][0]
-    full = lambda x: x if isinstance(x, torch.Tensor) else torch.full_like(like, float(x))  # noqa: E731
-    return ([full(cols[j][i]) for cols in rots for i in range(3) for j in range(3)]
-            + [full(v) for p in poss for v in p])
+        cols = [c0 * c + c1 * s, c1 * c - c0 * s, c2]  # right-multiply by Rz(q_k)
+        rot_cols.append(torch.stack(cols, dim=1))  # (3 i, 3 j, M)
+        positions.append(p)
+    return torch.cat([torch.stack(rot_cols).reshape(63, m), torch.stack(positions).reshape(21, m)])
 
 
 def fk_fast(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -93,17 +80,9 @@ def fk_fast(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """
     if q.shape[-1] != N_JOINTS:
         raise ValueError(f"q: expected last dimension {N_JOINTS}, got shape {tuple(q.shape)}")
-    cols = _pose_columns(q)
+    pose = _pose(q).T
     batch = q.shape[:-1]
-    return (torch.stack(cols[:63], dim=-1).reshape(batch + (N_JOINTS, 3, 3)),
-            torch.stack(cols[63:], dim=-1).reshape(batch + (N_JOINTS, 3)))
-
-
-def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Cross product along dimension -2 (the xyz components) of (..., 3, M) tensors."""
-    a0, a1, a2 = a.unbind(-2)
-    b0, b1, b2 = b.unbind(-2)
-    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=-2)
+    return pose[:, :63].reshape(batch + (N_JOINTS, 3, 3)), pose[:, 63:].reshape(batch + (N_JOINTS, 3))
 
 
 class _States(torch.autograd.Function):
@@ -116,7 +95,7 @@ class _States(torch.autograd.Function):
     @staticmethod
     def forward(ctx, q: torch.Tensor, objects: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
         batch = q.shape[:-1]
-        pose = torch.stack(_pose_columns(q.reshape(-1, N_JOINTS)), dim=0)  # (84, M)
+        pose = _pose(q)  # (84, M)
         states = torch.empty(batch + (97,), dtype=q.dtype, device=q.device)
         states[..., 0:7] = q
         states[..., 7:91] = pose.T.reshape(batch + (84,))
@@ -132,17 +111,27 @@ class _States(torch.autograd.Function):
         m_count = pose.shape[1]
         g = grad.reshape(m_count, 97)
         gpose = g[:, 7:91].T.contiguous()  # (84, M)
-        rot = pose[:63].view(N_JOINTS, 3, 3, m_count)  # [k, i, l, M] = R_k[i, l]
+        rot = pose[:63].view(N_JOINTS, 3, 3, m_count)  # [k, i, l] = R_k[i, l]; rot[:, i] is (7, 3 l, M)
         pos = pose[63:].view(N_JOINTS, 3, m_count)
         g_rot = gpose[:63].view(N_JOINTS, 3, 3, m_count)
         g_pos = gpose[63:].view(N_JOINTS, 3, m_count)
-        # m_k = sum_l R_k[:, l] x G_R_k[:, l] + p_k x G_p_k   (columns l moved before the components)
-        m = _cross(rot.transpose(1, 2), g_rot.transpose(1, 2)).sum(1) + _cross(pos, g_pos)
-        m_suffix = m.flip(0).cumsum(0).flip(0)
-        f_suffix = g_pos.flip(0).cumsum(0).flip(0)
-        torque = m_suffix - _cross(pos, f_suffix)
-        axis = rot[:, :, 2]  # z_j = third column of R_j, (7, 3, M)
-        g_q = g[:, 0:7] + (axis * torque).sum(1).T
+        r0, r1, r2 = rot.unbind(1)
+        h0, h1, h2 = g_rot.unbind(1)
+        p0, p1, p2 = pos.unbind(1)
+        f0, f1, f2 = g_pos.unbind(1)
+        # m_k = sum_l R_k[:, l] x G_R_k[:, l] + p_k x G_p_k, component by component, (7, M) each
+        m = [(r1 * h2 - r2 * h1).sum(1) + p1 * f2 - p2 * f1,
+             (r2 * h0 - r0 * h2).sum(1) + p2 * f0 - p0 * f2,
+             (r0 * h1 - r1 * h0).sum(1) + p0 * f1 - p1 * f0]
+        suffix = lambda x: x.sum(0, keepdim=True) - x.cumsum(0) + x  # noqa: E731  sum over links >= k
+        ms = [suffix(v) for v in m]
+        fs = [suffix(v) for v in (f0, f1, f2)]
+        # torque_j = sum_{k>=j} m_k - p_j x sum_{k>=j} G_p_k; dL/dq_j = z_j . torque_j, z_j = R_j[:, 2]
+        t0 = ms[0] - (p1 * fs[2] - p2 * fs[1])
+        t1 = ms[1] - (p2 * fs[0] - p0 * fs[2])
+        t2 = ms[2] - (p0 * fs[1] - p1 * fs[0])
+        g_joint = r0[:, 2] * t0 + r1[:, 2] * t1 + r2[:, 2] * t2  # (7, M)
+        g_q = g[:, 0:7] + g_joint.T
         g_obj = grad[..., 91:97] if ctx.needs_input_grad[1] else None
         return g_q.reshape(ctx.batch + (N_JOINTS,)), g_obj
 

@@ -67,6 +67,12 @@ class PlannerConfig:
     ``adam``: projected Adam with cosine decay (slower to converge; kept for comparison)."""
     memory: int = 8
     """L-BFGS curvature pairs."""
+    tol: float = 1e-9
+    """L-BFGS: a problem whose cost decreased by less than ``tol * (1 + |cost|)`` in a quasi-Newton
+    step is converged (no longer evaluated)."""
+    prune_at: float = 0.3
+    """After this fraction of the iterations only the better half of each problem's initialisations
+    is optimised further (1.0: never prune)."""
     max_step: float = 0.5
     """L-BFGS: largest change of any joint angle in one step (rad)."""
     lr: float = 0.1
@@ -95,7 +101,7 @@ class PlannerConfig:
     limit_tolerance: float = math.radians(1.0)
     """Start/goal may exceed the hardware limits of joints 2, 4, 6 by this much (rad); some recorded
     demonstrations end up to 0.33 deg outside. Free waypoints are always projected into the limits."""
-    dtype: Literal["float64", "float32"] = "float64"
+    dtype: Literal["float64", "float32"] = "float32"
     """Precision of the optimisation (FK, features, gradients); returned costs are float64."""
     seed: int = 0
     """Seed of the perturbed initialisations (the same offsets for every problem)."""
@@ -115,7 +121,7 @@ class PlannerConfig:
             raise bad("iterations", "expected >= 0")
         if self.n_inits < 1:
             raise bad("n_inits", "expected >= 1")
-        for name in ("horizon_s", "lr", "lr_final", "max_step", "init_std", "efficiency_weight", "table_margin",
+        for name in ("horizon_s", "lr", "lr_final", "max_step", "tol", "prune_at", "init_std", "efficiency_weight", "table_margin",
                      "table_weight", "goal_weight", "limit_tolerance"):
             v = getattr(self, name)
             if not isinstance(v, (int, float, np.floating)) or not math.isfinite(v):
@@ -123,7 +129,7 @@ class PlannerConfig:
         for name in ("horizon_s", "lr", "max_step"):
             if getattr(self, name) <= 0:
                 raise bad(name, "expected > 0")
-        for name in ("lr_final", "init_std", "efficiency_weight", "table_weight", "goal_weight", "limit_tolerance"):
+        for name in ("lr_final", "tol", "prune_at", "init_std", "efficiency_weight", "table_weight", "goal_weight", "limit_tolerance"):
             if getattr(self, name) < 0:
                 raise bad(name, "expected >= 0")
         if self.memory < 1:
@@ -414,6 +420,23 @@ def _finish(problem: _Problem, waypoints: np.ndarray, history: np.ndarray, initi
 # The planner and a random-shooting baseline
 
 
+def _pruner(b: int, n_inits: int, config: PlannerConfig):
+    """After ``prune_at * iterations`` iterations keep optimising only each problem's best
+    ``ceil(n_inits / 2)`` initialisations (the others keep their best point so far)."""
+    at = int(config.prune_at * config.iterations)
+    keep = -(-n_inits // 2)
+    if n_inits == 1 or config.prune_at >= 1.0:
+        return None
+
+    def prune(it: int, f: torch.Tensor, running: torch.Tensor) -> torch.Tensor:
+        if it != at:
+            return running
+        rank = f.reshape(b, n_inits).argsort(1).argsort(1).reshape(-1)
+        return running & (rank < keep)
+
+    return prune
+
+
 def plan(start, goal, state_cost: StateCost, objects, config: PlannerConfig = PlannerConfig(),
          goal_xyz=None) -> Plan:
     """Optimal trajectories from ``start`` to ``goal`` ((7,) or (B, 7) each) under ``state_cost``.
@@ -435,7 +458,8 @@ def plan(start, goal, state_cost: StateCost, objects, config: PlannerConfig = Pl
     x0 = torch.as_tensor(init[:, :, free].reshape(b * n_i, -1), dtype=dt)
     lo, hi = (v.repeat(evaluate.n_free) for v in _limits(dt))
     if config.optimizer == "lbfgs":
-        res = lbfgs(evaluate, x0, lo, hi, config.iterations, memory=config.memory, max_step=config.max_step)
+        res = lbfgs(evaluate, x0, lo, hi, config.iterations, memory=config.memory, max_step=config.max_step,
+                    tol=config.tol, prune=_pruner(b, n_i, config))
     else:
         res = adam(evaluate, x0, lo, hi, config.iterations, lr=config.lr, lr_final=config.lr_final)
     best = res.f.reshape(b, n_i)
