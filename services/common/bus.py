@@ -289,22 +289,26 @@ class Bus:
                 out.append((parts[-2], parts[-1]))
         return sorted(out)
 
-    def wait_for(self, service: str, timeout: float = 30.0) -> list[str]:
-        """Instances of ``service`` once at least one is alive; [] after ``timeout`` seconds."""
+    def wait_for(self, service: str, timeout: float = 30.0, instance: str | None = None) -> list[str]:
+        """Instances of ``service`` once one (or ``instance``) is alive; [] after ``timeout`` seconds."""
         found: set[str] = set()
         event = threading.Event()
 
         def on_token(sample: zenoh.Sample) -> None:
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
             if sample.kind == zenoh.SampleKind.PUT:
-                found.add(str(sample.key_expr).rsplit("/", 1)[-1])
+                found.add(name)
+            else:
+                found.discard(name)
+            if found and (instance is None or instance in found):
                 event.set()
 
         sub = self.zenoh.liveliness().declare_subscriber(self.keys.alive_pattern(service), on_token, history=True)
         try:
-            event.wait(timeout)
+            ok = event.wait(timeout)
         finally:
             sub.undeclare()
-        return sorted(found)
+        return sorted(found) if ok else []
 
     # --- lifetime ------------------------------------------------------------------------------
     def close(self) -> None:

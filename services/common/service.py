@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import fcntl
 import json
 import os
@@ -233,13 +234,28 @@ def run_service(service: str, argv: list[str] | None, *, description: str,
         return EXIT_CONFIG
 
     stop = threading.Event()
+    # The handler only writes to a pipe: taking a lock in a signal handler (Event.set) deadlocks when
+    # a second signal arrives while the first handler holds it. A watcher thread sets the event.
+    wake_r, wake_w = os.pipe()
 
     def on_signal(signum: int, _frame: Any) -> None:
+        try:
+            os.write(wake_w, bytes([signum]))
+        except OSError:
+            pass
+
+    def watch_signals() -> None:
+        try:
+            os.read(wake_r, 1)
+        except OSError:
+            return
         stop.set()
 
+    threading.Thread(target=watch_signals, name="signals", daemon=True).start()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
+        faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: stacks to stderr
 
     log = Logger(service, options.session, options.instance, level=options.log_level)
     try:

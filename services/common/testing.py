@@ -41,6 +41,9 @@ class ServiceProcess:
         self.popen = subprocess.Popen([sys.executable, "-m", module, *self.args], stdout=subprocess.DEVNULL,
                                       stderr=self._err_file, env=e, cwd=cwd)
         self.pid = self.popen.pid
+        self.hung = False
+        self._terminated = False
+        """Set when the process ignored SIGTERM for the whole timeout of :meth:`stop`."""
 
     @property
     def running(self) -> bool:
@@ -49,13 +52,22 @@ class ServiceProcess:
     def signal(self, signum: int) -> None:
         if self.running:
             self.popen.send_signal(signum)
+            if signum == signal.SIGTERM:
+                self._terminated = True
 
     def stop(self, timeout: float = 15.0) -> int:
-        """SIGTERM and wait (SIGKILL after ``timeout``); returns the exit code."""
-        self.signal(signal.SIGTERM)
+        """SIGTERM (once) and wait (SIGKILL after ``timeout``); returns the exit code."""
+        if not self._terminated:
+            self.signal(signal.SIGTERM)
         try:
             return self.popen.wait(timeout)
         except subprocess.TimeoutExpired:
+            self.hung = True
+            self.signal(signal.SIGUSR1)  # the service dumps its threads' stacks to its stderr
+            try:
+                self.popen.wait(1.0)
+            except subprocess.TimeoutExpired:
+                pass
             self.popen.kill()
             return self.popen.wait(5)
 
@@ -98,9 +110,53 @@ class ServiceGroup:
                 p.close()
             except Exception:
                 p.kill()
+            if p.hung:
+                sys.stderr.write(f"--- {p.name} (pid {p.pid}) ignored SIGTERM; its stderr:\n{p.stderr_path.read_text(errors='replace')[-6000:]}\n")
 
     def __enter__(self) -> "ServiceGroup":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def wait_until(condition, timeout: float = 20.0, interval: float = 0.01) -> bool:
+    """Poll ``condition()`` until it is truthy (True) or ``timeout`` seconds pass (False)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while True:
+        if condition():
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(interval)
+
+
+class Collector:
+    """Thread-safe list of what a subscription received: ``bus.subscribe(key, schema, collector)``."""
+
+    def __init__(self, check=None) -> None:
+        import threading
+
+        self._lock = threading.Lock()
+        self.items: list = []
+        self.check = check
+        """Optional ``check(message, key)`` run in the callback; its result is stored beside the message."""
+
+    def __call__(self, message, key: str) -> None:
+        extra = self.check(message, key) if self.check is not None else None
+        with self._lock:
+            self.items.append((message, key, extra))
+
+    @property
+    def messages(self) -> list:
+        with self._lock:
+            return [m for m, _, _ in self.items]
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self.items)
+
+    def wait(self, n: int = 1, timeout: float = 20.0) -> bool:
+        return wait_until(lambda: len(self) >= n, timeout)

@@ -126,6 +126,8 @@ def body(ctx: ServiceContext) -> int:
     rerun_every = max(1, int(round(cfg.rate / cfg.rerun_rate)))
     ee_path: deque = deque(maxlen=cfg.ee_path)
     ctx.info.update({"rate": cfg.rate, "physics_rate": cfg.physics_rate, "realtime": cfg.realtime})
+    if ctx.options.wait_for and not state_pub.wait_matching(ctx.options.wait_timeout):
+        ctx.log.warning("no-subscriber", key=keys.sim_state, timeout=ctx.options.wait_timeout)
     ctx.ready()
     seq = 0
     objects_logged = None

@@ -1,0 +1,267 @@
+"""The capture service as a real process on real zenoh: segmentation, durability, late joiners, bad input, SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ferl.io.format import load_trace
+from ferl.sim import EEVelocity, JointVelocity, Simulator
+from services.common import codec, messages
+from services.common.bus import Bus, BusConfig, loopback_endpoint
+from services.common.log import read_log
+from services.common.testing import Collector, ServiceGroup, wait_until
+
+DOWN = EEVelocity(v=(0.0, 0.0, -0.1), duration=0.6)
+
+
+class Hub:
+    """The test process as the listening peer of one session."""
+
+    def __init__(self, recordings: Path):
+        self.endpoint = loopback_endpoint()
+        self.session = f"t{uuid.uuid4().hex[:8]}"
+        self.bus = Bus(BusConfig(listen=(self.endpoint,)), self.session, "tester")
+        self.bus.announce()
+        self.recordings = recordings
+        self.session_dir = recordings / self.session
+        self.group = ServiceGroup()
+        self.common = ["--session", self.session, "--connect", self.endpoint, "--rerun", "off",
+                       "--recordings", str(recordings), "--status-period", "0.2"]
+
+    def announcements(self) -> Collector:
+        """Announced traces, each with whether its file was complete when the announcement arrived."""
+
+        def stored(msg, key):
+            path = self.session_dir / msg.fields["path"]
+            return path.exists() and np.array_equal(load_trace(path).states, msg.arrays["states"])
+
+        c = Collector(stored)
+        self.bus.subscribe(self.bus.keys.traces_pattern, "trace", c)
+        return c
+
+    def start_capture(self, *args: str):
+        instance = f"capture-{uuid.uuid4().hex[:6]}"
+        p = self.group.start("capture", *self.common, "--instance", instance, *args)
+        assert self.bus.wait_for("capture", 30, instance=instance), p.stderr()
+        return p
+
+    def status(self, service: str = "capture") -> dict:
+        replies = self.bus.query(self.bus.keys.status(service), "service-status", timeout=5.0)
+        assert replies
+        return replies[0].fields
+
+    def close(self) -> None:
+        self.group.close()
+        self.bus.close()
+
+
+@pytest.fixture
+def hub(tmp_path):
+    h = Hub(tmp_path)
+    yield h
+    h.close()
+
+
+def simulated_states(moves, rate: float = 100.0) -> list:
+    """States of an in-process simulator: for each (command or None, seconds) in turn, at ``rate``."""
+    sim = Simulator()
+    out = []
+    for cmd, seconds in moves:
+        if cmd is not None:
+            sim.apply(cmd)
+        for _ in range(int(round(seconds * rate))):
+            sim.step(int(sim.config.physics_rate / rate))
+            out.append(sim.state())
+    return out
+
+
+ONE_TRACE = [(None, 0.5), (DOWN, 1.6)]
+
+
+def publish(hub: Hub, states, *, start_seq: int = 0, instance: str = "fake-sim", skip=(), inject=None) -> int:
+    """Publish states as a sim would (seq numbers from start_seq; seqs in ``skip`` are lost)."""
+    pub = hub.bus.publisher(hub.bus.keys.sim_state, "state")
+    assert pub.wait_matching(20)
+    seq = start_seq
+    for i, s in enumerate(states):
+        if inject is not None and i in inject:
+            pub.put_bytes(inject[i])
+        if seq not in skip:
+            pub.put_bytes(messages.encode_state(s, seq, instance, rate=100.0, physics_rate=500.0))
+        seq += 1
+    pub.undeclare()
+    return seq
+
+
+# --- end to end with the real sim -------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """One real session: sim + capture processes, an automatic trace then an explicit one."""
+    hub = Hub(tmp_path_factory.mktemp("recordings"))
+    try:
+        traces = hub.announcements()
+        acks = Collector()
+        hub.bus.subscribe(hub.bus.keys.capture_ack, "trace-ack", acks)
+        states = Collector()
+        hub.bus.subscribe(hub.bus.keys.sim_state, "state", states)
+        hub.start_capture("--feature", "table")
+        hub.group.start("sim", *hub.common, "--rate", "100", "--wait-for", "capture")
+        assert hub.bus.wait_for("sim", 30)
+        assert wait_until(lambda: len(states) >= 50, 20)  # half a second at rest
+        k = hub.bus.keys
+        hub.bus.put_encoded(k.sim_cmd, "command", messages.encode_command(EEVelocity(v=(0, 0, -0.1), duration=1.0), 1))
+        assert traces.wait(1, timeout=20)
+        hub.bus.put(k.capture_cmd, "capture-command", {"action": "record", "feature": "laptop", "v0": 0.8, "vn": 0.1, "id": 11})
+        assert wait_until(lambda: any(a.fields["event"] == "recording" for a in acks.messages), 10)
+        hub.bus.put_encoded(k.sim_cmd, "command", messages.encode_command(JointVelocity(np.array([0.3, 0, 0, 0, 0, 0, 0]), 1.0), 2))
+        assert wait_until(lambda: states.messages[-1].fields["cmd_id"] == 2, 10)
+        t_cmd = states.messages[-1].fields["sim_time"]
+        assert wait_until(lambda: states.messages[-1].fields["sim_time"] > t_cmd + 1.6, 20)
+        hub.bus.put(k.capture_cmd, "capture-command", {"action": "stop", "id": 12})
+        assert traces.wait(2, timeout=20)
+        assert wait_until(lambda: any(a.fields["event"] == "stored" and a.fields["cmd_id"] == 12 for a in acks.messages), 10)
+        yield hub, traces, acks
+    finally:
+        hub.close()
+
+
+def test_an_automatic_trace_from_rest_to_rest(session):
+    _, traces, _ = session
+    auto = traces.messages[0]
+    f = auto.fields
+    assert (f["source"], f["feature"], f["n"], f["v0"], f["vn"]) == ("auto", "table", 30, 1.0, 0.0)
+    z = auto.arrays["states"][:, 90]
+    assert z[0] - z[-1] == pytest.approx(0.1, abs=0.01)
+    assert np.all(np.diff(z) < 1e-3)  # the EE goes down: table high -> low
+    assert f["gaps"] == [] and f["end_seq"] > f["start_seq"]
+
+
+def test_an_explicit_trace_between_record_and_stop_with_its_relative_values(session):
+    _, traces, acks = session
+    f = traces.messages[1].fields
+    assert (f["source"], f["feature"], f["v0"], f["vn"], f["n"]) == ("explicit", "laptop", 0.8, 0.1, 30)
+    q = traces.messages[1].arrays["states"][:, 0]
+    assert q[-1] - q[0] == pytest.approx(0.3, abs=0.02)  # joint 1 turned 0.3 rad
+    events = [(a.fields["event"], a.fields["cmd_id"]) for a in acks.messages]
+    assert ("recording", 11) in events and ("stored", 12) in events
+    stored = next(a for a in acks.messages if a.fields["cmd_id"] == 12)
+    assert stored.fields["id"] == f["id"] and stored.fields["path"] == f["path"]
+
+
+def test_every_trace_is_stored_durably_before_it_is_announced(session):
+    hub, traces, _ = session
+    assert [complete for _, _, complete in traces.items] == [True, True]
+    ids = [m.fields["id"] for m in traces.messages]
+    assert ids == ["0001-table", "0002-laptop"]
+    assert sorted(p.stem for p in (hub.session_dir / "traces").glob("*.npz")) == ids
+    log = read_log(hub.session_dir / "logs" / "capture.jsonl")
+    assert [e["id"] for e in log if e["event"] == "trace-stored"] == ids
+
+
+def test_a_late_joiner_fetches_every_stored_trace(session):
+    hub, traces, _ = session
+    late = Bus(BusConfig(connect=(hub.endpoint,)), hub.session, "late")
+    try:
+        assert late.wait_for("capture", 20)  # joined: capture's queryable is known once its token is
+        all_traces = late.query(late.keys.capture_traces, "trace")
+        assert [m.fields["id"] for m in all_traces] == [m.fields["id"] for m in traces.messages]
+        for fetched, announced in zip(all_traces, traces.messages):
+            np.testing.assert_array_equal(fetched.arrays["states"], announced.arrays["states"])
+            assert messages.trace(fetched).v0 == announced.fields["v0"]
+        assert [m.fields["id"] for m in late.query(late.keys.capture_traces + "?feature=laptop", "trace")] == ["0002-laptop"]
+        (index,) = late.query(late.keys.capture_traces + "?index", "trace-index")
+        assert [t["id"] for t in index.fields["traces"]] == ["0001-table", "0002-laptop"]
+    finally:
+        late.close()
+
+
+def test_the_session_folder_holds_its_configuration(session):
+    hub, _, _ = session
+    config = json.loads((hub.session_dir / "config.json").read_text())
+    assert config["schema_versions"]["trace"] == codec.schema("trace").version
+    assert set(config["services"]) == {"capture", "sim"}
+    assert config["services"]["capture"]["config"]["capture"]["n_states"] == 30
+
+
+# --- driven by a synthetic stream -------------------------------------------------------------------
+def test_gaps_in_the_stream_are_counted_logged_and_kept_in_the_trace(hub):
+    traces = hub.announcements()
+    hub.start_capture("--feature", "table")
+    publish(hub, simulated_states(ONE_TRACE), skip=range(80, 85))
+    assert traces.wait(1, timeout=20)
+    (gap,) = traces.messages[0].fields["gaps"]
+    assert (gap["after_seq"], gap["missing"], gap["kind"]) == (79, 5, "gap")
+    assert traces.messages[0].fields["provenance"]["missing"] == 5
+    c = hub.status()["counters"]
+    assert (c["gaps"], c["lost"]) == (1, 5)
+    logged = [e for e in read_log(hub.session_dir / "logs" / "capture.jsonl") if e["event"] == "gap"]
+    assert [(e["after_seq"], e["missing"]) for e in logged] == [(79, 5)]
+
+
+def test_bad_state_messages_are_rejected_and_counted_while_capture_keeps_working(hub):
+    traces = hub.announcements()
+    hub.start_capture("--feature", "table")
+    states = simulated_states(ONE_TRACE)
+    good = messages.encode_state(states[0], 0, "x")
+    inject = {60: b"FERL\x01\x00\x00\x00garbage", 70: good.replace(b'"version":"1.0"', b'"version":"3.1"'),
+              75: codec.encode("trace-ack", {"event": "stored", "id": "x", "by": "me"})}
+    publish(hub, states, inject=inject)
+    assert traces.wait(1, timeout=20)
+    assert traces.messages[0].fields["gaps"] == []
+    assert wait_until(lambda: hub.status()["counters"].get("received.state") == len(states), 10)
+    c = hub.status()["counters"]
+    assert (c["rejected.malformed"], c["rejected.version"], c["rejected.wrong-schema"]) == (1, 1, 1)
+    assert "gaps" not in c and "lost" not in c
+
+
+def test_invalid_capture_commands_are_rejected_and_acknowledged(hub):
+    acks = Collector()
+    hub.bus.subscribe(hub.bus.keys.capture_ack, "trace-ack", acks)
+    hub.start_capture()
+    hub.bus.put(hub.bus.keys.capture_cmd, "capture-command", {"action": "stop", "id": 4})
+    hub.bus.zenoh.put(hub.bus.keys.capture_cmd, b"nonsense")
+    assert acks.wait(1, timeout=10)
+    a = acks.messages[0].fields
+    assert (a["event"], a["cmd_id"]) == ("rejected", 4) and "no recording" in a["reason"]
+    assert wait_until(lambda: hub.status()["counters"].get("rejected.malformed") == 1, 10)
+    assert hub.status()["counters"]["rejected.invalid-command"] == 1
+
+
+def test_sigkill_mid_session_loses_no_announced_trace_and_a_restart_serves_them(hub):
+    traces = hub.announcements()
+    capture = hub.start_capture("--feature", "table")
+    states = simulated_states(ONE_TRACE * 3)
+    pub = hub.bus.publisher(hub.bus.keys.sim_state, "state")
+    assert pub.wait_matching(20)
+    seq = 0
+    for s in states:
+        pub.put_bytes(messages.encode_state(s, seq, "fake-sim"))
+        seq += 1
+        if len(traces) >= 2:
+            break  # the third trace is being recorded: kill now
+    assert traces.wait(2, timeout=20)
+    capture.kill()
+    announced = {m.fields["id"]: m for m in traces.messages}
+    for trace_id, msg in announced.items():
+        stored = load_trace(hub.session_dir / msg.fields["path"])
+        np.testing.assert_array_equal(stored.states, msg.arrays["states"])
+    hub.start_capture("--feature", "table")
+    fetched = hub.bus.query(hub.bus.keys.capture_traces, "trace")
+    assert set(announced) <= {m.fields["id"] for m in fetched}
+    publish(hub, simulated_states(ONE_TRACE), instance="fake-sim-2")
+    assert wait_until(lambda: len(traces) > len(announced), 20)
+    new_id = traces.messages[-1].fields["id"]
+    assert new_id not in announced and int(new_id[:4]) > max(int(i[:4]) for i in announced)
+
+
+def test_bad_configuration_exits_2(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "services.capture", "--rerun", "off", "--recordings", str(tmp_path),
+                        "--n-states", "1"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "ferl serve capture: error:" in r.stderr and "n-states" in r.stderr
