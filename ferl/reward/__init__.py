@@ -1,0 +1,9 @@
+"""Reward learning on top of features: linear rewards (Eq. 9), offline FERL (Alg. 2), deep MaxEnt IRL.
+
+Costs convention: every reward here is stored as a state cost c(s) (what the planner minimises);
+the reward is r(s) = -c(s). See :mod:`ferl.reward.linear`.
+"""
+
+from ferl.reward.linear import GroundTruthFeature, InvalidReward, LinearReward
+
+__all__ = ["GroundTruthFeature", "InvalidReward", "LinearReward"]

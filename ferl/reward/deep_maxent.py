@@ -1,0 +1,252 @@
+"""Deep Maximum Entropy IRL: the paper's end-to-end baseline (Sec. 6.1.1, App. C.4), in one module.
+
+Reward network (cost convention, r = -c; see :mod:`ferl.reward.linear`)::
+
+    h(s)   = Linear(128 -> 1)(ReLU(Linear(128 -> 128)(ReLU(Linear(27 -> 128)(x(s))))))
+    c_w(s) = softplus(h(s))                                   (offline, Sec. 7)
+    c_w(s) = softplus(Linear(1 + K -> 1)([h(s), phi_known(s)]))  (with K known features, Sec. 6)
+
+with x(s) the 27-D Euclidean raw state (link xyz + object xyz, indices 70:97, unscaled as in the
+reference) and Xavier-normal weights (gain of leaky ReLU, the reference's) and zero biases.
+
+Training (App. C.4): 50 iterations. Each iteration plans D^w, one optimal trajectory per
+demonstration start/goal pair under the current c_w (all pairs in one batched planner call,
+|D^w| = |D*|); then it goes through the pairs in random order and takes one Adam step (lr 1e-3,
+weight decay 1e-3) per pair on
+
+    loss_j = (C_w(tau*_j) - C_w(tau^w_j)) / T,     C_w(tau) = sum_{s in tau} c_w(s),
+
+the sample-based MaxEnt gradient of Eq. 8 for that pair (divided by T, as the reference averages
+the cost over waypoints). :func:`deep_maxent_many` trains several independent runs in lockstep:
+one planner call per iteration for all of them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import asdict, dataclass, field
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ferl.planning import PlannerConfig
+from ferl.reward.linear import InvalidReward, feature_values
+from ferl.reward.maxent import Progress, demo_array, plan_many, start_goal, trajectory_integral
+from ferl.state import STATE_DIM, subspace
+from ferl.world.scene import DEFAULT_SCENE
+
+INIT_GAIN = nn.init.calculate_gain("leaky_relu")
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. Configuration
+
+
+@dataclass(frozen=True)
+class DeepMaxEntConfig:
+    """Deep ME-IRL settings (App. C.4 defaults)."""
+
+    hidden: tuple[int, ...] = (128, 128)
+    """Hidden layers (ReLU)."""
+    space: str = "27d"
+    """Input subspace of the raw state (``ferl.state.SUBSPACES``)."""
+    iterations: int = 50
+    lr: float = 1e-3
+    weight_decay: float = 1e-3
+    counts: str = "states"
+    """How C_w sums over a trajectory (as :class:`ferl.reward.maxent.MaxEntConfig`)."""
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+
+    def __post_init__(self) -> None:
+        if not self.hidden or not all(isinstance(h, int) and h > 0 for h in self.hidden):
+            raise InvalidReward(f"DeepMaxEntConfig.hidden: expected positive layer sizes, got {self.hidden!r}")
+        subspace(self.space)
+        if not isinstance(self.iterations, int) or self.iterations < 0:
+            raise InvalidReward(f"DeepMaxEntConfig.iterations: expected a non-negative integer, got {self.iterations!r}")
+        for name in ("lr", "weight_decay"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0 or (name == "lr" and v == 0):
+                raise InvalidReward(f"DeepMaxEntConfig.{name}: expected a {'positive' if name == 'lr' else 'non-negative'} number, got {v!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. The reward network
+
+
+class RewardNet(nn.Module):
+    """c_w(s) >= 0 from the raw-state subspace (and optional known feature values)."""
+
+    def __init__(self, input_dim: int, hidden: Sequence[int] = (128, 128), n_known: int = 0) -> None:
+        super().__init__()
+        dims = (input_dim,) + tuple(hidden) + (1,)
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.n_known = n_known
+        self.combine = nn.Linear(1 + n_known, 1) if n_known else None
+        self.input_dim, self.hidden = input_dim, tuple(hidden)
+
+    def init_weights(self, seed: int) -> "RewardNet":
+        g = torch.Generator().manual_seed(int(seed))
+        with torch.no_grad():
+            for layer in list(self.layers) + ([self.combine] if self.combine is not None else []):
+                nn.init.xavier_normal_(layer.weight, gain=INIT_GAIN, generator=g)
+                nn.init.zeros_(layer.bias)
+        return self
+
+    def forward(self, x: torch.Tensor, known: torch.Tensor | None = None) -> torch.Tensor:
+        """(..., input_dim), known (..., K) -> (...) state costs."""
+        for layer in self.layers[:-1]:
+            x = F.relu(layer(x))
+        h = self.layers[-1](x)
+        if self.combine is not None:
+            if known is None:
+                raise InvalidReward(f"RewardNet: expected values of {self.n_known} known features")
+            h = self.combine(torch.cat([h, known.to(h.dtype)], dim=-1))
+        return F.softplus(h).squeeze(-1)
+
+
+@dataclass(eq=False)
+class DeepReward:
+    """A learned deep reward: r(s) = -c_w(s). ``state_cost`` plugs into the planner."""
+
+    net: RewardNet
+    space: str = "27d"
+    known: tuple[Any, ...] = ()
+    """Known features (objects with ``forward(states)``) fed to the last layer."""
+    objects: np.ndarray = field(default_factory=lambda: DEFAULT_SCENE.objects)
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.indices = torch.tensor(subspace(self.space).indices, dtype=torch.long)
+        if len(self.indices) != self.net.input_dim:
+            raise InvalidReward(f"DeepReward: subspace {self.space!r} has {len(self.indices)} inputs, the network {self.net.input_dim}")
+        if len(self.known) != self.net.n_known:
+            raise InvalidReward(f"DeepReward.known: expected {self.net.n_known} features, got {len(self.known)}")
+        self.objects = np.asarray(self.objects, dtype=np.float64)
+
+    def cost(self, states: torch.Tensor) -> torch.Tensor:
+        """c_w(s): (..., 97) -> (...), differentiable in states and weights; dtype of ``states``."""
+        if states.shape[-1] != STATE_DIM:
+            raise InvalidReward(f"DeepReward.cost: expected states (..., {STATE_DIM}), got {tuple(states.shape)}")
+        p = next(self.net.parameters())
+        x = states.index_select(-1, self.indices).to(p.dtype)
+        known = feature_values(self.known, states).to(p.dtype) if self.known else None
+        return self.net(x, known).to(states.dtype)
+
+    state_cost = cost
+
+    def predict_cost(self, states: np.ndarray, batch: int = 65536) -> np.ndarray:
+        """c_w(s) in numpy, no gradient: (n, 97) -> (n,)."""
+        s = np.asarray(states, dtype=np.float64)
+        with torch.no_grad():
+            parts = [self.cost(torch.as_tensor(s[i:i + batch])).numpy() for i in range(0, len(s), batch)]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+
+@contextlib.contextmanager
+def frozen(net: nn.Module) -> Iterator[None]:
+    """Parameters without gradients (planning needs gradients with respect to the states only)."""
+    flags = [p.requires_grad for p in net.parameters()]
+    for p in net.parameters():
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, f in zip(net.parameters(), flags):
+            p.requires_grad_(f)
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. Training
+
+
+@dataclass(frozen=True)
+class DeepMaxEntProblem:
+    """One run: demonstrations (n, T, 97), a seed, optional known features."""
+
+    demos: np.ndarray
+    seed: int = 0
+    known: tuple[Any, ...] = ()
+    name: str = "run"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "demos", demo_array(self.demos, f"{self.name}: demos"))
+        object.__setattr__(self, "known", tuple(self.known))
+        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise InvalidReward(f"{self.name}: seed: expected a non-negative integer, got {self.seed!r}")
+
+
+@dataclass(frozen=True)
+class DeepMaxEntResult:
+    reward: DeepReward
+    losses: np.ndarray
+    """(K,) mean per-pair loss (C(tau*) - C(tau^w)) / T of each iteration (before its steps)."""
+
+
+def new_reward(problem: DeepMaxEntProblem, config: DeepMaxEntConfig) -> DeepReward:
+    net = RewardNet(subspace(config.space).dim, config.hidden, len(problem.known)).init_weights(problem.seed)
+    return DeepReward(net, config.space, problem.known, problem.demos[0, 0, 91:97].copy())
+
+
+def pair_loss(reward: DeepReward, demo: torch.Tensor, sample: torch.Tensor, counts: str) -> torch.Tensor:
+    """(C_w(tau*) - C_w(tau^w)) / T for one start/goal pair (Eq. 8 for one pair, as a loss)."""
+    both = torch.stack([demo, sample])  # (2, T, 97)
+    c = trajectory_integral(both, reward.cost(both), counts)
+    return (c[0] - c[1]) / both.shape[1]
+
+
+def deep_maxent_many(problems: Sequence[DeepMaxEntProblem], config: DeepMaxEntConfig = DeepMaxEntConfig(),
+                     progress: Progress | None = None, label: str = "deep ME-IRL") -> list[DeepMaxEntResult]:
+    """Deep ME-IRL for several independent runs in lockstep (one planner call per iteration for all)."""
+    problems = list(problems)
+    if not problems:
+        raise InvalidReward("problems: expected at least one DeepMaxEntProblem")
+    if not isinstance(config, DeepMaxEntConfig):
+        raise InvalidReward(f"config: expected a DeepMaxEntConfig, got {type(config).__name__}")
+    rewards = [new_reward(p, config) for p in problems]
+    optims = [torch.optim.Adam(r.net.parameters(), lr=config.lr, weight_decay=config.weight_decay) for r in rewards]
+    rngs = [np.random.default_rng(p.seed) for p in problems]
+    pairs = [start_goal(p.demos) for p in problems]
+    demos = [torch.as_tensor(p.demos) for p in problems]
+    losses: list[list[float]] = [[] for _ in problems]
+    for k in range(config.iterations):
+        # D^w: the optimum under the current reward for every demonstration's start/goal pair
+        with contextlib.ExitStack() as stack:
+            for r in rewards:
+                stack.enter_context(frozen(r.net))
+            result, sizes = plan_many([r.cost for r in rewards], [s for s, _, _ in pairs], [g for _, g, _ in pairs],
+                                      [o for _, _, o in pairs], config.planner)
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        samples = torch.as_tensor(result.states)
+        # one Adam step per start/goal pair, pairs in random order
+        for i, (r, opt) in enumerate(zip(rewards, optims)):
+            mine = samples[offsets[i]:offsets[i + 1]]
+            step_losses = []
+            for j in rngs[i].permutation(len(mine)):
+                loss = pair_loss(r, demos[i][j], mine[j], config.counts)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                step_losses.append(loss.item())
+            losses[i].append(float(np.mean(step_losses)))
+        if progress is not None:
+            progress(f"{label}: iteration {k + 1}/{config.iterations}, {len(problems)} runs, {int(offsets[-1])} plans, "
+                     f"mean loss {np.mean([l[-1] for l in losses]):.4g}")
+    out = []
+    for p, r, l in zip(problems, rewards, losses):
+        r.info = {"learner": "deep_maxent", "seed": int(p.seed), "name": p.name, "n_demos": int(len(p.demos)),
+                  "config": config.to_dict()}
+        r.net.eval()
+        out.append(DeepMaxEntResult(r, np.asarray(l)))
+    return out
+
+
+def deep_maxent(demos: Any, config: DeepMaxEntConfig = DeepMaxEntConfig(), seed: int = 0,
+                known: Sequence[Any] = (), progress: Progress | None = None) -> DeepMaxEntResult:
+    """Deep ME-IRL from demonstrations (list of Trajectory or (n, T, 97))."""
+    return deep_maxent_many([DeepMaxEntProblem(demo_array(demos), seed, tuple(known))], config, progress)[0]

@@ -1,0 +1,142 @@
+"""Sample-based MaxEnt IRL (Eq. 7-9) and offline FERL (Alg. 2)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ferl.planning import PlannerConfig, plan
+from ferl.reward.demos import resample, sample_start_goal, simulated_demos
+from ferl.reward.linear import InvalidReward, LinearReward
+from ferl.reward.maxent import (
+    MaxEntConfig,
+    MaxEntProblem,
+    ProblemIndex,
+    RowLinearCost,
+    SegmentedCost,
+    maxent_gradient,
+    offline_ferl,
+    offline_ferl_many,
+    sferl_update,
+    trajectory_counts,
+)
+from ferl.trajectory import Trajectory
+from ferl.world.scene import DEFAULT_SCENE
+
+FAST = PlannerConfig(n_inits=1, iterations=30, dtype="float32")
+
+
+def test_eq8_on_a_hand_made_case():
+    demo = np.array([[1.0, 2.0], [3.0, 4.0]])
+    samples = np.array([[0.0, 0.0], [2.0, 2.0], [1.0, 0.0]])
+    np.testing.assert_allclose(maxent_gradient(demo, samples), [2.0 - 1.0, 3.0 - 2.0 / 3.0])
+
+
+def test_eq8_is_the_gradient_of_the_sample_based_likelihood():
+    """Eq. 8 = -(1/|D*|) dL/dtheta of the importance-sampled log-likelihood with q ~ exp(R_theta0), at theta0.
+
+    R_theta(tau) = -theta^T Phi(tau) (cost weights), L = sum_D* R - |D*| log mean_D' exp(R) / q.
+    """
+    rng = np.random.default_rng(0)
+    phi_demo = torch.as_tensor(rng.random((3, 4)))
+    phi_samples = torch.as_tensor(rng.random((7, 4)) * 2)
+    theta0 = torch.as_tensor(rng.random(4))
+    theta = theta0.clone().requires_grad_(True)
+    log_q = -(phi_samples @ theta0)  # q(tau) proportional to exp(R_theta0(tau))
+    r_demo, r_samples = -(phi_demo @ theta), -(phi_samples @ theta)
+    loglik = r_demo.sum() - len(phi_demo) * torch.logsumexp(r_samples - log_q - np.log(len(phi_samples)), 0)
+    (grad,) = torch.autograd.grad(loglik, theta)
+    np.testing.assert_allclose(maxent_gradient(phi_demo.numpy(), phi_samples.numpy()),
+                               -grad.numpy() / len(phi_demo), rtol=1e-10)
+
+
+def test_eq9_steps_against_the_gradient():
+    np.testing.assert_allclose(sferl_update([1.0, 1.0], [0.5, -2.0], lr=1.0), [0.5, 3.0])
+
+
+def test_feature_counts_sum_each_feature_over_the_states():
+    gt = LinearReward.ground_truth(("table", "coffee"), (1.0, 1.0))
+    s, g = sample_start_goal(3, 0)
+    traj = plan(s, g, gt.cost, DEFAULT_SCENE.objects, PlannerConfig(iterations=0, n_inits=1)).states
+    counts = trajectory_counts(gt.features, traj)
+    np.testing.assert_allclose(counts[:, 0], ((traj[..., 90] + 0.1016) / 0.98).sum(1), rtol=1e-9)
+    path = trajectory_counts(gt.features, traj, counts="path")
+    assert path.shape == (3, 2) and np.all(path >= 0)
+
+
+def test_offline_ferl_recovers_the_weight_direction():
+    """Demos optimal under (table 10, coffee 10): the learned weights point within 10 degrees of it."""
+    gt = LinearReward.ground_truth(("table", "coffee"), (10.0, 10.0))
+    demos = simulated_demos(gt, 4, seed=1, config=FAST)
+    result = offline_ferl(gt.features, demos.states, MaxEntConfig(iterations=12, planner=FAST), seed=0)
+    w = result.reward.weights
+    angle = np.degrees(np.arccos(w @ gt.weights / np.linalg.norm(w) / np.linalg.norm(gt.weights)))
+    start = result.weights[0]
+    start_angle = np.degrees(np.arccos(start @ gt.weights / np.linalg.norm(start) / np.linalg.norm(gt.weights)))
+    assert angle < 10.0, (w, angle)
+    assert np.linalg.norm(w) > 3 * np.linalg.norm(start)  # it moved: not the initial guess
+    assert start_angle > angle
+    assert result.gradients.shape == (12, 2) and result.sample_counts.shape == (12, 4, 2)
+    assert result.reward.info["learner"] == "offline_ferl"
+
+
+def test_lockstep_runs_equal_separate_runs():
+    gt = LinearReward.ground_truth(("table",), (5.0,))
+    cfg = MaxEntConfig(iterations=3, planner=PlannerConfig(n_inits=1, iterations=15))
+    d1 = simulated_demos(gt, 2, seed=2, config=cfg.planner).states
+    d2 = simulated_demos(gt, 3, seed=3, config=cfg.planner).states
+    together = offline_ferl_many([MaxEntProblem(gt.features, d1, 0), MaxEntProblem(gt.features, d2, 1)], cfg)
+    alone = [offline_ferl(gt.features, d1, cfg, 0), offline_ferl(gt.features, d2, cfg, 1)]
+    for a, b in zip(together, alone):
+        np.testing.assert_allclose(a.weights, b.weights, rtol=1e-6, atol=1e-6)
+
+
+def test_segmented_cost_routes_every_problem_to_its_own_cost():
+    s, g = sample_start_goal(4, 5)
+    cheap = LinearReward.ground_truth(("table",), (0.0,))
+    dear = LinearReward.ground_truth(("table",), (20.0,))
+    cfg = PlannerConfig(n_inits=2, iterations=20)
+    both = plan(s, g, SegmentedCost.of([cheap.cost, dear.cost], [s[:2], s[2:]], [g[:2], g[2:]]),
+                DEFAULT_SCENE.objects, cfg)
+    a = plan(s[:2], g[:2], cheap.cost, DEFAULT_SCENE.objects, cfg)
+    b = plan(s[2:], g[2:], dear.cost, DEFAULT_SCENE.objects, cfg)
+    np.testing.assert_allclose(both.q, np.concatenate([a.q, b.q]), atol=1e-6)
+    rows = RowLinearCost(dear.features, np.array([[0.0], [0.0], [20.0], [20.0]]), s, g)
+    c = plan(s, g, rows, DEFAULT_SCENE.objects, cfg)
+    np.testing.assert_allclose(c.q, both.q, atol=1e-6)
+
+
+def test_problem_index_rejects_foreign_trajectories_and_clashing_problems():
+    s, g = sample_start_goal(2, 6)
+    index = ProblemIndex(s, g)
+    states = plan(s, g, LinearReward.ground_truth(("table",), (1.0,)).cost, DEFAULT_SCENE.objects,
+                  PlannerConfig(iterations=0, n_inits=1)).states
+    np.testing.assert_array_equal(index.lookup(torch.as_tensor(states[::-1].copy())), [1, 0])
+    with pytest.raises(InvalidReward, match="none of the problems"):
+        index.lookup(torch.as_tensor(states[:, ::-1].copy()))
+    c = LinearReward.ground_truth(("table",), (1.0,)).cost
+    with pytest.raises(InvalidReward, match="same start and goal as a problem of another group"):
+        SegmentedCost.of([c, c], [s[:1], s[:1]], [g[:1], g[:1]])
+
+
+def test_bad_demonstrations_are_rejected():
+    gt = LinearReward.ground_truth(("table",), (1.0,))
+    with pytest.raises(InvalidReward, match="expected at least one demonstration"):
+        offline_ferl(gt.features, [])
+    with pytest.raises(InvalidReward, match=r"expected \(n >= 1, T >= 2, 97\)"):
+        offline_ferl(gt.features, np.zeros((2, 5, 7)))
+    q = np.zeros((5, 7)) + np.pi
+    uneven = [Trajectory.from_angles(q, DEFAULT_SCENE.objects), Trajectory.from_angles(q[:4], DEFAULT_SCENE.objects)]
+    with pytest.raises(InvalidReward, match="equal numbers of states"):
+        offline_ferl(gt.features, uneven)
+    with pytest.raises(InvalidReward, match="MaxEntConfig.lr"):
+        MaxEntConfig(lr=0.0)
+
+
+def test_resampled_demonstration_keeps_its_ends_and_gets_41_states():
+    q = np.linspace([3.0, 2.0, 3.0, 2.0, 3.0, 3.0, 2.0], [3.5, 2.5, 3.2, 2.2, 3.1, 3.3, 2.4], 17)
+    t = resample(Trajectory.from_angles(q, DEFAULT_SCENE.objects), 41)
+    assert t.states.shape == (41, 97)
+    np.testing.assert_allclose(t.q[[0, -1]], q[[0, -1]])
+    np.testing.assert_allclose(t.timestamps[[0, -1]], [0.0, 20.0])
