@@ -206,3 +206,38 @@ def normalised_trajectory_rewards(model_cost: CostFn, trajectories: np.ndarray, 
     traj = np.asarray(trajectories, dtype=np.float64)
     c = np.asarray(model_cost(traj.reshape(-1, traj.shape[-1])), dtype=np.float64).reshape(traj.shape[:-1])
     return -normalise01(c, lo, hi).sum(axis=-1)
+
+
+RANDOM_OBJECTIVE_FEATURES = ("table", "coffee", "laptop", "human", "proxemics")
+"""Features of the random objectives that produce the Test Probability samples."""
+
+
+def sample_trajectories(starts: np.ndarray, goals: np.ndarray, objects: np.ndarray, n_samples: int, config: Any,
+                        seed: int = 0, weight_range: float = 10.0,
+                        features: tuple[str, ...] = RANDOM_OBJECTIVE_FEATURES,
+                        progress: Callable[[str], None] | None = None) -> np.ndarray:
+    """(P, S, T, 97) trajectories per start/goal pair, each optimal for a random objective.
+
+    The paper's footnote: "we sampled random objectives given by linear combinations of various
+    features, and optimized them with TrajOpt". Here objective (p, j) has cost weights
+    U(-weight_range, weight_range) on each normalised ground-truth feature of ``features``
+    (negative weights seek a feature, so the set is diverse); sample j of every pair is planned in
+    one call.
+    """
+    from ferl.planning import plan
+    from ferl.reward.linear import GroundTruthFeature
+    from ferl.reward.maxent import RowLinearCost
+
+    starts, goals = np.atleast_2d(starts), np.atleast_2d(goals)
+    if not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        raise ValueError(f"n_samples: expected a positive integer, got {n_samples!r}")
+    feats = tuple(GroundTruthFeature(f) for f in features)
+    rng = np.random.default_rng(seed)
+    weights = rng.uniform(-weight_range, weight_range, size=(n_samples, len(starts), len(feats)))
+    out = []
+    for j in range(n_samples):
+        cost = RowLinearCost(feats, weights[j], starts, goals)
+        out.append(plan(starts, goals, cost, np.array(objects, dtype=np.float64), config).states)
+        if progress is not None and (j + 1) % max(1, n_samples // 10) == 0:
+            progress(f"test-probability samples: {j + 1}/{n_samples} objectives x {len(starts)} pairs")
+    return np.stack(out, axis=1)
