@@ -120,36 +120,42 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = {}
     times = []
+    cpu = []
     for r in range(args.repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ours = learn_feature(traces, "laptop", cfg, seed=args.seed)
         times.append(time.perf_counter() - t0)
-        print(f"ours run {r + 1}: {times[-1]:.3f} s", file=sys.stderr)
+        cpu.append(time.process_time() - c0)
+        print(f"ours run {r + 1}: {times[-1]:.3f} s (cpu {cpu[-1]:.3f} s)", file=sys.stderr)
     steps = -(-data.n_tuples // cfg.batch_size) * args.epochs
-    rows["ours"] = {"seconds": min(times), "all_seconds": times, "epochs": args.epochs, "steps": steps,
-                    "mse_norm": mse_norm(ours.predict(S), truth, rand)}
+    rows["ours"] = {"seconds": min(times), "cpu_seconds": min(cpu), "all_seconds": times, "epochs": args.epochs,
+                    "steps": steps, "mse_norm": mse_norm(ours.predict(S), truth, rand)}
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     m = learn_feature(traces, "laptop", dataclasses.replace(cfg, trainer="torch"), seed=args.seed)
-    rows["torch"] = {"seconds": time.perf_counter() - t0, "epochs": args.epochs, "steps": steps,
-                     "mse_norm": mse_norm(m.predict(S), truth, rand)}
+    rows["torch"] = {"seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0, "epochs": args.epochs,
+                     "steps": steps, "mse_norm": mse_norm(m.predict(S), truth, rand)}
     print(f"torch: {rows['torch']['seconds']:.2f} s", file=sys.stderr)
 
     for name, per_tuple, ep in (("reference", False, args.epochs), ("naive", True, naive_epochs)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with flush_denormals():
             m, n_steps = train_reference(data, cfg, args.seed, ep, per_tuple)
-        sec = time.perf_counter() - t0
-        row = {"seconds": sec, "epochs": ep, "steps": n_steps, "mse_norm": mse_norm(m.predict(S), truth, rand)}
+        sec, csec = time.perf_counter() - t0, time.process_time() - c0
+        row = {"seconds": sec, "cpu_seconds": csec, "epochs": ep, "steps": n_steps,
+               "mse_norm": mse_norm(m.predict(S), truth, rand)}
         if ep != args.epochs:
             row["seconds_extrapolated"] = sec * args.epochs / ep
+            row["cpu_seconds_extrapolated"] = csec * args.epochs / ep
             row["note"] = f"ran {ep} of {args.epochs} epochs; time extrapolated linearly, mse_norm after {ep} epochs"
         rows[name] = row
         print(f"{name}: {sec:.2f} s for {ep} epochs", file=sys.stderr)
 
     ours_s = rows["ours"]["seconds"]
+    ours_c = rows["ours"]["cpu_seconds"]
     for name, row in rows.items():
         row["ratio_vs_ours"] = row.get("seconds_extrapolated", row["seconds"]) / ours_s
+        row["cpu_ratio_vs_ours"] = row.get("cpu_seconds_extrapolated", row["cpu_seconds"]) / ours_c
     result = {
         "config": {"script": "bench/feature_learning.py", "seed": args.seed, "feature": "laptop", "n_traces": len(traces),
                    "space": cfg.space, "train_config": dataclasses.asdict(cfg), "n_test": args.n_test, "test_seed": 0,
@@ -161,11 +167,14 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
-    print(f"{'trainer':10s} {'epochs':>6s} {'steps':>7s} {'seconds':>9s} {'x ours':>7s} {'MSE_norm':>9s}")
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"{'trainer':10s} {'epochs':>6s} {'steps':>7s} {'seconds':>9s} {'cpu s':>8s} {'x ours':>7s} {'MSE_norm':>9s}")
     for name, row in rows.items():
         sec = row.get("seconds_extrapolated", row["seconds"])
         mark = "*" if "seconds_extrapolated" in row else " "
-        print(f"{name:10s} {row['epochs']:6d} {row['steps']:7d} {sec:8.2f}{mark} {row['ratio_vs_ours']:7.1f} {row['mse_norm']:9.4f}")
+        csec = row.get("cpu_seconds_extrapolated", row["cpu_seconds"])
+        print(f"{name:10s} {row['epochs']:6d} {row['steps']:7d} {sec:8.2f}{mark} {csec:8.2f} "
+              f"{row['ratio_vs_ours']:7.1f} {row['mse_norm']:9.4f}")
     if any("seconds_extrapolated" in r for r in rows.values()):
         print("* extrapolated to the full number of epochs from a shorter run")
     print(f"wrote {out}")

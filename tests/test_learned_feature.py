@@ -45,6 +45,19 @@ def test_save_load_round_trip_gives_identical_predictions(model, states, tmp_pat
     assert back.provenance["traces"] == ["t0", "t1", "t2"] and back.provenance["model_file"] == str(path)
 
 
+def test_round_trip_keeps_input_standardisation(states, tmp_path):
+    rng = np.random.default_rng(1)
+    s = make_states(sample_within_limits(12, rng), DEFAULT_SCENE.objects)
+    trace = FeatureTrace(s[np.argsort(-ground_truth("table", s))], feature="table")
+    m = learn_feature([trace], "table", TrainConfig(hidden=(8,), epochs=2, standardise_inputs=True), seed=0)
+    assert m.net.standardise and torch.all(m.net.input_std > 0)
+    v = m.predict(trace.states)  # the net standardises raw states as the trainer did
+    assert v.min() == pytest.approx(0.0, abs=1e-5) and v.max() == pytest.approx(1.0, abs=1e-5)
+    back = LearnedFeature.load(m.save(tmp_path / "std.safetensors"))
+    assert back.net.standardise
+    np.testing.assert_array_equal(back.predict(states), m.predict(states))
+
+
 def test_file_is_safetensors_with_a_json_header_and_no_pickle(model, tmp_path):
     data = model.save(tmp_path / "m.safetensors").read_bytes()
     n = int.from_bytes(data[:8], "little")
