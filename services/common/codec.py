@@ -17,6 +17,7 @@ services count.
 from __future__ import annotations
 
 import json
+import math
 import re
 import struct
 from dataclasses import dataclass, field
@@ -100,6 +101,23 @@ _TYPES = {
 }
 
 
+_PY_TYPES = {"object": dict, "array": list, "string": str}
+
+
+def _is(t: str, v: Any) -> bool:
+    """Whether ``v`` is of JSON Schema type ``t`` (booleans are not numbers)."""
+    py = _PY_TYPES.get(t)
+    if py is not None:
+        return isinstance(v, py)
+    if t == "number":
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+    if t == "integer":
+        return isinstance(v, int) and not isinstance(v, bool)
+    if t == "boolean":
+        return isinstance(v, bool)
+    return v is None
+
+
 def _check(node: Mapping[str, Any], value: Any, path: str, root: Mapping[str, Any]) -> str | None:
     """First violation of ``value`` against the JSON Schema ``node`` (a draft 2020-12 subset), or None."""
     if "$ref" in node:
@@ -114,14 +132,14 @@ def _check(node: Mapping[str, Any], value: Any, path: str, root: Mapping[str, An
             return err
     t = node.get("type")
     if t is not None:
-        types = [t] if isinstance(t, str) else t
-        if not any(_TYPES[x](value) for x in types):
+        if not (_is(t, value) if isinstance(t, str) else any(_is(x, value) for x in t)):
+            types = [t] if isinstance(t, str) else t
             return f"{path}: expected {' or '.join(types)}, got {type(value).__name__}"
     if "const" in node and value != node["const"]:
         return f"{path}: expected {node['const']!r}, got {value!r}"
     if "enum" in node and value not in node["enum"]:
         return f"{path}: expected one of {node['enum']}, got {value!r}"
-    if _TYPES["number"](value):
+    if _is("number", value):
         if "minimum" in node and value < node["minimum"]:
             return f"{path}: {value!r} is below the minimum {node['minimum']}"
         if "maximum" in node and value > node["maximum"]:
@@ -194,13 +212,31 @@ class Schema:
     name: str
     version: str
     document: dict[str, Any]
+    _fast: dict[str, Any] = field(init=False, repr=False, compare=False)
+    """The document without the array descriptors' checks (used once a descriptor set has passed)."""
+    _passed: set = field(init=False, repr=False, compare=False, default_factory=set)
+
+    def __post_init__(self) -> None:
+        fast = dict(self.document)
+        fast["properties"] = dict(fast["properties"], arrays={"type": "object"})
+        object.__setattr__(self, "_fast", fast)
+        object.__setattr__(self, "_passed", set())
 
     @property
     def major(self) -> int:
         return int(self.version.split(".")[0])
 
     def validate(self, header: Mapping[str, Any]) -> None:
-        err = _check(self.document, header, self.name, self.document)
+        """Raise SchemaViolation unless ``header`` matches. Array descriptor sets that passed once
+        (same names, dtypes, shapes, offsets: every state message) are not checked again."""
+        arrays = header.get("arrays") if isinstance(header, Mapping) else None
+        key = repr(arrays) if isinstance(arrays, dict) else None  # exact: 7, 7.0 and "7" differ
+        if key is not None and key in self._passed:
+            err = _check(self._fast, header, self.name, self.document)
+        else:
+            err = _check(self.document, header, self.name, self.document)
+            if err is None and key is not None and len(self._passed) < 4096:
+                self._passed.add(key)
         if err:
             raise SchemaViolation(f"{self.name} message does not match its schema: {err}")
 
@@ -327,19 +363,18 @@ def decode(payload: Any, expect: str | Iterable[str] | None = None) -> Message:
         raise UnsupportedVersion(f"{name} version {version!r} is not supported (this reader: {sch.version})")
     sch.validate(header)
     start = _PREFIX.size + hlen + _pad(_PREFIX.size + hlen)
+    body = bytearray(data[start:])  # one private copy that every array views
     arrays: dict[str, np.ndarray] = {}
     for k, d in header["arrays"].items():
         dtype, shape, offset = np.dtype(d["dtype"]), tuple(d["shape"]), d["offset"]
         if d["dtype"] not in DTYPES:
             raise MalformedMessage(f"{name}: array {k!r} has dtype {d['dtype']!r} (allowed: {DTYPES})")
-        count = int(np.prod(shape, dtype=np.int64)) if shape else 1
-        end = start + offset + count * dtype.itemsize
-        if any(s < 0 for s in shape) or end > len(data):
+        count = math.prod(shape)
+        if any(s < 0 for s in shape) or offset + count * dtype.itemsize > len(body):
             raise MalformedMessage(f"{name}: array {k!r} {shape} runs past the end of the message")
-        a = np.frombuffer(data, dtype=dtype, count=count, offset=start + offset).reshape(shape)
-        if dtype.kind == "f" and not np.all(np.isfinite(a)):
+        a = np.frombuffer(body, dtype=dtype, count=count, offset=offset).reshape(shape)
+        if dtype.kind == "f" and not np.isfinite(a).all():
             raise MalformedMessage(f"{name}: array {k!r} contains NaN or infinite values")
-        a = a.copy()
-        a.setflags(write=False)
+        a.flags.writeable = False
         arrays[k] = a
     return Message(name, version, dict(header["fields"]), arrays)
