@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig, BusError, loopback_endpoint
@@ -134,3 +135,33 @@ def test_binary_arrays_survive_the_wire(pair):
             {"model": blob})
     assert _wait(lambda: len(got) == 1)
     np.testing.assert_array_equal(got[0].arrays["model"], blob)
+
+
+def test_client_mode_through_a_router():
+    ep = loopback_endpoint()
+    c = zenoh.Config()
+    c.insert_json5("mode", '"router"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("listen/endpoints", f'["{ep}"]')
+    router = zenoh.open(c)
+    a = Bus(BusConfig(mode="client", connect=(ep,)), "bus-test", "a")
+    b = Bus(BusConfig(mode="client", connect=(ep,)), "bus-test", "b")
+    try:
+        got: list[int] = []
+        a.subscribe("ferl/bus-test/r", "training-progress", lambda m, k: got.append(m.fields["epoch"]))
+        pub = b.publisher("ferl/bus-test/r", "training-progress")
+        assert pub.wait_matching(10)
+        for i in range(200):
+            pub.put(_progress(i))
+        assert _wait(lambda: len(got) == 200) and got == list(range(200))
+        b.announce()
+        assert a.wait_for("b", 10) == [b.instance]
+    finally:
+        a.close()
+        b.close()
+        router.close()
+
+
+def test_a_client_keeps_trying_to_reach_the_router_then_fails_clearly():
+    with pytest.raises(BusError, match="cannot open the zenoh session"):
+        Bus(BusConfig(mode="client", connect=(loopback_endpoint(),), connect_timeout=0.5), "bus-test", "c")

@@ -178,6 +178,8 @@ def test_a_late_joiner_fetches_every_stored_trace(session):
         assert [m.fields["id"] for m in late.query(late.keys.capture_traces + "?feature=laptop", "trace")] == ["0002-laptop"]
         (index,) = late.query(late.keys.capture_traces + "?index", "trace-index")
         assert [t["id"] for t in index.fields["traces"]] == ["0001-table", "0002-laptop"]
+        laptop = messages.fetch_traces(late, "laptop")
+        assert [(t.name, t.feature, t.v0, t.vn, len(t)) for t in laptop] == [("0002-laptop", "laptop", 0.8, 0.1, 30)]
     finally:
         late.close()
 

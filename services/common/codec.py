@@ -23,7 +23,7 @@ import struct
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
@@ -89,8 +89,11 @@ class Message:
             return default
 
 
-# --- JSON Schema subset ------------------------------------------------------------------------
-_TYPES = {
+# --- JSON Schema subset, compiled to closures -----------------------------------------------------
+Check = Callable[[Any, str], "str | None"]
+"""A compiled schema node: ``check(value, path)`` returns the first violation or None."""
+
+_TYPES: dict[str, Callable[[Any], bool]] = {
     "object": lambda v: isinstance(v, dict),
     "array": lambda v: isinstance(v, list),
     "string": lambda v: isinstance(v, str),
@@ -99,27 +102,22 @@ _TYPES = {
     "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
     "null": lambda v: v is None,
 }
+_KNOWN = {"$schema", "$id", "$defs", "$ref", "title", "description", "x-ferl", "type", "const", "enum", "minimum",
+          "maximum", "exclusiveMinimum", "pattern", "maxLength", "minItems", "maxItems", "prefixItems", "items",
+          "required", "properties", "additionalProperties", "allOf", "anyOf", "if", "then", "else"}
 
 
-_PY_TYPES = {"object": dict, "array": list, "string": str}
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def _is(t: str, v: Any) -> bool:
-    """Whether ``v`` is of JSON Schema type ``t`` (booleans are not numbers)."""
-    py = _PY_TYPES.get(t)
-    if py is not None:
-        return isinstance(v, py)
-    if t == "number":
-        return isinstance(v, (int, float)) and not isinstance(v, bool)
-    if t == "integer":
-        return isinstance(v, int) and not isinstance(v, bool)
-    if t == "boolean":
-        return isinstance(v, bool)
-    return v is None
-
-
-def _check(node: Mapping[str, Any], value: Any, path: str, root: Mapping[str, Any]) -> str | None:
-    """First violation of ``value`` against the JSON Schema ``node`` (a draft 2020-12 subset), or None."""
+def compile_schema(node: Mapping[str, Any], root: Mapping[str, Any] | None = None) -> Check:
+    """Compile a JSON Schema (draft 2020-12 subset: the keywords in ``_KNOWN``) into a check function."""
+    root = node if root is None else root
+    unknown = set(node) - _KNOWN
+    if unknown:
+        raise ValueError(f"schema: unsupported keyword(s) {sorted(unknown)}")
+    checks: list[Check] = []
     if "$ref" in node:
         ref = node["$ref"]
         if not ref.startswith("#/"):
@@ -127,99 +125,159 @@ def _check(node: Mapping[str, Any], value: Any, path: str, root: Mapping[str, An
         target: Any = root
         for part in ref[2:].split("/"):
             target = target[part]
-        err = _check(target, value, path, root)
-        if err:
-            return err
-    t = node.get("type")
-    if t is not None:
-        if not (_is(t, value) if isinstance(t, str) else any(_is(x, value) for x in t)):
-            types = [t] if isinstance(t, str) else t
-            return f"{path}: expected {' or '.join(types)}, got {type(value).__name__}"
-    if "const" in node and value != node["const"]:
-        return f"{path}: expected {node['const']!r}, got {value!r}"
-    if "enum" in node and value not in node["enum"]:
-        return f"{path}: expected one of {node['enum']}, got {value!r}"
-    if _is("number", value):
-        if "minimum" in node and value < node["minimum"]:
-            return f"{path}: {value!r} is below the minimum {node['minimum']}"
-        if "maximum" in node and value > node["maximum"]:
-            return f"{path}: {value!r} is above the maximum {node['maximum']}"
-        if "exclusiveMinimum" in node and value <= node["exclusiveMinimum"]:
-            return f"{path}: {value!r} must exceed {node['exclusiveMinimum']}"
-        if isinstance(value, float) and value != value:
-            return f"{path}: NaN is not allowed"
-    if isinstance(value, str):
-        if "pattern" in node and not re.search(node["pattern"], value):
-            return f"{path}: {value!r} does not match {node['pattern']!r}"
-        if "maxLength" in node and len(value) > node["maxLength"]:
-            return f"{path}: longer than {node['maxLength']} characters"
-    if isinstance(value, list):
-        if "minItems" in node and len(value) < node["minItems"]:
-            return f"{path}: expected at least {node['minItems']} items, got {len(value)}"
-        if "maxItems" in node and len(value) > node["maxItems"]:
-            return f"{path}: expected at most {node['maxItems']} items, got {len(value)}"
-        prefix = node.get("prefixItems", [])
-        for i, (sub, item) in enumerate(zip(prefix, value)):
-            err = _check(sub, item, f"{path}[{i}]", root)
-            if err:
-                return err
-        if "items" in node:
-            for i, item in enumerate(value[len(prefix):], start=len(prefix)):
-                err = _check(node["items"], item, f"{path}[{i}]", root)
+        checks.append(compile_schema(target, root))
+    if "type" in node:
+        types = (node["type"],) if isinstance(node["type"], str) else tuple(node["type"])
+        preds = tuple(_TYPES[t] for t in types)
+        expected = " or ".join(types)
+
+        def c_type(v: Any, path: str) -> str | None:
+            for pred in preds:
+                if pred(v):
+                    return None
+            return f"{path}: expected {expected}, got {type(v).__name__}"
+
+        checks.append(c_type)
+    if "const" in node:
+        const = node["const"]
+        checks.append(lambda v, path: None if v == const and type(v) is not bool or v is const
+                      else f"{path}: expected {const!r}, got {v!r}")
+    if "enum" in node:
+        enum = list(node["enum"])
+        checks.append(lambda v, path: None if v in enum else f"{path}: expected one of {enum}, got {v!r}")
+    lo, hi, xlo = node.get("minimum"), node.get("maximum"), node.get("exclusiveMinimum")
+    if lo is not None or hi is not None or xlo is not None:
+        def c_range(v: Any, path: str) -> str | None:
+            if not _is_number(v):
+                return None
+            if v != v:
+                return f"{path}: NaN is not allowed"
+            if lo is not None and v < lo:
+                return f"{path}: {v!r} is below the minimum {lo}"
+            if hi is not None and v > hi:
+                return f"{path}: {v!r} is above the maximum {hi}"
+            if xlo is not None and v <= xlo:
+                return f"{path}: {v!r} must exceed {xlo}"
+            return None
+
+        checks.append(c_range)
+    if "pattern" in node or "maxLength" in node:
+        rx = re.compile(node["pattern"]) if "pattern" in node else None
+        maxlen = node.get("maxLength")
+
+        def c_str(v: Any, path: str) -> str | None:
+            if not isinstance(v, str):
+                return None
+            if rx is not None and not rx.search(v):
+                return f"{path}: {v!r} does not match {rx.pattern!r}"
+            if maxlen is not None and len(v) > maxlen:
+                return f"{path}: longer than {maxlen} characters"
+            return None
+
+        checks.append(c_str)
+    if any(k in node for k in ("minItems", "maxItems", "prefixItems", "items")):
+        mn, mx = node.get("minItems"), node.get("maxItems")
+        prefix = [compile_schema(n, root) for n in node.get("prefixItems", [])]
+        items = compile_schema(node["items"], root) if "items" in node else None
+
+        def c_list(v: Any, path: str) -> str | None:
+            if not isinstance(v, list):
+                return None
+            if mn is not None and len(v) < mn:
+                return f"{path}: expected at least {mn} items, got {len(v)}"
+            if mx is not None and len(v) > mx:
+                return f"{path}: expected at most {mx} items, got {len(v)}"
+            for i, (check, item) in enumerate(zip(prefix, v)):
+                err = check(item, f"{path}[{i}]")
                 if err:
                     return err
-    if isinstance(value, dict):
-        for name in node.get("required", []):
-            if name not in value:
-                return f"{path}: missing required {name!r}"
-        props = node.get("properties", {})
-        for name, item in value.items():
-            if name in props:
-                err = _check(props[name], item, f"{path}.{name}", root)
-            elif "additionalProperties" in node:
-                extra = node["additionalProperties"]
-                if extra is False:
+            if items is not None:
+                for i in range(len(prefix), len(v)):
+                    err = items(v[i], f"{path}[{i}]")
+                    if err:
+                        return err
+            return None
+
+        checks.append(c_list)
+    if any(k in node for k in ("required", "properties", "additionalProperties")):
+        required = tuple(node.get("required", ()))
+        props = {k: compile_schema(n, root) for k, n in node.get("properties", {}).items()}
+        extra = node.get("additionalProperties", True)
+        extra_check = compile_schema(extra, root) if isinstance(extra, dict) else None
+
+        def c_obj(v: Any, path: str) -> str | None:
+            if not isinstance(v, dict):
+                return None
+            for name in required:
+                if name not in v:
+                    return f"{path}: missing required {name!r}"
+            for name, item in v.items():
+                check = props.get(name)
+                if check is not None:
+                    err = check(item, f"{path}.{name}")
+                elif extra is False:
                     err = f"{path}: unexpected {name!r}"
-                elif isinstance(extra, dict):
-                    err = _check(extra, item, f"{path}.{name}", root)
+                elif extra_check is not None:
+                    err = extra_check(item, f"{path}.{name}")
                 else:
-                    err = None
-            else:
-                err = None
-            if err:
-                return err
+                    continue
+                if err:
+                    return err
+            return None
+
+        checks.append(c_obj)
     for sub in node.get("allOf", []):
-        err = _check(sub, value, path, root)
-        if err:
-            return err
+        checks.append(compile_schema(sub, root))
     if "anyOf" in node:
-        errs = [_check(sub, value, path, root) for sub in node["anyOf"]]
-        if all(errs):
-            return errs[0]
+        alternatives = [compile_schema(n, root) for n in node["anyOf"]]
+
+        def c_any(v: Any, path: str) -> str | None:
+            errs = [alt(v, path) for alt in alternatives]
+            return None if not all(errs) else errs[0]
+
+        checks.append(c_any)
     if "if" in node:
-        branch = node.get("then") if _check(node["if"], value, path, root) is None else node.get("else")
-        if branch:
-            err = _check(branch, value, path, root)
+        cond = compile_schema(node["if"], root)
+        then = compile_schema(node["then"], root) if "then" in node else None
+        other = compile_schema(node["else"], root) if "else" in node else None
+
+        def c_if(v: Any, path: str) -> str | None:
+            branch = then if cond(v, path) is None else other
+            return branch(v, path) if branch is not None else None
+
+        checks.append(c_if)
+    if not checks:
+        return lambda v, path: None
+    if len(checks) == 1:
+        return checks[0]
+
+    def c_all(v: Any, path: str) -> str | None:
+        for check in checks:
+            err = check(v, path)
             if err:
                 return err
-    return None
+        return None
+
+    return c_all
 
 
 @dataclass(frozen=True)
 class Schema:
-    """One message schema (``schemas/<name>.json``)."""
+    """One message schema (``schemas/<name>.json``), compiled once."""
 
     name: str
     version: str
     document: dict[str, Any]
-    _fast: dict[str, Any] = field(init=False, repr=False, compare=False)
-    """The document without the array descriptors' checks (used once a descriptor set has passed)."""
+    _check: Check = field(init=False, repr=False, compare=False)
+    _fast: Check = field(init=False, repr=False, compare=False)
+    """The checks without the array descriptors' (used once a descriptor set has passed)."""
     _passed: set = field(init=False, repr=False, compare=False, default_factory=set)
 
     def __post_init__(self) -> None:
         fast = dict(self.document)
         fast["properties"] = dict(fast["properties"], arrays={"type": "object"})
-        object.__setattr__(self, "_fast", fast)
+        object.__setattr__(self, "_check", compile_schema(self.document))
+        object.__setattr__(self, "_fast", compile_schema(fast))
         object.__setattr__(self, "_passed", set())
 
     @property
@@ -232,9 +290,9 @@ class Schema:
         arrays = header.get("arrays") if isinstance(header, Mapping) else None
         key = repr(arrays) if isinstance(arrays, dict) else None  # exact: 7, 7.0 and "7" differ
         if key is not None and key in self._passed:
-            err = _check(self._fast, header, self.name, self.document)
+            err = self._fast(header, self.name)
         else:
-            err = _check(self.document, header, self.name, self.document)
+            err = self._check(header, self.name)
             if err is None and key is not None and len(self._passed) < 4096:
                 self._passed.add(key)
         if err:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -12,6 +12,9 @@ from ferl.features.traces import FeatureTrace
 from ferl.sim.commands import Command, command_from_parts
 from ferl.sim.simulator import SimState
 from services.common.codec import Message, encode
+
+if TYPE_CHECKING:
+    from services.common.bus import Bus
 
 
 # --- state ---------------------------------------------------------------------------------------
@@ -85,3 +88,15 @@ def trace(msg: Message) -> FeatureTrace:
     prov.update({"trace_id": f["id"], "path": f["path"], "source": f["source"]})
     return FeatureTrace(states=msg.arrays["states"], v0=f["v0"], vn=f["vn"], feature=f["feature"],
                         name=f.get("name", f["id"]), timestamps=msg.arrays.get("timestamps"), provenance=prov)
+
+
+def fetch_traces(bus: "Bus", feature: str | None = None, timeout: float = 10.0) -> list[FeatureTrace]:
+    """Every trace capture has stored in the session (a late joiner catching up), oldest first.
+
+    Waits (liveliness) until a capture instance is alive, then queries ``capture/traces``;
+    [] when no capture appears within ``timeout``.
+    """
+    if not bus.wait_for("capture", timeout):
+        return []
+    selector = bus.keys.capture_traces + (f"?feature={feature}" if feature else "")
+    return [trace(m) for m in bus.query(selector, "trace", timeout=timeout)]

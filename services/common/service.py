@@ -77,6 +77,8 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to connect to: the listening peer or the router (repeatable)")
     g.add_argument("--multicast-scouting", action="store_true", help="enable UDP multicast discovery (off by default)")
+    g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="client mode: how long to keep trying to reach the router")
     g.add_argument("--rerun", default="save", choices=RERUN_MODES,
                    help="save to <recordings>/<session>/<service>.rrd, connect to a viewer, or off")
     g.add_argument("--rerun-url", default=None, help="viewer URL for --rerun connect (rerun+http://HOST:PORT/proxy)")
@@ -100,7 +102,7 @@ def options_from_args(service: str, args: argparse.Namespace) -> ServiceOptions:
         raise ConfigError(str(exc)) from None
     try:
         bus = BusConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect),
-                        multicast_scouting=args.multicast_scouting)
+                        multicast_scouting=args.multicast_scouting, connect_timeout=args.connect_timeout)
     except BusError as exc:
         raise ConfigError(str(exc)) from None
     if not args.status_period > 0:
@@ -154,6 +156,7 @@ def write_session_config(session_dir: Path, service: str, config: dict[str, Any]
             json.dump(data, fh, indent=2, sort_keys=True)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     return path
 
