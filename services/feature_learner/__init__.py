@@ -1,0 +1,1 @@
+"""The feature-learner service (``ferl serve feature-learner``): traces in, learned features out."""

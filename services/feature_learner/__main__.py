@@ -1,0 +1,286 @@
+"""``ferl serve feature-learner``: learns features from the traces capture announces (Alg. 1).
+
+Collects the traces of each feature (``--feature``, repeatable; none: every feature) from
+``ferl/<session>/capture/trace/*`` and acknowledges each on ``.../feature/<name>/ack``. Whenever
+capture becomes alive (also when it was there first) the learner queries capture's stored traces
+(``.../capture/traces?feature=NAME``), so a learner that starts late catches up; traces are
+deduplicated by id. It trains when asked (``.../feature/<name>/cmd`` with ``action: train``) or
+automatically when ``--n-traces`` new traces of a feature have arrived, stores the model at
+``<recordings>/<session>/features/<name>.safetensors`` (durably) and only then publishes it on
+``.../feature/<name>/model``; each epoch's loss goes to ``.../feature/<name>/progress`` and to
+Rerun, with the learned feature field (about 10,000 reachable EE positions coloured by the learned
+value) beside the ground truth when the feature has one, and MSE_norm on the paper's test set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from services.common.codec import Message
+from services.common.keys import BadName, check_name
+from services.common.messages import trace as trace_of
+from services.common.service import ConfigError, ServiceContext, run_service
+from services.feature_learner.learner import LearnerConfig, TraceBook, TrainingCancelled, train
+
+SERVICE = "feature-learner"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    d = LearnerConfig()
+    p.add_argument("--feature", action="append", default=[], metavar="NAME",
+                   help="feature to learn (repeatable; default: every feature whose traces arrive)")
+    p.add_argument("--n-traces", type=int, default=d.n_traces,
+                   help="train automatically after this many new traces of a feature (0: only when asked)")
+    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs (paper: 100)")
+    p.add_argument("--space", default=d.space, help="input subspace (36d, 27d, 9d, 6d-laptop, ...) or auto (App. B.3)")
+    p.add_argument("--hidden", default=",".join(map(str, d.hidden)), help="hidden layer sizes, e.g. 64,64")
+    p.add_argument("--seed", type=int, default=d.seed, help="training seed")
+    p.add_argument("--field-points", type=int, default=d.field_points,
+                   help="reachable EE positions of the feature field logged to Rerun (0: none)")
+    p.add_argument("--test-states", type=int, default=d.test_states,
+                   help="states of the paper's test set for MSE_norm (0: no evaluation)")
+    p.add_argument("--catch-up-timeout", type=float, default=d.catch_up_timeout,
+                   help="seconds a query for capture's stored traces waits")
+
+
+def configure(args: argparse.Namespace) -> LearnerConfig:
+    try:
+        features = tuple(check_name("--feature", f) for f in args.feature)
+        hidden = tuple(int(h) for h in str(args.hidden).split(",") if h.strip())
+    except BadName as exc:
+        raise ConfigError(str(exc)) from None
+    except ValueError:
+        raise ConfigError(f"--hidden: expected comma-separated integers, got {args.hidden!r}") from None
+    return LearnerConfig(features=features, n_traces=args.n_traces, epochs=args.epochs, space=args.space,
+                         hidden=hidden, seed=args.seed, field_points=args.field_points, test_states=args.test_states,
+                         catch_up_timeout=args.catch_up_timeout)
+
+
+class Learner:
+    """The service's state and handlers (all run on the main thread, fed by a queue)."""
+
+    def __init__(self, ctx: ServiceContext):
+        self.ctx = ctx
+        self.config: LearnerConfig = ctx.config
+        self.bus, self.keys, self.log = ctx.bus, ctx.bus.keys, ctx.log
+        self.book = TraceBook(self.config)
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.features_dir = ctx.session_dir / "features"
+        self._pubs: dict[tuple[str, str], Any] = {}
+
+    # --- publishing ------------------------------------------------------------------------------
+    def _pub(self, feature: str, what: str):
+        if (feature, what) not in self._pubs:
+            key, schema = {
+                "model": (self.keys.feature_model(feature), "learned-feature"),
+                "progress": (self.keys.feature_progress(feature), "training-progress"),
+                "ack": (self.keys.feature_ack(feature), "trace-ack"),
+            }[what]
+            self._pubs[(feature, what)] = self.bus.publisher(key, schema)
+        return self._pubs[(feature, what)]
+
+    def progress(self, feature: str, phase: str, **fields: Any) -> None:
+        b = self.book.book(feature)
+        needed = max(self.config.n_traces - b.new_traces, 0) if self.config.n_traces else 0
+        self._pub(feature, "progress").put({"name": feature, "phase": phase, "n_traces": len(b.traces),
+                                            "needed": needed, **fields})
+
+    # --- inputs ----------------------------------------------------------------------------------
+    def on_trace(self, msg: Message) -> None:
+        try:
+            tr = trace_of(msg)
+        except ValueError as exc:
+            self.bus.reject(self.keys.traces_pattern, exc, reason="invalid-trace")
+            return
+        trace_id = str(msg.fields["id"])
+        if tr.feature and self.book.wants(tr.feature):
+            try:
+                check_name("trace feature", tr.feature)
+            except BadName as exc:
+                self.bus.reject(self.keys.traces_pattern, exc, reason="invalid-trace")
+                return
+        if not self.book.add(trace_id, tr):
+            self.ctx.counters.inc("traces.ignored")
+            return
+        self.ctx.counters.inc("traces.collected")
+        self._pub(tr.feature, "ack").put({"event": "received", "id": trace_id, "by": SERVICE,
+                                          "instance": self.bus.instance, "feature": tr.feature})
+        self.log.info("trace", id=trace_id, feature=tr.feature, n=len(tr), collected=len(self.book.book(tr.feature).traces))
+        self.progress(tr.feature, "collecting")
+
+    def catch_up(self) -> None:
+        """Fetch every stored trace of the wanted features from capture's queryable."""
+        base = self.keys.capture_traces
+        selectors = [f"{base}?feature={f}" for f in self.config.features] or [base]
+        before = self.ctx.counters.get("traces.collected")
+        for sel in selectors:
+            for msg in self.bus.query(sel, "trace", timeout=self.config.catch_up_timeout):
+                self.on_trace(msg)
+        got = int(self.ctx.counters.get("traces.collected") - before)
+        self.log.info("catch-up", new=got, selectors=selectors)
+
+    def on_command(self, feature: str, msg: Message) -> None:
+        f = msg.fields
+        action = f["action"]
+        self.log.info("feature-command", feature=feature, action=action, id=f.get("id", -1))
+        if not self.book.wants(feature):
+            self.bus.reject(self.keys.feature_cmd(feature), ValueError(f"not learning {feature!r}"), reason="invalid-command")
+            return
+        if action == "train":
+            self.train(feature)
+        elif action == "reset":
+            self.book.reset(feature)
+            self.progress(feature, "collecting", message="reset")
+        elif action == "configure":
+            try:
+                import dataclasses
+
+                opts = dict(f.get("options", {}))
+                if "n_traces" in f:
+                    opts["n_traces"] = f["n_traces"]
+                allowed = {"n_traces", "epochs", "space", "seed"}
+                unknown = sorted(set(opts) - allowed)
+                if unknown:
+                    raise ValueError(f"options: unknown {unknown}; allowed {sorted(allowed)}")
+                self.config = dataclasses.replace(self.config, **opts)
+                self.book.config = self.config
+            except (ValueError, TypeError) as exc:
+                self.bus.reject(self.keys.feature_cmd(feature), exc, reason="invalid-command")
+                self.progress(feature, "failed", message=f"configure: {exc}")
+
+    # --- training --------------------------------------------------------------------------------
+    def train(self, feature: str) -> None:
+        b = self.book.book(feature)
+        if not b.traces:
+            self.progress(feature, "failed", message="no traces to train on")
+            self.log.warning("train-without-traces", feature=feature)
+            return
+        t0 = time.perf_counter()
+        epochs = self.config.epochs
+        viz = self.ctx.viz
+        self.progress(feature, "training", epoch=0, epochs=epochs, elapsed=0.0)
+        self.log.info("training", feature=feature, traces=len(b.traces), epochs=epochs, space=self.config.space)
+
+        def on_epoch(info: dict) -> None:
+            if self.ctx.stop.is_set():
+                raise TrainingCancelled(feature)
+            if info.get("phase") != "train":
+                return
+            loss = info.get("loss")
+            b.train_iter += 1
+            self.progress(feature, "training", epoch=int(info["epoch"]), epochs=epochs,
+                          loss=None if loss is None else float(loss), elapsed=time.perf_counter() - t0)
+            if viz is not None and loss is not None:
+                viz.log_training_progress(feature, b.train_iter, float(loss))
+
+        try:
+            result = train(b, self.config, self.features_dir, on_epoch)
+        except TrainingCancelled:
+            self.progress(feature, "failed", message="stopped while training")
+            self.log.warning("training-cancelled", feature=feature)
+            return
+        except (ValueError, RuntimeError) as exc:
+            self.ctx.counters.inc("trainings.failed")
+            self.progress(feature, "failed", message=str(exc))
+            self.log.error("training-failed", feature=feature, error=str(exc))
+            return
+        b.version, b.trained_on, b.mse_norm, b.path = result.version, len(result.trace_ids), result.mse_norm, result.path
+        rel = result.path.relative_to(self.ctx.session_dir).as_posix()
+        self.log.event("feature-stored", durable=True, feature=feature, version=b.version, path=str(result.path),
+                       traces=len(result.trace_ids), mse_norm=result.mse_norm, seconds=round(result.train_seconds, 3))
+        self._pub(feature, "model").put(
+            {"name": feature, "version": b.version, "subspace": result.model.space,
+             "input_indices": list(result.model.indices), "n_traces": len(result.trace_ids),
+             "trace_ids": result.trace_ids, "path": rel, "format": "safetensors", "mse_norm": result.mse_norm,
+             "train_seconds": result.train_seconds,
+             "info": {"epochs": epochs, "final_loss": result.losses[-1] if result.losses else None,
+                      "seed": self.config.seed, "heuristic": result.model.heuristic}},
+            {"model": np.frombuffer(result.path.read_bytes(), dtype=np.uint8)},
+        )
+        self.ctx.counters.inc("trainings")
+        self.progress(feature, "done", epoch=epochs, epochs=epochs, loss=result.losses[-1] if result.losses else None,
+                      elapsed=time.perf_counter() - t0,
+                      message=f"version {b.version}: MSE_norm {result.mse_norm}" if result.mse_norm is not None
+                      else f"version {b.version}")
+        if viz is not None and result.field_points is not None:
+            viz.log_feature_field(feature, result.field_points, result.field_values, gt=result.field_truth,
+                                  train_iter=b.train_iter)
+            viz.log_event(f"learned {feature} v{b.version} from {len(result.trace_ids)} traces"
+                          + (f": MSE_norm {result.mse_norm:.3f}" if result.mse_norm is not None else ""),
+                          train_iter=b.train_iter)
+        self.update_info()
+
+    def update_info(self) -> None:
+        self.ctx.info["features"] = {
+            f: {"traces": len(b.traces), "version": b.version, "trained_on": b.trained_on, "mse_norm": b.mse_norm,
+                "path": str(b.path) if b.path else None}
+            for f, b in self.book.books.items()}
+
+    # --- loop ------------------------------------------------------------------------------------
+    def handle(self, item: tuple[str, Any]) -> None:
+        kind, payload = item
+        try:
+            if kind == "trace":
+                self.on_trace(payload)
+            elif kind == "cmd":
+                self.on_command(*payload)
+            elif kind == "catch-up":
+                self.catch_up()
+        except Exception as exc:  # one bad input must not stop the learner
+            self.ctx.counters.inc("errors.handler")
+            self.log.error("handler-error", kind=kind, error=f"{type(exc).__name__}: {exc}")
+
+    def run(self) -> int:
+        k = self.keys
+        self.bus.subscribe(k.traces_pattern, "trace", lambda msg, key: self.inbox.put(("trace", msg)))
+        self.bus.subscribe(f"{k.prefix}/feature/*/cmd", "feature-command",
+                           lambda msg, key: self.inbox.put(("cmd", (key.split("/")[-2], msg))))
+
+        def on_capture(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.inbox.put(("catch-up", None))
+
+        token_sub = self.bus.zenoh.liveliness().declare_subscriber(k.alive_pattern("capture"), on_capture, history=True)
+        for f in self.config.features:
+            self.progress(f, "collecting")
+        self.update_info()
+        self.ctx.ready()
+        try:
+            while not self.ctx.stop.is_set():
+                try:
+                    item = self.inbox.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                self.handle(item)
+                while True:  # take everything that is waiting before deciding to train
+                    try:
+                        self.handle(self.inbox.get_nowait())
+                    except queue.Empty:
+                        break
+                for feature in self.book.due():
+                    self.train(feature)
+                self.update_info()
+        finally:
+            token_sub.undeclare()
+        self.update_info()
+        return 0
+
+
+def body(ctx: ServiceContext) -> int:
+    return Learner(ctx).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(SERVICE, argv, description="learn features from captured feature traces (Alg. 1)",
+                       add_arguments=add_arguments, configure=configure, body=body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,210 @@
+"""The feature learner's bookkeeping and its one training job, without the bus.
+
+:class:`TraceBook` collects the traces of each feature (deduplicated by trace id, in arrival order)
+and decides when to train automatically; :func:`train` runs Alg. 1 (:func:`ferl.features.training.learn_feature`)
+on a feature's traces, stores the model, and computes what is shown and reported: MSE_norm
+against the ground truth on the paper's test set (when the feature has one) and the feature field
+on about 10,000 reachable EE positions.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ferl.features.traces import FeatureTrace
+from ferl.state import EE_POSITION, make_states
+from ferl.world.scene import Scene
+
+
+class TrainingCancelled(Exception):
+    """Raised from the progress callback when the service is asked to stop mid-training."""
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """Options of the feature-learner service."""
+
+    features: tuple[str, ...] = ()
+    """Features to learn; empty: every feature whose traces arrive."""
+    n_traces: int = 10
+    """Train automatically each time this many new traces of a feature have arrived (0: only when asked)."""
+    epochs: int = 100
+    space: str = "36d"
+    """Input subspace (``ferl.state.SUBSPACES``) or ``auto`` (the heuristic of App. B.3)."""
+    hidden: tuple[int, ...] = (64, 64)
+    seed: int = 0
+    field_points: int = 10_000
+    """Reachable EE positions of the feature field logged to Rerun (0: no field)."""
+    field_seed: int = 1
+    test_states: int = 10_000
+    """States of the paper's test set for MSE_norm (0: no evaluation)."""
+    catch_up_timeout: float = 5.0
+    """How long a catch-up query to capture's stored traces waits for replies (s)."""
+
+    def __post_init__(self) -> None:
+        from ferl.state import SUBSPACES
+
+        spaces = tuple(SUBSPACES) + ("auto",)
+        if not isinstance(self.n_traces, int) or self.n_traces < 0:
+            raise ValueError(f"--n-traces: expected an integer >= 0, got {self.n_traces!r}")
+        if not isinstance(self.epochs, int) or self.epochs < 1:
+            raise ValueError(f"--epochs: expected a positive integer, got {self.epochs!r}")
+        if self.space not in spaces:
+            raise ValueError(f"--space: expected one of {spaces}, got {self.space!r}")
+        if not self.hidden or any((not isinstance(h, int)) or h < 1 for h in self.hidden):
+            raise ValueError(f"--hidden: expected positive layer sizes, got {self.hidden!r}")
+        for name in ("field_points", "test_states", "seed", "field_seed"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 0, got {v!r}")
+        if not self.catch_up_timeout > 0:
+            raise ValueError(f"--catch-up-timeout: expected a positive number of seconds, got {self.catch_up_timeout!r}")
+
+
+@dataclass
+class FeatureBook:
+    """The traces of one feature and its training history."""
+
+    name: str
+    traces: dict[str, FeatureTrace] = field(default_factory=dict)
+    """Trace id -> trace, in arrival order."""
+    version: int = 0
+    """Trainings finished so far."""
+    trained_on: int = 0
+    """Number of traces the last model was trained on."""
+    train_iter: int = 0
+    """Epochs trained so far over all versions (the ``train_iter`` Rerun timeline)."""
+    mse_norm: float | None = None
+    path: Path | None = None
+
+    @property
+    def new_traces(self) -> int:
+        return len(self.traces) - self.trained_on
+
+
+class TraceBook:
+    """Traces per feature, deduplicated by id; which features are due for automatic training."""
+
+    def __init__(self, config: LearnerConfig):
+        self.config = config
+        self.books: dict[str, FeatureBook] = {f: FeatureBook(f) for f in config.features}
+
+    def wants(self, feature: str) -> bool:
+        return bool(feature) and (not self.config.features or feature in self.config.features)
+
+    def book(self, feature: str) -> FeatureBook:
+        if feature not in self.books:
+            self.books[feature] = FeatureBook(feature)
+        return self.books[feature]
+
+    def add(self, trace_id: str, trace: FeatureTrace) -> bool:
+        """Keep ``trace`` (True) unless it is of another feature or already known (False)."""
+        if not self.wants(trace.feature):
+            return False
+        b = self.book(trace.feature)
+        if trace_id in b.traces:
+            return False
+        b.traces[trace_id] = trace
+        return True
+
+    def due(self) -> list[str]:
+        """Features with ``n_traces`` new traces since their last training (automatic training)."""
+        n = self.config.n_traces
+        return [f for f, b in self.books.items() if n and b.new_traces >= n]
+
+    def reset(self, feature: str) -> None:
+        self.books[feature] = FeatureBook(feature)
+
+
+@lru_cache(maxsize=4)
+def _field_configs(n: int, seed: int) -> np.ndarray:
+    from ferl.world.sampling import sample_realistic_configs
+
+    return sample_realistic_configs(n, seed)
+
+
+@lru_cache(maxsize=4)
+def _paper_configs(n: int, seed: int) -> np.ndarray:
+    from ferl.world.sampling import sample_paper_test_configs
+
+    return sample_paper_test_configs(n, seed)
+
+
+def known_feature(name: str) -> str | None:
+    """Canonical ground-truth name of ``name``, or None when the feature has no ground truth."""
+    from ferl.features.ground_truth import canonical_name
+
+    try:
+        return canonical_name(name)
+    except KeyError:
+        return None
+
+
+def scene_of(traces: list[FeatureTrace]) -> Scene:
+    """The objects of the most recent trace (state[91:97]) as a Scene."""
+    o = np.asarray(traces[-1].states[0, 91:97], dtype=float)
+    labels = traces[-1].provenance.get("object_labels") or ("human", "laptop")
+    return Scene(tuple(o[:3]), tuple(o[3:]), tuple(labels))
+
+
+@dataclass
+class TrainResult:
+    """What one training produced."""
+
+    feature: str
+    version: int
+    model: object
+    """The :class:`ferl.features.learned.LearnedFeature`."""
+    path: Path
+    trace_ids: list[str]
+    train_seconds: float
+    mse_norm: float | None
+    field_points: np.ndarray | None
+    field_values: np.ndarray | None
+    field_truth: np.ndarray | None
+    losses: list[float]
+
+
+def train(book: FeatureBook, config: LearnerConfig, features_dir: Path,
+          progress: Callable[[dict], None] | None = None) -> TrainResult:
+    """Train ``book``'s feature on all its traces, store it as ``<features_dir>/<name>.safetensors``."""
+    from ferl.features.evaluation import evaluate
+    from ferl.features.ground_truth import ground_truth
+    from ferl.features.training import TrainConfig, learn_feature
+
+    ids = list(book.traces)
+    traces = [book.traces[i] for i in ids]
+    if not traces:
+        raise ValueError(f"feature {book.name!r}: no traces to train on")
+    cfg = TrainConfig(hidden=tuple(config.hidden), epochs=config.epochs, space=config.space)
+    losses: list[float] = []
+
+    def on_epoch(info: dict) -> None:
+        if info.get("phase") == "train" and info.get("loss") is not None:
+            losses.append(float(info["loss"]))
+        if progress is not None:
+            progress(info)
+
+    t0 = time.perf_counter()
+    model = learn_feature(traces, book.name, cfg, seed=config.seed, progress=on_epoch)
+    seconds = time.perf_counter() - t0
+    path = model.save(Path(features_dir) / f"{book.name}.safetensors")
+    scene = scene_of(traces)
+    truth_name = known_feature(book.name)
+    mse = None
+    if truth_name is not None and config.test_states:
+        test = make_states(_paper_configs(config.test_states, 0), scene.objects)
+        mse = float(evaluate(model, test, truth_name))
+    pts = vals = gt = None
+    if config.field_points:
+        states = make_states(_field_configs(config.field_points, config.field_seed), scene.objects)
+        pts = states[:, EE_POSITION]
+        vals = model.predict(states)
+        gt = ground_truth(truth_name, states) if truth_name is not None else None
+    return TrainResult(book.name, book.version + 1, model, path, ids, seconds, mse, pts, vals, gt, losses)
