@@ -111,8 +111,8 @@ def session(tmp_path_factory):
         hub.bus.subscribe(hub.bus.keys.capture_ack, "trace-ack", acks)
         states = Collector()
         hub.bus.subscribe(hub.bus.keys.sim_state, "state", states)
-        hub.start_capture("--feature", "table")
-        hub.group.start("sim", *hub.common, "--rate", "100", "--wait-for", "capture")
+        hub.start_capture("--feature", "table", "--rerun", "save")
+        hub.group.start("sim", *hub.common, "--rate", "100", "--wait-for", "capture", "--rerun", "save")
         assert hub.bus.wait_for("sim", 30)
         assert wait_until(lambda: len(states) >= 50, 20)  # half a second at rest
         k = hub.bus.keys
@@ -130,6 +130,16 @@ def session(tmp_path_factory):
         yield hub, traces, acks
     finally:
         hub.close()
+
+
+@pytest.fixture(scope="module")
+def recording(session):
+    """The session's .rrd files, read back with rerun's own API once every service has stopped."""
+    from services.common.rrd import read_session
+
+    hub = session[0]
+    hub.group.close()
+    return read_session(hub.session_dir)
 
 
 def test_an_automatic_trace_from_rest_to_rest(session):
@@ -190,6 +200,21 @@ def test_the_session_folder_holds_its_configuration(session):
     assert config["schema_versions"]["trace"] == codec.schema("trace").version
     assert set(config["services"]) == {"capture", "sim"}
     assert config["services"]["capture"]["config"]["capture"]["n_states"] == 30
+
+
+def test_the_session_is_recorded_to_rerun(session, recording):
+    _, traces, _ = session
+    assert {p.name for p in recording.paths} == {"sim.rrd", "capture.rrd"}
+    assert len(recording.recording_ids) == 1 and recording.complete
+    for k in range(1, 8):
+        assert recording.count(f"world/arm/link_{k}", "Transform3D:translation") > 10
+    assert recording.count("world/ee_path", "LineStrips3D:strips") > 10
+    assert recording.has("world/objects/laptop") and recording.has("world/scene/table")
+    for m in traces.messages:
+        f = m.fields
+        entity = f"world/traces/{f['feature']}/{f['id']}"
+        assert recording.count(entity, "LineStrips3D:strips") == 1
+        assert recording.points(entity + "/states") == f["n"]
 
 
 # --- driven by a synthetic stream -------------------------------------------------------------------
@@ -267,3 +292,4 @@ def test_bad_configuration_exits_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "services.capture", "--rerun", "off", "--recordings", str(tmp_path),
                         "--n-states", "1"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "ferl serve capture: error:" in r.stderr and "n-states" in r.stderr
+

@@ -284,11 +284,13 @@ class Schema:
     def major(self) -> int:
         return int(self.version.split(".")[0])
 
-    def validate(self, header: Mapping[str, Any]) -> None:
+    def validate(self, header: Mapping[str, Any], key: str | None = None) -> None:
         """Raise SchemaViolation unless ``header`` matches. Array descriptor sets that passed once
-        (same names, dtypes, shapes, offsets: every state message) are not checked again."""
-        arrays = header.get("arrays") if isinstance(header, Mapping) else None
-        key = repr(arrays) if isinstance(arrays, dict) else None  # exact: 7, 7.0 and "7" differ
+        (same names, dtypes, shapes, offsets: every state message) are not checked again;
+        ``key`` is ``repr(header["arrays"])`` when the caller has it."""
+        if key is None:
+            arrays = header.get("arrays") if isinstance(header, Mapping) else None
+            key = repr(arrays) if isinstance(arrays, dict) else None  # exact: 7, 7.0 and "7" differ
         if key is not None and key in self._passed:
             err = self._fast(header, self.name)
         else:
@@ -419,20 +421,58 @@ def decode(payload: Any, expect: str | Iterable[str] | None = None) -> Message:
     major = version.split(".")[0]
     if not re.fullmatch(r"\d+\.\d+", version) or int(major) != sch.major:
         raise UnsupportedVersion(f"{name} version {version!r} is not supported (this reader: {sch.version})")
-    sch.validate(header)
+    descr = header.get("arrays")
+    key = repr(descr) if isinstance(descr, dict) else None
+    sch.validate(header, key)
     start = _PREFIX.size + hlen + _pad(_PREFIX.size + hlen)
     body = bytearray(data[start:])  # one private copy that every array views
+    layout = _layout(name, key, descr)
+    if layout.end > len(body):
+        raise MalformedMessage(f"{name}: arrays run past the end of the message (need {layout.end} bytes, have {len(body)})")
+    if layout.all_f8:  # one finiteness check over the whole body (padding is zeros)
+        if not np.isfinite(np.frombuffer(body, "<f8", count=layout.end // 8)).all():
+            bad = [k for k, dt, shape, off, n in layout.items
+                   if not np.isfinite(np.frombuffer(body, dt, count=n, offset=off)).all()]
+            if bad:  # (non-finite bytes in padding alone are harmless)
+                raise MalformedMessage(f"{name}: array {bad[0]!r} contains NaN or infinite values")
     arrays: dict[str, np.ndarray] = {}
-    for k, d in header["arrays"].items():
-        dtype, shape, offset = np.dtype(d["dtype"]), tuple(d["shape"]), d["offset"]
-        if d["dtype"] not in DTYPES:
-            raise MalformedMessage(f"{name}: array {k!r} has dtype {d['dtype']!r} (allowed: {DTYPES})")
-        count = math.prod(shape)
-        if any(s < 0 for s in shape) or offset + count * dtype.itemsize > len(body):
-            raise MalformedMessage(f"{name}: array {k!r} {shape} runs past the end of the message")
-        a = np.frombuffer(body, dtype=dtype, count=count, offset=offset).reshape(shape)
-        if dtype.kind == "f" and not np.isfinite(a).all():
+    for k, dt, shape, off, n in layout.items:
+        a = np.frombuffer(body, dt, count=n, offset=off).reshape(shape)
+        if not layout.all_f8 and dt.kind == "f" and not np.isfinite(a).all():
             raise MalformedMessage(f"{name}: array {k!r} contains NaN or infinite values")
         a.flags.writeable = False
         arrays[k] = a
     return Message(name, version, dict(header["fields"]), arrays)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    items: tuple[tuple[str, np.dtype, tuple[int, ...], int, int], ...]
+    """(name, dtype, shape, offset, count) per array."""
+    end: int
+    """Bytes of the body the arrays need."""
+    all_f8: bool
+
+
+_LAYOUTS: dict[tuple[str, str], _Layout] = {}
+
+
+def _layout(name: str, key: str | None, descr: dict[str, Any]) -> _Layout:
+    """The (validated) array layout of a descriptor set, computed once per distinct set."""
+    cached = _LAYOUTS.get((name, key)) if key is not None else None
+    if cached is not None:
+        return cached
+    items, end = [], 0
+    for k, d in descr.items():
+        if d["dtype"] not in DTYPES:
+            raise MalformedMessage(f"{name}: array {k!r} has dtype {d['dtype']!r} (allowed: {DTYPES})")
+        dt, shape, off = np.dtype(d["dtype"]), tuple(int(x) for x in d["shape"]), int(d["offset"])
+        if any(x < 0 for x in shape) or off < 0:
+            raise MalformedMessage(f"{name}: array {k!r} has a negative shape or offset")
+        n = math.prod(shape)
+        items.append((k, dt, shape, off, n))
+        end = max(end, off + n * dt.itemsize)
+    layout = _Layout(tuple(items), end, all(dt.str == "<f8" for _, dt, _, _, _ in items) and end % 8 == 0)
+    if key is not None and len(_LAYOUTS) < 4096:
+        _LAYOUTS[(name, key)] = layout
+    return layout
