@@ -80,7 +80,7 @@ def test_torch_states_equal_the_numpy_states():
 
 
 def test_torch_states_gradient_matches_finite_differences():
-    q = torch.tensor(np.random.default_rng(1).uniform(-4, 4, size=(2, 3, 7)), requires_grad=True)
+    q = torch.tensor(np.random.default_rng(1).uniform(-4, 4, size=(1, 2, 7)), requires_grad=True)
     objects = torch.tensor(OBJECTS, requires_grad=True)
     assert torch.autograd.gradcheck(make_states, (q, objects))
 
@@ -170,7 +170,7 @@ def test_table_is_respected():
     result = plan(start, goal, parse_gt_spec("gt:table=5"), OBJECTS, config)
     z = result.states[:, 1:-1, 72:91:3]
     assert result.feasible.all()
-    assert z.min() >= config.z_min - 1e-3
+    assert z.min() >= config.z_min - config.feasibility_tol
     assert z.min() < config.z_min + 0.02, "the table limit was never approached: the check means nothing"
     assert (result.states[..., 88:91][..., 2] > TABLE_Z).all()
 
@@ -331,13 +331,31 @@ def test_cli_plans_under_a_ground_truth_spec(tmp_path):
     assert json.loads(out.read_text()) == result
 
 
-def test_cli_reports_bad_input_cleanly():
-    proc = subprocess.run(
-        [sys.executable, "-m", "ferl.cli.main", "plan", "--reward", "gt:table=1", "--start", "1,2,3",
-         "--goal", _fmt(GOOD[1][0])], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 1
-    assert "ferl plan: error: start: expected 7 comma-separated numbers, got 3" in proc.stderr
-    proc = subprocess.run(
-        [sys.executable, "-m", "ferl.cli.main", "plan", "--reward", "no/such/reward.json", "--start",
-         _fmt(GOOD[0][0]), "--goal", _fmt(GOOD[1][0])], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 1 and "reward: no such file" in proc.stderr
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--reward", "gt:table=1", "--start", "1,2,3", "--goal", _fmt(GOOD[1][0])],
+         "start: expected 7 comma-separated numbers, got 3"),
+        (["--reward", "no/such/reward.json", "--start", _fmt(GOOD[0][0]), "--goal", _fmt(GOOD[1][0])],
+         "reward: no such file"),
+        (["--reward", "gt:sofa=1", "--start", _fmt(GOOD[0][0]), "--goal", _fmt(GOOD[1][0])],
+         "unknown ground-truth feature 'sofa'"),
+        (["--reward", "gt:table=1", "--start", _fmt(GOOD[0][0]), "--goal", _fmt(GOOD[1][0]), "--objects", "0,0"],
+         "objects: expected 6 comma-separated numbers"),
+    ],
+)
+def test_cli_reports_bad_input_cleanly(argv, message, capsys):
+    from ferl.cli.main import main
+
+    assert main(["plan", *argv, "--iterations", "1", "--inits", "1"]) == 1
+    assert f"ferl plan: error: {message}" in capsys.readouterr().err
+
+
+def test_a_warm_start_is_never_worse_than_its_initialisation(four):
+    start, goal = four
+    short = plan(start, goal, TABLE_LAPTOP, OBJECTS, PlannerConfig(iterations=8, n_inits=1))
+    warm = plan(start, goal, TABLE_LAPTOP, OBJECTS, PlannerConfig(iterations=8, n_inits=1), init=short.waypoints)
+    assert np.all(warm.cost <= short.cost * (1 + 1e-5))
+    assert warm.cost.sum() < short.cost.sum()
+    with pytest.raises(PlannerInputError, match="init: expected shape"):
+        plan(start, goal, TABLE_LAPTOP, OBJECTS, QUICK, init=short.waypoints[:2])

@@ -7,20 +7,23 @@ iterations from a straight-line seed, and the result upsampled to 41 waypoints (
 
 Here the same problem is solved by projected L-BFGS (or Adam) on the free waypoints, for many
 start/goal pairs and several initialisations at once (one batch of ``B * n_inits`` independent
-problems), with gradients through the torch forward kinematics (:mod:`ferl.planning.states`). The objective of a trajectory ``q_0 .. q_{T-1}`` is
+problems), with gradients through the torch forward kinematics (:mod:`ferl.planning.states`).
+The objective of a trajectory ``q_0 .. q_{T-1}`` is
 
     J(q) = w_e (T-1)/(K-1) sum_t ||q_{t+1} - q_t||^2                      (efficiency)
          + sum_t ||q_{t+1} - q_t|| (c(s_t) + c(s_{t+1})) / 2               (feature line integral)
-         + w_table sum_{t, links} max(0, z_min - z_link(s_t))^2           (table constraint)
+         + w_table sum_{t, links} (s softplus((z_min - z_link(s_t)) / s))^2  (table barrier)
          [+ w_goal ||EE(q_{T-1}) - goal_xyz||                             (goal position, optional)]
 
-with ``c`` the per-state cost of the reward (``state_cost``) and ``z_min = TABLE_Z + margin``.
+with ``c`` the per-state cost of the reward (``state_cost``), ``z_min = TABLE_Z + margin`` and
+s = 2 mm (``table="constraint"``: the squared hinge ``max(0, z_min - z)^2`` instead); the
+feature term runs over every ``feature_stride``-th state (and the last; 21 of 41 by default).
 The ``(T-1)/(K-1)`` factor makes the efficiency term the same number on the ``K`` waypoints
 (where it is exactly TrajOpt's ``joint_vel`` cost) and on any piecewise-linear upsampling of them;
 the feature term is a line integral and so is likewise (up to quadrature) resolution independent.
 The planner evaluates ``J`` on the upsampled trajectory, i.e. each feature cost is integrated with
-``(n_upsampled - 1)/(K - 1) = 10`` trapezoid steps per segment (the reference: 4 right-endpoint
-samples).
+``(n_upsampled - 1)/((K - 1) feature_stride) = 5`` trapezoid steps per segment (the reference: 4
+right-endpoint samples), and the table constraint is imposed at all 41 states.
 """
 
 from __future__ import annotations
@@ -60,6 +63,11 @@ class PlannerConfig:
     TrajOpt ``n_steps = 5``): K - 2 = 3 free waypoints (K - 1 when ``goal_xyz`` frees the goal)."""
     n_upsampled: int = 41
     """Waypoints of the returned trajectory (linear interpolation in joint space; dt = 0.5 s)."""
+    feature_stride: int = 2
+    """The state cost is evaluated on every ``feature_stride``-th state of a trajectory (and its last
+    one) for the feature line integral: 21 of the 41 upsampled states by default (the reference's
+    TrajOpt: 17 per trajectory). Planning time with learned features is about proportional to the
+    number of such states; efficiency and table terms always use every state."""
     iterations: int = 50
     """Optimiser iterations (L-BFGS: one line search, usually one cost + gradient evaluation)."""
     optimizer: Literal["lbfgs", "adam"] = "lbfgs"
@@ -88,14 +96,20 @@ class PlannerConfig:
     table_margin: float = 0.03
     """Every link origin stays ``table_margin`` m above the table surface (``TABLE_Z``). The lowest
     link origin of the published demonstrations is 4.5 cm above the table, so 3 cm admits them all."""
-    table: Literal["constraint", "barrier", "none"] = "constraint"
+    table: Literal["constraint", "barrier", "none"] = "barrier"
     """``constraint``: exterior quadratic penalty ``table_weight * sum max(0, z_min - z)^2`` (smooth
-    enough for L-BFGS; at the optimum the violation is of the order of micrometres);
-    ``barrier``: a smooth one-sided barrier ``table_weight * s * softplus((z_min - z) / s)`` with
-    s = 5 mm, already active a few mm above the limit; ``none``: no table term. (TrajOpt's exact l1
-    penalty ``max(0, z_min - z)`` stalls gradient methods on the constraint boundary.)"""
+    enough for L-BFGS; at convergence the violation is of the order of micrometres);
+    ``barrier``: its infinitely smooth version ``table_weight * sum (s softplus((z_min - z) / s))^2``,
+    s = 2 mm, which already pushes a little within a few mm above the limit; ``none``: no table term.
+    (TrajOpt's exact l1 penalty ``max(0, z_min - z)`` stalls gradient methods on the boundary.)
+    The barrier is the default: on 30 problems x 5 rewards its plans had 0-45 % lower suboptimality
+    *under the constraint objective* than the constraint's own plans, all feasible."""
     table_weight: float = 1e4
-    """Penalty weight (constraint: per m^2 of violation; barrier: per m), per state and link."""
+    """Penalty weight (per m^2 of violation), per state and link."""
+    feasibility_tol: float = 0.002
+    """A plan is ``feasible`` when no link origin is more than this (m) below ``z_min`` (the quadratic
+    penalty leaves violations of micrometres at convergence, up to ~1 mm after 50 iterations under a
+    strong pull towards the table)."""
     goal_weight: float = 35.0
     """Weight of ``||EE - goal_xyz||`` when a goal position is given (TrajOpt's ``pos_coeffs``)."""
     limit_tolerance: float = math.radians(1.0)
@@ -110,26 +124,28 @@ class PlannerConfig:
         def bad(name: str, msg: str) -> PlannerInputError:
             return PlannerInputError(f"PlannerConfig.{name}: {msg}, got {getattr(self, name)!r}")
 
-        for name in ("n_waypoints", "n_upsampled", "iterations", "n_inits", "seed", "memory"):
+        for name in ("n_waypoints", "n_upsampled", "iterations", "n_inits", "seed", "memory", "feature_stride"):
             if not isinstance(getattr(self, name), (int, np.integer)) or isinstance(getattr(self, name), bool):
                 raise bad(name, "expected an integer")
         if self.n_waypoints < 2:
             raise bad("n_waypoints", "expected at least 2 (start and goal)")
         if self.n_upsampled < self.n_waypoints:
             raise bad("n_upsampled", f"expected at least n_waypoints = {self.n_waypoints}")
+        if self.feature_stride < 1:
+            raise bad("feature_stride", "expected >= 1")
         if self.iterations < 0:
             raise bad("iterations", "expected >= 0")
         if self.n_inits < 1:
             raise bad("n_inits", "expected >= 1")
         for name in ("horizon_s", "lr", "lr_final", "max_step", "tol", "prune_at", "init_std", "efficiency_weight", "table_margin",
-                     "table_weight", "goal_weight", "limit_tolerance"):
+                     "table_weight", "goal_weight", "limit_tolerance", "feasibility_tol"):
             v = getattr(self, name)
             if not isinstance(v, (int, float, np.floating)) or not math.isfinite(v):
                 raise bad(name, "expected a finite number")
         for name in ("horizon_s", "lr", "max_step"):
             if getattr(self, name) <= 0:
                 raise bad(name, "expected > 0")
-        for name in ("lr_final", "tol", "prune_at", "init_std", "efficiency_weight", "table_weight", "goal_weight", "limit_tolerance"):
+        for name in ("lr_final", "tol", "prune_at", "feasibility_tol", "init_std", "efficiency_weight", "table_weight", "goal_weight", "limit_tolerance"):
             if getattr(self, name) < 0:
                 raise bad(name, "expected >= 0")
         if self.memory < 1:
@@ -173,7 +189,7 @@ class Plan:
     initial_cost: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """(B,) best cost among the initialisations, before the first step."""
     feasible: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-    """(B,) every link origin of every non-endpoint state at least ``z_min - 1 mm`` high."""
+    """(B,) every link origin of every non-endpoint state at least ``z_min - feasibility_tol`` high."""
     times: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """(n_upsampled,) time of each waypoint of ``q`` (s)."""
 
@@ -236,8 +252,8 @@ def table_cost(states: torch.Tensor, config: PlannerConfig) -> torch.Tensor:
     if config.table == "constraint":
         pen = violation.clamp(min=0.0) ** 2
     else:
-        s = 0.005
-        pen = s * torch.nn.functional.softplus(violation / s)
+        s = 0.002
+        pen = (s * torch.nn.functional.softplus(violation / s)) ** 2
     return config.table_weight * pen.sum((-1, -2))
 
 
@@ -258,12 +274,26 @@ def _call_state_cost(state_cost: StateCost, states: torch.Tensor) -> torch.Tenso
     return c.to(states.dtype)
 
 
+def feature_rows(t: int, stride: int) -> list[int]:
+    """Indices of the states of a T-state trajectory at which the state cost is evaluated."""
+    rows = list(range(0, t, stride))
+    return rows if rows[-1] == t - 1 else rows + [t - 1]
+
+
 def cost_terms(q: torch.Tensor, states: torch.Tensor, state_cost: StateCost, config: PlannerConfig,
                goal_xyz: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """The objective's terms (each (...,)) of trajectories q (..., T, 7) with their states (..., T, 97)."""
+    t, stride = q.shape[-2], config.feature_stride
+    if stride > 1 and (t - 1) % stride == 0:
+        q_f, states_f = q[..., ::stride, :], states[..., ::stride, :]
+    elif stride > 1 and t > 2:
+        rows = feature_rows(t, stride)
+        q_f, states_f = q[..., rows, :], states[..., rows, :]
+    else:
+        q_f, states_f = q, states
     terms = {
         "efficiency": efficiency_cost(q, config),
-        "features": feature_cost(q, _call_state_cost(state_cost, states)),
+        "features": feature_cost(q_f, _call_state_cost(state_cost, states_f)),
         "table": table_cost(states, config),
     }
     if goal_xyz is not None:
@@ -408,10 +438,10 @@ def _finish(problem: _Problem, waypoints: np.ndarray, history: np.ndarray, initi
     c64 = replace(config, dtype="float64")
     with torch.no_grad():
         qt, st = torch.as_tensor(q), torch.as_tensor(states)
+        heights = link_heights(st[:, 1:-1]).numpy()
         gx = None if problem.goal_xyz is None else torch.as_tensor(problem.goal_xyz)
         cost = sum(cost_terms(qt, st, state_cost, c64, gx).values()).numpy()
-        heights = link_heights(st[:, 1:-1]).numpy()
-    feasible = np.all(heights >= config.z_min - 1e-3, axis=(-1, -2)) if config.table != "none" else np.ones(len(q), bool)
+    feasible = np.all(heights >= config.z_min - config.feasibility_tol, axis=(-1, -2)) if config.table != "none" else np.ones(len(q), bool)
     return Plan(q=q, states=states, cost=cost, waypoints=waypoints, history=history, initial_cost=initial,
                 feasible=feasible, times=np.linspace(0.0, config.horizon_s, config.n_upsampled))
 
@@ -437,25 +467,43 @@ def _pruner(b: int, n_inits: int, config: PlannerConfig):
     return prune
 
 
+def _warm_starts(init, b: int, config: PlannerConfig) -> np.ndarray:
+    """(B, J, K, 7) extra initial waypoints from ``init`` (B, K, 7) or (B, J, K, 7)."""
+    a = np.asarray(init, dtype=np.float64)
+    k = config.n_waypoints
+    if a.ndim == 3:
+        a = a[:, None]
+    if a.ndim != 4 or a.shape[0] != b or a.shape[2:] != (k, N_JOINTS):
+        raise PlannerInputError(f"init: expected shape ({b}, {k}, 7) or ({b}, J, {k}, 7), got {np.shape(init)}")
+    if not np.all(np.isfinite(a)):
+        raise PlannerInputError("init: contains non-finite values")
+    return a
+
+
 def plan(start, goal, state_cost: StateCost, objects, config: PlannerConfig = PlannerConfig(),
-         goal_xyz=None) -> Plan:
+         goal_xyz=None, init=None) -> Plan:
     """Optimal trajectories from ``start`` to ``goal`` ((7,) or (B, 7) each) under ``state_cost``.
 
     ``objects``: (6,) or (B, 6) object centres written into the states; ``goal_xyz``: optional EE
     target (3,) or (B, 3), which frees the goal waypoint (initialised at ``goal``) and adds
-    ``goal_weight * ||EE - goal_xyz||``. All problems and their ``n_inits`` initialisations are
-    optimised together (one batch of B * n_inits independent problems); per problem the best
-    initialisation's best iterate is returned.
+    ``goal_weight * ||EE - goal_xyz||``; ``init``: optional extra initial waypoints (B, K, 7) or
+    (B, J, K, 7), e.g. the previous plan's ``waypoints`` when the reward changed a little (their
+    start and goal rows are ignored). All problems and their ``n_inits`` (+ J) initialisations are
+    optimised together (one batch of independent problems); per problem the best iterate of the
+    best initialisation is returned, so a warm start is never worse than its ``init``.
     """
     if not callable(state_cost):
         raise PlannerInputError(f"state_cost: expected a callable, got {type(state_cost).__name__}")
     problem = _problem(start, goal, objects, goal_xyz, config)
     dt = config.torch_dtype
-    b, n_i = len(problem.start), config.n_inits
+    b = len(problem.start)
+    init_w = straight_line(problem.start, problem.goal, config)[:, None] + detour_offsets(config)[None]
+    if init is not None:
+        init_w = np.concatenate([init_w, _warm_starts(init, b, config)], axis=1)
+    n_i = init_w.shape[1]
     evaluate = _Evaluator(problem, n_i, state_cost, config)
-    init = straight_line(problem.start, problem.goal, config)[:, None] + detour_offsets(config)[None]
     free = slice(1, 1 + evaluate.n_free)
-    x0 = torch.as_tensor(init[:, :, free].reshape(b * n_i, -1), dtype=dt)
+    x0 = torch.as_tensor(init_w[:, :, free].reshape(b * n_i, -1), dtype=dt)
     lo, hi = (v.repeat(evaluate.n_free) for v in _limits(dt))
     if config.optimizer == "lbfgs":
         res = lbfgs(evaluate, x0, lo, hi, config.iterations, memory=config.memory, max_step=config.max_step,
