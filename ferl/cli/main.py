@@ -1,4 +1,8 @@
-"""The ``ferl`` command. Each module ``ferl/cli/<area>.py`` adds its subcommands via ``register``."""
+"""The ``ferl`` command. Each module ``ferl/cli/<area>.py`` adds its subcommands via ``register``.
+
+A module is named after the command it registers, so ``ferl serve ...`` imports only
+``ferl.cli.serve`` (start-up stays fast); ``ferl --help`` imports them all.
+"""
 
 from __future__ import annotations
 
@@ -10,19 +14,18 @@ import sys
 import ferl.cli
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ferl", description="Feature Expansive Reward Learning on a JACO2 arm")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for info in sorted(pkgutil.iter_modules(ferl.cli.__path__), key=lambda m: m.name):
-        if info.name == "main":
-            continue
-        module = importlib.import_module(f"ferl.cli.{info.name}")
-        module.register(sub)
+    names = sorted(m.name for m in pkgutil.iter_modules(ferl.cli.__path__) if m.name != "main")
+    for name in [only] if only in names else names:
+        importlib.import_module(f"ferl.cli.{name}").register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
