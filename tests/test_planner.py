@@ -264,6 +264,7 @@ GOOD = problems(1, seed=11)
         (dict(start=np.stack([GOOD[0][0]] * 2), goal=np.stack([GOOD[1][0]] * 3)), "different numbers of problems"),
         (dict(state_cost=lambda s: s[..., 0, 0]), "state_cost: states of shape"),
         (dict(state_cost="table"), "state_cost: expected a callable"),
+        (dict(state_cost=lambda s: s[..., 0] * math.nan), "state_cost: non-finite cost of every trajectory"),
         (dict(goal_xyz=np.zeros(2)), "goal_xyz: expected shape"),
     ],
 )

@@ -53,10 +53,13 @@ def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
     Bounds ``lo``/``hi`` (D,) are enforced by projection; variables held at a bound by the gradient
     are left out of the quasi-Newton direction (a simple active set, as in L-BFGS-B). A step moves
     no variable by more than a per-problem radius (at most ``max_step``; doubled after a full step,
-    set to the accepted step after backtracking, so that kinks of the objective cost few trials); the first step (and any after a reset) is steepest
-    descent moving the largest variable by ``first_step``. A problem whose line search fails is
-    reset; after three failures in a row, or a decrease below ``tol`` (relative), it is converged and
-    no longer evaluated. ``prune(iteration, f, running) -> running`` may stop further problems.
+    set to the accepted step after backtracking, so that kinks of the objective cost few trials).
+    The first step (and any after a reset) is steepest descent moving the largest variable by
+    ``first_step``. When the full step fails the Armijo test, the steps 2^-1 .. 2^-max_backtracks
+    of every such problem are evaluated in one batch and the longest acceptable one is taken.
+    A problem whose line search fails is reset; after three failures in a row, or a decrease below
+    ``tol`` (relative), it is converged and no longer evaluated. ``prune(iteration, f, running) ->
+    running`` may stop further problems.
     """
     n, d = x0.shape
     x = _project(x0.detach().clone(), lo, hi)
@@ -110,7 +113,7 @@ def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
         if len(pend):  # all backtracking steps alpha = 2^-1 .. 2^-max_backtracks in one evaluation
             steps = 0.5 ** torch.arange(1, max_backtracks + 1, dtype=x.dtype)  # (S,)
             n_p, n_s = len(pend), len(steps)
-            xp = _project(xi[pend][:, None] + steps[None, :, None] * direction[pend][:, None], lo, hi)  # (P, S, D)
+            xp = _project(xi[pend][:, None] + steps[None, :, None] * direction[pend][:, None], lo, hi)
             fp = _value(fun, xp.reshape(n_p * n_s, d), idx[pend].repeat_interleave(n_s)).reshape(n_p, n_s)
             evaluations += n_p * n_s
             decrease = c1 * (gi[pend][:, None] * (xp - xi[pend][:, None])).sum(-1)
@@ -131,7 +134,9 @@ def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
         y_new = torch.where(ok[:, None], (gt - gi).masked_fill(held, 0.0), torch.zeros_like(xi))
         sy = (s_new * y_new).sum(1)
         valid = ok & (sy > 1e-12 * (s_new * s_new).sum(1).clamp(min=1e-300).sqrt())
-        full = lambda v, fill=0.0: torch.full((n,) + v.shape[1:], fill, dtype=v.dtype).index_copy(0, idx, v)  # noqa: E731
+        def full(v: torch.Tensor) -> torch.Tensor:  # (len(idx), ...) -> (n, ...), zeros elsewhere
+            return torch.zeros((n,) + v.shape[1:], dtype=v.dtype).index_copy(0, idx, v)
+
         s_hist.append(full(s_new))
         y_hist.append(full(y_new))
         rho_hist.append(full(torch.where(valid, 1.0 / sy.clamp(min=1e-300), torch.zeros_like(sy))))

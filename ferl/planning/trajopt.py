@@ -42,10 +42,17 @@ from ferl.state import EE_POSITION, make_states as make_states_np
 from ferl.world.scene import TABLE_Z
 
 StateCost = Callable[[torch.Tensor], torch.Tensor]
-"""Raw states (..., T, 97) -> per-waypoint cost (..., T); differentiable (torch)."""
+"""Raw states (..., T, 97) -> per-waypoint cost (..., T); differentiable (torch).
+
+The planner calls it on whole trajectories of any subset of its problems (every
+``feature_stride``-th state: T = 21 by default), in the optimisation dtype; the first and last rows
+are always exactly the problem's start and goal configurations."""
 
 TABLE_MODES = ("constraint", "barrier", "none")
-_LIMITED_IDX = np.flatnonzero(LIMITED)
+_INTEGERS = ("n_waypoints", "n_upsampled", "feature_stride", "iterations", "memory", "n_inits", "seed")
+_FINITE = ("horizon_s", "lr", "lr_final", "max_step", "tol", "prune_at", "init_std", "efficiency_weight",
+           "table_margin", "table_weight", "feasibility_tol", "goal_weight", "limit_tolerance")
+_POSITIVE = ("horizon_s", "lr", "max_step")
 
 
 class PlannerInputError(ValueError):
@@ -102,8 +109,8 @@ class PlannerConfig:
     ``barrier``: its infinitely smooth version ``table_weight * sum (s softplus((z_min - z) / s))^2``,
     s = 2 mm, which already pushes a little within a few mm above the limit; ``none``: no table term.
     (TrajOpt's exact l1 penalty ``max(0, z_min - z)`` stalls gradient methods on the boundary.)
-    The barrier is the default: on 30 problems x 5 rewards its plans had 0-45 % lower suboptimality
-    *under the constraint objective* than the constraint's own plans, all feasible."""
+    The barrier is the default: being smooth, L-BFGS converges better with it, so that its plans
+    are better even when judged by the ``constraint`` objective (see the README)."""
     table_weight: float = 1e4
     """Penalty weight (per m^2 of violation), per state and link."""
     feasibility_tol: float = 0.002
@@ -124,8 +131,9 @@ class PlannerConfig:
         def bad(name: str, msg: str) -> PlannerInputError:
             return PlannerInputError(f"PlannerConfig.{name}: {msg}, got {getattr(self, name)!r}")
 
-        for name in ("n_waypoints", "n_upsampled", "iterations", "n_inits", "seed", "memory", "feature_stride"):
-            if not isinstance(getattr(self, name), (int, np.integer)) or isinstance(getattr(self, name), bool):
+        for name in _INTEGERS:
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool):
                 raise bad(name, "expected an integer")
         if self.n_waypoints < 2:
             raise bad("n_waypoints", "expected at least 2 (start and goal)")
@@ -137,16 +145,13 @@ class PlannerConfig:
             raise bad("iterations", "expected >= 0")
         if self.n_inits < 1:
             raise bad("n_inits", "expected >= 1")
-        for name in ("horizon_s", "lr", "lr_final", "max_step", "tol", "prune_at", "init_std", "efficiency_weight", "table_margin",
-                     "table_weight", "goal_weight", "limit_tolerance", "feasibility_tol"):
+        for name in _FINITE:
             v = getattr(self, name)
-            if not isinstance(v, (int, float, np.floating)) or not math.isfinite(v):
+            if not isinstance(v, (int, float, np.floating)) or isinstance(v, bool) or not math.isfinite(v):
                 raise bad(name, "expected a finite number")
-        for name in ("horizon_s", "lr", "max_step"):
-            if getattr(self, name) <= 0:
+            if name in _POSITIVE and v <= 0:
                 raise bad(name, "expected > 0")
-        for name in ("lr_final", "tol", "prune_at", "feasibility_tol", "init_std", "efficiency_weight", "table_weight", "goal_weight", "limit_tolerance"):
-            if getattr(self, name) < 0:
+            if name != "table_margin" and v < 0:
                 raise bad(name, "expected >= 0")
         if self.memory < 1:
             raise bad("memory", "expected >= 1")
@@ -342,7 +347,12 @@ class _Problem:
 
 
 def _check_configs(x, name: str, config: PlannerConfig) -> np.ndarray:
-    a = np.asarray(x, dtype=np.float64) if not isinstance(x, torch.Tensor) else x.detach().cpu().numpy().astype(np.float64)
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PlannerInputError(f"{name}: expected joint angles (7,) or (B, 7), got {type(x).__name__}") from None
     if a.ndim == 1:
         a = a[None]
     if a.ndim != 2 or a.shape[1] != N_JOINTS or a.shape[0] < 1:
@@ -395,9 +405,9 @@ def detour_offsets(config: PlannerConfig) -> np.ndarray:
 
 def _limits(dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
     """(7,) lower and upper bounds: hardware limits of joints 2, 4, 6, infinite for the others."""
-    lo = torch.where(torch.as_tensor(LIMITED), torch.as_tensor(LOWER, dtype=dtype), torch.tensor(-math.inf, dtype=dtype))
-    hi = torch.where(torch.as_tensor(LIMITED), torch.as_tensor(UPPER, dtype=dtype), torch.tensor(math.inf, dtype=dtype))
-    return lo, hi
+    lo = np.where(LIMITED, LOWER, -np.inf)
+    hi = np.where(LIMITED, UPPER, np.inf)
+    return torch.as_tensor(lo, dtype=dtype), torch.as_tensor(hi, dtype=dtype)
 
 
 class _Evaluator:
@@ -441,7 +451,9 @@ def _finish(problem: _Problem, waypoints: np.ndarray, history: np.ndarray, initi
         heights = link_heights(st[:, 1:-1]).numpy()
         gx = None if problem.goal_xyz is None else torch.as_tensor(problem.goal_xyz)
         cost = sum(cost_terms(qt, st, state_cost, c64, gx).values()).numpy()
-    feasible = np.all(heights >= config.z_min - config.feasibility_tol, axis=(-1, -2)) if config.table != "none" else np.ones(len(q), bool)
+    feasible = np.all(heights >= config.z_min - config.feasibility_tol, axis=(-1, -2))
+    if config.table == "none":
+        feasible = np.ones(len(q), bool)
     return Plan(q=q, states=states, cost=cost, waypoints=waypoints, history=history, initial_cost=initial,
                 feasible=feasible, times=np.linspace(0.0, config.horizon_s, config.n_upsampled))
 
@@ -511,7 +523,11 @@ def plan(start, goal, state_cost: StateCost, objects, config: PlannerConfig = Pl
     else:
         res = adam(evaluate, x0, lo, hi, config.iterations, lr=config.lr, lr_final=config.lr_final)
     best = res.f.reshape(b, n_i)
-    pick = best.argmin(1)
+    broken = ~torch.isfinite(best).any(1)
+    if broken.any():
+        first = int(broken.nonzero()[0])
+        raise PlannerInputError(f"state_cost: non-finite cost of every trajectory of problem {first}")
+    pick = torch.nan_to_num(best, nan=math.inf).argmin(1)
     flat = torch.arange(b) * n_i + pick
     with torch.no_grad():
         chosen = evaluate.waypoints(res.x[flat], flat).numpy().astype(np.float64)
