@@ -1,0 +1,38 @@
+"""``ferl up``: start sim, capture and feature-learner on an embedded Zenoh network and teach them."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "up", help="run the live system: sim, capture, feature-learner, taught by a scripted person",
+        description="Starts the services as separate processes on an embedded Zenoh network on loopback, "
+                    "teaches the scenario's features by teleoperation, prints MSE_norm of what was learned "
+                    "and where the recordings are, then stops everything (what `make demo` runs).",
+    )
+    p.add_argument("--scenario", default="default", help="what to teach (default: laptop and table)")
+    p.add_argument("--session", default="", help="session name (default: up-<date>-<time>-<random>)")
+    p.add_argument("--rerun", default="save", choices=("save", "connect", "off"),
+                   help="save recordings/<session>/*.rrd, stream to a viewer (--rerun-url), or off")
+    p.add_argument("--rerun-url", default=None, help="viewer URL for --rerun connect (rerun+http://HOST:PORT/proxy)")
+    p.add_argument("--recordings", default="recordings", help="root folder of session recordings")
+    p.add_argument("--traces", type=int, default=None, help="traces per feature (default 10; --quick: 3)")
+    p.add_argument("--epochs", type=int, default=None, help="training epochs (default 100; --quick: 30)")
+    p.add_argument("--feature", action="append", default=[], help="teach this feature instead (repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the teacher's motions and of training")
+    p.add_argument("--quick", action="store_true", help="a short run: 3 traces per feature, 30 epochs")
+    p.set_defaults(func=_up)
+
+
+def _up(args: argparse.Namespace) -> int:
+    from services.teacher.up import UpConfig, run_up
+
+    config = UpConfig(
+        scenario=args.scenario, session=args.session, rerun=args.rerun, rerun_url=args.rerun_url,
+        recordings=Path(args.recordings), traces=args.traces or (3 if args.quick else 10),
+        epochs=args.epochs or (30 if args.quick else 100), seed=args.seed, features=tuple(args.feature),
+    )
+    return run_up(config)
