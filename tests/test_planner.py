@@ -360,3 +360,18 @@ def test_a_warm_start_is_never_worse_than_its_initialisation(four):
     assert warm.cost.sum() < short.cost.sum()
     with pytest.raises(PlannerInputError, match="init: expected shape"):
         plan(start, goal, TABLE_LAPTOP, OBJECTS, QUICK, init=short.waypoints[:2])
+
+
+def test_cli_plans_under_a_reward_file(tmp_path, capsys):
+    """A reward saved by ferl.reward.io plans exactly like the same ground-truth spec."""
+    from ferl.cli.main import main
+    from ferl.reward.io import save_reward
+    from ferl.reward.linear import LinearReward
+
+    path = save_reward(tmp_path / "table_laptop.reward", LinearReward.ground_truth(("table", "laptop"), (1.0, 1.0)))
+    common = ["--start", _fmt(GOOD[0][0]), "--goal", _fmt(GOOD[1][0]), "--iterations", "5", "--inits", "1"]
+    assert main(["plan", "--reward", str(path), *common]) == 0
+    from_file = json.loads(capsys.readouterr().out)
+    assert main(["plan", "--reward", "gt:table=1,laptop=1", *common]) == 0
+    from_spec = json.loads(capsys.readouterr().out)
+    assert from_file["q"] == from_spec["q"] and from_file["objects"] == list(OBJECTS)

@@ -324,7 +324,13 @@ def trajectory_cost(q: torch.Tensor, state_cost: StateCost, objects, config: Pla
 
 
 def _as_batch(x, b: int, width: int, name: str, dtype: torch.dtype) -> torch.Tensor:
-    t = torch.as_tensor(x, dtype=dtype)
+    if isinstance(x, torch.Tensor):
+        t = x.detach().to(dtype)
+    else:
+        try:
+            t = torch.tensor(np.array(x, dtype=np.float64), dtype=dtype)
+        except (TypeError, ValueError):
+            raise PlannerInputError(f"{name}: expected numbers of shape ({width},) or ({b}, {width})") from None
     if t.ndim == 1:
         t = t.expand(b, width) if t.shape[0] == width else t
     if t.shape != (b, width):
