@@ -1,0 +1,564 @@
+"""``ferl experiment offline``: offline FERL vs deep ME-IRL (Sec. 7.1) and the shallow baseline (App. D.2).
+
+Tasks (equal weights ``gt_weight`` = 10 on normalised ground-truth features, cost convention of
+:mod:`ferl.reward.linear`): *One Feature* (table), *Two Features* (table + laptop), *Three
+Features* (table + laptop + proxemics), in the default scene (human (-0.2, -0.5, 0.6), laptop
+(-0.8, 0, 0)).
+
+For every task with k features, seed and N in ``n_values``:
+
+* FERL: each feature learned (Alg. 1, :func:`ferl.features.training.learn_feature`) from the first
+  N of 10 simulated expert traces (:func:`ferl.teach.expert.expert_traces`, trace i does not
+  depend on how many are asked for), then offline FERL (Alg. 2) from k demonstrations;
+* deep ME-IRL from N * k demonstrations (10, 20, 30 at N = 10) on the 27-D raw state.
+
+The N * k demonstrations of (task, seed, N) are optimal under the ground truth for random start/goal
+pairs focused on the task's features in turn (:mod:`ferl.reward.demos`); FERL uses the first k.
+Metrics (:mod:`ferl.metrics`): Reward Accuracy for every run; Behavior Accuracy and Test Probability
+at N = ``n_full`` (FERL: 10 traces per feature and k demos; ME-IRL: 10 k demos), on test start/goal
+pairs shared by all tasks and methods. The shallow baseline (linear MaxEnt over K frozen random 2 x
+256 networks, K in ``shallow_k``) gets the same demonstrations as ME-IRL for ``shallow_seeds`` x
+``shallow_n_values``.
+
+All runs of one (task, method) are learned in lockstep: one planner call per IRL iteration plans
+the start/goal pairs of every seed and N together (each with its own reward). Everything
+stochastic derives from ``seed_base`` and the run's (task, seed, N). Output (``--out``):
+``results.json`` (config, every number per run with its seed, summaries, timings), PNG figures,
+and the learned rewards at N = ``n_full`` under ``rewards/`` (``ferl plan --reward``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from ferl.features.training import TrainConfig, learn_feature
+from ferl.metrics import (
+    behavior_ratios,
+    normalised_trajectory_rewards,
+    reward_accuracy,
+    sample_trajectories,
+    test_probability,
+)
+from ferl.planning import PlannerConfig, plan, trajectory_cost
+from ferl.reward.deep_maxent import DeepMaxEntConfig, DeepMaxEntProblem, deep_maxent_many
+from ferl.reward.demos import expert_demos, sample_start_goal
+from ferl.reward.io import save_reward
+from ferl.reward.linear import GroundTruthFeature, LinearReward
+from ferl.reward.maxent import MaxEntConfig, MaxEntProblem, offline_ferl_many
+from ferl.reward.shallow import shallow_problem
+from ferl.world.sampling import test_states
+from ferl.world.scene import DEFAULT_SCENE
+
+TASKS: dict[str, tuple[str, ...]] = {
+    "one": ("table",),
+    "two": ("table", "laptop"),
+    "three": ("table", "laptop", "proxemics"),
+}
+TITLES = {"one": "One Feature", "two": "Two Features", "three": "Three Features"}
+METHODS = ("ferl", "meirl")
+Progress = Callable[[str], None]
+
+
+def stderr_progress(line: str) -> None:
+    print(f"[offline] {line}", file=sys.stderr, flush=True)
+
+
+@dataclass(frozen=True)
+class OfflineConfig:
+    """Settings of the offline experiment (defaults: the full run)."""
+
+    tasks: tuple[str, ...] = ("one", "two", "three")
+    gt_weight: float = 10.0
+    """Cost weight of every ground-truth feature of a task (the paper's 10)."""
+    n_values: tuple[int, ...] = (2, 4, 6, 8, 10)
+    """N: traces per feature (FERL) and demonstrations per feature (ME-IRL) of the Reward Accuracy sweep
+    (the paper skips N = 1)."""
+    n_full: int = 10
+    """N of the Behavior Accuracy / Test Probability runs (must be in ``n_values``)."""
+    seeds: tuple[int, ...] = tuple(range(10))
+    seed_base: int = 2022
+    n_test_states: int = 10000
+    """|S_test|: the paper's test states (joints uniform in [0, 2 pi), REFERENCE_NOTES §3)."""
+    n_test_pairs: int = 100
+    """Start/goal pairs of Behavior Accuracy and Test Probability."""
+    n_test_samples: int = 100
+    """Trajectories per pair approximating the integral of Eq. 7 (Test Probability)."""
+    demo_noise: float = 0.0
+    """Noisy experts: relative std of per-demonstration weight perturbations (0: optimal demos)."""
+    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(n_inits=1))
+    """One planner for demonstrations, D^theta and evaluation (the reference's TrajOpt: one
+    straight-line initialisation, 50 iterations)."""
+    maxent: MaxEntConfig = field(default_factory=MaxEntConfig)
+    """Offline FERL (and shallow) settings; its planner is replaced by ``planner``."""
+    deep: DeepMaxEntConfig = field(default_factory=DeepMaxEntConfig)
+    """Deep ME-IRL settings; its planner is replaced by ``planner``."""
+    features: TrainConfig = field(default_factory=lambda: TrainConfig(space="27d"))
+    """Feature learning (App. C.1; the 27-D Euclidean subspace, where the subspace heuristic puts
+    table, laptop and proxemics)."""
+    shallow_k: tuple[int, ...] = (1, 2, 3, 5, 10)
+    shallow_seeds: tuple[int, ...] = (0, 1, 2)
+    shallow_n_values: tuple[int, ...] = (4, 10)
+    quick: bool = False
+
+    def __post_init__(self) -> None:
+        for t in self.tasks:
+            if t not in TASKS:
+                raise ValueError(f"OfflineConfig.tasks: unknown task {t!r}; known: {sorted(TASKS)}")
+        if not self.n_values or any(int(n) < 1 for n in self.n_values):
+            raise ValueError(f"OfflineConfig.n_values: expected positive integers, got {self.n_values!r}")
+        if self.n_full not in self.n_values:
+            raise ValueError(f"OfflineConfig.n_full: must be one of n_values {self.n_values}, got {self.n_full}")
+        if not self.seeds:
+            raise ValueError("OfflineConfig.seeds: expected at least one seed")
+        for name in ("n_test_states", "n_test_pairs", "n_test_samples"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"OfflineConfig.{name}: expected a positive integer, got {getattr(self, name)!r}")
+        object.__setattr__(self, "maxent", dataclasses.replace(self.maxent, planner=self.planner))
+        object.__setattr__(self, "deep", dataclasses.replace(self.deep, planner=self.planner))
+
+    @classmethod
+    def quick_config(cls) -> "OfflineConfig":
+        """A few-minute smoke version: one task, two seeds, tiny settings (not for conclusions)."""
+        planner = PlannerConfig(n_inits=1, iterations=15)
+        return cls(tasks=("two",), n_values=(2,), n_full=2, seeds=(0, 1), n_test_states=500, n_test_pairs=4,
+                   n_test_samples=3, planner=planner, maxent=MaxEntConfig(iterations=4),
+                   deep=DeepMaxEntConfig(iterations=4), features=TrainConfig(space="27d", epochs=3),
+                   shallow_k=(1, 2), shallow_seeds=(0,), shallow_n_values=(2,), quick=True)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _jsonable(asdict(self))
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def derived_seed(config: OfflineConfig, *key: int) -> int:
+    """A seed for one purpose and run, from ``seed_base`` and integer keys."""
+    return int(np.random.SeedSequence([config.seed_base, *[int(k) for k in key]]).generate_state(1)[0])
+
+
+def gt_reward(task: str, config: OfflineConfig) -> LinearReward:
+    feats = TASKS[task]
+    return LinearReward.ground_truth(feats, [config.gt_weight] * len(feats), objects=DEFAULT_SCENE.objects,
+                                     info={"learner": "ground_truth", "task": task})
+
+
+# ---------------------------------------------------------------------------------------------
+# The pieces
+
+
+def make_demos(task: str, config: OfflineConfig, progress: Progress) -> dict[tuple[int, int], np.ndarray]:
+    """(seed, N) -> (N k, T, 97) ground-truth-optimal demonstrations; one planner call for all."""
+    gt = gt_reward(task, config)
+    k = len(TASKS[task])
+    t_idx = list(TASKS).index(task)
+    keys, starts, goals = [], [], []
+    for s in config.seeds:
+        for n in sorted(set(config.n_values) | set(config.shallow_n_values)):
+            rng = np.random.default_rng(derived_seed(config, 1, t_idx, s, n))
+            a, b = sample_start_goal(n * k, rng, DEFAULT_SCENE, focus=gt.features)
+            keys.append((s, n))
+            starts.append(a)
+            goals.append(b)
+    t0 = time.perf_counter()
+    demos = expert_demos(gt, np.concatenate(starts), np.concatenate(goals), config.planner, config.demo_noise,
+                         derived_seed(config, 2, t_idx))
+    progress(f"{TITLES[task]}: {len(demos)} demonstrations in {time.perf_counter() - t0:.1f} s")
+    out, i = {}, 0
+    for key, a in zip(keys, starts):
+        out[key] = demos.states[i:i + len(a)]
+        i += len(a)
+    return out
+
+
+def make_features(config: OfflineConfig, progress: Progress, out: Path | None) -> dict[tuple[str, int, int], Any]:
+    """(feature, seed, N) -> learned feature from the first N simulated expert traces."""
+    from ferl.teach.expert import expert_traces
+
+    names = sorted({f for t in config.tasks for f in TASKS[t]}, key=["table", "laptop", "proxemics"].index)
+    n_max = max(config.n_values)
+    learned: dict[tuple[str, int, int], Any] = {}
+    for f_idx, name in enumerate(names):
+        for s in config.seeds:
+            t0 = time.perf_counter()
+            traces = expert_traces(name, n_max, seed=derived_seed(config, 3, f_idx, s), scene=DEFAULT_SCENE)
+            t1 = time.perf_counter()
+            for n in config.n_values:
+                lf = learn_feature(traces[:n], name, config.features, seed=derived_seed(config, 4, f_idx, s, n))
+                learned[(name, s, n)] = lf
+                if out is not None and n == config.n_full:
+                    lf.save(out / "features" / f"{name}_seed{s}_N{n}.safetensors")
+            progress(f"features: {name} seed {s}: {n_max} traces {t1 - t0:.1f} s, {len(config.n_values)} "
+                     f"networks {time.perf_counter() - t1:.1f} s")
+    return learned
+
+
+@dataclass
+class TestSet:
+    __test__ = False
+
+    states: np.ndarray
+    starts: np.ndarray
+    goals: np.ndarray
+    samples: np.ndarray
+    """(P, S, T, 97) trajectories optimal for random objectives."""
+
+
+def make_test_set(config: OfflineConfig, progress: Progress) -> TestSet:
+    """S_test, the evaluation start/goal pairs (focused in turn on table, laptop, proxemics) and samples."""
+    states = test_states(config.n_test_states, seed=derived_seed(config, 5) % 2**31, scene=DEFAULT_SCENE)
+    focus = [GroundTruthFeature(f) for f in ("table", "laptop", "proxemics")]
+    starts, goals = sample_start_goal(config.n_test_pairs, np.random.default_rng(derived_seed(config, 6)),
+                                      DEFAULT_SCENE, focus=focus)
+    t0 = time.perf_counter()
+    samples = sample_trajectories(starts, goals, DEFAULT_SCENE.objects, config.n_test_samples, config.planner,
+                                  seed=derived_seed(config, 7), progress=progress)
+    progress(f"test set: {len(states)} states, {len(starts)} pairs, {config.n_test_samples} samples each "
+             f"({time.perf_counter() - t0:.1f} s)")
+    return TestSet(states, starts, goals, samples)
+
+
+def evaluate_behavior(model: Any, gt: LinearReward, test: TestSet, gt_plan_cost: np.ndarray,
+                      config: OfflineConfig) -> np.ndarray:
+    """Behavior Accuracy ratios of ``model`` on the test pairs."""
+    p = plan(test.starts, test.goals, model.cost, DEFAULT_SCENE.objects.copy(), config.planner)
+    with torch.no_grad():
+        gt_cost = trajectory_cost(torch.as_tensor(p.q), gt.cost, DEFAULT_SCENE.objects.copy(), config.planner).numpy()
+    return behavior_ratios(gt_cost, gt_plan_cost)
+
+
+def evaluate_probability(model: Any, gt_plans: np.ndarray, test: TestSet) -> dict[str, Any]:
+    r_opt = normalised_trajectory_rewards(model.predict_cost, gt_plans, test.states)
+    r_samples = normalised_trajectory_rewards(model.predict_cost, test.samples, test.states)
+    tp = test_probability(r_opt, r_samples)
+    return {"test_probability": tp.mean, "test_log_probability": tp.mean_log, "beta": tp.beta}
+
+
+def _mean_se(values: list[float]) -> dict[str, float]:
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
+    if len(v) == 0:
+        return {"mean": float("nan"), "se": float("nan"), "n": 0}
+    se = float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
+    return {"mean": float(v.mean()), "se": se, "n": int(len(v))}
+
+
+# ---------------------------------------------------------------------------------------------
+# The experiment
+
+
+def run(config: OfflineConfig = OfflineConfig(), out: str | Path | None = None,
+        progress: Progress = stderr_progress) -> dict[str, Any]:
+    """Run the whole experiment; returns (and writes to ``out``) the results dictionary."""
+    torch.set_num_threads(1)
+    out = Path(out) if out is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    def timed(name: str, t0: float) -> None:
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+
+    progress(f"config: tasks {config.tasks}, N {config.n_values}, {len(config.seeds)} seeds"
+             f"{' (quick)' if config.quick else ''}")
+    t0 = time.perf_counter()
+    test = make_test_set(config, progress)
+    timed("test_set", t0)
+    t0 = time.perf_counter()
+    features = make_features(config, progress, out)
+    timed("features", t0)
+
+    runs: list[dict[str, Any]] = []
+    ground_truth: dict[str, Any] = {}
+    for t_idx, task in enumerate(config.tasks):
+        gt = gt_reward(task, config)
+        k = len(TASKS[task])
+        gt_test_cost = gt.predict_cost(test.states)
+        t0 = time.perf_counter()
+        demos = make_demos(task, config, progress)
+        gt_plan = plan(test.starts, test.goals, gt.cost, DEFAULT_SCENE.objects.copy(), config.planner)
+        gt_info = evaluate_probability(gt, gt_plan.states, test)
+        ground_truth[task] = {"weights": gt.weights.tolist(), "features": list(TASKS[task]),
+                              "gt_plan_cost_mean": float(gt_plan.cost.mean()), **gt_info}
+        timed("demos_and_gt", t0)
+        keys = [(s, n) for s in config.seeds for n in config.n_values]
+
+        # FERL: learned features + k demonstrations, all (seed, N) in lockstep
+        t0 = time.perf_counter()
+        problems = [MaxEntProblem(tuple(features[(f, s, n)] for f in TASKS[task]), demos[(s, n)][:k],
+                                  derived_seed(config, 8, t_idx, s, n), f"ferl {task} s{s} N{n}") for s, n in keys]
+        ferl = offline_ferl_many(problems, config.maxent, progress, label=f"{TITLES[task]} FERL")
+        timed("ferl", t0)
+        # deep ME-IRL: N k demonstrations
+        t0 = time.perf_counter()
+        dproblems = [DeepMaxEntProblem(demos[(s, n)], derived_seed(config, 9, t_idx, s, n), name=f"meirl {task} s{s} N{n}")
+                     for s, n in keys]
+        meirl = deep_maxent_many(dproblems, config.deep, progress, label=f"{TITLES[task]} ME-IRL")
+        timed("meirl", t0)
+
+        t0 = time.perf_counter()
+        for method, results in (("ferl", ferl), ("meirl", meirl)):
+            for (s, n), res in zip(keys, results):
+                model = res.reward
+                row: dict[str, Any] = {
+                    "task": task, "method": method, "seed": s, "N": n,
+                    "n_traces_per_feature": n if method == "ferl" else 0,
+                    "n_demos": k if method == "ferl" else n * k,
+                    "reward_accuracy": reward_accuracy(model.predict_cost(test.states), gt_test_cost),
+                }
+                if method == "ferl":
+                    row["weights"] = model.weights.tolist()
+                    row["weight_history"] = res.weights.tolist()
+                else:
+                    row["loss_history"] = res.losses.tolist()
+                if n == config.n_full:
+                    ratios = evaluate_behavior(model, gt, test, gt_plan.cost, config)
+                    row["behavior_ratios"] = ratios.tolist()
+                    row["behavior_accuracy"] = float(np.mean(ratios))
+                    row.update(evaluate_probability(model, gt_plan.states, test))
+                    if out is not None:
+                        if isinstance(model, LinearReward):
+                            model = model.with_weights(model.weights, task=task, N=n)
+                        else:
+                            model.info = {**model.info, "task": task, "N": n}
+                        save_reward(out / "rewards" / f"{task}_{method}_seed{s}.reward", model)
+                runs.append(row)
+            progress(f"{TITLES[task]} {method}: metrics done")
+        timed("metrics", t0)
+
+        # shallow baseline (App. D.2)
+        t0 = time.perf_counter()
+        skeys = [(s, n) for s in config.shallow_seeds for n in config.shallow_n_values]
+        for kk in config.shallow_k:
+            sproblems = [shallow_problem(demos[(s, n)], kk, derived_seed(config, 10, t_idx, s, n, kk), f"shallow{kk} s{s} N{n}")
+                         for s, n in skeys]
+            shallow = offline_ferl_many(sproblems, config.maxent, progress, label=f"{TITLES[task]} shallow K={kk}")
+            for (s, n), res in zip(skeys, shallow):
+                runs.append({"task": task, "method": f"shallow{kk}", "seed": s, "N": n, "K": kk, "n_demos": n * k,
+                             "reward_accuracy": reward_accuracy(res.reward.predict_cost(test.states), gt_test_cost),
+                             "weights": res.reward.weights.tolist()})
+        timed("shallow", t0)
+        progress(f"{TITLES[task]} done ({time.perf_counter() - t_start:.0f} s so far)")
+
+    timings["total"] = time.perf_counter() - t_start
+    results = {
+        "experiment": "offline",
+        "description": "Offline FERL vs deep ME-IRL (Sec. 7.1) and shallow random-feature ME-IRL (App. D.2)",
+        "config": config.to_dict(),
+        "ground_truth": ground_truth,
+        "runs": runs,
+        "summary": summarise(runs, config),
+        "timings_s": timings,
+    }
+    results = _jsonable(results)
+    if out is not None:
+        (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+        figures = make_figures(results, out, test)
+        results["figures"] = figures
+        (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+        progress(f"wrote {out / 'results.json'} and {len(figures)} figures")
+    return results
+
+
+def summarise(runs: list[dict[str, Any]], config: OfflineConfig) -> dict[str, Any]:
+    """task -> method -> metric -> N -> {mean, se, n} over seeds."""
+    out: dict[str, Any] = {}
+    for task in config.tasks:
+        out[task] = {}
+        methods = sorted({r["method"] for r in runs if r["task"] == task})
+        for m in methods:
+            mine = [r for r in runs if r["task"] == task and r["method"] == m]
+            entry: dict[str, Any] = {}
+            for metric in ("reward_accuracy", "behavior_accuracy", "test_probability", "test_log_probability"):
+                by_n = {}
+                for n in sorted({r["N"] for r in mine}):
+                    vals = [r[metric] for r in mine if r["N"] == n and metric in r]
+                    if vals:
+                        by_n[str(n)] = _mean_se(vals)
+                if by_n:
+                    entry[metric] = by_n
+            out[task][m] = entry
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures (the paper's style: FERL orange, ME-IRL gray, mean and standard error over seeds)
+
+FERL_COLOR = "#f28e2b"
+MEIRL_COLOR = "#7f7f7f"
+DEEP_COLOR = "#1f77b4"
+
+
+def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = results["config"]["tasks"]
+    summary = results["summary"]
+    files = []
+
+    def save(fig, name: str) -> None:
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=130)
+        plt.close(fig)
+        files.append(name)
+
+    # Reward Accuracy vs N
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for m, color, label in (("ferl", FERL_COLOR, "FERL"), ("meirl", MEIRL_COLOR, "ME-IRL")):
+            ra = summary[task].get(m, {}).get("reward_accuracy", {})
+            ns = sorted(int(n) for n in ra)
+            mean = np.array([ra[str(n)]["mean"] for n in ns])
+            se = np.array([ra[str(n)]["se"] for n in ns])
+            ax.plot(ns, mean, "o-", color=color, label=label)
+            ax.fill_between(ns, mean - se, mean + se, color=color, alpha=0.25)
+        ax.set_title(TITLES[task])
+        ax.set_xlabel("N (traces per feature / demos per feature)")
+        ax.set_ylabel("MSE to GT reward")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    save(fig, "reward_accuracy.png")
+
+    # Behavior Accuracy and Test Probability at N = n_full
+    n_full = str(results["config"]["n_full"])
+    for metric, ylabel, name in (("behavior_accuracy", "reward ratio to GT (1 = GT)", "behavior_accuracy.png"),
+                                 ("test_probability", "probability of GT-optimal trajectories", "test_probability.png")):
+        fig, ax = plt.subplots(figsize=(1.6 + 1.9 * len(tasks), 3.4))
+        x = np.arange(len(tasks))
+        for j, (m, color, label) in enumerate((("ferl", FERL_COLOR, "FERL"), ("meirl", MEIRL_COLOR, "ME-IRL"))):
+            vals = [summary[t].get(m, {}).get(metric, {}).get(n_full, {"mean": np.nan, "se": 0}) for t in tasks]
+            ax.bar(x + (j - 0.5) * 0.36, [v["mean"] for v in vals], 0.34, yerr=[v["se"] for v in vals],
+                   color=color, label=label, capsize=3)
+        if metric == "behavior_accuracy":
+            ax.axhline(1.0, color="k", lw=0.8, ls="--")
+            lo = min([summary[t][m][metric][n_full]["mean"] for t in tasks for m in METHODS
+                      if metric in summary[t].get(m, {})] + [1.0])
+            ax.set_ylim(bottom=min(0.95, lo - 0.05))
+        ax.set_xticks(x, [TITLES[t] for t in tasks])
+        ax.set_ylabel(ylabel)
+        ax.legend()
+        ax.grid(alpha=0.3, axis="y")
+        save(fig, name)
+
+    # Shallow vs deep ME-IRL (App. D.2)
+    ks = results["config"]["shallow_k"]
+    if ks:
+        fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+        grays = plt.cm.Greys(np.linspace(0.35, 0.9, len(ks)))
+        for ax, task in zip(axes[0], tasks):
+            for kk, color in zip(ks, grays):
+                ra = summary[task].get(f"shallow{kk}", {}).get("reward_accuracy", {})
+                ns = sorted(int(n) for n in ra)
+                ax.errorbar(ns, [ra[str(n)]["mean"] for n in ns], [ra[str(n)]["se"] for n in ns], fmt="s--",
+                            color=color, label=f"shallow, {kk} random", capsize=2)
+            ra = summary[task].get("meirl", {}).get("reward_accuracy", {})
+            ns = sorted(int(n) for n in ra)
+            ax.errorbar(ns, [ra[str(n)]["mean"] for n in ns], [ra[str(n)]["se"] for n in ns], fmt="o-",
+                        color=DEEP_COLOR, label="deep ME-IRL", capsize=2)
+            ax.set_title(TITLES[task])
+            ax.set_xlabel("N (demos per feature)")
+            ax.set_ylabel("MSE to GT reward")
+            ax.grid(alpha=0.3)
+        axes[0][0].legend(fontsize=7)
+        save(fig, "shallow_vs_deep.png")
+
+    # Qualitative comparison: GT, FERL, ME-IRL rewards on test states (EE positions), seed 0 at N = n_full
+    if test is not None and (out / "rewards").exists():
+        from ferl.reward.io import load_reward
+
+        seed0 = results["config"]["seeds"][0]
+        above = test.states[:, 90] > -0.1016  # only states above the table, as the arm can be there
+        pts = test.states[above][:3000]
+        fig = plt.figure(figsize=(11, 3.3 * len(tasks)))
+        for i, task in enumerate(tasks):
+            gt = LinearReward.ground_truth(TASKS[task], [1.0] * len(TASKS[task]))
+            models = [("GT", gt)]
+            for m, label in (("ferl", "FERL"), ("meirl", "ME-IRL")):
+                p = out / "rewards" / f"{task}_{m}_seed{seed0}.reward"
+                if p.exists():
+                    models.append((label, load_reward(p)))
+            for j, (label, model) in enumerate(models):
+                ax = fig.add_subplot(len(tasks), 3, 3 * i + j + 1, projection="3d")
+                c = model.predict_cost(pts)
+                r = 1.0 - (c - c.min()) / max(c.max() - c.min(), 1e-12)  # normalised reward
+                sc = ax.scatter(pts[:, 88], pts[:, 89], pts[:, 90], c=r, s=2, cmap="viridis", vmin=0, vmax=1)
+                ax.set_title(f"{TITLES[task]}: {label}", fontsize=9)
+                ax.set_xlabel("x")
+                ax.set_ylabel("y")
+                ax.set_zlabel("z")
+        fig.colorbar(sc, ax=fig.axes, shrink=0.5, label="normalised reward")
+        fig.savefig(out / "reward_visual.png", dpi=110)
+        plt.close(fig)
+        files.append("reward_visual.png")
+    return files
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line (discovered by ``ferl experiment``)
+
+
+def register_experiment(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("offline", help="offline FERL vs deep ME-IRL (Sec. 7.1) + shallow baseline (App. D.2)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="tiny smoke settings (about a minute; not for conclusions)")
+    p.add_argument("--out", default="results/offline", help="output directory (default: results/offline)")
+    p.add_argument("--seeds", type=int, help="number of seeds (default: 10, quick: 2)")
+    p.add_argument("--tasks", help="comma-separated subset of one,two,three")
+    p.set_defaults(func=_cli)
+
+
+def _cli(args: argparse.Namespace) -> int:
+    config = OfflineConfig.quick_config() if args.quick else OfflineConfig()
+    changes: dict[str, Any] = {}
+    if args.seeds is not None:
+        if args.seeds < 1:
+            raise ValueError(f"--seeds: expected a positive integer, got {args.seeds}")
+        changes["seeds"] = tuple(range(args.seeds))
+        changes["shallow_seeds"] = tuple(s for s in config.shallow_seeds if s < args.seeds) or (0,)
+    if args.tasks:
+        changes["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    if changes:
+        config = dataclasses.replace(config, **changes)
+    results = run(config, args.out)
+    print(format_table(results))
+    return 0
+
+
+def format_table(results: dict[str, Any]) -> str:
+    """A plain-text table of the summary (means over seeds)."""
+    n_full = str(results["config"]["n_full"])
+    lines = [f"{'task':<16}{'method':<11}{'RA (MSE) by N':<44}{'BA ratio':>10}{'TestProb':>10}"]
+    for task, methods in results["summary"].items():
+        for m, entry in methods.items():
+            ra = entry.get("reward_accuracy", {})
+            ra_txt = " ".join(f"{n}:{v['mean']:.3f}" for n, v in ra.items())
+            ba = entry.get("behavior_accuracy", {}).get(n_full, {}).get("mean")
+            tp = entry.get("test_probability", {}).get(n_full, {}).get("mean")
+            lines.append(f"{TITLES[task]:<16}{m:<11}{ra_txt:<44}"
+                         f"{'' if ba is None else f'{ba:.3f}':>10}{'' if tp is None else f'{tp:.3f}':>10}")
+    return "\n".join(lines)
