@@ -7,9 +7,10 @@ Features* (table + laptop + proxemics), in the default scene (human (-0.2, -0.5,
 
 For every task with k features, seed and N in ``n_values``:
 
-* FERL: each feature learned (Alg. 1, :func:`ferl.features.training.learn_feature`) from the first
-  N of 10 simulated expert traces (:func:`ferl.teach.expert.expert_traces`, trace i does not
-  depend on how many are asked for), then offline FERL (Alg. 2) from k demonstrations;
+* FERL: each feature learned (Alg. 1, :func:`ferl.features.training.learn_feature`) from N traces
+  (the first N of a seeded permutation of a pool of 20 simulated expert traces per feature,
+  :func:`ferl.teach.expert.expert_traces`, cached on disk), then offline FERL (Alg. 2) from k
+  demonstrations;
 * deep ME-IRL from N * k demonstrations (10, 20, 30 at N = 10) on the 27-D raw state.
 
 The N * k demonstrations of (task, seed, N) are optimal under the ground truth for random start/goal
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 import sys
@@ -42,6 +44,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ferl.features.traces import FeatureTrace
 from ferl.features.training import TrainConfig, learn_feature
 from ferl.metrics import (
     behavior_ratios,
@@ -57,7 +60,8 @@ from ferl.reward.io import save_reward
 from ferl.reward.linear import GroundTruthFeature, LinearReward
 from ferl.reward.maxent import MaxEntConfig, MaxEntProblem, offline_ferl_many
 from ferl.reward.shallow import shallow_problem
-from ferl.world.sampling import test_states
+from ferl.state import make_states
+from ferl.world.sampling import sample_realistic_configs, test_states
 from ferl.world.scene import DEFAULT_SCENE
 
 TASKS: dict[str, tuple[str, ...]] = {
@@ -66,12 +70,17 @@ TASKS: dict[str, tuple[str, ...]] = {
     "three": ("table", "laptop", "proxemics"),
 }
 TITLES = {"one": "One Feature", "two": "Two Features", "three": "Three Features"}
+FEATURE_ORDER = ("table", "laptop", "proxemics")
+TEACHERS = ("expert", "oracle")
 METHODS = ("ferl", "meirl")
 Progress = Callable[[str], None]
 
 
+_T0 = time.perf_counter()
+
+
 def stderr_progress(line: str) -> None:
-    print(f"[offline] {line}", file=sys.stderr, flush=True)
+    print(f"[offline {time.perf_counter() - _T0:7.1f} s] {line}", file=sys.stderr, flush=True)
 
 
 @dataclass(frozen=True)
@@ -88,6 +97,12 @@ class OfflineConfig:
     """N of the Behavior Accuracy / Test Probability runs (must be in ``n_values``)."""
     seeds: tuple[int, ...] = tuple(range(10))
     seed_base: int = 2022
+    teacher: str = "expert"
+    """``expert``: simulated expert traces (:func:`ferl.teach.expert.expert_traces`); ``oracle``: random
+    states in exactly decreasing order of the true feature (:func:`oracle_traces`; smoke runs, tests)."""
+    trace_pool: int = 20
+    """Traces per feature (as in the published data) that the runs draw from: run (seed, N) uses the
+    first N of a seeded permutation of the pool."""
     n_test_states: int = 10000
     """|S_test|: the paper's test states (joints uniform in [0, 2 pi), REFERENCE_NOTES §3)."""
     n_test_pairs: int = 100
@@ -121,6 +136,11 @@ class OfflineConfig:
             raise ValueError(f"OfflineConfig.n_full: must be one of n_values {self.n_values}, got {self.n_full}")
         if not self.seeds:
             raise ValueError("OfflineConfig.seeds: expected at least one seed")
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"OfflineConfig.teacher: expected one of {TEACHERS}, got {self.teacher!r}")
+        if max(self.n_values) > self.trace_pool:
+            raise ValueError(f"OfflineConfig.trace_pool: must hold max(n_values) = {max(self.n_values)} traces, "
+                             f"got {self.trace_pool}")
         for name in ("n_test_states", "n_test_pairs", "n_test_samples"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"OfflineConfig.{name}: expected a positive integer, got {getattr(self, name)!r}")
@@ -131,7 +151,8 @@ class OfflineConfig:
     def quick_config(cls) -> "OfflineConfig":
         """A few-minute smoke version: one task, two seeds, tiny settings (not for conclusions)."""
         planner = PlannerConfig(n_inits=1, iterations=15)
-        return cls(tasks=("two",), n_values=(2,), n_full=2, seeds=(0, 1), n_test_states=500, n_test_pairs=4,
+        return cls(tasks=("two",), n_values=(2,), n_full=2, seeds=(0, 1), teacher="oracle", trace_pool=3,
+                   n_test_states=500, n_test_pairs=4,
                    n_test_samples=3, planner=planner, maxent=MaxEntConfig(iterations=4),
                    deep=DeepMaxEntConfig(iterations=4), features=TrainConfig(space="27d", epochs=3),
                    shallow_k=(1, 2), shallow_seeds=(0,), shallow_n_values=(2,), quick=True)
@@ -193,25 +214,73 @@ def make_demos(task: str, config: OfflineConfig, progress: Progress) -> dict[tup
     return out
 
 
-def make_features(config: OfflineConfig, progress: Progress, out: Path | None) -> dict[tuple[str, int, int], Any]:
-    """(feature, seed, N) -> learned feature from the first N simulated expert traces."""
-    from ferl.teach.expert import expert_traces
+def oracle_traces(feature: str, n: int, seed: int, scene=DEFAULT_SCENE, states_per_trace: tuple[int, int] = (20, 30),
+                  pool_size: int = 4000) -> list[FeatureTrace]:
+    """An idealised teacher for smoke runs and tests: ``n`` traces of random realistic states in exactly
+    decreasing order of the true feature, each from the top 2 % down to the bottom 10 % (no motion)."""
+    from ferl.features.ground_truth import ground_truth
 
-    names = sorted({f for t in config.tasks for f in TASKS[t]}, key=["table", "laptop", "proxemics"].index)
-    n_max = max(config.n_values)
+    rng = np.random.default_rng([int(seed), 29])
+    states = make_states(sample_realistic_configs(pool_size, rng, scene), scene.objects)
+    v = ground_truth(feature, states, normalised=True)
+    order = np.argsort(-v, kind="stable")
+    top, bottom = order[: max(1, len(v) // 50)], order[-max(1, len(v) // 10):]
+    out = []
+    for i in range(int(n)):
+        m = int(rng.integers(states_per_trace[0], states_per_trace[1] + 1))
+        hi, lo = int(rng.choice(top)), int(rng.choice(bottom))
+        between = np.flatnonzero((v < v[hi]) & (v > v[lo]))
+        idx = np.r_[hi, rng.choice(between, size=min(m - 2, len(between)), replace=False), lo]
+        idx = idx[np.argsort(-v[idx], kind="stable")]
+        out.append(FeatureTrace(states[idx], feature=feature, name=f"oracle_{feature}_s{seed}_{i:03d}",
+                                provenance={"teacher": "oracle", "seed": int(seed), "index": i}))
+    return out
+
+
+def trace_pool(feature: str, config: OfflineConfig, progress: Progress, cache: Path | None) -> list[FeatureTrace]:
+    """The ``trace_pool`` traces of ``feature`` the runs draw from (read from ``cache`` when it has them)."""
+    from ferl.io.format import load_traces, save_trace
+
+    seed = derived_seed(config, 3, FEATURE_ORDER.index(feature))
+    key = hashlib.sha1(json.dumps([config.teacher, feature, seed, config.trace_pool]).encode()).hexdigest()[:10]
+    folder = None if cache is None else Path(cache) / f"{config.teacher}_{feature}_{key}"
+    if folder is not None and folder.is_dir():
+        traces = sorted(load_traces(folder), key=lambda t: t.name)
+        if len(traces) == config.trace_pool:
+            progress(f"traces: {len(traces)} {feature} traces from the cache {folder}")
+            return traces
+    t0 = time.perf_counter()
+    if config.teacher == "expert":
+        from ferl.teach.expert import expert_traces
+
+        traces = expert_traces(feature, config.trace_pool, seed=seed, scene=DEFAULT_SCENE)
+    else:
+        traces = oracle_traces(feature, config.trace_pool, seed, DEFAULT_SCENE)
+    progress(f"traces: {len(traces)} {config.teacher} {feature} traces in {time.perf_counter() - t0:.1f} s")
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+        for i, t in enumerate(traces):
+            save_trace(folder / f"{i:03d}.npz", t)
+    return traces
+
+
+def make_features(config: OfflineConfig, progress: Progress, out: Path | None,
+                  cache: Path | None = None) -> dict[tuple[str, int, int], Any]:
+    """(feature, seed, N) -> feature learned from the first N traces of the seed's permutation of the pool."""
+    names = [f for f in FEATURE_ORDER if any(f in TASKS[t] for t in config.tasks)]
     learned: dict[tuple[str, int, int], Any] = {}
     for f_idx, name in enumerate(names):
+        pool = trace_pool(name, config, progress, cache)
         for s in config.seeds:
+            order = np.random.default_rng(derived_seed(config, 11, f_idx, s)).permutation(len(pool))
             t0 = time.perf_counter()
-            traces = expert_traces(name, n_max, seed=derived_seed(config, 3, f_idx, s), scene=DEFAULT_SCENE)
-            t1 = time.perf_counter()
             for n in config.n_values:
-                lf = learn_feature(traces[:n], name, config.features, seed=derived_seed(config, 4, f_idx, s, n))
+                traces = [pool[i] for i in order[:n]]
+                lf = learn_feature(traces, name, config.features, seed=derived_seed(config, 4, f_idx, s, n))
                 learned[(name, s, n)] = lf
                 if out is not None and n == config.n_full:
                     lf.save(out / "features" / f"{name}_seed{s}_N{n}.safetensors")
-            progress(f"features: {name} seed {s}: {n_max} traces {t1 - t0:.1f} s, {len(config.n_values)} "
-                     f"networks {time.perf_counter() - t1:.1f} s")
+            progress(f"features: {name} seed {s}: {len(config.n_values)} networks in {time.perf_counter() - t0:.1f} s")
     return learned
 
 
@@ -269,8 +338,11 @@ def _mean_se(values: list[float]) -> dict[str, float]:
 
 
 def run(config: OfflineConfig = OfflineConfig(), out: str | Path | None = None,
-        progress: Progress = stderr_progress) -> dict[str, Any]:
-    """Run the whole experiment; returns (and writes to ``out``) the results dictionary."""
+        progress: Progress = stderr_progress, cache: str | Path | None = None) -> dict[str, Any]:
+    """Run the whole experiment; returns (and writes to ``out``) the results dictionary.
+
+    ``cache``: a directory holding the trace pools between runs (the simulated teacher is slow).
+    """
     torch.set_num_threads(1)
     out = Path(out) if out is not None else None
     if out is not None:
@@ -287,7 +359,7 @@ def run(config: OfflineConfig = OfflineConfig(), out: str | Path | None = None,
     test = make_test_set(config, progress)
     timed("test_set", t0)
     t0 = time.perf_counter()
-    features = make_features(config, progress, out)
+    features = make_features(config, progress, out, None if cache is None else Path(cache))
     timed("features", t0)
 
     runs: list[dict[str, Any]] = []
@@ -529,6 +601,9 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="results/offline", help="output directory (default: results/offline)")
     p.add_argument("--seeds", type=int, help="number of seeds (default: 10, quick: 2)")
     p.add_argument("--tasks", help="comma-separated subset of one,two,three")
+    p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
+    p.add_argument("--cache", default="results/cache/traces",
+                   help="trace cache directory (default: results/cache/traces; 'none' to disable)")
     p.set_defaults(func=_cli)
 
 
@@ -542,9 +617,11 @@ def _cli(args: argparse.Namespace) -> int:
         changes["shallow_seeds"] = tuple(s for s in config.shallow_seeds if s < args.seeds) or (0,)
     if args.tasks:
         changes["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    if args.teacher:
+        changes["teacher"] = args.teacher
     if changes:
         config = dataclasses.replace(config, **changes)
-    results = run(config, args.out)
+    results = run(config, args.out, cache=None if args.cache == "none" else args.cache)
     print(format_table(results))
     return 0
 

@@ -1,0 +1,79 @@
+"""``ferl experiment offline --quick``: the whole offline experiment end to end with tiny settings."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from ferl.experiments import offline
+from ferl.experiments.offline import OfflineConfig, format_table, run
+from ferl.reward.io import load_reward
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("offline")
+    lines: list[str] = []
+    results = run(OfflineConfig.quick_config(), out, progress=lines.append, cache=out / "cache")
+    return out, results, lines
+
+
+def test_quick_run_writes_results_figures_and_rewards(quick):
+    out, results, lines = quick
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["config"]["quick"] is True and saved["config"]["seeds"] == [0, 1]
+    for name in ("reward_accuracy.png", "behavior_accuracy.png", "test_probability.png", "shallow_vs_deep.png",
+                 "reward_visual.png"):
+        assert (out / name).stat().st_size > 1000, name
+    assert set(saved["figures"]) >= {"reward_accuracy.png", "shallow_vs_deep.png"}
+    runs = saved["runs"]
+    methods = {r["method"] for r in runs}
+    assert methods == {"ferl", "meirl", "shallow1", "shallow2"}
+    for r in runs:
+        assert {"task", "method", "seed", "N", "reward_accuracy"} <= set(r)
+        assert 0.0 <= r["reward_accuracy"] <= 1.0
+    full = [r for r in runs if r["method"] in ("ferl", "meirl")]
+    assert all(len(r["behavior_ratios"]) == 4 and 0 < r["test_probability"] <= 1 for r in full)
+    assert {r["n_demos"] for r in full if r["method"] == "ferl"} == {2}  # k demonstrations
+    assert {r["n_demos"] for r in full if r["method"] == "meirl"} == {4}  # N * k demonstrations
+    summary = saved["summary"]["two"]
+    assert summary["ferl"]["reward_accuracy"]["2"]["n"] == 2
+    reward = load_reward(out / "rewards" / "two_ferl_seed0.reward")
+    assert reward.names == ("table", "laptop") and reward.info["task"] == "two"
+    assert any("FERL: iteration" in line for line in lines)  # progress is shown
+    assert "Two Features" in format_table(saved)
+    assert saved["ground_truth"]["two"]["weights"] == [10.0, 10.0]
+
+
+def test_traces_come_from_the_cache_the_second_time(quick):
+    out, _, _ = quick
+    lines: list[str] = []
+    pool = offline.trace_pool("table", OfflineConfig.quick_config(), lines.append, out / "cache")
+    assert len(pool) == 3 and "from the cache" in lines[0]
+
+
+def test_offline_experiment_is_deterministic(tmp_path):
+    config = dataclasses.replace(OfflineConfig.quick_config(), tasks=("one",), seeds=(0,), shallow_k=(),
+                                 n_test_samples=2, n_test_pairs=2)
+    a = run(config, None, progress=lambda line: None)
+    b = run(config, None, progress=lambda line: None)
+    assert [r["reward_accuracy"] for r in a["runs"]] == [r["reward_accuracy"] for r in b["runs"]]
+    np.testing.assert_array_equal(a["runs"][0]["weights"], b["runs"][0]["weights"])
+
+
+def test_experiment_registers_its_command_and_rejects_bad_configs():
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    offline.register_experiment(sub)
+    args = parser.parse_args(["offline", "--quick", "--seeds", "1", "--tasks", "one"])
+    assert args.quick and args.seeds == 1 and callable(args.func)
+    with pytest.raises(ValueError, match="unknown task 'four'"):
+        OfflineConfig(tasks=("four",))
+    with pytest.raises(ValueError, match="n_full: must be one of n_values"):
+        OfflineConfig(n_values=(2, 4), n_full=10)
+    with pytest.raises(ValueError, match="trace_pool: must hold"):
+        OfflineConfig(trace_pool=5)
