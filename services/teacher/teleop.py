@@ -185,8 +185,9 @@ class Teacher:
     """Teaches features through a :class:`services.common.bus.Bus` (sim commands + capture buttons)."""
 
     def __init__(self, bus, config: TeleopConfig = TeleopConfig(), log=None, viz=None,
-                 executor: Executor | None = None):
+                 executor: Executor | None = None, stop: threading.Event | None = None):
         self.bus, self.keys, self.config = bus, bus.keys, config
+        self.stop = stop
         self.log = log or bus.log
         self.viz = viz
         self.states = StateWatch()
@@ -276,6 +277,10 @@ class Teacher:
             tau = float(msg.fields["sim_time"]) - t_start
             if tau >= duration:
                 break
+            if self.stop is not None and self.stop.is_set():
+                self.send(Stop())
+                self.press("discard")
+                raise TeachingError("stopped while teaching")
             if tau >= next_tick:
                 dq = teleop_velocity(t, q, qd, tau + period, msg.arrays["q"], cfg.gain)
                 self.send(JointVelocity(dq=dq, duration=cfg.command_duration))
