@@ -14,7 +14,9 @@ Measured in one run, side by side:
 * ``one``: one problem (``plan`` with B = 1), median of 3;
 * ``batch``: 100 problems in one ``plan`` call;
 * ``loop``: the same 100 problems, one ``plan`` call each (a Python loop of the same optimiser);
-* ``maxent``: 30 problems in one call (the size of one MaxEnt IRL iteration) in float32 and float64;
+* ``maxent``: 30 problems in one call (the size of one MaxEnt IRL iteration) in float32 and float64,
+  and, after a small change of the reward weights, replanning cold vs warm-started from the
+  previous plan (``init=``, 1 initialisation, half the iterations);
 * baselines on the 100 problems: straight line, random shooting (256 samples), projected Adam;
 * ``states``: states + backward of 120 x 41 configurations, ferl.planning.make_states (analytic
   Jacobian) vs ferl.state.make_states_torch (autograd through fk_torch).
@@ -42,7 +44,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from ferl.features.ground_truth import NORMALISERS, ground_truth, table  # noqa: E402
-from ferl.planning import PlannerConfig, make_states, plan, random_shooting, straight_line, trajectory_cost, upsample  # noqa: E402
+from ferl.planning import (  # noqa: E402
+    PlannerConfig, make_states, plan, random_shooting, straight_line, trajectory_cost, upsample,
+)
 from ferl.robot.fk import fk  # noqa: E402
 from ferl.state import make_states_torch  # noqa: E402
 from ferl.world.sampling import sample_realistic_configs  # noqa: E402
@@ -57,15 +61,16 @@ def log(msg: str) -> None:
 
 
 class Reward:
-    """c(s) = sum of the features (each a callable states -> values) + table / 0.98."""
+    """c(s) = sum_i w_i phi_i(s) + table(s) / 0.98 over features (callables states -> values)."""
 
-    def __init__(self, features: dict):
+    def __init__(self, features: dict, weights: dict | None = None):
         self.features = features
+        self.weights = weights or {}
 
     def __call__(self, states: torch.Tensor) -> torch.Tensor:
         total = table(states) / NORMALISERS["table"]
-        for f in self.features.values():
-            total = total + f(states)
+        for name, f in self.features.items():
+            total = total + self.weights.get(name, 1.0) * f(states)
         return total
 
 
@@ -128,7 +133,8 @@ def states_microbench(n_configs: int, repeat: int) -> dict:
     res = {}
     for dtype in (torch.float64, torch.float32):
         qd, od, wd = q.detach().to(dtype).requires_grad_(True), obj.to(dtype), w.to(dtype)
-        for name, fn in (("ferl.planning.make_states", make_states), ("ferl.state.make_states_torch", make_states_torch)):
+        for name, fn in (("ferl.planning.make_states", make_states),
+                         ("ferl.state.make_states_torch", make_states_torch)):
             times = []
             for _ in range(repeat):
                 t = time.perf_counter()
@@ -157,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     cost = Reward(features)
     objects = DEFAULT_SCENE.objects
     start, goal = problems(n, args.seed, config)
-    log(f"{n} problems; planner {config.optimizer}, {config.iterations} iterations, {config.n_inits} inits, {config.dtype}")
+    log(f"{n} problems; planner {config.optimizer}, {config.iterations} iterations, "
+        f"{config.n_inits} inits, {config.dtype}")
     plan(start[:2], goal[:2], cost, objects, config)  # warm-up
 
     one, one_wall, one_cpu = timed(lambda: plan(start[0], goal[0], cost, objects, config), repeat=3)
@@ -180,9 +187,25 @@ def main(argv: list[str] | None = None) -> int:
         maxent[dtype] = {"wall_s": round(wall, 4), "cpu_s": round(cpu, 4), "mean_cost": float(p.cost.mean())}
         log(f"{m} problems batched, {dtype}: {wall:.3f} s wall, mean cost {p.cost.mean():.4f}")
 
+    # MaxEnt-like step: the reward changes a little; replan cold vs warm-started from the last plan
+    nudged = Reward(features, {"laptop": 1.15, "proxemics": 0.85})
+    previous = plan(start[:m], goal[:m], cost, objects, config)
+    warm_cfg = dataclasses.replace(config, n_inits=1, iterations=max(config.iterations // 2, 1))
+    cold, cold_wall, cold_cpu = timed(lambda: plan(start[:m], goal[:m], nudged, objects, config))
+    warm, warm_wall, warm_cpu = timed(
+        lambda: plan(start[:m], goal[:m], nudged, objects, warm_cfg, init=previous.waypoints))
+    warm_start = {
+        "cold": {"wall_s": round(cold_wall, 4), "cpu_s": round(cold_cpu, 4), "mean_cost": float(cold.cost.mean())},
+        "warm": {"wall_s": round(warm_wall, 4), "cpu_s": round(warm_cpu, 4), "mean_cost": float(warm.cost.mean()),
+                 "n_inits": 1, "iterations": warm_cfg.iterations},
+    }
+    log(f"nudged reward, {m} problems: cold {cold_cpu:.3f} s CPU cost {cold.cost.mean():.4f}; "
+        f"warm {warm_cpu:.3f} s CPU cost {warm.cost.mean():.4f}")
+
     line = trajectory_cost(torch.tensor(upsample(straight_line(start, goal, config), config.n_upsampled)),
                            cost, objects, dataclasses.replace(config, dtype="float64")).detach().numpy()
-    shoot, shoot_wall, _ = timed(lambda: random_shooting(start, goal, cost, objects, config, n_samples=256, seed=args.seed))
+    shoot, shoot_wall, _ = timed(
+        lambda: random_shooting(start, goal, cost, objects, config, n_samples=256, seed=args.seed))
     adam_cfg = dataclasses.replace(config, optimizer="adam")
     adam, adam_wall, _ = timed(lambda: plan(start, goal, cost, objects, adam_cfg))
     long_cfg = dataclasses.replace(config, iterations=4 * config.iterations, n_inits=8, prune_at=1.0)
@@ -204,8 +227,10 @@ def main(argv: list[str] | None = None) -> int:
                   "feasible": int(batch.feasible.sum())},
         "loop": {"wall_s": round(loop_wall, 4), "cpu_s": round(loop_cpu, 4), "mean_cost": float(loop_cost.mean())},
         "speedup_batch_vs_loop": round(loop_wall / batch_wall, 2),
+        "speedup_batch_vs_loop_cpu": round(loop_cpu / batch_cpu, 2),
         "batch_vs_loop_max_cost_difference": float(np.abs(batch.cost - loop_cost).max()),
         "maxent_batch_30": maxent,
+        "maxent_warm_start_30": warm_start,
         "baselines_mean_cost": {"straight_line": float(line.mean()), "random_shooting_256": float(shoot.cost.mean()),
                                 "adam": float(adam.cost.mean()), "ours": float(batch.cost.mean()),
                                 "long_run_4x_iterations_8_inits": float(best.cost.mean())},
@@ -220,8 +245,9 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     log(f"wrote {args.out}")
-    print(json.dumps({k: result[k] for k in ("one", "batch", "loop", "speedup_batch_vs_loop", "maxent_batch_30",
-                                             "baselines_mean_cost", "ours_beats", "relative_gap_to_long_run")}, indent=1))
+    summary = ("one", "batch", "loop", "speedup_batch_vs_loop", "speedup_batch_vs_loop_cpu", "maxent_batch_30",
+               "maxent_warm_start_30", "baselines_mean_cost", "ours_beats", "relative_gap_to_long_run")
+    print(json.dumps({k: result[k] for k in summary}, indent=1))
     return 0
 
 
