@@ -1,20 +1,34 @@
-"""Online FERL pieces: deformation (Eq. 10), confidence (Eq. 12), one-feature update (Eq. 11)."""
+"""Online FERL: deformation (Eq. 10), confidence (Eq. 12), one-feature update (Eq. 11), the Alg. 3 driver."""
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
 import torch
 
+from ferl.features.ground_truth import ground_truth
+from ferl.features.training import TrainConfig, learn_feature
+from ferl.planning import PlannerConfig, plan
+from ferl.reward.linear import GroundTruthFeature, LinearReward
 from ferl.reward.online import (
     OnlineConfig,
+    OnlineFERL,
     confidence,
     deform,
     deformation_shape,
+    ee_push,
     feature_missing,
+    input_objective,
+    jsonable,
+    optimal_input,
+    optimal_inputs,
     trajectory_features,
     update_weights,
+    window,
 )
+from ferl.state import make_states
 
 OBJECTS = np.array([-0.2, -0.5, 0.6, -0.8, 0.0, 0.0])
 
@@ -87,3 +101,179 @@ def test_update_changes_only_the_feature_that_changed_most_and_stays_non_negativ
     assert np.allclose(out, [0.0, 1.0, 0.0])  # clipped at zero
     with pytest.raises(ValueError, match="theta"):
         update_weights(theta, np.zeros(2), np.zeros(2))
+
+
+# ---------------------------------------------------------------------------------------------
+# u* (Eq. 12's optimisation): exact gradients and the right minimiser
+
+
+def test_input_objective_gradient_matches_finite_differences():
+    q = _plan((0.0, 10.0))
+    u = torch.tensor(ee_push(q[20], np.array([12.0, -5.0, 3.0])), requires_grad=True)
+    feature = GroundTruthFeature("coffee")
+    qt = torch.as_tensor(q)
+    f = input_objective(u, qt, 20, 1.5, feature, OBJECTS, OnlineConfig())
+    (g,) = torch.autograd.grad(f, u)
+    eps = 1e-6
+    fd = []
+    for j in range(7):
+        e = torch.zeros(7, dtype=torch.float64)
+        e[j] = eps
+        hi = input_objective(u.detach() + e, qt, 20, 1.5, feature, OBJECTS, OnlineConfig())
+        lo = input_objective(u.detach() - e, qt, 20, 1.5, feature, OBJECTS, OnlineConfig())
+        fd.append(float(hi - lo) / (2 * eps))
+    assert np.allclose(g.numpy(), fd, rtol=1e-5, atol=1e-6)
+
+
+def test_optimal_input_is_the_closed_form_minimiser_for_a_linear_feature():
+    # phi = angle of joint 2: Phi over the window is linear in u, Phi(u) = Phi_0 + g.u with
+    # g = mu * sum(h) * e_2, so u* = penalty d g / (1 + penalty |g|^2) exactly
+    q = np.tile(np.linspace(0, 1, 15)[:, None], (1, 7))
+    cfg = OnlineConfig(mu=0.01, penalty=500.0)
+    k = 4
+    start, stop = window(k, len(q), cfg.n)
+    phi0 = q[start:stop, 2].sum()
+    target = phi0 + 0.2
+    g = np.zeros(7)
+    g[2] = cfg.mu * deformation_shape(cfg.n).sum()
+    expected = cfg.penalty * (target - phi0) * g / (1 + cfg.penalty * g @ g)
+    u = optimal_input(q, k, target, _joint_feature(2), OBJECTS, cfg, init=np.full(7, 3.0))
+    assert np.allclose(u, expected, atol=1e-6)
+    # batched over features: each problem is solved on its own
+    both = optimal_inputs(q, k, np.array([target, q[start:stop, 5].sum()]), [_joint_feature(2), _joint_feature(5)],
+                          OBJECTS, cfg, init=np.full(7, 3.0))
+    assert np.allclose(both[0], expected, atol=1e-6) and np.allclose(both[1], 0.0, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# Confidence of realistic pushes (the calibration of OnlineConfig)
+
+# a start/goal pair of the Laptop Missing task: knowing only table (10) and coffee (0), the robot
+# passes 10 cm from the laptop; the true optimum (laptop weight 10) keeps 22 cm away
+START = np.array([0.7992, 1.9935, 1.2293, 5.365, 3.7598, 3.0814, 0.1693])
+GOAL = np.array([5.0588, 1.678, 0.5837, 1.191, 1.8408, 4.8369, 3.0987])
+PLANNER = PlannerConfig(n_inits=1)
+TABLE, COFFEE = GroundTruthFeature("table"), GroundTruthFeature("coffee")
+
+
+def _plan(weights) -> np.ndarray:
+    cost = LinearReward((COFFEE, TABLE), np.asarray(weights, dtype=float)).cost
+    return plan(START, GOAL, cost, OBJECTS, PLANNER).q[0]
+
+
+def _laptop_push(q: np.ndarray) -> tuple[int, np.ndarray]:
+    """(waypoint, unit xy direction away from the laptop) two waypoints before the laptop peak."""
+    states = make_states(q, OBJECTS)
+    k = int(np.argmax(ground_truth("laptop", states, normalised=True))) - 2
+    away = np.r_[states[k + 2, 88:90] - OBJECTS[3:5], 0.0]
+    return k, away / np.linalg.norm(away)
+
+
+@pytest.mark.parametrize("newtons", [10.0, 25.0, 40.0])
+def test_a_push_away_from_the_laptop_is_explained_by_no_known_feature(newtons):
+    q = _plan((0.0, 10.0))
+    k, away = _laptop_push(q)
+    beta = confidence(q, k, ee_push(q[k], newtons * away), [TABLE, COFFEE], OBJECTS)
+    assert beta.max() < OnlineConfig().epsilon
+    assert feature_missing(beta, OnlineConfig().epsilon)
+
+
+@pytest.mark.parametrize("newtons", [10.0, 25.0, 40.0])
+def test_a_push_towards_the_table_is_explained_by_the_table_feature(newtons):
+    q = _plan((0.0, 0.0))  # a robot that does not yet care about the table
+    k, _ = _laptop_push(q)
+    beta = confidence(q, k, ee_push(q[k], np.array([0.0, 0.0, -newtons])), [TABLE, COFFEE], OBJECTS)
+    assert beta[0] > OnlineConfig().epsilon and beta[0] > beta[1]
+    assert not feature_missing(beta, OnlineConfig().epsilon)
+
+
+def test_ee_push_is_the_jacobian_transpose_of_the_force():
+    q = _plan((0.0, 10.0))[12]
+    f = np.array([3.0, -20.0, 7.0])
+    eps = 1e-6
+    jac = np.stack([(make_states(q + eps * np.eye(7)[j], OBJECTS)[88:91] - make_states(q - eps * np.eye(7)[j], OBJECTS)[88:91])
+                    / (2 * eps) for j in range(7)], axis=1)
+    assert np.allclose(ee_push(q, f), jac.T @ f, atol=1e-6)
+    with pytest.raises(ValueError, match="force"):
+        ee_push(q, np.zeros(2))
+
+
+# ---------------------------------------------------------------------------------------------
+# Alg. 3: the driver
+
+
+def _laptop_teacher(calls: list[int]):
+    """Learns a laptop feature from oracle traces (a fast, tiny setting)."""
+    from ferl.experiments.online import oracle_traces
+
+    def learn():
+        calls.append(1)
+        traces = oracle_traces("laptop", 10, seed=0, pool_size=3000)
+        return ("laptop", learn_feature(traces, "laptop", TrainConfig(space="6d-laptop", epochs=20), seed=0))
+
+    return learn
+
+
+def _min_laptop_distance(q: np.ndarray) -> float:
+    ee = make_states(q, OBJECTS)[:, 88:90]
+    return float(np.linalg.norm(ee - OBJECTS[3:5], axis=1).min())
+
+
+def test_alg3_learns_the_missing_laptop_feature_and_the_new_plan_keeps_away_from_the_laptop():
+    calls: list[int] = []
+    driver = OnlineFERL([("coffee", COFFEE), ("table", TABLE)], [0.0, 10.0], OBJECTS, START, GOAL,
+                        planner=PLANNER, learn_missing=_laptop_teacher(calls))
+    q = driver.plan()
+    k, away = _laptop_push(q)
+    indices = k + (np.arange(50) / 100 / PLANNER.dt).astype(int)  # 0.5 s at 100 Hz while the robot moves on
+    u_h = np.stack([ee_push(q[i], 25.0 * away) for i in indices])
+    decision = driver.correct(q, indices, u_h)
+    assert decision.missing and decision.names == ("coffee", "table") and calls == [1]
+    assert driver.names == ("coffee", "table", "laptop")
+    assert driver.weights[:2].tolist() == [0.0, 10.0] and driver.weights[2] > 0  # the new feature was updated
+    assert _min_laptop_distance(driver.trajectory) > _min_laptop_distance(q) + 0.1
+    events = [h["event"] for h in driver.history]
+    assert events == ["plan", "correction", "feature_added", "update", "plan"]
+    assert driver.history[3]["feature"] == "laptop" and driver.history[3]["samples_per_feature"].tolist() == [0, 0, 50]
+    json.dumps(jsonable(driver.history))  # loggable
+    assert driver.reward.names == ("coffee", "table", "laptop")
+
+
+def test_a_push_explained_by_a_known_feature_updates_it_without_learning():
+    calls: list[int] = []
+    driver = OnlineFERL([("coffee", COFFEE), ("table", TABLE)], [0.0, 0.0], OBJECTS, START, GOAL,
+                        planner=PLANNER, learn_missing=_laptop_teacher(calls))
+    q = driver.plan()
+    k, _ = _laptop_push(q)
+    decision = driver.correct(q, k, ee_push(q[k], np.array([0.0, 0.0, -25.0])))
+    assert not decision.missing and decision.best == "table" and calls == []
+    assert driver.names == ("coffee", "table") and driver.weights[1] > 0 and driver.weights[0] == 0.0
+    # the robot now keeps lower
+    assert make_states(driver.trajectory, OBJECTS)[:, 90].mean() < make_states(q, OBJECTS)[:, 90].mean()
+
+
+def test_driver_steps_and_bad_calls():
+    driver = OnlineFERL([("table", TABLE)], [1.0], OBJECTS, START, GOAL, planner=PLANNER)
+    with pytest.raises(ValueError, match="no correction"):
+        driver.apply_correction()
+    with pytest.raises(ValueError, match="continues a push"):
+        driver.observe_correction(np.zeros((41, 7)), 3, np.ones(7), estimate=False)
+    q = np.linspace(START, GOAL, 41)
+    with pytest.raises(ValueError, match="index"):
+        driver.observe_correction(q, 39, np.ones(7))  # no waypoint left to deform before the goal
+    with pytest.raises(ValueError, match="u_h"):
+        driver.observe_correction(q, 3, np.ones((4, 6)))
+    d = driver.observe_correction(q, 3, np.ones(7))
+    assert d.names == ("table",) and d.confidence.shape == (1,)
+    assert driver.observe_correction(q, [4, 4], np.ones((2, 7)), estimate=False) is None  # continues the push
+    driver.add_feature("coffee", COFFEE)
+    with pytest.raises(ValueError, match="already known"):
+        driver.add_feature("coffee", COFFEE)
+    w = driver.apply_correction()
+    assert w.shape == (2,) and w[0] == 1.0  # the push continued after coffee was learned: coffee is updated
+    with pytest.raises(ValueError, match="weights"):
+        OnlineFERL([("table", TABLE)], [-1.0], OBJECTS, START, GOAL)
+    with pytest.raises(ValueError, match="features"):
+        OnlineFERL([TABLE], [1.0], OBJECTS, START, GOAL)
+    with pytest.raises(ValueError, match="OnlineConfig.mu"):
+        OnlineConfig(mu=0.0)

@@ -1,42 +1,109 @@
-"""Online FERL from physical corrections (Sec. 5.2, Alg. 3; App. C.2).
+"""Online FERL from physical corrections (Sec. 5.2, Alg. 3; App. C.2), transport-free.
 
-A push ``u_H`` (joint torques, 7-D) at waypoint ``k`` of the current trajectory deforms it
-(Eq. 10); the robot estimates per feature how efficiently the push achieves the features of the
-deformed trajectory (confidence, Eq. 12); when no known feature explains the push (max confidence
-below epsilon) it asks for a new feature; then it updates the one weight whose feature changed
-most (Eq. 11) and replans. Weights are *cost* weights: the planner minimises ``theta . Phi``.
+Driver API (what a live service calls; everything else here is the maths behind it)::
+
+    ferl = OnlineFERL([("coffee", GroundTruthFeature("coffee")), ("table", GroundTruthFeature("table"))],
+                      weights=[0.0, 10.0], objects=scene.objects, start=q_start, goal=q_goal,
+                      learn_missing=lambda: ("laptop", learn_feature(traces, "laptop")))
+    q = ferl.plan()                                   # (T, 7) trajectory to execute
+    d = ferl.observe_correction(q, index, u_h)        # Decision: confidence per feature, missing?
+    if d.missing:
+        ferl.add_feature(*learn_missing())            # appended with weight 0
+    ferl.apply_correction()                           # Eq. 10 + Eq. 11 with the stored push
+    q = ferl.replan()                                 # optimal under the new weights
+    # or all four in one: d = ferl.correct(q, index, u_h)
+    ferl.history                                      # list of dicts, one per step (jsonable())
+
+Conventions: trajectories are (T, 7) joint angles equally spaced in time (the planner's 41
+waypoints, dt = 0.5 s); a push ``u_h`` is joint torques (7,) - e.g. J(q)^T F for a force F at the
+end effector (:func:`ee_push`) - or a sequence (m, 7) recorded at 100 Hz with the waypoint index
+of each sample. Weights are *cost* weights (the planner minimises theta . phi plus its efficiency
+term; see :mod:`ferl.reward.linear`). A feature is any object with ``forward(states (..., 97))
+-> (...)`` (differentiable torch): a :class:`~ferl.reward.linear.GroundTruthFeature` or a
+:class:`~ferl.features.learned.LearnedFeature`.
+
+The method:
+
+* Deformation (Eq. 10): tau_H = tau + mu A^-1 u_H over the ``n`` waypoints after the push, A from
+  the second-difference (acceleration) operator, shape scaled to norm sqrt(n) as in the reference.
+* Confidence (Eq. 12), per known feature i: u*_i = argmin_u ||u||^2 + penalty (Phi_i(tau_u) -
+  Phi_i(tau_H))^2 (the most efficient push achieving the same change of feature i; L-BFGS with
+  autograd gradients through the forward kinematics), and beta_i = ||u*_i||^2 / | ||u_H||^2 -
+  ||u*_i||^2 |. A feature is missing when max_i beta_i < epsilon. (The reference multiplies by
+  F / 2, F the number of features: 1 for the two features the robot starts with.)
+* Update (Eq. 11): theta_i -= alpha (Phi_i(tau_H) - Phi_i(tau)) only for the feature that changed
+  most - or, right after a feature was learned for this push, for the new feature - clipped >= 0.
+  Phi(tau) = sum of the feature over the trajectory's waypoints. A push recorded as several
+  samples (100 Hz) is used as in App. C.2 and the reference: the first sample for the
+  confidence, then one Eq. 11 step per sample, each against the trajectory that was being
+  tracked (so a longer or stronger push moves the weights further), then one replan.
+
+Calibration (``OnlineConfig`` defaults; measured on pushes of 10-40 N at the end effector,
+u_H = J^T F, along plans of the Sec. 6 tasks): see ``penalty``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 
-from ferl.state import make_states_torch
+from ferl.planning import Plan, PlannerConfig, plan
+from ferl.planning.states import fk_fast, make_states
+from ferl.reward.linear import LinearReward
 
 TorchFeature = Callable[[torch.Tensor], torch.Tensor]
-"""A state feature on raw states (..., 97) -> (...), differentiable."""
+"""A state feature on raw states (..., 97) -> (...), differentiable (or an object with ``forward``)."""
+
+LearnMissing = Callable[[], "tuple[str, Any] | None"]
+"""Hook called when a feature is missing: returns (name, feature) of a newly learned feature, or
+None when the person does not teach one (the push then updates the known features only)."""
+
+
+class InvalidCorrection(ValueError):
+    """A push, trajectory or driver call that cannot be used (the message names the field)."""
 
 
 @dataclass(frozen=True)
 class OnlineConfig:
-    """Hyper-parameters of online FERL (reference values, REFERENCE_NOTES §4)."""
+    """Hyper-parameters of online FERL (reference values, REFERENCE_NOTES §4, unless noted)."""
 
     n: int = 5
     """Length of the deformation window (waypoints after the interaction)."""
     mu: float = 0.01
-    """Deformation magnitude (rad per N m of push)."""
+    """Deformation magnitude (rad per N m of push; the reference's |alpha| = 0.01, whose sign
+    there undoes the sign of its measured torque; here u_H is the human's own torque)."""
     alpha: float = 1.0
-    """Step of the weight update, Eq. 11."""
+    """Step of the weight update, Eq. 11, per recorded sample of a push."""
     epsilon: float = 0.1
-    """Confidence threshold below which a feature is missing."""
-    penalty: float = 5000.0
-    """Weight of the feature-matching term when solving for u* (Eq. 12)."""
+    """Confidence threshold below which a feature is missing (paper: 0.1)."""
+    penalty: float = 500.0
+    """Weight of the feature-matching term when solving for u* (Eq. 12). The reference's 5000
+    (with mu = 0.01) makes every push look explained by the table or coffee feature about half
+    the time: a push of the hand moves it in every direction a little (joint space is not
+    Cartesian), and with a large penalty u* matches even those side effects. 500 keeps u* a
+    shrunk projection of the push on each feature's gradient (see the module docstring)."""
     solver_iters: int = 60
     """L-BFGS iterations for u*."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n, (int, np.integer)) or self.n < 1:
+            raise InvalidCorrection(f"OnlineConfig.n: expected a positive integer, got {self.n!r}")
+        for name in ("mu", "alpha", "epsilon", "penalty"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float, np.floating)) or not np.isfinite(v) or v < 0 or (name in ("mu", "penalty") and v == 0):
+                raise InvalidCorrection(f"OnlineConfig.{name}: expected a finite {'positive' if name in ('mu', 'penalty') else 'non-negative'} number, got {v!r}")
+        if not isinstance(self.solver_iters, (int, np.integer)) or self.solver_iters < 1:
+            raise InvalidCorrection(f"OnlineConfig.solver_iters: expected a positive integer, got {self.solver_iters!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# Eq. 10: deformation
 
 
 def deformation_shape(n: int) -> np.ndarray:
@@ -51,13 +118,20 @@ def deformation_shape(n: int) -> np.ndarray:
     return h * np.sqrt(n) / np.linalg.norm(h)
 
 
-def _check(q: np.ndarray, index: int, u_h: np.ndarray, n: int) -> None:
-    if q.ndim != 2 or q.shape[1] != 7:
-        raise ValueError(f"trajectory: expected shape (T, 7), got {q.shape}")
+def window(index: int, length: int, n: int) -> tuple[int, int]:
+    """[start, stop) of the waypoints a push at ``index`` moves: the ``n`` after it, never the goal."""
+    return index + 1, min(index + 1 + n, length - 1)
+
+
+def _check(q: np.ndarray, index: int, u_h: np.ndarray) -> None:
+    if q.ndim != 2 or q.shape[1] != 7 or len(q) < 3:
+        raise InvalidCorrection(f"trajectory: expected shape (T >= 3, 7), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise InvalidCorrection("trajectory: contains non-finite joint angles")
     if np.asarray(u_h).shape != (7,) or not np.all(np.isfinite(u_h)):
-        raise ValueError(f"u_h: expected 7 finite joint torques, got {np.asarray(u_h)!r}")
-    if not 0 <= index < len(q):
-        raise ValueError(f"index: interaction waypoint {index} outside the trajectory (0..{len(q) - 1})")
+        raise InvalidCorrection(f"u_h: expected 7 finite joint torques, got {np.asarray(u_h)!r}")
+    if not isinstance(index, (int, np.integer)) or not 0 <= index < len(q):
+        raise InvalidCorrection(f"index: interaction waypoint {index} outside the trajectory (0..{len(q) - 1})")
 
 
 def deform(q: np.ndarray | torch.Tensor, index: int, u_h: np.ndarray | torch.Tensor, config: OnlineConfig = OnlineConfig()):
@@ -67,48 +141,113 @@ def deform(q: np.ndarray | torch.Tensor, index: int, u_h: np.ndarray | torch.Ten
     the end of the trajectory, and the goal waypoint is never moved.
     """
     is_t = isinstance(q, torch.Tensor)
-    _check(q.detach().numpy() if is_t else np.asarray(q), index, (u_h.detach().numpy() if isinstance(u_h, torch.Tensor) else u_h), config.n)
-    start, stop = index + 1, min(index + 1 + config.n, len(q) - 1)
+    _check(q.detach().numpy() if is_t else np.asarray(q), index,
+           (u_h.detach().numpy() if isinstance(u_h, torch.Tensor) else u_h))
+    start, stop = window(int(index), len(q), config.n)
     h = deformation_shape(config.n)[: max(stop - start, 0)]
     if is_t:
         u = torch.as_tensor(u_h, dtype=q.dtype)
         delta = config.mu * torch.as_tensor(h, dtype=q.dtype)[:, None] * u[None, :]
-        pad = (torch.zeros(start, 7, dtype=q.dtype), delta, torch.zeros(len(q) - stop, 7, dtype=q.dtype))
+        pad = (torch.zeros(start, 7, dtype=q.dtype), delta, torch.zeros(len(q) - max(stop, start), 7, dtype=q.dtype))
         return q + torch.cat(pad)
     out = np.array(q, dtype=np.float64, copy=True)
     out[start:stop] += config.mu * h[:, None] * np.asarray(u_h, dtype=np.float64)[None, :]
     return out
 
 
-def trajectory_features(q: torch.Tensor, features: Sequence[TorchFeature], objects: np.ndarray) -> torch.Tensor:
+# ---------------------------------------------------------------------------------------------
+# Feature counts and the push of a force at the end effector
+
+
+def _call(feature: Any, states: torch.Tensor) -> torch.Tensor:
+    f = getattr(feature, "forward", feature)
+    return f(states).to(states.dtype)
+
+
+def trajectory_features(q: torch.Tensor, features: Sequence[Any], objects: np.ndarray) -> torch.Tensor:
     """Phi(tau): each state feature summed over the waypoints of (..., T, 7) trajectories -> (..., F)."""
-    states = make_states_torch(q, torch.as_tensor(objects, dtype=q.dtype))
-    return torch.stack([f(states).sum(-1) for f in features], dim=-1)
+    q = torch.as_tensor(q, dtype=torch.float64) if not isinstance(q, torch.Tensor) else q
+    states = make_states(q, torch.as_tensor(np.asarray(objects, dtype=np.float64), dtype=q.dtype))
+    return torch.stack([_call(f, states).sum(-1) for f in features], dim=-1)
 
 
-def optimal_input(
-    q: np.ndarray, index: int, target: float, feature: TorchFeature, objects: np.ndarray, config: OnlineConfig, init: np.ndarray
-) -> np.ndarray:
-    """u*_i = argmin ||u||^2 + penalty (Phi_i(deform(u)) - Phi_i(tau_H))^2, by L-BFGS from ``init``."""
-    qt = torch.as_tensor(q, dtype=torch.float64)
-    u = torch.tensor(init, dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.LBFGS([u], lr=1.0, max_iter=config.solver_iters, line_search_fn="strong_wolfe")
-
-    def closure() -> torch.Tensor:
-        opt.zero_grad()
-        phi = trajectory_features(deform(qt, index, u, config), [feature], objects)[0]
-        loss = (u**2).sum() + config.penalty * (phi - target) ** 2
-        loss.backward()
-        return loss
-
-    opt.step(closure)
-    return u.detach().numpy()
+def ee_jacobian(q: np.ndarray) -> np.ndarray:
+    """(3, 7) Jacobian of the end-effector position (link 7 origin) at one configuration (7,)."""
+    qt = torch.as_tensor(np.asarray(q, dtype=np.float64))
+    return torch.autograd.functional.jacobian(lambda x: fk_fast(x)[1][-1], qt).numpy()
 
 
-def confidence(
-    q: np.ndarray, index: int, u_h: np.ndarray, features: Sequence[TorchFeature], objects: np.ndarray,
-    config: OnlineConfig = OnlineConfig(),
-) -> np.ndarray:
+def ee_push(q: np.ndarray, force: np.ndarray) -> np.ndarray:
+    """u_H = J(q)^T F: the joint torques of a force F (3,) (N, world frame) at the end effector."""
+    f = np.asarray(force, dtype=np.float64)
+    if f.shape != (3,) or not np.all(np.isfinite(f)):
+        raise InvalidCorrection(f"force: expected 3 finite components (N), got {f!r}")
+    return ee_jacobian(q).T @ f
+
+
+# ---------------------------------------------------------------------------------------------
+# Eq. 12: confidence
+
+
+def input_objective(u: torch.Tensor, q: torch.Tensor, index: int, target: float, feature: Any,
+                    objects: np.ndarray, config: OnlineConfig) -> torch.Tensor:
+    """||u||^2 + penalty (Phi_i(deform(tau, u)) - target)^2 (the problem whose minimiser is u*_i).
+
+    Only the deformed window enters Phi_i (the rest of the trajectory is a constant), so
+    ``target`` is the *window* sum of feature i over tau_H.
+    """
+    start, stop = window(index, len(q), config.n)
+    qh = deform(q, index, u, config)[start:stop]
+    phi = trajectory_features(qh, [feature], objects)[0]
+    return (u**2).sum() + config.penalty * (phi - target) ** 2
+
+
+def optimal_inputs(q: np.ndarray, index: int, targets: np.ndarray, features: Sequence[Any], objects: np.ndarray,
+                   config: OnlineConfig, init: np.ndarray) -> np.ndarray:
+    """u*_i = argmin ||u||^2 + penalty (Phi_i(deform(u)) - Phi_i(tau_H))^2 for every feature i at once.
+
+    ``targets`` (F,) are the window sums of the features over tau_H (see :func:`input_objective`).
+    One batched L-BFGS (:func:`ferl.planning.optim.lbfgs`, one problem per feature) from ``init``
+    (the push), in units of ``|init|`` so that its step limits fit any push magnitude; the
+    gradients are exact (autograd through the deformation, the kinematics and each feature).
+    Returns (F, 7).
+    """
+    from ferl.planning.optim import lbfgs
+
+    qt = torch.as_tensor(np.asarray(q, dtype=np.float64))
+    u0 = np.asarray(init, dtype=np.float64)
+    scale = max(float(np.linalg.norm(u0)), 1e-9)
+    start, stop = window(int(index), len(qt), config.n)
+    h = torch.as_tensor(deformation_shape(config.n)[: stop - start])
+    base = qt[start:stop]
+    tgt = torch.as_tensor(np.asarray(targets, dtype=np.float64))
+    obj = torch.as_tensor(np.asarray(objects, dtype=np.float64))
+
+    def fun(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        u = x * scale  # (k, 7)
+        qh = base[None] + config.mu * h[None, :, None] * u[:, None, :]  # (k, window, 7)  Eq. 10
+        states = make_states(qh, obj)
+        out = []
+        for row, i in enumerate(idx.tolist()):
+            phi = _call(features[i], states[row]).sum()
+            out.append((u[row] ** 2).sum() + config.penalty * (phi - tgt[i]) ** 2)
+        return torch.stack(out) / scale**2
+
+    n = len(features)
+    x0 = torch.as_tensor(np.tile(u0 / scale, (n, 1)))
+    inf = torch.full((7,), float("inf"), dtype=torch.float64)
+    res = lbfgs(fun, x0, -inf, inf, config.solver_iters, max_step=0.5, first_step=0.05, tol=1e-12)
+    return res.x.numpy() * scale
+
+
+def optimal_input(q: np.ndarray, index: int, target: float, feature: Any, objects: np.ndarray,
+                  config: OnlineConfig, init: np.ndarray) -> np.ndarray:
+    """u*_i for one feature (see :func:`optimal_inputs`): (7,)."""
+    return optimal_inputs(q, index, np.array([target]), [feature], objects, config, init)[0]
+
+
+def confidence(q: np.ndarray, index: int, u_h: np.ndarray, features: Sequence[Any], objects: np.ndarray,
+               config: OnlineConfig = OnlineConfig()) -> np.ndarray:
     """beta_i = ||u*_i||^2 / | ||u_H||^2 - ||u*_i||^2 | per feature.  # Eq. 12
 
     High when the push is (nearly) the most efficient way to change feature i as much as it did;
@@ -116,15 +255,19 @@ def confidence(
     """
     q = np.asarray(q, dtype=np.float64)
     u_h = np.asarray(u_h, dtype=np.float64)
-    q_h = torch.as_tensor(deform(q, index, u_h, config))
-    targets = trajectory_features(q_h, features, objects).detach().numpy()
+    _check(q, index, u_h)
+    start, stop = window(int(index), len(q), config.n)
+    if stop <= start:
+        raise InvalidCorrection(f"index: a push at waypoint {index} of {len(q)} leaves no waypoint to deform")
+    if not features:
+        return np.zeros(0)
+    with torch.no_grad():
+        q_h = torch.as_tensor(deform(q, int(index), u_h, config)[start:stop])
+        targets = trajectory_features(q_h, features, objects).numpy()
+    u_star = optimal_inputs(q, int(index), targets, features, objects, config, init=u_h)
     norm_h = float(u_h @ u_h)
-    betas = []
-    for feature, target in zip(features, targets):
-        u_star = optimal_input(q, index, float(target), feature, objects, config, init=u_h)
-        norm_star = float(u_star @ u_star)
-        betas.append(norm_star / max(abs(norm_h - norm_star), 1e-12))
-    return np.array(betas)
+    norm_star = (u_star**2).sum(1)
+    return norm_star / np.maximum(np.abs(norm_h - norm_star), 1e-12)
 
 
 def feature_missing(beta: np.ndarray, epsilon: float = 0.1) -> bool:
@@ -132,12 +275,266 @@ def feature_missing(beta: np.ndarray, epsilon: float = 0.1) -> bool:
     return bool(np.max(beta) < epsilon) if len(beta) else True
 
 
-def update_weights(theta: np.ndarray, phi_h: np.ndarray, phi: np.ndarray, alpha: float = 1.0) -> np.ndarray:
-    """theta' = theta - alpha (Phi(tau_H) - Phi(tau)) on the feature that changed most, clipped >= 0.  # Eq. 11"""
+# ---------------------------------------------------------------------------------------------
+# Eq. 11: one-feature update
+
+
+def update_weights(theta: np.ndarray, phi_h: np.ndarray, phi: np.ndarray, alpha: float = 1.0,
+                   index: int | None = None) -> np.ndarray:
+    """theta' = theta - alpha (Phi(tau_H) - Phi(tau)) on one feature, clipped >= 0.  # Eq. 11
+
+    The feature is the one that changed most, or ``index`` when given (the newly learned one).
+    """
     theta, diff = np.asarray(theta, dtype=np.float64), np.asarray(phi_h, dtype=np.float64) - np.asarray(phi, dtype=np.float64)
     if theta.shape != diff.shape:
         raise ValueError(f"theta: shape {theta.shape} does not match the feature difference {diff.shape}")
-    i = int(np.argmax(np.abs(diff)))
+    i = int(np.argmax(np.abs(diff))) if index is None else int(index)
+    if not 0 <= i < len(theta):
+        raise ValueError(f"index: feature {i} outside 0..{len(theta) - 1}")
     out = theta.copy()
     out[i] = max(0.0, out[i] - alpha * diff[i])
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Corrections and decisions
+
+
+@dataclass(frozen=True)
+class Correction:
+    """One physical correction: the trajectory being tracked and the recorded deviations."""
+
+    q: np.ndarray
+    """(T, 7) the trajectory the robot was tracking when pushed."""
+    indices: np.ndarray
+    """(m,) waypoint of each recorded sample (the waypoint just passed at the sample's time)."""
+    u_h: np.ndarray
+    """(m, 7) joint torques of each sample (100 Hz); the first is used for the confidence."""
+    objects: np.ndarray
+    """(6,) object centres."""
+
+    @classmethod
+    def of(cls, q: np.ndarray, index: int | Sequence[int], u_h: np.ndarray, objects: np.ndarray) -> "Correction":
+        """Validated correction from one sample (index int, u_h (7,)) or several ((m,), (m, 7))."""
+        q = np.array(q, dtype=np.float64)
+        u = np.atleast_2d(np.array(u_h, dtype=np.float64))
+        idx = np.atleast_1d(np.asarray(index))
+        if u.ndim != 2 or u.shape[1] != 7 or len(u) == 0:
+            raise InvalidCorrection(f"u_h: expected joint torques (7,) or (m, 7), got shape {np.shape(u_h)}")
+        if idx.shape == (1,) and len(u) > 1:
+            idx = np.full(len(u), idx[0])
+        if idx.shape != (len(u),) or not np.issubdtype(idx.dtype, np.integer):
+            raise InvalidCorrection(f"index: expected an integer waypoint or one per sample ({len(u)}), got {index!r}")
+        for i, ui in zip(idx, u):
+            _check(q, int(i), ui)
+        if idx[0] >= len(q) - 2:
+            raise InvalidCorrection(f"index: a push at waypoint {int(idx[0])} of {len(q)} leaves no waypoint to deform")
+        obj = np.array(objects, dtype=np.float64)
+        if obj.shape != (6,) or not np.all(np.isfinite(obj)):
+            raise InvalidCorrection(f"objects: expected 6 finite numbers, got {obj!r}")
+        return cls(q, idx.astype(np.int64), u, obj)
+
+    def deformed(self, config: OnlineConfig) -> np.ndarray:
+        """(m, T, 7) the trajectory deformed by each sample (Eq. 10)."""
+        return np.stack([deform(self.q, int(i), u, config) for i, u in zip(self.indices, self.u_h)])
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the robot concluded about a push."""
+
+    names: tuple[str, ...]
+    """The features known when the push arrived."""
+    confidence: np.ndarray
+    """(F,) beta per known feature (Eq. 12)."""
+    epsilon: float
+    missing: bool
+    """max beta < epsilon: no known feature explains the push."""
+
+    @property
+    def best(self) -> str | None:
+        """The feature that explains the push best (None without features)."""
+        return self.names[int(np.argmax(self.confidence))] if len(self.names) else None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"confidence": dict(zip(self.names, map(float, self.confidence))), "epsilon": self.epsilon,
+                "missing": self.missing, "best": self.best}
+
+
+def jsonable(value: Any) -> Any:
+    """``value`` with numpy arrays and scalars turned into lists and floats (for JSON logs)."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# Alg. 3
+
+
+@dataclass
+class OnlineFERL:
+    """Alg. 3 as a small state machine: features, weights, current trajectory, a pending push.
+
+    Frozen settings (``config``, ``planner``, the task's ``start``/``goal``/``objects``) and
+    mutable state (``names``, ``features``, ``weights``, ``trajectory``, ``history``). See the
+    module docstring for the call sequence. ``learn_missing`` is only used by :meth:`correct`.
+    """
+
+    features: list[tuple[str, Any]]
+    """Initial (name, feature) pairs; becomes the list of features (see :attr:`names`)."""
+    weights: np.ndarray
+    """(F,) cost weights theta."""
+    objects: np.ndarray
+    start: np.ndarray
+    goal: np.ndarray
+    config: OnlineConfig = field(default_factory=OnlineConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    learn_missing: LearnMissing | None = None
+    trajectory: np.ndarray | None = None
+    """(T, 7) the last planned trajectory."""
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        pairs = list(self.features)
+        for i, p in enumerate(pairs):
+            if not (isinstance(p, tuple) and len(p) == 2 and isinstance(p[0], str)):
+                raise InvalidCorrection(f"features[{i}]: expected a (name, feature) pair, got {p!r}")
+            if not callable(getattr(p[1], "forward", None)):
+                raise InvalidCorrection(f"features[{i}]: {type(p[1]).__name__} has no forward(states)")
+        self.features = pairs
+        w = np.array(self.weights, dtype=np.float64).reshape(-1)
+        if w.shape != (len(pairs),) or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise InvalidCorrection(f"weights: expected {len(pairs)} finite non-negative cost weights, got {self.weights!r}")
+        self.weights = w
+        for name, n in (("objects", 6), ("start", 7), ("goal", 7)):
+            v = np.array(getattr(self, name), dtype=np.float64)
+            if v.shape != (n,) or not np.all(np.isfinite(v)):
+                raise InvalidCorrection(f"{name}: expected {n} finite numbers, got {getattr(self, name)!r}")
+            setattr(self, name, v)
+        self._pending: Correction | None = None
+        self._push_features: int | None = None  # number of features when the current push began
+
+    # ---- state -----------------------------------------------------------------------------
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(n for n, _ in self.features)
+
+    @property
+    def reward(self) -> LinearReward:
+        """The current linear reward (cost weights over the current features)."""
+        if not self.features:
+            raise InvalidCorrection("reward: no features yet")
+        return LinearReward(tuple(f for _, f in self.features), self.weights, self.objects,
+                            {"learner": "online_ferl", "names": list(self.names)})
+
+    def _cost(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        if not self.features or not np.any(self.weights):
+            return lambda states: states.new_zeros(states.shape[:-1])
+        return self.reward.cost
+
+    def _log(self, event: str, **data: Any) -> None:
+        self.history.append({"step": len(self.history), "event": event, **data})
+
+    # ---- Alg. 3 steps ----------------------------------------------------------------------
+    def plan(self, start: np.ndarray | None = None, goal: np.ndarray | None = None) -> np.ndarray:
+        """Plan the trajectory optimal under the current weights (from ``start``, default the task's)."""
+        s = self.start if start is None else np.asarray(start, dtype=np.float64)
+        g = self.goal if goal is None else np.asarray(goal, dtype=np.float64)
+        p: Plan = plan(s, g, self._cost(), self.objects, self.planner)
+        self.trajectory = p.q[0].copy()
+        self._log("plan", q=self.trajectory.copy(), weights=self.weights.copy(), names=list(self.names),
+                  cost=float(p.cost[0]))
+        return self.trajectory.copy()
+
+    def observe_correction(self, q: np.ndarray, index: int | Sequence[int], u_h: np.ndarray,
+                           estimate: bool = True) -> Decision | None:
+        """Store a push on trajectory ``q``; estimate the confidence of each feature (Eq. 12).
+
+        ``estimate=False``: the samples continue the push observed last (recorded after the robot
+        replanned during it, as the reference does at every sample); no confidence is estimated
+        and the update goes to the same feature if one was learned for this push.
+        """
+        c = Correction.of(q, index, u_h, self.objects)
+        if not estimate:
+            if self._push_features is None:
+                raise InvalidCorrection("observe_correction: estimate=False continues a push, but none was observed")
+            self._pending = c
+            self._log("correction", index=c.indices.copy(), u_h=c.u_h.copy(), q=c.q.copy(), continued=True)
+            return None
+        beta = confidence(c.q, int(c.indices[0]), c.u_h[0], [f for _, f in self.features], self.objects, self.config)
+        d = Decision(self.names, beta, float(self.config.epsilon), feature_missing(beta, self.config.epsilon))
+        self._pending, self._push_features = c, len(self.features)
+        self._log("correction", index=c.indices.copy(), u_h=c.u_h.copy(), q=c.q.copy(), continued=False, **d.to_dict())
+        return d
+
+    def add_feature(self, name: str, feature: Any) -> None:
+        """Append a (learned) feature with weight 0."""
+        if not isinstance(name, str) or not name:
+            raise InvalidCorrection(f"name: expected a non-empty string, got {name!r}")
+        if name in self.names:
+            raise InvalidCorrection(f"name: a feature called {name!r} is already known")
+        if not callable(getattr(feature, "forward", None)):
+            raise InvalidCorrection(f"feature: {type(feature).__name__} has no forward(states)")
+        self.features.append((name, feature))
+        self.weights = np.append(self.weights, 0.0)
+        self._log("feature_added", name=name, names=list(self.names), weights=self.weights.copy())
+
+    def apply_correction(self) -> np.ndarray:
+        """Eq. 10 + Eq. 11 with the stored push, one step per recorded sample; returns the new weights.
+
+        If features were added since the push was observed, the newest one is updated (the push
+        was about it); otherwise, per sample, the feature whose count changed most.
+        """
+        c = self._pending
+        if c is None:
+            raise InvalidCorrection("apply_correction: no correction observed (call observe_correction first)")
+        feats = [f for _, f in self.features]
+        with torch.no_grad():
+            phi = trajectory_features(torch.as_tensor(c.q), feats, c.objects).numpy()
+            deformed = c.deformed(self.config)
+            phi_h = trajectory_features(torch.as_tensor(deformed), feats, c.objects).numpy()  # (m, F)
+        forced = len(self.features) - 1 if len(self.features) > (self._push_features or 0) else None
+        before = self.weights.copy()
+        theta = before
+        updated = []
+        for sample in phi_h:
+            theta = update_weights(theta, sample, phi, self.config.alpha, forced)
+            updated.append(int(np.argmax(np.abs(sample - phi))) if forced is None else forced)
+        self.weights = theta
+        self._pending = None
+        counts = np.bincount(updated, minlength=len(self.features))
+        self._log("update", names=list(self.names), delta_phi=(phi_h - phi).mean(0), feature=self.names[int(np.argmax(counts))],
+                  samples_per_feature=counts, weights_before=before, weights=self.weights.copy(),
+                  q_deformed=deformed[0])
+        return self.weights.copy()
+
+    def replan(self, start: np.ndarray | None = None) -> np.ndarray:
+        """Replan under the new weights (from ``start``, default the task's start)."""
+        return self.plan(start)
+
+    def correct(self, q: np.ndarray, index: int | Sequence[int], u_h: np.ndarray,
+                start: np.ndarray | None = None) -> Decision:
+        """The body of Alg. 3 for one push: confidence; if no feature explains it and a
+        ``learn_missing`` hook is set, learn a feature and add it; update; replan."""
+        d = self.observe_correction(q, index, u_h)
+        if d.missing and self.learn_missing is not None:
+            taught = self.learn_missing()
+            if taught is not None:
+                self.add_feature(*taught)
+        self.apply_correction()
+        self.replan(start)
+        return d
+
+
+__all__ = [
+    "Correction", "Decision", "InvalidCorrection", "OnlineConfig", "OnlineFERL", "confidence", "deform",
+    "deformation_shape", "ee_jacobian", "ee_push", "feature_missing", "input_objective", "jsonable",
+    "optimal_input", "trajectory_features", "update_weights", "window",
+]

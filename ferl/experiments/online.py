@@ -1,0 +1,844 @@
+"""``ferl experiment online``: online FERL from simulated physical corrections vs deep ME-IRL (Sec. 6.1).
+
+Tasks (true cost weights (0, 10, 10) over (coffee, known, unknown), normalised ground-truth
+features, cost convention of :mod:`ferl.reward.linear`; default scene):
+
+* *Laptop Missing*: known table, unknown laptop;
+* *Table Missing*: known laptop, unknown table;
+* *Proxemics Missing*: known table, unknown proxemics.
+
+**Online FERL** (Alg. 3, :class:`ferl.reward.online.OnlineFERL`) per (task, seed, N): the robot
+starts with (coffee, known) at their true weights (0, 10) and a start/goal pair where its plan is
+clearly worse under the true reward than the true optimum (picked per seed from candidates focused
+on the unknown feature). A simulated person (:class:`SimulatedHuman`) pushes the end effector
+during execution while the plan's true cost exceeds the optimum's by more than ``tolerance``:
+at the waypoint before the plan's peak of the unknown feature, a constant force of U(10, 40) N
+along minus the unknown feature's gradient at the end effector (away from the laptop, down to the
+table, away from the person), for U(0.5, 1) s, recorded at 100 Hz as joint torques J^T F. If the
+confidence (Eq. 12) says no known feature explains the push, the person teaches the unknown
+feature with N traces (once): learned by Alg. 1 and appended with weight 0; then the push updates
+the weights (Eq. 11) and the robot replans; at most ``max_corrections`` pushes.
+
+**Deep ME-IRL** (:mod:`ferl.reward.deep_maxent`, 2 x 128 on the 27-D raw state with the known
+features (coffee, known) concatenated before the last linear + softplus layer) per (task, seed, N)
+from N demonstrations optimal under the true reward, for random start/goal pairs focused on the
+three features in turn.
+
+Traces: a pool of ``trace_pool`` (20, as the published data) simulated expert traces per unknown
+feature (:func:`ferl.teach.expert.expert_traces`), cached on disk (``--cache``); run (seed, N) uses
+the first N of a seeded permutation of the pool. Metrics (:mod:`ferl.metrics`): Reward Accuracy
+for every run; Behavior Accuracy and Test Probability at N = ``n_full`` on test start/goal pairs
+shared by all tasks. Output (``--out``): ``results.json`` (config, seeds, every number per run,
+every push and confidence, summaries, timings) and PNG figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import hashlib
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from ferl.features.traces import FeatureTrace
+from ferl.features.training import TrainConfig, learn_feature
+from ferl.metrics import behavior_ratios, normalised_trajectory_rewards, reward_accuracy, sample_trajectories, test_probability
+from ferl.planning import PlannerConfig, plan, trajectory_cost
+from ferl.reward.deep_maxent import DeepMaxEntConfig, DeepMaxEntProblem, deep_maxent_many
+from ferl.reward.demos import expert_demos, sample_start_goal
+from ferl.reward.linear import GroundTruthFeature, LinearReward
+from ferl.reward.online import OnlineConfig, OnlineFERL, ee_push, jsonable
+from ferl.state import EE_POSITION, make_states
+from ferl.world.sampling import sample_realistic_configs, test_states
+from ferl.world.scene import DEFAULT_SCENE, Scene
+
+TASKS: dict[str, tuple[str, str]] = {
+    "laptop": ("table", "laptop"),
+    "table": ("laptop", "table"),
+    "proxemics": ("table", "proxemics"),
+}
+"""task -> (known feature, unknown feature)."""
+TITLES = {"laptop": "Laptop Missing", "table": "Table Missing", "proxemics": "Proxemics Missing"}
+METHODS = ("ferl", "meirl")
+TEACHERS = ("expert", "oracle")
+Progress = Callable[[str], None]
+
+
+def stderr_progress(line: str) -> None:
+    print(f"[online] {line}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration
+
+
+@dataclass(frozen=True)
+class HumanConfig:
+    """The simulated person who corrects the robot (one feature at a time, as people do)."""
+
+    stiffness: float = 150.0
+    """Push force per metre of the gap to the true optimum along the push direction (N/m)."""
+    force: tuple[float, float] = (10.0, 40.0)
+    """A push starts when the force would reach the first value (N); the force is capped at the second."""
+    stop_force: float = 5.0
+    """The push ends when the force would fall below this (N): the plan is where the person wants it."""
+    duration: tuple[float, float] = (0.5, 1.0)
+    """Range of the push duration (s), drawn uniformly per push."""
+    rate: float = 100.0
+    """Recording rate of the deviations (Hz)."""
+    chunk_s: float = 0.25
+    """The robot updates and replans every ``chunk_s`` of a push (the reference: every sample)."""
+    max_corrections: int = 3
+    """Pushes per task at most."""
+    tolerance: float = 0.05
+    """The person stops correcting when the plan's true cost is within this fraction of the optimum's."""
+    lead: int = 2
+    """The push starts this many waypoints before where the plan deviates most (the deformation is
+    largest on the second waypoint after the push)."""
+
+    def __post_init__(self) -> None:
+        for name in ("force", "duration"):
+            lo, hi = getattr(self, name)
+            if not (0 < lo <= hi and math.isfinite(hi)):
+                raise ValueError(f"HumanConfig.{name}: expected 0 < low <= high, got {getattr(self, name)!r}")
+        for name in ("stiffness", "rate", "chunk_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"HumanConfig.{name}: expected a positive number, got {getattr(self, name)!r}")
+        if not (self.max_corrections >= 1 and self.tolerance >= 0 and self.lead >= 0 and self.stop_force >= 0):
+            raise ValueError(f"HumanConfig: expected max_corrections >= 1, tolerance, lead, stop_force >= 0, got {self!r}")
+
+
+@dataclass(frozen=True)
+class OnlineExperimentConfig:
+    """Settings of the online experiment (defaults: the full run)."""
+
+    tasks: tuple[str, ...] = ("laptop", "table", "proxemics")
+    true_weights: tuple[float, float, float] = (0.0, 10.0, 10.0)
+    """Cost weights over (coffee, known, unknown), the paper's r_true."""
+    n_values: tuple[int, ...] = tuple(range(1, 11))
+    """N: traces (FERL) / demonstrations (ME-IRL) of the Reward Accuracy sweep."""
+    n_full: int = 10
+    """N of the Behavior Accuracy / Test Probability runs (must be in ``n_values``)."""
+    seeds: tuple[int, ...] = tuple(range(10))
+    seed_base: int = 2022
+    teacher: str = "expert"
+    """``expert``: simulated expert traces (:mod:`ferl.teach.expert`); ``oracle``: states of random
+    configurations in decreasing order of the true feature (perfect labels, no motion; tests)."""
+    trace_pool: int = 20
+    """Traces per unknown feature that the runs draw from."""
+    pair_candidates: int = 12
+    """Start/goal candidates per (task, seed) for the online task."""
+    n_test_states: int = 10000
+    n_test_pairs: int = 100
+    n_test_samples: int = 100
+    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(n_inits=1))
+    """One planner for the robot, demonstrations, D^w and evaluation (TrajOpt-like: one
+    straight-line initialisation, 50 iterations)."""
+    online: OnlineConfig = field(default_factory=OnlineConfig)
+    human: HumanConfig = field(default_factory=HumanConfig)
+    deep: DeepMaxEntConfig = field(default_factory=DeepMaxEntConfig)
+    """Deep ME-IRL settings; its planner is replaced by ``planner``."""
+    features: TrainConfig = field(default_factory=lambda: TrainConfig(space="27d"))
+    """Feature learning (App. C.1) on the 27-D Euclidean subspace."""
+    quick: bool = False
+
+    def __post_init__(self) -> None:
+        for t in self.tasks:
+            if t not in TASKS:
+                raise ValueError(f"OnlineExperimentConfig.tasks: unknown task {t!r}; known: {sorted(TASKS)}")
+        if not self.tasks:
+            raise ValueError("OnlineExperimentConfig.tasks: expected at least one task")
+        if not self.n_values or any(int(n) < 1 for n in self.n_values):
+            raise ValueError(f"OnlineExperimentConfig.n_values: expected positive integers, got {self.n_values!r}")
+        if self.n_full not in self.n_values:
+            raise ValueError(f"OnlineExperimentConfig.n_full: must be one of n_values {self.n_values}, got {self.n_full}")
+        if max(self.n_values) > self.trace_pool:
+            raise ValueError(f"OnlineExperimentConfig.trace_pool: {self.trace_pool} traces cannot give N = {max(self.n_values)}")
+        if not self.seeds:
+            raise ValueError("OnlineExperimentConfig.seeds: expected at least one seed")
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"OnlineExperimentConfig.teacher: expected one of {TEACHERS}, got {self.teacher!r}")
+        for name in ("n_test_states", "n_test_pairs", "n_test_samples", "pair_candidates"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"OnlineExperimentConfig.{name}: expected a positive integer, got {getattr(self, name)!r}")
+        if len(self.true_weights) != 3 or any(w < 0 for w in self.true_weights):
+            raise ValueError(f"OnlineExperimentConfig.true_weights: expected 3 non-negative weights, got {self.true_weights!r}")
+        object.__setattr__(self, "deep", dataclasses.replace(self.deep, planner=self.planner))
+
+    @classmethod
+    def quick_config(cls) -> "OnlineExperimentConfig":
+        """A smoke version (well under a minute): one task, two seeds, oracle traces, tiny settings."""
+        planner = PlannerConfig(n_inits=1, iterations=15)
+        return cls(tasks=("laptop",), n_values=(1, 3), n_full=3, seeds=(0, 1), teacher="oracle", trace_pool=4,
+                   pair_candidates=4, n_test_states=500, n_test_pairs=3, n_test_samples=3, planner=planner,
+                   online=OnlineConfig(solver_iters=20), human=HumanConfig(max_corrections=2),
+                   deep=DeepMaxEntConfig(iterations=3), features=TrainConfig(space="27d", epochs=5), quick=True)
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable(asdict(self))
+
+
+def derived_seed(config: OnlineExperimentConfig, *key: int) -> int:
+    """A seed for one purpose and run, from ``seed_base`` and integer keys."""
+    return int(np.random.SeedSequence([config.seed_base, *[int(k) for k in key]]).generate_state(1)[0])
+
+
+def task_features(task: str) -> tuple[str, str, str]:
+    known, unknown = TASKS[task]
+    return ("coffee", known, unknown)
+
+
+def true_reward(task: str, config: OnlineExperimentConfig) -> LinearReward:
+    return LinearReward.ground_truth(task_features(task), config.true_weights, objects=DEFAULT_SCENE.objects,
+                                     info={"learner": "ground_truth", "task": task})
+
+
+# ---------------------------------------------------------------------------------------------
+# Teachers: trace pools
+
+
+def oracle_traces(feature: str, n: int, seed: int, scene: Scene = DEFAULT_SCENE,
+                  states_per_trace: tuple[int, int] = (20, 30), pool_size: int = 6000) -> list[FeatureTrace]:
+    """``n`` traces of perfectly ordered states: random realistic configurations sorted by the true
+    (normalised) feature, each from one of the highest 2 % down to one of the lowest 10 %.
+
+    An idealised teacher (exact ordering, no kinesthetic motion) for tests and smoke runs.
+    """
+    from ferl.features.ground_truth import ground_truth
+
+    rng = np.random.default_rng([int(seed), 17])
+    states = make_states(sample_realistic_configs(pool_size, rng, scene), scene.objects)
+    v = ground_truth(feature, states, normalised=True)
+    order = np.argsort(-v, kind="stable")
+    top, bottom = order[: max(1, len(v) // 50)], order[-max(1, len(v) // 10):]
+    out = []
+    for i in range(int(n)):
+        m = int(rng.integers(states_per_trace[0], states_per_trace[1] + 1))
+        hi, lo = int(rng.choice(top)), int(rng.choice(bottom))
+        between = np.flatnonzero((v < v[hi]) & (v > v[lo]))
+        mid = rng.choice(between, size=min(m - 2, len(between)), replace=False)
+        idx = np.r_[hi, mid, lo]
+        idx = idx[np.argsort(-v[idx], kind="stable")]
+        out.append(FeatureTrace(states[idx], feature=feature, name=f"oracle_{feature}_s{seed}_{i:03d}",
+                                provenance={"teacher": "oracle", "seed": int(seed), "index": i}))
+    return out
+
+
+def trace_pool(feature: str, config: OnlineExperimentConfig, progress: Progress,
+               cache: Path | None) -> list[FeatureTrace]:
+    """The pool of traces of ``feature`` (from the cache when it holds them)."""
+    from ferl.io.format import load_traces, save_trace
+
+    seed = derived_seed(config, 3, ["table", "laptop", "proxemics"].index(feature))
+    key = hashlib.sha1(json.dumps([config.teacher, feature, seed, config.trace_pool]).encode()).hexdigest()[:10]
+    folder = None if cache is None else cache / f"{config.teacher}_{feature}_{key}"
+    if folder is not None and folder.is_dir():
+        traces = load_traces(folder)
+        if len(traces) == config.trace_pool:
+            progress(f"traces: {len(traces)} {feature} traces from the cache {folder}")
+            return sorted(traces, key=lambda t: t.name)
+    t0 = time.perf_counter()
+    if config.teacher == "expert":
+        from ferl.teach.expert import expert_traces
+
+        traces = expert_traces(feature, config.trace_pool, seed=seed, scene=DEFAULT_SCENE)
+    else:
+        traces = oracle_traces(feature, config.trace_pool, seed, DEFAULT_SCENE)
+    progress(f"traces: {len(traces)} {config.teacher} {feature} traces in {time.perf_counter() - t0:.1f} s")
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+        for i, t in enumerate(traces):
+            save_trace(folder / f"{i:03d}.npz", t)
+    return traces
+
+
+# ---------------------------------------------------------------------------------------------
+# The simulated person
+
+
+@dataclass(frozen=True)
+class Push:
+    """A push in progress: where it started, its direction and duration."""
+
+    waypoint: int
+    """Waypoint just passed when the push starts."""
+    direction: np.ndarray
+    """(3,) unit force direction: minus the unknown feature's gradient at the end effector."""
+    duration_s: float
+
+
+@dataclass
+class SimulatedHuman:
+    """Pushes the end effector as the true reward dictates, one feature (the unknown one) at a time.
+
+    The person compares the robot's plan with the true optimum ``optimum_q`` waypoint by waypoint:
+    they push where the plan shows the unknown feature in excess of the optimum (a waypoint drawn
+    with probability proportional to the excess), along minus the feature's gradient at the end
+    effector (away from the laptop / the person, down to the table), with a force proportional to
+    the excess in metres (a spring, ``stiffness``; capped), re-evaluated against every replanned
+    trajectory during the push, until the plan is there or the push's duration is over. They stop
+    correcting once the plan's true cost is within ``tolerance`` of the optimum's.
+    """
+
+    truth: LinearReward
+    unknown: GroundTruthFeature
+    optimum_q: np.ndarray
+    """(T, 7) the true-optimal trajectory of the task."""
+    optimum_cost: float
+    objects: np.ndarray
+    planner: PlannerConfig
+    config: HumanConfig
+    rng: np.random.Generator
+
+    def __post_init__(self) -> None:
+        st = torch.as_tensor(make_states(self.optimum_q, self.objects))
+        self._opt_ee = st[:, EE_POSITION].numpy()
+        with torch.no_grad():
+            self._opt_phi = self.unknown.forward(st).numpy()
+
+    def true_cost(self, q: np.ndarray) -> float:
+        with torch.no_grad():
+            return float(trajectory_cost(torch.as_tensor(q)[None], self.truth.cost, self.objects, self.planner)[0])
+
+    def excess(self, q: np.ndarray) -> float:
+        """(true cost of q - optimum) / |optimum|: how much worse the plan is than the optimum."""
+        return (self.true_cost(q) - self.optimum_cost) / max(abs(self.optimum_cost), 1e-9)
+
+    def satisfied(self, q: np.ndarray) -> bool:
+        return self.excess(q) <= self.config.tolerance
+
+    def _value_grad(self, q: np.ndarray, i: int) -> tuple[float, np.ndarray]:
+        """The unknown feature at waypoint i of plan q and its gradient with respect to the EE position."""
+        s = torch.as_tensor(make_states(q[i], self.objects)).requires_grad_(True)
+        v = self.unknown.forward(s)
+        v.backward()
+        return float(v.detach()), s.grad[EE_POSITION].numpy()
+
+    def _force(self, q: np.ndarray, waypoint: int) -> float:
+        """Spring force (N, uncapped) at the waypoint the deformation moves most: stiffness times
+        the distance (m, to first order) by which the end effector would have to move down the
+        feature's gradient to show no more of it than the true optimum there."""
+        i = min(waypoint + 2, len(q) - 2)
+        v, grad = self._value_grad(q, i)
+        norm = float(np.linalg.norm(grad))
+        if not norm > 0:
+            return 0.0
+        return self.config.stiffness * max(v - float(self._opt_phi[i]), 0.0) / norm
+
+    def begin(self, q: np.ndarray) -> Push | None:
+        """Start a push on plan ``q`` where it shows the unknown feature in excess of the optimum
+        (a waypoint drawn with probability proportional to the excess), or None."""
+        st = torch.as_tensor(make_states(q, self.objects))
+        with torch.no_grad():
+            v = self.unknown.forward(st).numpy()
+        last = len(q) - 3  # a push must leave a waypoint to deform before the goal
+        excess = np.clip((v - self._opt_phi)[1:last + 3], 0.0, None)  # waypoints the push would move
+        if not excess.sum() > 0:
+            return None
+        target = int(self.rng.choice(len(excess), p=excess / excess.sum())) + 1
+        waypoint = int(np.clip(target - self.config.lead, 0, last))
+        _, grad = self._value_grad(q, min(waypoint + 2, len(q) - 2))
+        if not np.linalg.norm(grad) > 0 or self._force(q, waypoint) < self.config.force[0]:
+            return None
+        return Push(waypoint, -grad / np.linalg.norm(grad), float(self.rng.uniform(*self.config.duration)))
+
+    def samples(self, q: np.ndarray, push: Push, t0: float, dt: float) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """(waypoints (m,), joint torques (m, 7), force N) recorded from ``t0`` s into the push for one
+        chunk, against the current plan ``q``; None when the push is over."""
+        if t0 >= push.duration_s - 1e-9:
+            return None
+        t = t0 + np.arange(int(round(min(self.config.chunk_s, push.duration_s - t0) * self.config.rate))) / self.config.rate
+        if len(t) == 0:
+            return None
+        last = len(q) - 3
+        indices = np.minimum(push.waypoint + np.floor(t / dt).astype(int), last)
+        f = self._force(q, int(indices[0]))
+        if f < self.config.stop_force:
+            return None
+        force = min(f, self.config.force[1]) * push.direction
+        return indices, np.stack([ee_push(q[i], force) for i in indices]), float(min(f, self.config.force[1]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Tasks and the online runs
+
+
+@dataclass(frozen=True)
+class OnlineTask:
+    """The start/goal pair of one (task, seed) and its reference costs."""
+
+    start: np.ndarray
+    goal: np.ndarray
+    optimum_q: np.ndarray
+    """(T, 7) the true-optimal trajectory."""
+    optimum_cost: float
+    initial_excess: float
+    """How much worse (relative true cost) the plan under the known features is than the optimum."""
+
+
+def make_online_tasks(task: str, config: OnlineExperimentConfig) -> dict[int, OnlineTask]:
+    """Per seed: among ``pair_candidates`` pairs focused on the unknown feature, the one where the
+    robot's initial plan is worst relative to the true optimum (two planner calls for all seeds)."""
+    truth = true_reward(task, config)
+    initial = LinearReward(truth.features[:2], np.asarray(config.true_weights[:2]), truth.objects)
+    t_idx = list(TASKS).index(task)
+    starts, goals = [], []
+    for s in config.seeds:
+        rng = np.random.default_rng(derived_seed(config, 1, t_idx, s))
+        a, b = sample_start_goal(config.pair_candidates, rng, DEFAULT_SCENE, focus=[truth.features[2]])
+        starts.append(a)
+        goals.append(b)
+    a, b = np.concatenate(starts), np.concatenate(goals)
+    opt = plan(a, b, truth.cost, truth.objects, config.planner)
+    ini = plan(a, b, initial.cost, truth.objects, config.planner)
+    with torch.no_grad():
+        ini_true = trajectory_cost(torch.as_tensor(ini.q), truth.cost, truth.objects, config.planner).numpy()
+    excess = (ini_true - opt.cost) / np.maximum(np.abs(opt.cost), 1e-9)
+    out = {}
+    for j, s in enumerate(config.seeds):
+        rows = np.arange(j * config.pair_candidates, (j + 1) * config.pair_candidates)
+        best = int(rows[np.argmax(excess[rows])])
+        out[s] = OnlineTask(a[best], b[best], opt.q[best].copy(), float(opt.cost[best]), float(excess[best]))
+    return out
+
+
+def correct_once(driver: OnlineFERL, human: SimulatedHuman, q: np.ndarray, push: Push,
+                 first: tuple[np.ndarray, np.ndarray, float], decision: Any, learn: Callable[[], Any],
+                 dt: float) -> tuple[np.ndarray, dict[str, Any]]:
+    """Finish one push whose first chunk ``first`` was observed with ``decision``: learn a feature
+    if it is missing, then per chunk update the weights and replan (later chunks are recorded
+    against the new plan). Returns the final plan and a record of the push."""
+    if decision.missing:
+        got = learn()
+        if got is not None:
+            driver.add_feature(*got)
+    chunk, forces, t0 = first, [], 0.0
+    while chunk is not None:
+        forces.append(chunk[2])
+        driver.apply_correction()
+        q = driver.replan()
+        t0 += human.config.chunk_s
+        chunk = human.samples(q, push, t0, dt)
+        if chunk is not None:
+            driver.observe_correction(q, chunk[0], chunk[1], estimate=False)
+    return q, {"waypoint": push.waypoint, "direction": push.direction.tolist(), "duration_s": push.duration_s,
+               "forces_n": forces, **decision.to_dict(), "names_after": list(driver.names),
+               "weights_after": driver.weights.tolist(), "excess_after": human.excess(q)}
+
+
+def run_online(task: str, seed: int, online_task: OnlineTask, pool: list[FeatureTrace],
+               config: OnlineExperimentConfig, progress: Progress) -> dict[int, dict[str, Any]]:
+    """Alg. 3 for every N of one (task, seed). The first push's first chunk comes before any
+    learning, so the initial plan and its confidence are computed once and the driver is copied
+    for each N."""
+    truth = true_reward(task, config)
+    known, unknown = TASKS[task]
+    t_idx = list(TASKS).index(task)
+    dt = config.planner.dt
+    base = OnlineFERL([("coffee", truth.features[0]), (known, truth.features[1])], np.asarray(config.true_weights[:2]),
+                      truth.objects, online_task.start, online_task.goal, config.online, config.planner)
+    q0 = base.plan()
+    human0 = SimulatedHuman(truth, truth.features[2], online_task.optimum_q, online_task.optimum_cost, truth.objects,
+                            config.planner, config.human, np.random.default_rng(derived_seed(config, 11, t_idx, seed)))
+    push0 = None if human0.satisfied(q0) else human0.begin(q0)
+    chunk0 = None if push0 is None else human0.samples(q0, push0, 0.0, dt)
+    decision0 = None if chunk0 is None else base.observe_correction(q0, chunk0[0], chunk0[1])
+    order = np.random.default_rng(derived_seed(config, 4, t_idx, seed)).permutation(len(pool))
+    out: dict[int, dict[str, Any]] = {}
+    for n in config.n_values:
+        driver, human = copy.deepcopy(base), copy.deepcopy(human0)
+        taught: list[Any] = []
+
+        def learn(n: int = n, taught: list[Any] = taught) -> tuple[str, Any] | None:
+            if taught:
+                return None  # the person teaches the missing feature once
+            traces = [pool[i] for i in order[:n]]
+            lf = learn_feature(traces, unknown, config.features, seed=derived_seed(config, 5, t_idx, seed, n))
+            taught.append(lf)
+            return (f"{unknown} (learned)", lf)
+
+        pushes: list[dict[str, Any]] = []
+        q, push, chunk, decision = q0, push0, chunk0, decision0
+        while push is not None and chunk is not None and decision is not None:
+            q, record = correct_once(driver, human, q, push, chunk, decision, learn, dt)
+            pushes.append(record)
+            push = chunk = decision = None
+            if len(pushes) < config.human.max_corrections and not human.satisfied(q):
+                push = human.begin(q)
+                chunk = None if push is None else human.samples(q, push, 0.0, dt)
+                decision = None if chunk is None else driver.observe_correction(q, chunk[0], chunk[1])
+        out[n] = {
+            "reward": driver.reward,
+            "record": {"start": online_task.start.tolist(), "goal": online_task.goal.tolist(),
+                       "initial_excess": online_task.initial_excess, "final_excess": human.excess(q),
+                       "satisfied": human.satisfied(q), "detected_first_push": bool(decision0 is not None and decision0.missing),
+                       "n_pushes": len(pushes), "pushes": pushes, "learned_feature": bool(taught),
+                       "weights": driver.weights.tolist(), "names": list(driver.names),
+                       "traces": [pool[i].name for i in order[:n]]},
+        }
+    first_beta = {} if decision0 is None else {k: round(v, 4) for k, v in decision0.to_dict()["confidence"].items()}
+    last = out[config.n_values[-1]]["record"]
+    progress(f"{TITLES[task]} seed {seed}: first push confidence {first_beta} -> "
+             f"{'none' if decision0 is None else ('missing' if decision0.missing else 'explained')}; "
+             f"N={config.n_values[-1]}: {last['n_pushes']} pushes, weights {np.round(last['weights'], 2).tolist()}, "
+             f"excess {online_task.initial_excess:.3f} -> {last['final_excess']:.3f}")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation
+
+
+@dataclass
+class TestSet:
+    __test__ = False
+
+    states: np.ndarray
+    starts: np.ndarray
+    goals: np.ndarray
+    samples: np.ndarray
+    """(P, S, T, 97) trajectories optimal for random objectives."""
+
+
+def make_test_set(config: OnlineExperimentConfig, progress: Progress) -> TestSet:
+    """S_test, the evaluation start/goal pairs (focused in turn on table, laptop, proxemics) and samples."""
+    states = test_states(config.n_test_states, seed=derived_seed(config, 6) % 2**31, scene=DEFAULT_SCENE)
+    focus = [GroundTruthFeature(f) for f in ("table", "laptop", "proxemics")]
+    starts, goals = sample_start_goal(config.n_test_pairs, np.random.default_rng(derived_seed(config, 7)),
+                                      DEFAULT_SCENE, focus=focus)
+    t0 = time.perf_counter()
+    samples = sample_trajectories(starts, goals, DEFAULT_SCENE.objects, config.n_test_samples, config.planner,
+                                  seed=derived_seed(config, 8), progress=progress)
+    progress(f"test set: {len(states)} states, {len(starts)} pairs x {config.n_test_samples} samples "
+             f"({time.perf_counter() - t0:.1f} s)")
+    return TestSet(states, starts, goals, samples)
+
+
+def evaluate_behavior(model: Any, truth: LinearReward, test: TestSet, gt_plan_cost: np.ndarray,
+                      config: OnlineExperimentConfig) -> np.ndarray:
+    p = plan(test.starts, test.goals, model.cost, DEFAULT_SCENE.objects.copy(), config.planner)
+    with torch.no_grad():
+        c = trajectory_cost(torch.as_tensor(p.q), truth.cost, DEFAULT_SCENE.objects.copy(), config.planner).numpy()
+    return behavior_ratios(c, gt_plan_cost)
+
+
+def evaluate_probability(model: Any, gt_plans: np.ndarray, test: TestSet) -> dict[str, float]:
+    r_opt = normalised_trajectory_rewards(model.predict_cost, gt_plans, test.states)
+    r_samples = normalised_trajectory_rewards(model.predict_cost, test.samples, test.states)
+    tp = test_probability(r_opt, r_samples)
+    return {"test_probability": tp.mean, "test_log_probability": tp.mean_log, "beta": tp.beta}
+
+
+def make_demos(task: str, config: OnlineExperimentConfig, progress: Progress) -> dict[tuple[int, int], np.ndarray]:
+    """(seed, N) -> N demonstrations optimal under the true reward (pairs focused on the three
+    features in turn); one planner call for all."""
+    truth = true_reward(task, config)
+    t_idx = list(TASKS).index(task)
+    keys, starts, goals = [], [], []
+    for s in config.seeds:
+        for n in config.n_values:
+            a, b = sample_start_goal(n, np.random.default_rng(derived_seed(config, 9, t_idx, s, n)), DEFAULT_SCENE,
+                                     focus=truth.features[::-1])
+            keys.append((s, n))
+            starts.append(a)
+            goals.append(b)
+    t0 = time.perf_counter()
+    demos = expert_demos(truth, np.concatenate(starts), np.concatenate(goals), config.planner)
+    progress(f"{TITLES[task]}: {len(demos)} demonstrations in {time.perf_counter() - t0:.1f} s")
+    out, i = {}, 0
+    for key, a in zip(keys, starts):
+        out[key] = demos.states[i:i + len(a)]
+        i += len(a)
+    return out
+
+
+def _mean_se(values: list[float]) -> dict[str, float]:
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
+    if len(v) == 0:
+        return {"mean": float("nan"), "se": float("nan"), "n": 0}
+    se = float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
+    return {"mean": float(v.mean()), "se": se, "n": int(len(v))}
+
+
+# ---------------------------------------------------------------------------------------------
+# The experiment
+
+
+def run(config: OnlineExperimentConfig = OnlineExperimentConfig(), out: str | Path | None = None,
+        progress: Progress = stderr_progress, cache: str | Path | None = None) -> dict[str, Any]:
+    """Run the whole experiment; returns (and writes to ``out``) the results dictionary."""
+    torch.set_num_threads(1)
+    out = Path(out) if out is not None else None
+    cache = Path(cache) if cache is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    def timed(name: str, t0: float) -> None:
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+
+    progress(f"config: tasks {config.tasks}, N {config.n_values}, {len(config.seeds)} seeds, {config.teacher} traces"
+             f"{' (quick)' if config.quick else ''}")
+    t0 = time.perf_counter()
+    test = make_test_set(config, progress)
+    timed("test_set", t0)
+    runs: list[dict[str, Any]] = []
+    ground_truth: dict[str, Any] = {}
+    for t_idx, task in enumerate(config.tasks):
+        truth = true_reward(task, config)
+        known, unknown = TASKS[task]
+        gt_test_cost = truth.predict_cost(test.states)
+        t0 = time.perf_counter()
+        gt_plan = plan(test.starts, test.goals, truth.cost, DEFAULT_SCENE.objects.copy(), config.planner)
+        ground_truth[task] = {"features": list(task_features(task)), "weights": list(config.true_weights),
+                              "gt_plan_cost_mean": float(gt_plan.cost.mean()),
+                              **evaluate_probability(truth, gt_plan.states, test)}
+        timed("ground_truth", t0)
+
+        # online FERL
+        t0 = time.perf_counter()
+        pool = trace_pool(unknown, config, progress, cache)
+        timed("traces", t0)
+        t0 = time.perf_counter()
+        tasks = make_online_tasks(task, config)
+        ferl: dict[tuple[int, int], dict[str, Any]] = {}
+        for s in config.seeds:
+            for n, res in run_online(task, s, tasks[s], pool, config, progress).items():
+                ferl[(s, n)] = res
+        timed("online_ferl", t0)
+
+        # deep ME-IRL with the known features
+        t0 = time.perf_counter()
+        demos = make_demos(task, config, progress)
+        keys = [(s, n) for s in config.seeds for n in config.n_values]
+        problems = [DeepMaxEntProblem(demos[k], derived_seed(config, 10, t_idx, *k), truth.features[:2],
+                                      f"meirl {task} s{k[0]} N{k[1]}") for k in keys]
+        meirl = dict(zip(keys, deep_maxent_many(problems, config.deep, progress, label=f"{TITLES[task]} ME-IRL")))
+        timed("meirl", t0)
+
+        t0 = time.perf_counter()
+        for s, n in keys:
+            for method in METHODS:
+                model = ferl[(s, n)]["reward"] if method == "ferl" else meirl[(s, n)].reward
+                row: dict[str, Any] = {"task": task, "method": method, "seed": s, "N": n,
+                                       "reward_accuracy": reward_accuracy(model.predict_cost(test.states), gt_test_cost)}
+                if method == "ferl":
+                    row.update(ferl[(s, n)]["record"])
+                else:
+                    row["n_demos"] = n
+                    row["loss_history"] = meirl[(s, n)].losses.tolist()
+                if n == config.n_full:
+                    ratios = evaluate_behavior(model, truth, test, gt_plan.cost, config)
+                    row["behavior_ratios"] = ratios.tolist()
+                    row["behavior_accuracy"] = float(np.mean(ratios))
+                    row.update(evaluate_probability(model, gt_plan.states, test))
+                runs.append(row)
+        timed("metrics", t0)
+        progress(f"{TITLES[task]} done ({time.perf_counter() - t_start:.0f} s so far)")
+
+    timings["total"] = time.perf_counter() - t_start
+    results = jsonable({
+        "experiment": "online",
+        "description": "Online FERL from simulated physical corrections vs deep ME-IRL with known features (Sec. 6.1)",
+        "config": config.to_dict(),
+        "ground_truth": ground_truth,
+        "runs": runs,
+        "summary": summarise(runs, config),
+        "timings_s": timings,
+    })
+    results = _finite(results)
+    if out is not None:
+        (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+        results["figures"] = make_figures(results, out)
+        (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+        progress(f"wrote {out / 'results.json'} and {len(results['figures'])} figures")
+    return results
+
+
+def _finite(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def summarise(runs: list[dict[str, Any]], config: OnlineExperimentConfig) -> dict[str, Any]:
+    """task -> method -> metric -> N -> {mean, se, n} over seeds; plus online-FERL statistics."""
+    out: dict[str, Any] = {}
+    for task in config.tasks:
+        out[task] = {}
+        for m in METHODS:
+            mine = [r for r in runs if r["task"] == task and r["method"] == m]
+            entry: dict[str, Any] = {}
+            for metric in ("reward_accuracy", "behavior_accuracy", "test_probability", "test_log_probability"):
+                by_n = {str(n): _mean_se([r[metric] for r in mine if r["N"] == n and metric in r])
+                        for n in config.n_values if any(r["N"] == n and metric in r for r in mine)}
+                if by_n:
+                    entry[metric] = by_n
+            if m == "ferl":
+                full = [r for r in mine if r["N"] == config.n_full]
+                first = [r["pushes"][0] for r in full if r["pushes"]]
+                entry["online"] = {
+                    "detected_first_push": float(np.mean([r["detected_first_push"] for r in full])) if full else None,
+                    "learned_feature": float(np.mean([r["learned_feature"] for r in full])) if full else None,
+                    "satisfied": float(np.mean([r["satisfied"] for r in full])) if full else None,
+                    "pushes": _mean_se([r["n_pushes"] for r in full]),
+                    "first_push_max_confidence": _mean_se([max(p["confidence"].values()) for p in first]),
+                    "initial_excess": _mean_se([r["initial_excess"] for r in full]),
+                    "final_excess": _mean_se([r["final_excess"] for r in full]),
+                    "unknown_weight": _mean_se([r["weights"][-1] for r in full if r["learned_feature"]]),
+                }
+            out[task][m] = entry
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures (the paper's style: FERL orange, ME-IRL gray, mean and standard error over seeds)
+
+FERL_COLOR = "#f28e2b"
+MEIRL_COLOR = "#7f7f7f"
+
+
+def make_figures(results: dict[str, Any], out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = results["config"]["tasks"]
+    summary = results["summary"]
+    files: list[str] = []
+
+    def save(fig, name: str) -> None:
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=130)
+        plt.close(fig)
+        files.append(name)
+
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for m, color, label in (("ferl", FERL_COLOR, "online FERL"), ("meirl", MEIRL_COLOR, "ME-IRL")):
+            ra = summary[task][m].get("reward_accuracy", {})
+            ns = sorted(int(n) for n in ra)
+            mean = np.array([ra[str(n)]["mean"] for n in ns], dtype=float)
+            se = np.array([ra[str(n)]["se"] for n in ns], dtype=float)
+            ax.plot(ns, mean, "o-", color=color, label=label)
+            ax.fill_between(ns, mean - se, mean + se, color=color, alpha=0.25)
+        ax.set_title(TITLES[task])
+        ax.set_xlabel("N (traces / demonstrations)")
+        ax.set_ylabel("MSE to GT reward")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    save(fig, "reward_accuracy.png")
+
+    n_full = str(results["config"]["n_full"])
+    for metric, ylabel, name in (("behavior_accuracy", "reward ratio to GT (1 = GT)", "behavior_accuracy.png"),
+                                 ("test_probability", "probability of GT-optimal trajectories", "test_probability.png")):
+        fig, ax = plt.subplots(figsize=(1.6 + 1.9 * len(tasks), 3.4))
+        x = np.arange(len(tasks))
+        for j, (m, color, label) in enumerate((("ferl", FERL_COLOR, "online FERL"), ("meirl", MEIRL_COLOR, "ME-IRL"))):
+            vals = [summary[t][m].get(metric, {}).get(n_full, {"mean": np.nan, "se": 0.0}) for t in tasks]
+            ax.bar(x + (j - 0.5) * 0.36, [v["mean"] if v["mean"] is not None else np.nan for v in vals], 0.34,
+                   yerr=[v["se"] or 0.0 for v in vals], color=color, label=label, capsize=3)
+        if metric == "behavior_accuracy":
+            ax.axhline(1.0, color="k", lw=0.8, ls="--")
+        ax.set_xticks(x, [TITLES[t] for t in tasks])
+        ax.set_ylabel(ylabel)
+        ax.legend()
+        ax.grid(alpha=0.3, axis="y")
+        save(fig, name)
+
+    # confidence of the first push per task (log scale) against epsilon
+    eps = results["config"]["online"]["epsilon"]
+    fig, ax = plt.subplots(figsize=(1.6 + 1.9 * len(tasks), 3.4))
+    for i, task in enumerate(tasks):
+        rows = [r for r in results["runs"] if r["task"] == task and r["method"] == "ferl" and r["N"] == int(n_full) and r["pushes"]]
+        for r in rows:
+            conf = r["pushes"][0]["confidence"]
+            for j, (name, b) in enumerate(conf.items()):
+                ax.scatter(i + (j - 0.5) * 0.25 + np.random.default_rng(r["seed"]).uniform(-0.05, 0.05), max(b, 1e-5),
+                           color=("#4e79a7", "#59a14f", "#e15759")[j % 3], s=14, label=name if (r is rows[0]) else None)
+    ax.axhline(eps, color="k", ls="--", lw=0.8, label=f"epsilon = {eps}")
+    ax.set_yscale("log")
+    ax.set_xticks(range(len(tasks)), [TITLES[t] for t in tasks])
+    ax.set_ylabel("confidence of the first push")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, axis="y")
+    save(fig, "confidence.png")
+    return files
+
+
+def format_table(results: dict[str, Any]) -> str:
+    """A plain-text table of the summary (means over seeds)."""
+    n_full = str(results["config"]["n_full"])
+    lines = [f"{'task':<19}{'method':<8}{'RA (MSE) by N':<60}{'BA ratio':>10}{'TestProb':>10}"]
+    for task, methods in results["summary"].items():
+        for m, entry in methods.items():
+            ra = entry.get("reward_accuracy", {})
+            ra_txt = " ".join(f"{n}:{v['mean']:.3f}" for n, v in ra.items() if v["mean"] is not None)
+            ba = entry.get("behavior_accuracy", {}).get(n_full, {}).get("mean")
+            tp = entry.get("test_probability", {}).get(n_full, {}).get("mean")
+            lines.append(f"{TITLES[task]:<19}{m:<8}{ra_txt:<60}"
+                         f"{'' if ba is None else f'{ba:.3f}':>10}{'' if tp is None else f'{tp:.3f}':>10}")
+        o = methods.get("ferl", {}).get("online")
+        if o:
+            lines.append(f"{'':<19}online: first push detected {o['detected_first_push']:.0%}, feature learned "
+                         f"{o['learned_feature']:.0%}, pushes {o['pushes']['mean']:.1f}, satisfied {o['satisfied']:.0%}, "
+                         f"excess {o['initial_excess']['mean']:.3f} -> {o['final_excess']['mean']:.3f}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line (discovered by ``ferl experiment``)
+
+
+def register_experiment(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("online", help="online FERL from corrections vs deep ME-IRL (Sec. 6.1)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="tiny smoke settings (under a minute; not for conclusions)")
+    p.add_argument("--out", default="results/online", help="output directory (default: results/online)")
+    p.add_argument("--cache", default="results/cache/traces",
+                   help="trace cache directory (default: results/cache/traces; 'none' to disable)")
+    p.add_argument("--seeds", type=int, help="number of seeds (default: 10, quick: 2)")
+    p.add_argument("--tasks", help="comma-separated subset of laptop,table,proxemics")
+    p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
+    p.set_defaults(func=_cli)
+
+
+def _cli(args: argparse.Namespace) -> int:
+    config = OnlineExperimentConfig.quick_config() if args.quick else OnlineExperimentConfig()
+    changes: dict[str, Any] = {}
+    if args.seeds is not None:
+        if args.seeds < 1:
+            raise ValueError(f"--seeds: expected a positive integer, got {args.seeds}")
+        changes["seeds"] = tuple(range(args.seeds))
+    if args.tasks:
+        changes["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    if args.teacher:
+        changes["teacher"] = args.teacher
+    if changes:
+        config = dataclasses.replace(config, **changes)
+    cache = None if args.cache in (None, "", "none") else args.cache
+    results = run(config, args.out, cache=cache)
+    print(format_table(results))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - ``python -m ferl.experiments.online``
+    parser = argparse.ArgumentParser(prog="ferl experiment")
+    register_experiment(parser.add_subparsers(dest="experiment", required=True))
+    ns = parser.parse_args()
+    sys.exit(ns.func(ns))
