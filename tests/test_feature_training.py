@@ -49,6 +49,27 @@ def test_fast_trainer_takes_the_same_steps_as_autograd_with_torch_adam():
     np.testing.assert_allclose(fast.normaliser, ref.normaliser, rtol=1e-5)
 
 
+@pytest.mark.parametrize("kernel", ["fused", "numpy"])
+def test_flat_adam_equals_torch_adam(kernel):
+    from ferl.features.training import _FusedAdam
+
+    rng = np.random.default_rng(0)
+    theta = rng.normal(size=300).astype(np.float32)
+    grad = np.zeros_like(theta)
+    ours = _FusedAdam(theta, grad, lr=1e-3, weight_decay=1e-3)
+    if kernel == "numpy":
+        ours._fused = None  # the fallback for a torch without the fused kernel
+    p = torch.nn.Parameter(torch.from_numpy(theta.copy()))
+    ref = torch.optim.Adam([p], lr=1e-3, weight_decay=1e-3)
+    for _ in range(50):
+        g = rng.normal(size=300).astype(np.float32)
+        grad[:] = g
+        ours()
+        p.grad = torch.from_numpy(g.copy())
+        ref.step()
+    np.testing.assert_allclose(theta, p.detach().numpy(), rtol=1e-5, atol=1e-7)
+
+
 def test_epoch_plan_reconstructs_every_batch_of_the_permutation():
     data = TupleDataset.from_traces(synthetic_traces(3, 9))
     perm = np.random.default_rng(0).permutation(data.n_tuples)

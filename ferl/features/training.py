@@ -197,7 +197,15 @@ _F32 = np.float32
 
 
 class _FusedAdam:
-    """torch.optim.Adam (L2 weight decay, bias-corrected) on one flat float32 vector, in place."""
+    """torch.optim.Adam (L2 weight decay, bias-corrected) on one flat float32 vector, in place.
+
+    One call of torch's fused Adam kernel per step. Its bias corrections are folded into the
+    learning rate and eps, ``lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
+    = (lr sqrt(bc2) / bc1) * m / (sqrt(v) + eps sqrt(bc2))``, and the kernel is given a step count
+    so large that its own corrections are exactly 1: no step tensor has to be made per step.
+    """
+
+    _NO_CORRECTION = 2.0**40  # beta**step underflows to 0 for both betas
 
     def __init__(self, theta: np.ndarray, grad: np.ndarray, lr: float, weight_decay: float,
                  betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
@@ -208,31 +216,24 @@ class _FusedAdam:
         self.lr, self.wd, self.betas, self.eps = lr, weight_decay, betas, eps
         self._t = [[torch.from_numpy(a)] for a in (theta, grad, self.m, self.v)]
         self._fused = getattr(torch, "_fused_adam_", None)
-        self._steps: list[list[torch.Tensor]] = []
-
-    def reserve(self, n: int) -> None:
-        """Pre-create the step-count tensors of the next ``n`` steps (saves a tensor per step)."""
-        have = len(self._steps)
-        self._steps.extend([torch.tensor(float(t))] for t in range(have + 1, self.step + n + 1))
+        self._step_t = [torch.tensor(self._NO_CORRECTION)]
 
     def __call__(self) -> None:
         self.step += 1
         b1, b2 = self.betas
+        bc1, bc2_sqrt = 1 - b1**self.step, math.sqrt(1 - b2**self.step)
         if self._fused is not None:
-            if self.step > len(self._steps):
-                self.reserve(1)
             p, g, m, v = self._t
-            self._fused(p, g, m, v, [], self._steps[self.step - 1], lr=self.lr, beta1=b1, beta2=b2,
-                        weight_decay=self.wd, eps=self.eps, amsgrad=False, maximize=False)
+            self._fused(p, g, m, v, [], self._step_t, lr=self.lr * bc2_sqrt / bc1, beta1=b1, beta2=b2,
+                        weight_decay=self.wd, eps=self.eps * bc2_sqrt, amsgrad=False, maximize=False)
             return
-        g = self.grad  # NumPy fallback, same formula as torch's single-tensor Adam
+        g = self.grad  # NumPy fallback, the formula of torch's single-tensor Adam
         g += _F32(self.wd) * self.theta
         self.m *= _F32(b1)
         self.m += _F32(1 - b1) * g
         self.v *= _F32(b2)
         self.v += _F32(1 - b2) * g * g
-        bc1, bc2 = 1 - b1**self.step, 1 - b2**self.step
-        denom = np.sqrt(self.v) / _F32(math.sqrt(bc2)) + _F32(self.eps)
+        denom = np.sqrt(self.v) / _F32(bc2_sqrt) + _F32(self.eps)
         self.theta -= _F32(self.lr / bc1) * self.m / denom
 
 
@@ -356,11 +357,13 @@ class _Run:
         Mf = M.reshape(-1)
         for idx in self._M_set:  # clear only what the previous plan set
             Mf[idx] = 0
-        bi, ti = np.nonzero(plan.valid)
-        flat_a = (bi * 2 * B + plan.ia[bi, ti]) * B + ti
-        flat_b = (bi * 2 * B + plan.ib[bi, ti]) * B + ti
-        Mf[flat_a] += 1  # no duplicates within flat_a (one entry per tuple); likewise flat_b
-        Mf[flat_b] -= 1
+        n = int(plan.count.sum())
+        t = np.arange(n)
+        base = (t // B) * (2 * B * B) + t % B  # batch t // B, column t % B
+        flat_a = base + plan.ia.reshape(-1)[:n] * B
+        flat_b = base + plan.ib.reshape(-1)[:n] * B
+        Mf[flat_a] = 1  # one entry per tuple: no duplicates within flat_a, nor within flat_b
+        Mf[flat_b] -= 1  # (a tuple whose two elements are the same state gets 0)
         self._M_set = (flat_a, flat_b)
         return M[:nb]
 
@@ -391,7 +394,6 @@ class _Run:
         zero, one, slope, rest = _F32(0), _F32(1), _F32(LEAKY_SLOPE), _F32(1 - LEAKY_SLOPE)
         exp, expm1, logaddexp, dot = np.exp, np.expm1, np.logaddexp, np.dot
         adam = self.adam
-        adam.reserve(nb)
         for j in range(nb):
             u0, u1 = starts[j], starts[j + 1]
             nu = u1 - u0
