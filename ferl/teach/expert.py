@@ -40,6 +40,9 @@ from ferl.teach.protocols import (
 )
 from ferl.world.scene import Scene
 
+TEACHER_VERSION = "1"
+"""Bumped whenever the generated traces change for a given seed (keys of trace caches)."""
+
 SEED_POSTURE = np.array([2.89, 1.77, 4.27, 2.43, 3.31, 3.47, 2.15])
 """A typical posture of the published traces (EE at (-0.78, 0.02, 0.31), hand pointing outward,
 elbow up); IK starts from it turned about joint 1 towards the target's azimuth."""

@@ -1,0 +1,774 @@
+"""``ferl experiment features``: feature learning quality vs data (Sec. 5.1, Fig. 7, App. B.3) and a
+generalisation study of input spaces.
+
+Study ``mse`` (the paper's Fig. 7 / Fig. B.3 on the 36-D raw state): for every feature (table,
+coffee, laptop, proxemics, between objects, test laptop location), every N in 1..10 and 10 random
+subsets of N traces from a pool (20 traces per feature, 40 for between objects and test laptop
+location, as in the paper), learn the feature (Alg. 1, :func:`ferl.features.training.learn_feature`)
+on 36d without (``36d``) and with (``auto``) the subspace heuristic of App. B.3, and measure
+MSE_norm (:mod:`ferl.features.evaluation`) on 10,000 test states (joints uniform in [0, 2pi), the
+feature's scene; test laptop location: the laptop at a position no training trace used).
+Sources: ``sim`` = the simulated expert (:mod:`ferl.teach`), ``real`` = the published traces
+(laptop, coffee, proxemics).
+
+Study ``generalisation``: at N = 10 (``study_subsets`` subsets), input spaces compared: the
+paper's 36d, its heuristic (``auto``), the hand-picked small subspace of each feature
+(``oracle``: 27d table, 9d coffee, 6d-laptop, 6d-human, 9d-objects), object-relative spaces of
+:mod:`ferl.features.spaces` (``rel-objects``, ``ee-rel``, ``36d+rel``) and ``cv``: a space chosen
+by cross-validation over held-out traces (train each candidate ``heuristic_epochs`` epochs on half
+the traces, pick the best held-out ranking accuracy, retrain on all). Measured: MSE_norm on the
+test states, ranking accuracy on the pool's held-out traces (against trace order and against the
+ground truth) and, for test laptop location, MSE_norm at laptop positions seen in training vs
+positions no trace used.
+
+Everything stochastic derives from ``--seed``: trace pools, subsets, network seeds, test states.
+Output (``--out``, default ``results/features/<UTC time>``): ``results.json`` (config with seed,
+every run, summaries, timings), ``results.md`` (tables), PNG figures. Simulated trace pools are
+cached under ``--cache``. Runs are spread over ``--workers`` processes (one torch thread each).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from ferl.features.ground_truth import NORMALISERS, canonical_name, ground_truth
+from ferl.features.traces import FeatureTrace
+from ferl.features.training import TrainConfig
+from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE, LAPTOP_MOVING, Scene
+
+FEATURES = ("table", "coffee", "laptop", "proxemics", "between_objects", "test_laptop_location")
+TITLES = {"table": "table", "coffee": "coffee", "laptop": "laptop", "proxemics": "proxemics",
+          "between_objects": "between objects", "test_laptop_location": "test laptop location", "human": "human"}
+REAL_FEATURES = ("laptop", "coffee", "proxemics")
+"""Features with published traces (``traces_<feature>.p``)."""
+SOURCES = ("sim", "real")
+VARIANTS = ("36d", "auto")
+STUDIES = ("mse", "generalisation", "all")
+ORACLE = {"table": "27d", "coffee": "9d", "laptop": "6d-laptop", "test_laptop_location": "6d-laptop",
+          "proxemics": "6d-human", "human": "6d-human", "between_objects": "9d-objects"}
+"""The hand-picked subspace per feature (the paper's separate subspaces, App. B.3 / D.1)."""
+STUDY_SPACES = ("36d", "auto", "oracle", "rel-objects", "ee-rel", "36d+rel", "cv")
+CV_CANDIDATES = ("9d", "27d", "rel-objects", "ee-rel")
+UNSEEN_LAPTOPS = (2, 8, 13, 16, 19, 27)
+"""Indices into LAPTOP_MOVING never used for training in the unseen-position study (plus the held-out
+L26 of :data:`ferl.teach.HELD_OUT_LAPTOP`): spread over the table area."""
+Progress = Callable[[str], None]
+_T0 = time.perf_counter()
+
+
+def stderr_progress(line: str) -> None:
+    print(f"[features {time.perf_counter() - _T0:7.1f} s] {line}", file=sys.stderr, flush=True)
+
+
+@dataclass(frozen=True)
+class FeatureExperimentConfig:
+    """Settings of ``ferl experiment features`` (defaults: the full run)."""
+
+    features: tuple[str, ...] = FEATURES
+    sources: tuple[str, ...] = SOURCES
+    study: str = "mse"
+    """``mse`` (Fig. 7 / B.3), ``generalisation`` or ``all``."""
+    n_values: tuple[int, ...] = tuple(range(1, 11))
+    subsets: int = 10
+    """Random trace subsets per N (the paper's 10 'seeds')."""
+    variants: tuple[str, ...] = VARIANTS
+    pool: int = 20
+    pool_large: int = 40
+    """Pool size of between objects and test laptop location."""
+    n_test: int = 10000
+    test_kind: str = "paper"
+    """``paper``: joints uniform in [0, 2pi) (REFERENCE_NOTES §3); ``realistic``: limits + collisions."""
+    n_random: int = 10
+    """Untrained networks of the MSE_norm baseline."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    seed: int = 0
+    study_n: int = 10
+    study_subsets: int = 5
+    study_spaces: tuple[str, ...] = STUDY_SPACES
+    cv_candidates: tuple[str, ...] = CV_CANDIDATES
+    rank_margin: float = 0.05
+    """Ground-truth ranking accuracy counts pairs whose normalised truth differs by more than this."""
+    workers: int = 2
+    quick: bool = False
+
+    def __post_init__(self) -> None:
+        from ferl.features.spaces import space_names
+
+        for f in self.features:
+            if f not in FEATURES + ("human",):
+                raise ValueError(f"features: unknown feature {f!r}; known: {list(FEATURES) + ['human']}")
+        for s in self.sources:
+            if s not in SOURCES:
+                raise ValueError(f"sources: expected names from {SOURCES}, got {s!r}")
+        if self.study not in STUDIES:
+            raise ValueError(f"study: expected one of {STUDIES}, got {self.study!r}")
+        for v in self.variants:
+            if v not in VARIANTS:
+                raise ValueError(f"variants: expected names from {VARIANTS}, got {v!r}")
+        if not self.n_values or any(int(n) < 1 for n in self.n_values):
+            raise ValueError(f"n_values: expected positive integers, got {self.n_values!r}")
+        for name in ("subsets", "pool", "pool_large", "n_test", "n_random", "study_n", "study_subsets", "workers"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+        if max(self.n_values) > self.pool or self.study_n >= self.pool:
+            raise ValueError(f"pool: {self.pool} traces cannot give N = {max(self.n_values)} (study N = "
+                             f"{self.study_n} needs held-out traces too)")
+        known = set(space_names()) | {"auto", "oracle", "cv"}
+        for s in self.study_spaces + self.cv_candidates:
+            if s not in known:
+                raise ValueError(f"study_spaces / cv_candidates: unknown space {s!r}; known: {sorted(known)}")
+
+    @classmethod
+    def quick_config(cls, **changes: Any) -> "FeatureExperimentConfig":
+        """Tiny smoke settings (about a minute; not for conclusions)."""
+        base = dict(features=("table", "test_laptop_location"), sources=("sim",), n_values=(1, 4), subsets=2,
+                    pool=6, pool_large=8, n_test=2000, n_random=3, study_n=4, study_subsets=1,
+                    study_spaces=("36d", "auto", "rel-objects", "cv"), cv_candidates=("27d", "rel-objects"),
+                    train=TrainConfig(epochs=8, heuristic_epochs=2), workers=1, quick=True)
+        base.update(changes)
+        return cls(**base)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _jsonable(dataclasses.asdict(self))
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    return x
+
+
+def derived_seed(seed: int, *key: int) -> int:
+    """An independent 31-bit seed for (``seed``, key...)."""
+    return int(np.random.SeedSequence([int(seed), *map(int, key)]).generate_state(1)[0] >> 1)
+
+
+_FEATURE_ID = {f: i for i, f in enumerate(FEATURES + ("human",))}
+_SOURCE_ID = {s: i for i, s in enumerate(SOURCES)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Data: trace pools and test sets
+# ---------------------------------------------------------------------------------------------
+
+
+def default_dataset_dir() -> Path:
+    """The published dataset: ``$FERL_DATASET``, else ``$FERL_SHARED/data/ferl-dataset``, else
+    ``<repo>/../shared/data/ferl-dataset``."""
+    if os.environ.get("FERL_DATASET"):
+        return Path(os.environ["FERL_DATASET"])
+    shared = Path(os.environ.get("FERL_SHARED", Path(__file__).resolve().parents[2].parent / "shared"))
+    return shared / "data" / "ferl-dataset"
+
+
+def pool_size(feature: str, config: FeatureExperimentConfig) -> int:
+    return config.pool_large if feature in ("between_objects", "test_laptop_location") else config.pool
+
+
+def sim_pool(feature: str, config: FeatureExperimentConfig, cache: Path | None, progress: Progress) -> list[FeatureTrace]:
+    """The simulated expert's pool of traces for ``feature`` (from the cache when it has them)."""
+    from ferl.io.format import load_traces, save_trace
+    from ferl.teach.expert import TEACHER_VERSION, expert_traces
+
+    n = pool_size(feature, config)
+    seed = derived_seed(config.seed, 1, _FEATURE_ID[feature])
+    key = hashlib.sha1(json.dumps(["features", TEACHER_VERSION, feature, seed, n]).encode()).hexdigest()[:10]
+    folder = None if cache is None else cache / f"features_sim_{feature}_{key}"
+    if folder is not None and folder.is_dir():
+        traces = sorted(load_traces(folder), key=lambda t: t.name)
+        if len(traces) == n:
+            progress(f"traces: {n} simulated {feature} traces from the cache {folder}")
+            return traces
+    t0 = time.perf_counter()
+    traces = expert_traces(feature, n, seed=seed)
+    progress(f"traces: {n} simulated {feature} traces generated in {time.perf_counter() - t0:.1f} s")
+    if folder is not None:
+        tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
+        tmp.mkdir(parents=True, exist_ok=True)
+        for i, t in enumerate(traces):
+            save_trace(tmp / f"{i:03d}.npz", t)
+        try:
+            tmp.rename(folder)
+        except OSError:  # another run filled the cache meanwhile
+            pass
+    return traces
+
+
+def real_pool(feature: str, dataset: Path) -> list[FeatureTrace]:
+    """The published traces of ``feature`` (reversed to high -> low by the importer)."""
+    from ferl.io.dataset import read_dataset_traces
+
+    path = Path(dataset) / f"traces_{feature}.p"
+    if not path.exists():
+        raise FileNotFoundError(f"published traces not found: {path} (set --dataset or FERL_DATASET)")
+    return read_dataset_traces(path, feature)
+
+
+def test_scene(feature: str, laptop: tuple[float, float, float] | None = None) -> Scene:
+    """The scene of a feature's test states (test laptop location: the held-out laptop L26)."""
+    from ferl.teach import HELD_OUT_LAPTOP
+
+    if feature == "between_objects":
+        return BETWEEN_OBJECTS_SCENE
+    if feature == "test_laptop_location":
+        return DEFAULT_SCENE.with_laptop(laptop or LAPTOP_MOVING[HELD_OUT_LAPTOP])
+    return DEFAULT_SCENE
+
+
+@dataclass
+class TestSet:
+    """Test states of one feature and scene, the truth and the random baselines per space."""
+
+    __test__ = False
+    feature: str
+    states: np.ndarray
+    truth: np.ndarray
+    n_random: int
+    hidden: tuple[int, ...]
+    _random: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+
+    def random(self, space: str) -> np.ndarray:
+        """(n_random, n) outputs of untrained networks on ``space`` (cached)."""
+        if space not in self._random:
+            from ferl.features.spaces import random_space_predictions
+
+            self._random[space] = random_space_predictions(space, self.states, self.hidden, self.n_random)
+        return self._random[space]
+
+    def mse_norm(self, predicted: np.ndarray, space: str) -> float:
+        from ferl.features.evaluation import mse_norm
+
+        return mse_norm(predicted, self.truth, self.random(space))
+
+    def random_mse_norms(self, space: str = "36d") -> list[float]:
+        """MSE_norm of each untrained network (the grey baseline; mean 1 by construction)."""
+        from ferl.features.evaluation import normalise01, normalise_truth
+
+        t = normalise_truth(self.truth)
+        mses = np.array([np.mean((normalise01(r) - t) ** 2) for r in self.random(space)])
+        return (mses / mses.mean()).tolist()
+
+
+def make_test_set(feature: str, config: FeatureExperimentConfig, laptop=None) -> TestSet:
+    from ferl.world.sampling import test_states
+
+    scene = test_scene(feature, laptop)
+    states = test_states(config.n_test, seed=derived_seed(config.seed, 2), scene=scene, kind=config.test_kind)
+    return TestSet(feature, states, ground_truth(feature, states), config.n_random, tuple(config.train.hidden))
+
+
+# ---------------------------------------------------------------------------------------------
+# Metrics on held-out traces
+# ---------------------------------------------------------------------------------------------
+
+
+def ranking_accuracy(values: np.ndarray) -> float:
+    """Fraction of in-trace pairs (i < j) that a feature orders as the trace does (v_i > v_j; ties 1/2)."""
+    v = np.asarray(values, dtype=float)
+    i, j = np.triu_indices(len(v), k=1)
+    d = v[i] - v[j]
+    return float(np.mean((d > 0) + 0.5 * (d == 0))) if len(d) else float("nan")
+
+
+def gt_ranking_accuracy(values: np.ndarray, truth: np.ndarray, margin: float) -> tuple[float, int]:
+    """Fraction of in-trace pairs whose truth differs by more than ``margin`` that ``values`` order
+    like the truth, and the number of such pairs."""
+    v, t = np.asarray(values, float), np.asarray(truth, float)
+    i, j = np.triu_indices(len(v), k=1)
+    keep = np.abs(t[i] - t[j]) > margin
+    if not keep.any():
+        return float("nan"), 0
+    agree = np.sign(v[i] - v[j])[keep] == np.sign(t[i] - t[j])[keep]
+    return float(agree.mean()), int(keep.sum())
+
+
+def held_out_scores(model: Any, traces: Sequence[FeatureTrace], feature: str, margin: float) -> dict[str, float]:
+    """Mean trace-order and ground-truth ranking accuracy of ``model`` on ``traces``."""
+    key = canonical_name(feature)
+    order, gt, pairs = [], [], []
+    for t in traces:
+        v = model.predict(t.states)
+        if t.v0 > t.vn:
+            order.append(ranking_accuracy(v))
+        acc, n = gt_ranking_accuracy(v, ground_truth(key, t.states) / NORMALISERS[key], margin)
+        if n:
+            gt.append(acc)
+            pairs.append(n)
+    return {"rank_order": float(np.mean(order)) if order else float("nan"),
+            "rank_gt": float(np.average(gt, weights=pairs)) if gt else float("nan")}
+
+
+def _interleaved(trace: FeatureTrace) -> tuple[FeatureTrace, FeatureTrace]:
+    kw = dict(v0=trace.v0, vn=trace.vn, feature=trace.feature)
+    return (FeatureTrace(trace.states[0::2], name=f"{trace.name}[0::2]", **kw),
+            FeatureTrace(trace.states[1::2], name=f"{trace.name}[1::2]", **kw))
+
+
+def cv_select(traces: Sequence[FeatureTrace], feature: str, candidates: Sequence[str], config: TrainConfig,
+              seed: int) -> tuple[str, dict[str, float]]:
+    """Cross-validated input space: each candidate trains ``config.heuristic_epochs`` epochs on half the
+    traces (N = 1: the even states) and is scored by ranking accuracy on the rest; best wins."""
+    from ferl.features.spaces import learn_in_space
+
+    traces = list(traces)
+    if len(traces) == 1:
+        train, test = map(lambda x: [x], _interleaved(traces[0]))
+    else:
+        rng = np.random.default_rng(derived_seed(seed, 7))
+        held = set(rng.choice(len(traces), size=len(traces) // 2, replace=False).tolist())
+        train = [t for i, t in enumerate(traces) if i not in held]
+        test = [t for i, t in enumerate(traces) if i in held]
+    scores = {}
+    for c in candidates:
+        m = learn_in_space(train, feature, c, config, seed, epochs=config.heuristic_epochs)
+        vals = [ranking_accuracy(m.predict(t.states)) for t in test if t.v0 > t.vn]
+        scores[c] = float(np.mean(vals)) if vals else 0.0
+    chosen = max(candidates, key=lambda c: (scores[c], -list(candidates).index(c)))
+    return chosen, scores
+
+
+def learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureExperimentConfig,
+          seed: int) -> tuple[Any, str, dict[str, Any]]:
+    """(model, input space used, record) for one training on ``space`` (any study space)."""
+    from ferl.features.spaces import learn_in_space
+    from ferl.features.training import learn_feature
+    from ferl.state import SUBSPACES
+
+    name = traces[0].feature or feature
+    record: dict[str, Any] = {}
+    if space == "oracle":
+        space = ORACLE[feature]
+    if space == "cv":
+        chosen, scores = cv_select(traces, name, config.cv_candidates, config.train, seed)
+        record["cv"] = {"chosen": chosen, "scores": scores}
+        return learn_in_space(traces, name, chosen, config.train, seed), chosen, record
+    if space == "auto" or space in SUBSPACES:
+        lf = learn_feature(traces, name, config.train, seed=seed, space=space)
+        if lf.heuristic is not None:
+            h = lf.heuristic
+            record["heuristic"] = {k: h[k] for k in ("chosen", "losses", "ordered_losses", "equivalence_losses")}
+        return lf, lf.space, record
+    return learn_in_space(traces, name, space, config.train, seed), space, record
+
+
+# ---------------------------------------------------------------------------------------------
+# Jobs (one training + evaluation each), run in worker processes
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Job:
+    kind: str
+    """``mse``, ``gen`` or ``unseen``."""
+    source: str
+    feature: str
+    space: str
+    n: int
+    subset: int
+    traces: tuple[int, ...]
+    """Indices into the pool."""
+    seed: int
+
+
+_WORKER: dict[str, Any] = {}
+"""Per-process state of the worker: config, pools and cached test sets (set by :func:`_init_worker`)."""
+
+
+def _init_worker(config: FeatureExperimentConfig, pools: dict[tuple[str, str], list[FeatureTrace]]) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER.clear()
+    _WORKER.update(config=config, pools=pools, tests={})
+
+
+def _test_set(feature: str, laptop=None) -> TestSet:
+    key = (feature, laptop)
+    tests = _WORKER["tests"]
+    if key not in tests:
+        tests[key] = make_test_set(feature, _WORKER["config"], laptop)
+    return tests[key]
+
+
+def _run_job(job: Job) -> dict[str, Any]:
+    config: FeatureExperimentConfig = _WORKER["config"]
+    pool = _WORKER["pools"][(job.source, job.feature)]
+    traces = [pool[i] for i in job.traces]
+    t0 = time.perf_counter()
+    model, used, record = learn(traces, job.feature, job.space, config, job.seed)
+    t_train = time.perf_counter() - t0
+    out: dict[str, Any] = {**dataclasses.asdict(job), "space_used": used, "train_s": t_train, **record}
+    if job.kind == "unseen":
+        from ferl.teach import HELD_OUT_LAPTOP
+
+        seen = sorted({tuple(t.states[0, 94:97]) for t in traces})
+        unseen = [LAPTOP_MOVING[i] for i in UNSEEN_LAPTOPS + (HELD_OUT_LAPTOP,)]
+        for label, positions in (("seen", seen), ("unseen", unseen)):
+            vals, vals36 = [], []
+            for p in positions:
+                ts = _test_set(job.feature, tuple(float(v) for v in p))
+                pred = model.predict(ts.states)
+                vals.append(ts.mse_norm(pred, used))
+                vals36.append(ts.mse_norm(pred, "36d"))
+            out[f"mse_norm_{label}"] = float(np.mean(vals))
+            out[f"mse_norm_36d_{label}"] = float(np.mean(vals36))
+        out["seen_laptops"] = [list(p) for p in seen]
+    else:
+        ts = _test_set(job.feature)
+        pred = model.predict(ts.states)
+        out["mse_norm"] = ts.mse_norm(pred, used)
+        if job.kind == "gen":
+            out["mse_norm_36d"] = ts.mse_norm(pred, "36d")
+            held = [t for i, t in enumerate(pool) if i not in set(job.traces)]
+            out.update(held_out_scores(model, held, job.feature, config.rank_margin))
+    out["total_s"] = time.perf_counter() - t0
+    return out
+
+
+def _subsets(config: FeatureExperimentConfig, source: str, feature: str, n: int, count: int, pool: int,
+             tag: int, allowed: Sequence[int] | None = None) -> list[tuple[int, ...]]:
+    rng = np.random.default_rng(derived_seed(config.seed, tag, _SOURCE_ID[source], _FEATURE_ID[feature], n))
+    idx = np.arange(pool) if allowed is None else np.asarray(allowed)
+    return [tuple(sorted(rng.choice(idx, size=n, replace=False).tolist())) for _ in range(count)]
+
+
+def make_jobs(config: FeatureExperimentConfig, pools: dict[tuple[str, str], list[FeatureTrace]]) -> list[Job]:
+    """Every training of the requested studies; the same trace subsets for every variant / space."""
+    jobs: list[Job] = []
+    for (source, feature), pool in pools.items():
+        if config.study in ("mse", "all"):
+            for n in config.n_values:
+                for k, subset in enumerate(_subsets(config, source, feature, n, config.subsets, len(pool), 3)):
+                    for variant in config.variants:
+                        seed = derived_seed(config.seed, 4, _SOURCE_ID[source], _FEATURE_ID[feature], n, k)
+                        jobs.append(Job("mse", source, feature, variant, n, k, subset, seed))
+        if config.study in ("generalisation", "all"):
+            n = config.study_n
+            for k, subset in enumerate(_subsets(config, source, feature, n, config.study_subsets, len(pool), 5)):
+                for space in config.study_spaces:
+                    seed = derived_seed(config.seed, 6, _SOURCE_ID[source], _FEATURE_ID[feature], k)
+                    jobs.append(Job("gen", source, feature, space, n, k, subset, seed))
+            if feature == "test_laptop_location" and source == "sim":
+                banned = {LAPTOP_MOVING[i] for i in UNSEEN_LAPTOPS}
+                allowed = [i for i, t in enumerate(pool) if tuple(t.states[0, 94:97]) not in banned]
+                if len(allowed) >= n:
+                    for k, subset in enumerate(_subsets(config, source, feature, n, config.study_subsets,
+                                                        len(pool), 8, allowed)):
+                        for space in config.study_spaces:
+                            seed = derived_seed(config.seed, 9, k)
+                            jobs.append(Job("unseen", source, feature, space, n, k, subset, seed))
+    return jobs
+
+
+def run_jobs(jobs: list[Job], config: FeatureExperimentConfig, pools, progress: Progress) -> list[dict[str, Any]]:
+    """Run every job (in ``config.workers`` processes), reporting one line per finished job."""
+    results: list[dict[str, Any] | None] = [None] * len(jobs)
+    t0 = time.perf_counter()
+
+    def report(i: int, r: dict[str, Any], done: int) -> None:
+        results[i] = r
+        el = time.perf_counter() - t0
+        eta = el / done * (len(jobs) - done)
+        metric = r.get("mse_norm", r.get("mse_norm_unseen"))
+        progress(f"[{done:4d}/{len(jobs)}] {r['kind']} {r['source']} {r['feature']} {r['space']}"
+                 f"{'->' + r['space_used'] if r['space_used'] != r['space'] else ''} N={r['n']} #{r['subset']}: "
+                 f"MSE_norm {metric:.3f} ({r['train_s']:.1f} s), eta {eta / 60:.1f} min")
+
+    if config.workers == 1 or len(jobs) < 2:
+        _init_worker(config, pools)
+        for i, job in enumerate(jobs):
+            report(i, _run_job(job), i + 1)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(config.workers, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(config, pools)) as ex:
+            futures = {ex.submit(_run_job, job): i for i, job in enumerate(jobs)}
+            for done, fut in enumerate(as_completed(futures), start=1):
+                report(futures[fut], fut.result(), done)
+    return [r for r in results if r is not None]
+
+
+# ---------------------------------------------------------------------------------------------
+# The experiment
+# ---------------------------------------------------------------------------------------------
+
+
+def pool_stats(traces: Sequence[FeatureTrace], feature: str) -> dict[str, Any]:
+    """Lengths, ground-truth monotonicity and start / end values of a pool."""
+    from ferl.teach.motion import monotone_fraction
+
+    key = canonical_name(feature)
+    g = [ground_truth(key, t.states) / NORMALISERS[key] for t in traces]
+    mono = [monotone_fraction(v) for v, t in zip(g, traces) if t.v0 > t.vn]
+    return {"n": len(traces), "lengths": [len(t) for t in traces],
+            "monotone_fraction": float(np.mean(mono)) if mono else None,
+            "start_truth_mean": float(np.mean([v[0] for v in g])), "end_truth_mean": float(np.mean([v[-1] for v in g])),
+            "relative_values": [[t.v0, t.vn] for t in traces]}
+
+
+def summarise(runs: list[dict[str, Any]], config: FeatureExperimentConfig) -> dict[str, Any]:
+    """Means and standard errors per (study, source, feature, space, N)."""
+    from ferl.experiments.plotting import mean_se
+
+    def entry(vals: list[float]) -> dict[str, Any]:
+        m, se = mean_se(vals)
+        return {"mean": m, "se": se, "values": vals}
+
+    out: dict[str, Any] = {"mse": {}, "generalisation": {}, "unseen": {}}
+    for r in runs:
+        if r["kind"] == "mse":
+            d = out["mse"].setdefault(r["source"], {}).setdefault(r["space"], {}).setdefault(r["feature"], {})
+            d.setdefault(str(r["n"]), []).append(r)
+        elif r["kind"] == "gen":
+            out["generalisation"].setdefault(r["source"], {}).setdefault(r["feature"], {}).setdefault(r["space"], []).append(r)
+        else:
+            out["unseen"].setdefault(r["feature"], {}).setdefault(r["space"], []).append(r)
+    for src in out["mse"].values():
+        for var, feats in src.items():
+            for f, by_n in feats.items():
+                for n, rs in by_n.items():
+                    e = entry([x["mse_norm"] for x in rs])
+                    if var == "auto":
+                        used = [x["space_used"] for x in rs]
+                        e["chosen"] = {s: used.count(s) for s in sorted(set(used))}
+                    by_n[n] = e
+    for src in out["generalisation"].values():
+        for f, spaces in src.items():
+            for s, rs in spaces.items():
+                used = [x["space_used"] for x in rs]
+                spaces[s] = {m: entry([x[m] for x in rs]) for m in ("mse_norm", "mse_norm_36d", "rank_order", "rank_gt")}
+                spaces[s]["chosen"] = {u: used.count(u) for u in sorted(set(used))}
+    for f, spaces in out["unseen"].items():
+        for s, rs in spaces.items():
+            spaces[s] = {m: entry([x[m] for x in rs]) for m in
+                         ("mse_norm_seen", "mse_norm_unseen", "mse_norm_36d_seen", "mse_norm_36d_unseen")}
+    return out
+
+
+def run(config: FeatureExperimentConfig = FeatureExperimentConfig(), out: str | Path | None = None,
+        cache: str | Path | None = "results/cache/traces", dataset: str | Path | None = None,
+        progress: Progress = stderr_progress) -> dict[str, Any]:
+    """Run the experiment; writes ``results.json``, ``results.md`` and figures to ``out``; returns the results."""
+    import torch
+
+    torch.set_num_threads(1)
+    t_start = time.perf_counter()
+    out = Path(out) if out is not None else Path("results/features") / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    out.mkdir(parents=True, exist_ok=True)
+    cache = Path(cache) if cache else None
+    dataset = Path(dataset) if dataset else default_dataset_dir()
+    progress(f"output {out}; study {config.study}; sources {','.join(config.sources)}; seed {config.seed}")
+    pools: dict[tuple[str, str], list[FeatureTrace]] = {}
+    skipped: list[str] = []
+    for source in config.sources:
+        for f in config.features:
+            if source == "sim":
+                pools[(source, f)] = sim_pool(f, config, cache, progress)
+            elif f in REAL_FEATURES:
+                if not (dataset / f"traces_{f}.p").exists():
+                    if "sim" in config.sources:
+                        skipped.append(f"real {f}: no {dataset / f'traces_{f}.p'}")
+                        progress(f"skipping real {f}: published traces not found in {dataset}")
+                        continue
+                    raise FileNotFoundError(f"published traces not found: {dataset / f'traces_{f}.p'} "
+                                            f"(use --dataset DIR or FERL_DATASET)")
+                pools[(source, f)] = real_pool(f, dataset)
+                progress(f"traces: {len(pools[(source, f)])} published {f} traces from {dataset}")
+    for (source, f), pool in pools.items():
+        needed = max(max(config.n_values), config.study_n + 1)
+        if len(pool) < needed:
+            raise ValueError(f"{source} {f}: the pool has {len(pool)} traces, the experiment needs {needed}")
+    t_data = time.perf_counter() - t_start
+    jobs = make_jobs(config, pools)
+    progress(f"{len(jobs)} trainings on {config.workers} worker(s)")
+    t1 = time.perf_counter()
+    runs = run_jobs(jobs, config, pools, progress)
+    t_runs = time.perf_counter() - t1
+    random = {f: make_test_set(f, config).random_mse_norms("36d") for f in config.features}
+    results = {
+        "experiment": "features",
+        "config": config.to_dict(),
+        "seed": config.seed,
+        "environment": {"python": platform.python_version(), "numpy": np.__version__, "torch": torch.__version__,
+                        "cpus": os.cpu_count(), "platform": platform.platform()},
+        "dataset": str(dataset) if any(s == "real" for s, _ in pools) else None,
+        "skipped": skipped,
+        "pools": {f"{s}/{f}": pool_stats(p, f) for (s, f), p in pools.items()},
+        "random_baseline": {f: {"values": v, "mean": float(np.mean(v))} for f, v in random.items()},
+        "summary": summarise(runs, config),
+        "runs": runs,
+        "timing": {"data_s": t_data, "runs_s": t_runs, "total_s": time.perf_counter() - t_start,
+                   "train_s_sum": float(sum(r["train_s"] for r in runs)), "jobs": len(runs)},
+    }
+    results = _jsonable(results)
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    figures = make_figures(results, out)
+    results["figures"] = figures
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    (out / "results.md").write_text(format_tables(results))
+    progress(f"done in {time.perf_counter() - t_start:.0f} s: {out / 'results.json'}, {len(figures)} figures")
+    return results
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures and tables
+# ---------------------------------------------------------------------------------------------
+
+
+def make_figures(results: dict[str, Any], out: Path) -> list[str]:
+    """PNG figures in the paper's style; returns their file names."""
+    from ferl.experiments import plotting as P
+
+    files: list[str] = []
+    summary, random = results["summary"], results["random_baseline"]
+    for source, variants in summary["mse"].items():
+        feats = [f for f in FEATURES if any(f in v for v in variants.values())]
+        rows = [v for v in VARIANTS if v in variants]
+        fig, axes = P.panel_grid(len(feats) * len(rows), ncols=len(feats),
+                                 title=f"MSE_norm vs N ({source} traces)")
+        for r, variant in enumerate(rows):
+            for c, f in enumerate(feats):
+                ax = axes[r * len(feats) + c]
+                by_n = variants[variant].get(f, {})
+                ns = sorted(int(n) for n in by_n)
+                P.plot_curve(ax, ns, [by_n[str(n)]["values"] for n in ns], label="FERL")
+                P.plot_random(ax, ns, random.get(f, {}).get("values", []))
+                P.style_panel(ax, f"{TITLES[f]} ({'heuristic' if variant == 'auto' else '36D'})",
+                              xlabel="N" if r == len(rows) - 1 else None, ylabel="MSE_norm" if c == 0 else None)
+        files.append(P.save_figure(fig, out / f"mse_{source}.png").name)
+    gen = summary["generalisation"]
+    for source, feats in gen.items():
+        names = [f for f in FEATURES if f in feats]
+        for metric, ylabel in (("mse_norm_36d", "MSE_norm (36d random)"), ("rank_gt", "held-out rank acc. (GT)")):
+            fig, axes = P.panel_grid(len(names), ncols=min(6, len(names)),
+                                     title=f"N = {results['config']['study_n']}, {source}: {ylabel}")
+            for ax, f in zip(axes, names):
+                spaces = list(feats[f])
+                P.plot_bars(ax, spaces, [feats[f][s][metric]["values"] for s in spaces])
+                P.style_panel(ax, TITLES[f], ylabel=ylabel, integer_x=False)
+            files.append(P.save_figure(fig, out / f"generalisation_{metric}_{source}.png").name)
+    for f, spaces in summary["unseen"].items():
+        names = list(spaces)
+        fig, axes = P.panel_grid(2, ncols=2, title=f"{TITLES[f]}: seen vs unseen laptops")
+        for ax, part in zip(axes, ("seen", "unseen")):
+            P.plot_bars(ax, names, [spaces[s][f"mse_norm_36d_{part}"]["values"] for s in names])
+            P.style_panel(ax, f"{part} laptop positions", ylabel="MSE_norm (36d random)", integer_x=False)
+        files.append(P.save_figure(fig, out / f"unseen_positions_{f}.png").name)
+    return files
+
+
+def _fmt(e: dict[str, Any] | None) -> str:
+    if not e or e.get("mean") is None:
+        return "-"
+    return f"{e['mean']:.3f} ± {e['se']:.3f}"
+
+
+def format_tables(results: dict[str, Any]) -> str:
+    """Markdown tables: MSE_norm at N = 4 and N = 10 (largest N) per feature, variant and source;
+    the generalisation study; the unseen-position study."""
+    s = results["summary"]
+    lines = [f"# ferl experiment features (seed {results['seed']})", ""]
+    if s["mse"]:
+        ns = sorted({int(n) for src in s["mse"].values() for v in src.values() for f in v.values() for n in f})
+        show = sorted({n for n in (4, ns[-1]) if n in ns}) or ns[-1:]
+        head = "| source | feature | " + " | ".join(f"36D N={n} | heuristic N={n}" for n in show) + " | heuristic chose (N=max) |"
+        lines += ["## MSE_norm (mean ± s.e. over subsets; 1 = random)", "", head,
+                  "|" + "---|" * (3 + 2 * len(show))]
+        for source, variants in s["mse"].items():
+            for f in FEATURES:
+                if not any(f in v for v in variants.values()):
+                    continue
+                cells = []
+                for n in show:
+                    for var in VARIANTS:
+                        cells.append(_fmt(variants.get(var, {}).get(f, {}).get(str(n))))
+                chose = variants.get("auto", {}).get(f, {}).get(str(ns[-1]), {}).get("chosen", {})
+                lines.append(f"| {source} | {TITLES[f]} | " + " | ".join(cells) + f" | {chose or '-'} |")
+        lines.append("")
+    if s["generalisation"]:
+        lines += [f"## Input spaces at N = {results['config']['study_n']} "
+                  "(MSE_norm vs the 36d random nets / held-out ranking accuracy vs GT)", ""]
+        for source, feats in s["generalisation"].items():
+            spaces = list(next(iter(feats.values())))
+            lines += [f"### {source}", "", "| feature | " + " | ".join(spaces) + " |", "|" + "---|" * (1 + len(spaces))]
+            for f in FEATURES:
+                if f in feats:
+                    lines.append(f"| {TITLES[f]} MSE_norm | " + " | ".join(_fmt(feats[f][sp]["mse_norm_36d"]) for sp in spaces) + " |")
+                    lines.append(f"| {TITLES[f]} rank acc. | " + " | ".join(_fmt(feats[f][sp]["rank_gt"]) for sp in spaces) + " |")
+            cv = {f: feats[f].get("cv", {}).get("chosen") for f in feats if "cv" in feats[f]}
+            if cv:
+                lines += ["", f"cv chose: {cv}"]
+            lines.append("")
+    if s["unseen"]:
+        lines += ["## Test laptop location: laptop positions seen vs unseen in training (MSE_norm vs 36d random nets)", ""]
+        for f, spaces in s["unseen"].items():
+            lines += ["| space | seen | unseen |", "|---|---|---|"]
+            for sp, e in spaces.items():
+                lines.append(f"| {sp} | {_fmt(e['mse_norm_36d_seen'])} | {_fmt(e['mse_norm_36d_unseen'])} |")
+        lines.append("")
+    t = results["timing"]
+    lines.append(f"{t['jobs']} trainings, {t['runs_s'] / 60:.1f} min wall ({t['train_s_sum'] / 60:.1f} min of training), "
+                 f"total {t['total_s'] / 60:.1f} min.")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line (discovered by ``ferl experiment``)
+# ---------------------------------------------------------------------------------------------
+
+
+def register_experiment(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("features", help="feature learning: MSE_norm vs N (Fig. 7 / B.3), input-space generalisation",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="tiny smoke settings (about a minute; not for conclusions)")
+    p.add_argument("--out", help="output directory (default: results/features/<UTC time>)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of everything stochastic (default 0)")
+    p.add_argument("--source", choices=("sim", "real", "both"), help="trace source (default: both; quick: sim)")
+    p.add_argument("--study", choices=STUDIES, help="mse (Fig. 7/B.3, default), generalisation or all")
+    p.add_argument("--features", help=f"comma-separated subset of {','.join(FEATURES)}")
+    p.add_argument("--workers", type=int, help="worker processes (default 2; quick: 1)")
+    p.add_argument("--cache", default="results/cache/traces", help="simulated trace cache ('none' to disable)")
+    p.add_argument("--dataset", help="folder of the published traces_*.p (default: $FERL_DATASET or ../shared)")
+    p.set_defaults(func=_cli)
+
+
+def _cli(args: argparse.Namespace) -> int:
+    changes: dict[str, Any] = {"seed": int(args.seed)}
+    if args.source:
+        changes["sources"] = SOURCES if args.source == "both" else (args.source,)
+    if args.study:
+        changes["study"] = args.study
+    if args.features:
+        changes["features"] = tuple(f.strip() for f in args.features.split(",") if f.strip())
+    if args.workers is not None:
+        changes["workers"] = args.workers
+    config = FeatureExperimentConfig.quick_config(**changes) if args.quick else FeatureExperimentConfig(**changes)
+    cache = None if args.cache in (None, "", "none") else args.cache
+    results = run(config, args.out, cache=cache, dataset=args.dataset)
+    print(format_tables(results))
+    return 0

@@ -1,0 +1,99 @@
+"""``ferl experiment features --quick`` end to end, and its pieces. Budget: about 40 s."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ferl.experiments.features import (
+    FeatureExperimentConfig,
+    gt_ranking_accuracy,
+    make_jobs,
+    ranking_accuracy,
+)
+from ferl.experiments.plotting import mean_se, panel_grid, plot_curve, plot_random, save_figure
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("features")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "ferl.cli.main", "experiment", "features", "--quick", "--study", "all",
+           "--seed", "3", "--out", str(out / "run"), "--cache", str(out / "cache")]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out / "run", proc
+
+
+def test_quick_run_writes_results_with_config_and_seed(quick_run):
+    out, proc = quick_run
+    r = json.loads((out / "results.json").read_text())
+    assert r["seed"] == 3 and r["config"]["seed"] == 3 and r["config"]["quick"] is True
+    cfg = FeatureExperimentConfig.quick_config()
+    assert {(x["kind"], x["feature"]) for x in r["runs"]} >= {("mse", "table"), ("gen", "test_laptop_location"),
+                                                               ("unseen", "test_laptop_location")}
+    mse = [x for x in r["runs"] if x["kind"] == "mse"]
+    assert len(mse) == len(cfg.features) * len(cfg.n_values) * cfg.subsets * len(cfg.variants)
+    for x in mse:
+        assert 0.0 <= x["mse_norm"] < 5.0 and len(x["traces"]) == x["n"] and "seed" in x
+    table = r["summary"]["mse"]["sim"]["36d"]["table"]["4"]
+    assert len(table["values"]) == cfg.subsets and table["mean"] == pytest.approx(np.mean(table["values"]))
+    assert r["pools"]["sim/table"]["n"] == cfg.pool
+    assert (out / "results.md").read_text().startswith("# ferl experiment features")
+    assert "MSE_norm" in proc.stdout  # the table is printed
+    assert "[features" in proc.stderr  # progress lines
+
+
+def test_quick_run_writes_figures(quick_run):
+    out, _ = quick_run
+    r = json.loads((out / "results.json").read_text())
+    assert "mse_sim.png" in r["figures"] and any(f.startswith("unseen_positions") for f in r["figures"])
+    for name in r["figures"]:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_same_subsets_for_every_variant_and_deterministic_jobs():
+    cfg = FeatureExperimentConfig.quick_config()
+    pools = {("sim", "table"): list(range(cfg.pool))}
+    jobs = make_jobs(cfg, pools)
+    assert make_jobs(cfg, pools) == jobs
+    by_key = {}
+    for j in jobs:
+        if j.kind == "mse":
+            by_key.setdefault((j.n, j.subset), set()).add(j.traces)
+    assert all(len(v) == 1 for v in by_key.values())  # 36d and auto see the same traces
+    other = make_jobs(FeatureExperimentConfig.quick_config(seed=1), pools)
+    assert [j.traces for j in other] != [j.traces for j in jobs]
+
+
+def test_ranking_accuracies():
+    assert ranking_accuracy(np.array([3.0, 2.0, 1.0])) == 1.0
+    assert ranking_accuracy(np.array([1.0, 2.0, 3.0])) == 0.0
+    acc, n = gt_ranking_accuracy(np.array([1.0, 2.0, 0.0]), np.array([1.0, 0.5, 0.0]), margin=0.1)
+    assert n == 3 and acc == pytest.approx(2 / 3)
+
+
+def test_bad_config_is_a_clear_error():
+    with pytest.raises(ValueError, match="features"):
+        FeatureExperimentConfig(features=("teapot",))
+    with pytest.raises(ValueError, match="pool"):
+        FeatureExperimentConfig(pool=5)
+
+
+def test_plotting_helpers(tmp_path):
+    assert mean_se([1.0, 3.0]) == (2.0, 1.0)
+    assert mean_se([2.0]) == (2.0, 0.0)
+    fig, axes = panel_grid(3, ncols=2, title="t")
+    assert len(axes) == 3
+    plot_curve(axes[0], [1, 2], [[0.5, 0.7], [0.2, 0.3]], label="FERL")
+    plot_random(axes[0], [1, 2], [1.0, 0.9, 1.1])
+    p = save_figure(fig, tmp_path / "f.png")
+    assert p.read_bytes()[:4] == b"\x89PNG"
