@@ -98,6 +98,20 @@ def test_planning_an_epoch_in_chunks_takes_exactly_the_same_steps(monkeypatch):
     assert chunked.history == whole.history
 
 
+def test_fit_on_given_inputs_trains_the_same_network_as_learn_feature():
+    from ferl.features.training import fit_inputs
+    from ferl.state import SUBSPACES
+
+    traces = synthetic_traces(2, 9)
+    m = learn_feature(traces, "table", TINY, seed=6, space="27d")
+    data = TupleDataset.from_traces(traces)
+    fit = fit_inputs(SUBSPACES["27d"](data.states), data, TINY, seed=6)
+    assert all(torch.equal(v, fit.net.state_dict()[k]) for k, v in _weights(m).items())
+    assert fit.normaliser == m.normaliser and fit.history == m.history
+    with pytest.raises(ValueError, match="inputs"):
+        fit_inputs(np.zeros((3, 5)), data, TINY)
+
+
 def test_same_seed_same_weights_other_seed_other_weights_no_global_rng():
     traces = synthetic_traces(2)
     torch_state, np_state = torch.random.get_rng_state(), np.random.get_state()[1].copy()

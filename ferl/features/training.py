@@ -480,14 +480,46 @@ def check_traces(traces: Sequence[FeatureTrace], feature: str) -> list[FeatureTr
 
 def new_run(space: str, states: np.ndarray, config: TrainConfig, init_seed: int, shuffle_seed: int) -> _Run:
     """A freshly initialised network on ``space`` and its training state for ``states`` (u, 97)."""
-    sub = SUBSPACES[space]
-    X = sub(states).astype(np.float64)
-    net = make_net(sub.dim, config.hidden, init_seed, standardise=config.standardise_inputs)
+    return _new_run_on(SUBSPACES[space](states), config, init_seed, shuffle_seed)
+
+
+def _new_run_on(inputs: np.ndarray, config: TrainConfig, init_seed: int, shuffle_seed: int) -> _Run:
+    X = np.asarray(inputs, dtype=np.float64)
+    net = make_net(X.shape[1], config.hidden, init_seed, standardise=config.standardise_inputs)
     if config.standardise_inputs:
         mean, std = X.mean(0), X.std(0)
         net.set_standardisation(torch.from_numpy(mean).float(), torch.from_numpy(std).float())
         X = (X - mean) / net.input_std.double().numpy()
     return _Run(net, X, config, np.random.default_rng(shuffle_seed))
+
+
+@dataclass(frozen=True)
+class Fit:
+    """A network trained by :func:`fit_inputs`."""
+
+    net: FeatureNet
+    normaliser: tuple[float, float]
+    """(min, max) of the network over the training inputs."""
+    history: list[float]
+    """Mean training loss per epoch."""
+
+
+def fit_inputs(inputs: np.ndarray, data: TupleDataset, config: TrainConfig = TrainConfig(), seed: int = 0,
+               progress: Progress | None = None, label: str = "custom") -> Fit:
+    """Alg. 1 on any per-state inputs: ``inputs`` (u, d) row i = the network input of ``data.states[i]``.
+
+    For input spaces that are not a subset of the raw state (e.g. positions relative to an object).
+    Same network, steps and seeds as :func:`learn_feature`: with ``inputs = SUBSPACES[s](data.states)``
+    it trains exactly the network ``learn_feature(..., space=s)`` trains.
+    """
+    X = np.asarray(inputs)
+    if X.ndim != 2 or len(X) != len(data.states) or not np.all(np.isfinite(X)):
+        raise ValueError(f"inputs: expected finite (u={len(data.states)}, d), got shape {X.shape}")
+    with flush_denormals(), one_torch_thread():
+        run = _new_run_on(X, config, derive_seed(seed, _INIT), derive_seed(seed, _SHUFFLE))
+        run.train(data, config.epochs, "train", label, progress)
+        lo, hi = run.normaliser()
+    return Fit(run.sync(), (lo, hi), list(run.history))
 
 
 @contextlib.contextmanager
