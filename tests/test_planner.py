@@ -375,3 +375,22 @@ def test_cli_plans_under_a_reward_file(tmp_path, capsys):
     assert main(["plan", "--reward", "gt:table=1,laptop=1", *common]) == 0
     from_spec = json.loads(capsys.readouterr().out)
     assert from_file["q"] == from_spec["q"] and from_file["objects"] == list(OBJECTS)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_a_learned_feature_plugs_in_like_a_ground_truth_one(dtype):
+    """A float32 LearnedFeature network as (part of) the state cost, planner in either precision."""
+    from ferl.features.learned import LearnedFeature
+    from ferl.features.network import make_net
+    from ferl.state import SUBSPACES
+
+    space = SUBSPACES["27d"]
+    feature = LearnedFeature(net=make_net(space.dim, (16, 16), 0), space=space.name, indices=space.indices,
+                             normaliser=(0.0, 1.0), feature="untrained")
+    cost = lambda s: feature.forward(s) + table(s) / 0.98  # noqa: E731
+    start, goal = problems(2, seed=12)
+    config = PlannerConfig(iterations=10, n_inits=1, dtype=dtype)
+    result = plan(start, goal, cost, OBJECTS, config)
+    line = trajectory_cost(torch.tensor(upsample(straight_line(start, goal), 41)), cost, OBJECTS, config)
+    assert np.all(result.cost <= line.detach().numpy() + 1e-6)
+    assert all(p.grad is None for p in feature.net.parameters()), "planning must not touch the network's gradients"
