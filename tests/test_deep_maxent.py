@@ -99,3 +99,20 @@ def test_shallow_maxent_learns_weights_over_random_features(task):
                             MaxEntConfig(iterations=2, planner=PlannerConfig(n_inits=1, iterations=10)))
     assert res[0].reward.weights.shape == (2,)
     assert not np.allclose(res[0].weights[0], res[0].weights[-1])
+
+
+def test_stacked_reward_networks_equal_each_network(task):
+    from ferl.reward.deep_maxent import DeepReward, StackedDeepCost
+
+    _, demos, _, _ = task
+    rewards = [DeepReward(RewardNet(27).init_weights(i)) for i in range(3)]
+    s, g = demos.starts, demos.goals
+    stacked = StackedDeepCost(rewards, [s[:1], s[1:3], s[3:]], [g[:1], g[1:3], g[3:]])
+    traj = torch.as_tensor(demos.states[[3, 1, 0, 2]]).requires_grad_(True)
+    owner = [2, 1, 0, 1]
+    c = stacked(traj)
+    expected = torch.stack([rewards[o].cost(traj[i]) for i, o in enumerate(owner)])
+    torch.testing.assert_close(c, expected, rtol=1e-5, atol=1e-6)
+    (g1,) = torch.autograd.grad(c.sum(), traj)
+    (g2,) = torch.autograd.grad(expected.sum(), traj)
+    torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-6)

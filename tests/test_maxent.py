@@ -140,3 +140,34 @@ def test_resampled_demonstration_keeps_its_ends_and_gets_41_states():
     assert t.states.shape == (41, 97)
     np.testing.assert_allclose(t.q[[0, -1]], q[[0, -1]])
     np.testing.assert_allclose(t.timestamps[[0, -1]], [0.0, 20.0])
+
+
+def test_stacked_cost_of_many_learned_rewards_equals_each_reward():
+    """Many runs' rewards over learned features evaluated together give each run's own costs and gradients."""
+    from ferl.features.traces import FeatureTrace
+    from ferl.features.training import TrainConfig, learn_feature
+    from ferl.reward.linear import GroundTruthFeature
+    from ferl.reward.maxent import StackedLinearCost
+    from ferl.state import make_states
+    from ferl.world.sampling import sample_realistic_configs
+
+    states = make_states(sample_realistic_configs(60, 8), DEFAULT_SCENE.objects)
+    order = np.argsort(-states[:, 90])
+    rewards = []
+    for seed in range(3):
+        traces = [FeatureTrace(states[order[i::3][:15]], feature="table", name=f"t{i}") for i in range(2)]
+        lf = learn_feature(traces, "table", TrainConfig(epochs=1 + seed, space="27d"), seed=seed)
+        rewards.append(LinearReward((lf, GroundTruthFeature("coffee")), np.array([1.0 + seed, 2.0])))
+    s, g = sample_start_goal(5, 9)
+    groups = ([s[:2], s[2:3], s[3:]], [g[:2], g[2:3], g[3:]])
+    stacked = StackedLinearCost.build(rewards, *groups)
+    assert stacked is not None
+    traj = torch.as_tensor(plan(s, g, rewards[0].cost, DEFAULT_SCENE.objects, PlannerConfig(iterations=0, n_inits=1)).states)
+    traj = traj[[4, 0, 3, 1, 2]].clone().requires_grad_(True)  # any order, as the planner may ask
+    owner = [2, 0, 2, 0, 1]
+    c = stacked(traj)
+    expected = torch.stack([rewards[o].cost(traj[i]) for i, o in enumerate(owner)])
+    torch.testing.assert_close(c, expected, rtol=1e-5, atol=1e-6)
+    (g1,) = torch.autograd.grad(c.sum(), traj)
+    (g2,) = torch.autograd.grad(expected.sum(), traj)
+    torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-6)

@@ -34,7 +34,16 @@ from torch import nn
 
 from ferl.planning import PlannerConfig
 from ferl.reward.linear import InvalidReward, feature_values
-from ferl.reward.maxent import Progress, demo_array, plan_many, start_goal, trajectory_integral
+from ferl.reward.maxent import (
+    ProblemIndex,
+    Progress,
+    StackedMLP,
+    demo_array,
+    plan_many,
+    plan_with,
+    start_goal,
+    trajectory_integral,
+)
 from ferl.state import STATE_DIM, subspace
 from ferl.world.scene import DEFAULT_SCENE
 
@@ -161,6 +170,34 @@ def frozen(net: nn.Module) -> Iterator[None]:
             p.requires_grad_(f)
 
 
+class StackedDeepCost:
+    """The state costs of many runs' reward networks (no known features) in one evaluation (planning only).
+
+    Problem i belongs to run ``group[i]``; trajectories are routed as in
+    :class:`ferl.reward.maxent.SegmentedCost`. The weights are a snapshot (no gradients to them).
+    """
+
+    def __init__(self, rewards: Sequence[DeepReward], starts: Sequence[np.ndarray], goals: Sequence[np.ndarray]):
+        nets = [r.net for r in rewards]
+        layers = [(torch.stack([n.layers[i].weight for n in nets]), torch.stack([n.layers[i].bias for n in nets]))
+                  for i in range(len(nets[0].layers))]
+        self.mlp = StackedMLP(layers, F.relu, rewards[0].indices.tolist())
+        self.group = np.concatenate([np.full(len(s), i) for i, s in enumerate(starts)])
+        self.index = ProblemIndex(np.concatenate(starts), np.concatenate(goals))
+
+    @staticmethod
+    def possible(rewards: Sequence[DeepReward]) -> bool:
+        first = rewards[0]
+        return len(rewards) > 1 and all(r.net.n_known == 0 and r.net.hidden == first.net.hidden and
+                                        r.space == first.space for r in rewards)
+
+    def __call__(self, states: torch.Tensor) -> torch.Tensor:
+        lead, tail = states.shape[:-2], states.shape[-2:]
+        flat = states.reshape((-1,) + tuple(tail))
+        model = self.group[self.index.lookup(flat)]
+        return self.mlp(flat, model).to(states.dtype).reshape(tuple(lead) + (tail[0],))
+
+
 # ---------------------------------------------------------------------------------------------
 # 3. Training
 
@@ -216,11 +253,16 @@ def deep_maxent_many(problems: Sequence[DeepMaxEntProblem], config: DeepMaxEntCo
     losses: list[list[float]] = [[] for _ in problems]
     for k in range(config.iterations):
         # D^w: the optimum under the current reward for every demonstration's start/goal pair
-        with contextlib.ExitStack() as stack:
-            for r in rewards:
-                stack.enter_context(frozen(r.net))
-            result, sizes = plan_many([r.cost for r in rewards], [s for s, _, _ in pairs], [g for _, g, _ in pairs],
-                                      [o for _, _, o in pairs], config.planner)
+        starts, goals, objs = [s for s, _, _ in pairs], [g for _, g, _ in pairs], [o for _, _, o in pairs]
+        if StackedDeepCost.possible(rewards):
+            with torch.no_grad():
+                stacked = StackedDeepCost(rewards, starts, goals)
+            result, sizes = plan_with(stacked, starts, goals, objs, config.planner), [len(v) for v in starts]
+        else:
+            with contextlib.ExitStack() as stack:
+                for r in rewards:
+                    stack.enter_context(frozen(r.net))
+                result, sizes = plan_many([r.cost for r in rewards], starts, goals, objs, config.planner)
         offsets = np.concatenate([[0], np.cumsum(sizes)])
         samples = torch.as_tensor(result.states)
         # one Adam step per start/goal pair, pairs in random order

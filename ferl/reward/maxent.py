@@ -131,35 +131,50 @@ class ProblemIndex:
     two of them with different costs must not share a planner call (checked by the users).
     """
 
+    _MIX = np.random.default_rng(12345).uniform(0.5, 1.5, size=14)
+
     def __init__(self, starts: np.ndarray, goals: np.ndarray) -> None:
         s, g = np.atleast_2d(np.asarray(starts, dtype=np.float64)), np.atleast_2d(np.asarray(goals, dtype=np.float64))
         if s.shape != g.shape or s.ndim != 2 or s.shape[1] != 7:
             raise InvalidReward(f"ProblemIndex: expected starts and goals of equal shape (B, 7), got {s.shape} and {g.shape}")
         self.keys = np.concatenate([s, g], axis=1).astype(np.float32)
-        self.table: dict[bytes, int] = {}
-        for i, k in enumerate(self.keys):
-            self.table.setdefault(k.tobytes(), i)
+        # a scalar fingerprint per key for vectorised lookup (rows are compared in full afterwards)
+        self._code = self._fingerprint(self.keys)
+        self._order = np.argsort(self._code, kind="stable")
+        self._sorted = self._code[self._order]
 
     def __len__(self) -> int:
         return len(self.keys)
 
+    @classmethod
+    def _fingerprint(cls, rows: np.ndarray) -> np.ndarray:
+        """sum_j MIX_j rows[:, j] accumulated column by column (the same bits whatever the number of rows)."""
+        r = rows.astype(np.float64)
+        code = r[:, 0] * cls._MIX[0]
+        for j in range(1, r.shape[1]):
+            code = code + r[:, j] * cls._MIX[j]
+        return code
+
+    def _find(self, rows: np.ndarray) -> np.ndarray:
+        code = self._fingerprint(rows)
+        pos = np.searchsorted(self._sorted, code)
+        pos = np.minimum(pos, len(self._sorted) - 1)
+        ids = self._order[pos]
+        if not np.array_equal(self.keys[ids], rows):
+            raise InvalidReward("ProblemIndex: a costed trajectory starts/ends at a configuration pair that is none of "
+                                "the problems (the planner must cost whole trajectories with fixed start and goal)")
+        return ids
+
     def first_of(self) -> np.ndarray:
         """(B,) for each problem the first problem with the same key."""
-        return np.array([self.table[k.tobytes()] for k in self.keys], dtype=np.int64)
+        return self._find(self.keys)
 
     def lookup(self, states: torch.Tensor) -> np.ndarray:
         """(N,) problem index of each trajectory of states (..., T, 97), leading dimensions flattened."""
         if states.ndim < 3 or states.shape[-1] != STATE_DIM:
             raise InvalidReward(f"ProblemIndex: expected trajectories (..., T, {STATE_DIM}), got {tuple(states.shape)}")
         ends = torch.cat([states[..., 0, 0:7], states[..., -1, 0:7]], dim=-1).detach().reshape(-1, 14)
-        ends = ends.cpu().numpy().astype(np.float32)
-        uniq, inverse = np.unique(ends, axis=0, return_inverse=True)
-        try:
-            ids = np.array([self.table[u.tobytes()] for u in uniq], dtype=np.int64)
-        except KeyError:
-            raise InvalidReward("ProblemIndex: a costed trajectory starts/ends at a configuration pair that is none of "
-                                "the problems (the planner must cost whole trajectories with fixed start and goal)") from None
-        return ids[inverse.reshape(-1)]
+        return self._find(ends.cpu().numpy().astype(np.float32))
 
 
 class SegmentedCost:
@@ -231,6 +246,124 @@ class RowLinearCost:
         return (phi * w).sum(-1)
 
 
+class StackedMLP:
+    """R small MLPs of one shape evaluated together on rows assigned to them, in a constant number of ops.
+
+    ``layers``: per layer (W (R, out, in), b (R, out)); hidden layers use ``activation``, the last
+    layer's single output ``softplus``. Rows of a call are grouped by model and padded to the largest
+    group, so one batched matmul per layer serves every model (the planner evaluates many runs'
+    trajectories together; a loop over runs would cost a few torch calls per run per evaluation).
+    """
+
+    def __init__(self, layers: Sequence[tuple[torch.Tensor, torch.Tensor]], activation: Callable,
+                 indices: Sequence[int], mean: torch.Tensor | None = None, std: torch.Tensor | None = None) -> None:
+        self.layers = [(w.detach().transpose(1, 2).contiguous(), b.detach()[:, None, :]) for w, b in layers]
+        self.activation = activation
+        self.indices = torch.as_tensor(list(indices), dtype=torch.long)
+        self.mean, self.std = mean, std  # (R, in) input standardisation, or None
+
+    def __call__(self, states: torch.Tensor, model: np.ndarray) -> torch.Tensor:
+        """states (N, T, 97), model (N,) in [0, R) -> (N, T) outputs (before any normalisation)."""
+        n, t = states.shape[0], states.shape[1]
+        r = self.layers[0][0].shape[0]
+        counts = np.bincount(model, minlength=r)
+        m = int(counts.max())
+        order = np.argsort(model, kind="stable")
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.empty(n, dtype=np.int64)
+        slot[order] = np.arange(n) - np.repeat(starts, counts)
+        flat = torch.as_tensor(model * m + slot)  # position of each row in the padded (R, M) layout
+        dtype = self.layers[0][0].dtype
+        x = states.index_select(-1, self.indices).to(dtype)  # (N, T, d)
+        padded = x.new_zeros((r * m, t, x.shape[-1])).index_copy(0, flat, x).reshape(r, m * t, -1)
+        if self.mean is not None:
+            padded = (padded - self.mean[:, None, :]) / self.std[:, None, :]
+        h = padded
+        for i, (w, b) in enumerate(self.layers):
+            h = torch.baddbmm(b, h, w)
+            h = self.activation(h) if i < len(self.layers) - 1 else torch.nn.functional.softplus(h)
+        return h.reshape(r * m, t).index_select(0, flat)
+
+
+def stack_learned_features(features: Sequence[Any]) -> tuple[StackedMLP, np.ndarray] | None:
+    """A StackedMLP of learned features of one architecture and subspace, and their (R, 2) normalisers;
+    None when the features are not all such (callers fall back to one call per run)."""
+    from ferl.features.learned import LearnedFeature
+    from ferl.features.network import LEAKY_SLOPE, FeatureNet
+
+    if not all(isinstance(f, LearnedFeature) and type(f.net) is FeatureNet for f in features):
+        return None
+    first = features[0]
+    if any(f.indices != first.indices or f.net.hidden != first.net.hidden or f.net.standardise != first.net.standardise
+           for f in features):
+        return None
+    layers = [(torch.stack([f.net.layers[i].weight for f in features]), torch.stack([f.net.layers[i].bias for f in features]))
+              for i in range(len(first.net.layers))]
+    mean = std = None
+    if first.net.standardise:
+        mean = torch.stack([f.net.input_mean for f in features])
+        std = torch.stack([f.net.input_std for f in features])
+    act = lambda h: torch.nn.functional.leaky_relu(h, LEAKY_SLOPE)  # noqa: E731
+    return StackedMLP(layers, act, first.indices, mean, std), np.array([f.normaliser for f in features])
+
+
+class StackedLinearCost:
+    """The state costs of R linear rewards over features of identical structure, evaluated together.
+
+    Problem groups are as in :class:`SegmentedCost` (group i costed by ``rewards[i]``). Feature slot j
+    of every reward must be either the same ground-truth feature (evaluated once for all rows) or a
+    learned feature of one common architecture (a :class:`StackedMLP`); :meth:`build` returns None
+    otherwise.
+    """
+
+    def __init__(self, slots: list[Any], weights: np.ndarray, group: np.ndarray, starts: np.ndarray,
+                 goals: np.ndarray) -> None:
+        self.slots, self.weights = slots, np.asarray(weights, dtype=np.float64)  # (R, F)
+        self.group = np.asarray(group, dtype=np.int64)
+        self.index = ProblemIndex(starts, goals)
+        clash = self.group[self.index.first_of()] != self.group
+        if clash.any():
+            raise InvalidReward("StackedLinearCost: two problems of different groups have the same start and goal")
+
+    @classmethod
+    def build(cls, rewards: Sequence[LinearReward], starts: Sequence[np.ndarray],
+              goals: Sequence[np.ndarray]) -> "StackedLinearCost | None":
+        from ferl.reward.linear import GroundTruthFeature
+
+        n_features = {len(r.features) for r in rewards}
+        if len(n_features) != 1:
+            return None
+        slots: list[Any] = []
+        for j in range(n_features.pop()):
+            column = [r.features[j] for r in rewards]
+            if all(isinstance(f, GroundTruthFeature) and f.name == column[0].name for f in column):
+                slots.append(column[0])
+                continue
+            stacked = stack_learned_features(column)
+            if stacked is None:
+                return None
+            slots.append(stacked)
+        group = np.concatenate([np.full(len(s), i) for i, s in enumerate(starts)])
+        return cls(slots, np.stack([r.weights for r in rewards]), group, np.concatenate(starts), np.concatenate(goals))
+
+    def __call__(self, states: torch.Tensor) -> torch.Tensor:
+        lead, tail = states.shape[:-2], states.shape[-2:]
+        flat = states.reshape((-1,) + tuple(tail))
+        model = self.group[self.index.lookup(flat)]
+        total = None
+        for j, slot in enumerate(self.slots):
+            if isinstance(slot, tuple):
+                mlp, norm = slot
+                lo = torch.as_tensor(norm[model, 0], dtype=flat.dtype)[:, None]
+                span = torch.as_tensor(np.maximum(norm[model, 1] - norm[model, 0], 1e-12), dtype=flat.dtype)[:, None]
+                phi = (mlp(flat, model).to(flat.dtype) - lo) / span
+            else:
+                phi = slot.forward(flat)
+            term = phi * torch.as_tensor(self.weights[model, j], dtype=flat.dtype)[:, None]
+            total = term if total is None else total + term
+        return total.reshape(tuple(lead) + (tail[0],))
+
+
 def plan_many(costs: Sequence[Callable], starts: Sequence[np.ndarray], goals: Sequence[np.ndarray],
               objects: Sequence[np.ndarray], config: PlannerConfig):
     """One planner call for several groups of problems, group i planned under ``costs[i]``.
@@ -239,7 +372,13 @@ def plan_many(costs: Sequence[Callable], starts: Sequence[np.ndarray], goals: Se
     """
     sizes = [len(s) for s in starts]
     cost = costs[0] if len(costs) == 1 else SegmentedCost.of(costs, starts, goals)
-    return plan(np.concatenate(starts), np.concatenate(goals), cost, np.concatenate(objects), config), sizes
+    return plan_with(cost, starts, goals, objects, config), sizes
+
+
+def plan_with(cost: Callable, starts: Sequence[np.ndarray], goals: Sequence[np.ndarray],
+              objects: Sequence[np.ndarray], config: PlannerConfig):
+    """One planner call for the concatenated groups under one (multi-run) state cost."""
+    return plan(np.concatenate(starts), np.concatenate(goals), cost, np.concatenate(objects), config)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -325,15 +464,19 @@ def offline_ferl_many(problems: Sequence[MaxEntProblem], config: MaxEntConfig = 
     pairs = [start_goal(p.demos) for p in problems]
     demo_counts = [trajectory_counts(p.features, p.demos, config.counts) for p in problems]
     theta = [initial_weights(len(p.features), p.seed, config) for p in problems]
-    objects = [LinearReward(p.features, t, p.demos[0, 0, 91:97]) for p, t in zip(problems, theta)]
+    scenes = [p.demos[0, 0, 91:97].copy() for p in problems]
     weights = [[t.copy()] for t in theta]
     grads: list[list[np.ndarray]] = [[] for _ in problems]
     samples: list[list[np.ndarray]] = [[] for _ in problems]
     for k in range(config.iterations):
-        rewards = [LinearReward(p.features, t, p.demos[0, 0, 91:97]) for p, t in zip(problems, theta)]
+        rewards = [LinearReward(p.features, t, o) for p, t, o in zip(problems, theta, scenes)]
         # D^theta: one optimal trajectory per demonstration start/goal pair, every run in one call
-        result, sizes = plan_many([r.cost for r in rewards], [s for s, _, _ in pairs], [g for _, g, _ in pairs],
-                                  [o for _, _, o in pairs], config.planner)
+        starts, goals, objs = [s for s, _, _ in pairs], [g for _, g, _ in pairs], [o for _, _, o in pairs]
+        stacked = StackedLinearCost.build(rewards, starts, goals) if len(rewards) > 1 else None
+        if stacked is not None:
+            result, sizes = plan_with(stacked, starts, goals, objs, config.planner), [len(v) for v in starts]
+        else:
+            result, sizes = plan_many([r.cost for r in rewards], starts, goals, objs, config.planner)
         offsets = np.concatenate([[0], np.cumsum(sizes)])
         for i, p in enumerate(problems):
             d_theta = result.states[offsets[i]:offsets[i + 1]]
@@ -351,7 +494,7 @@ def offline_ferl_many(problems: Sequence[MaxEntProblem], config: MaxEntConfig = 
     for i, p in enumerate(problems):
         info = {"learner": "offline_ferl", "seed": int(p.seed), "name": p.name, "n_demos": int(len(p.demos)),
                 "config": config.to_dict()}
-        reward = LinearReward(p.features, theta[i], objects[i].objects, info)
+        reward = LinearReward(p.features, theta[i], scenes[i], info)
         f = len(p.features)
         out.append(MaxEntResult(
             reward=reward,
