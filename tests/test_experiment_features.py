@@ -97,3 +97,20 @@ def test_plotting_helpers(tmp_path):
     plot_random(axes[0], [1, 2], [1.0, 0.9, 1.1])
     p = save_figure(fig, tmp_path / "f.png")
     assert p.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_render_redraws_from_results_json(quick_run, tmp_path):
+    import shutil
+
+    from ferl.experiments.features import render
+
+    out, _ = quick_run
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    (copy / "results.md").unlink()
+    (copy / "mse_sim.png").unlink()
+    r = render(copy)
+    assert (copy / "mse_sim.png").exists() and "Hypotheses" in (copy / "results.md").read_text()
+    assert r["seed"] == 3
+    with pytest.raises(FileNotFoundError, match="results.json"):
+        render(tmp_path / "missing")

@@ -682,6 +682,43 @@ def make_figures(results: dict[str, Any], out: Path) -> list[str]:
     return files
 
 
+RIGHT_SPACE = {"coffee": "9d"}
+"""The half of 36d the heuristic should pick (App. B.3): 9d for coffee, 27d for the others."""
+
+
+def _spearman(x: Sequence[float], y: Sequence[float]) -> float:
+    from ferl.features.evaluation import spearman
+
+    return spearman(np.asarray(x, float), np.asarray(y, float))
+
+
+def hypotheses(results: dict[str, Any]) -> list[str]:
+    """Markdown lines testing H1-H3 of Sec. 5.1 and the App. B.3 heuristic claim on the runs."""
+    s = results["summary"]["mse"]
+    if not s:
+        return []
+    lines = ["## Hypotheses (Sec. 5.1.1) on these runs", "",
+             "| source | variant | feature | H1: MSE_norm at max N (< 1?) | H2: Spearman(N, MSE_norm) | "
+             "H3: s.e. N=1 -> max N | heuristic right subspace |", "|---|---|---|---|---|---|---|"]
+    runs = [r for r in results["runs"] if r["kind"] == "mse"]
+    for source, variants in s.items():
+        for var, feats in variants.items():
+            for f in FEATURES:
+                if f not in feats:
+                    continue
+                ns = sorted(int(n) for n in feats[f])
+                lo, hi = feats[f][str(ns[0])], feats[f][str(ns[-1])]
+                mine = [r for r in runs if (r["source"], r["space"], r["feature"]) == (source, var, f)]
+                rho = _spearman([r["n"] for r in mine], [r["mse_norm"] for r in mine])
+                h1 = f"{hi['mean']:.3f} ({'yes' if hi['mean'] + 2 * hi['se'] < 1 else 'no'})"
+                right = "-"
+                if var == "auto":
+                    want = RIGHT_SPACE.get(f, "27d")
+                    right = f"{np.mean([r['space_used'] == want for r in mine]) * 100:.0f} %"
+                lines.append(f"| {source} | {var} | {TITLES[f]} | {h1} | {rho:+.2f} | {lo['se']:.3f} -> {hi['se']:.3f} | {right} |")
+    return lines + [""]
+
+
 def _fmt(e: dict[str, Any] | None) -> str:
     if not e or e.get("mean") is None:
         return "-"
@@ -731,6 +768,7 @@ def format_tables(results: dict[str, Any]) -> str:
             for sp, e in spaces.items():
                 lines.append(f"| {sp} | {_fmt(e['mse_norm_36d_seen'])} | {_fmt(e['mse_norm_36d_unseen'])} |")
         lines.append("")
+    lines += hypotheses(results)
     t = results["timing"]
     lines.append(f"{t['jobs']} trainings, {t['runs_s'] / 60:.1f} min wall ({t['train_s_sum'] / 60:.1f} min of training), "
                  f"total {t['total_s'] / 60:.1f} min.")
@@ -754,10 +792,27 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, help="worker processes (default 2; quick: 1)")
     p.add_argument("--cache", default="results/cache/traces", help="simulated trace cache ('none' to disable)")
     p.add_argument("--dataset", help="folder of the published traces_*.p (default: $FERL_DATASET or ../shared)")
+    p.add_argument("--render", metavar="DIR", help="only redraw the figures and tables of an earlier run's results.json")
     p.set_defaults(func=_cli)
 
 
+def render(out: str | Path) -> dict[str, Any]:
+    """Redraw the figures and ``results.md`` of the run in ``out`` from its ``results.json``."""
+    out = Path(out)
+    path = out / "results.json"
+    if not path.exists():
+        raise FileNotFoundError(f"--render: no results.json in {out}")
+    results = json.loads(path.read_text())
+    results["figures"] = make_figures(results, out)
+    path.write_text(json.dumps(results, indent=1))
+    (out / "results.md").write_text(format_tables(results))
+    return results
+
+
 def _cli(args: argparse.Namespace) -> int:
+    if args.render:
+        print(format_tables(render(args.render)))
+        return 0
     changes: dict[str, Any] = {"seed": int(args.seed)}
     if args.source:
         changes["sources"] = SOURCES if args.source == "both" else (args.source,)
