@@ -171,3 +171,24 @@ def test_stacked_cost_of_many_learned_rewards_equals_each_reward():
     (g1,) = torch.autograd.grad(c.sum(), traj)
     (g2,) = torch.autograd.grad(expected.sum(), traj)
     torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-6)
+
+
+def test_published_demonstrations_load_resampled_to_the_planner_grid(dataset_dir):
+    from ferl.reward.demos import load_demos
+
+    demos = load_demos(dataset_dir / "demos_tablelaptop_case1.p")
+    assert len(demos) == 20 and all(d.states.shape == (41, 97) for d in demos)
+    np.testing.assert_allclose(demos[0].states[0, 91:97], DEFAULT_SCENE.objects)
+    gt = LinearReward.ground_truth(("table", "laptop"), (10.0, 10.0))
+    counts = trajectory_counts(gt.features, np.stack([d.states for d in demos]))
+    assert counts.shape == (20, 2) and np.all(np.isfinite(counts))
+
+
+def test_noisy_expert_demonstrations_differ_from_optimal_ones():
+    gt = LinearReward.ground_truth(("table", "coffee"), (10.0, 10.0))
+    cfg = PlannerConfig(n_inits=1, iterations=15)
+    clean = simulated_demos(gt, 3, seed=4, config=cfg)
+    noisy = simulated_demos(gt, 3, seed=4, config=cfg, noise=0.5)
+    np.testing.assert_array_equal(clean.starts, noisy.starts)
+    assert not np.allclose(noisy.weights, 10.0) and np.allclose(clean.weights, 10.0)
+    assert np.abs(clean.states - noisy.states).max() > 1e-3

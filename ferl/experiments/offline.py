@@ -476,116 +476,100 @@ def summarise(runs: list[dict[str, Any]], config: OfflineConfig) -> dict[str, An
 
 
 # ---------------------------------------------------------------------------------------------
-# Figures (the paper's style: FERL orange, ME-IRL gray, mean and standard error over seeds)
+# Figures (the paper's style, :mod:`ferl.experiments.plotting`: FERL orange, ME-IRL grey; App. D.2:
+# shallow variants in shades of grey, deep ME-IRL blue; mean and standard error over seeds)
 
-FERL_COLOR = "#f28e2b"
-MEIRL_COLOR = "#7f7f7f"
-DEEP_COLOR = "#1f77b4"
+
+def _values(runs: list[dict[str, Any]], task: str, method: str, metric: str, n: int) -> list[float]:
+    return [r[metric] for r in runs if r["task"] == task and r["method"] == method and r["N"] == n and metric in r]
 
 
 def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None) -> list[str]:
-    import matplotlib
+    from ferl.experiments.plotting import BLUE, GREY, ORANGE, panel_grid, plot_bars, plot_curve, save_figure, style_panel
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    tasks, runs, cfg = results["config"]["tasks"], results["runs"], results["config"]
+    files: list[str] = []
+    main = (("ferl", "FERL", ORANGE), ("meirl", "ME-IRL", GREY))
 
-    tasks = results["config"]["tasks"]
-    summary = results["summary"]
-    files = []
+    # Reward Accuracy vs N (Fig. offline_FERL_Cost_MSE)
+    fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(3.4, 2.8), title="Reward Accuracy: MSE to the GT reward")
+    for ax, task in zip(axes, tasks):
+        for m, label, color in main:
+            ns = sorted({r["N"] for r in runs if r["task"] == task and r["method"] == m})
+            plot_curve(ax, ns, [_values(runs, task, m, "reward_accuracy", n) for n in ns], label=label, color=color)
+        style_panel(ax, TITLES[task], xlabel="N (traces per feature / demos per feature)", ylabel="MSE")
+    axes[0].legend(fontsize=7)
+    save_figure(fig, out / "reward_accuracy.png")
+    files.append("reward_accuracy.png")
 
-    def save(fig, name: str) -> None:
-        fig.tight_layout()
-        fig.savefig(out / name, dpi=130)
-        plt.close(fig)
+    # Behavior Accuracy and Test Probability at N = n_full (Figs. offline_InducedTrajectories, offlineFERL_Probabilities)
+    n_full = cfg["n_full"]
+    for metric, title, ylabel, name in (
+            ("behavior_accuracy", "Behavior Accuracy (1 = GT optimum)", "reward ratio to GT", "behavior_accuracy.png"),
+            ("test_probability", "Test Probability", "P(GT-optimal trajectory)", "test_probability.png")):
+        fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(2.4, 2.6), title=title)
+        for ax, task in zip(axes, tasks):
+            plot_bars(ax, [label for _, label, _ in main], [_values(runs, task, m, metric, n_full) for m, _, _ in main],
+                      colors=[c for _, _, c in main])
+            if metric == "behavior_accuracy":
+                ax.axhline(1.0, color="k", linewidth=0.8, linestyle="--")
+                vals = [v for m, _, _ in main for v in _values(runs, task, m, metric, n_full)]
+                if vals:
+                    ax.set_ylim(min(0.95, min(vals) - 0.02), max(vals) + 0.05)
+            style_panel(ax, TITLES[task], ylabel=ylabel, integer_x=False)
+        save_figure(fig, out / name)
         files.append(name)
 
-    # Reward Accuracy vs N
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        for m, color, label in (("ferl", FERL_COLOR, "FERL"), ("meirl", MEIRL_COLOR, "ME-IRL")):
-            ra = summary[task].get(m, {}).get("reward_accuracy", {})
-            ns = sorted(int(n) for n in ra)
-            mean = np.array([ra[str(n)]["mean"] for n in ns])
-            se = np.array([ra[str(n)]["se"] for n in ns])
-            ax.plot(ns, mean, "o-", color=color, label=label)
-            ax.fill_between(ns, mean - se, mean + se, color=color, alpha=0.25)
-        ax.set_title(TITLES[task])
-        ax.set_xlabel("N (traces per feature / demos per feature)")
-        ax.set_ylabel("MSE to GT reward")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend()
-    save(fig, "reward_accuracy.png")
-
-    # Behavior Accuracy and Test Probability at N = n_full
-    n_full = str(results["config"]["n_full"])
-    for metric, ylabel, name in (("behavior_accuracy", "reward ratio to GT (1 = GT)", "behavior_accuracy.png"),
-                                 ("test_probability", "probability of GT-optimal trajectories", "test_probability.png")):
-        fig, ax = plt.subplots(figsize=(1.6 + 1.9 * len(tasks), 3.4))
-        x = np.arange(len(tasks))
-        for j, (m, color, label) in enumerate((("ferl", FERL_COLOR, "FERL"), ("meirl", MEIRL_COLOR, "ME-IRL"))):
-            vals = [summary[t].get(m, {}).get(metric, {}).get(n_full, {"mean": np.nan, "se": 0}) for t in tasks]
-            ax.bar(x + (j - 0.5) * 0.36, [v["mean"] for v in vals], 0.34, yerr=[v["se"] for v in vals],
-                   color=color, label=label, capsize=3)
-        if metric == "behavior_accuracy":
-            ax.axhline(1.0, color="k", lw=0.8, ls="--")
-            lo = min([summary[t][m][metric][n_full]["mean"] for t in tasks for m in METHODS
-                      if metric in summary[t].get(m, {})] + [1.0])
-            ax.set_ylim(bottom=min(0.95, lo - 0.05))
-        ax.set_xticks(x, [TITLES[t] for t in tasks])
-        ax.set_ylabel(ylabel)
-        ax.legend()
-        ax.grid(alpha=0.3, axis="y")
-        save(fig, name)
-
-    # Shallow vs deep ME-IRL (App. D.2)
-    ks = results["config"]["shallow_k"]
+    # Shallow vs deep ME-IRL (App. D.2, Fig. random_vs_MEIRL_MSE)
+    ks = cfg["shallow_k"]
     if ks:
-        fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
-        grays = plt.cm.Greys(np.linspace(0.35, 0.9, len(ks)))
-        for ax, task in zip(axes[0], tasks):
-            for kk, color in zip(ks, grays):
-                ra = summary[task].get(f"shallow{kk}", {}).get("reward_accuracy", {})
-                ns = sorted(int(n) for n in ra)
-                ax.errorbar(ns, [ra[str(n)]["mean"] for n in ns], [ra[str(n)]["se"] for n in ns], fmt="s--",
-                            color=color, label=f"shallow, {kk} random", capsize=2)
-            ra = summary[task].get("meirl", {}).get("reward_accuracy", {})
-            ns = sorted(int(n) for n in ra)
-            ax.errorbar(ns, [ra[str(n)]["mean"] for n in ns], [ra[str(n)]["se"] for n in ns], fmt="o-",
-                        color=DEEP_COLOR, label="deep ME-IRL", capsize=2)
-            ax.set_title(TITLES[task])
-            ax.set_xlabel("N (demos per feature)")
-            ax.set_ylabel("MSE to GT reward")
-            ax.grid(alpha=0.3)
-        axes[0][0].legend(fontsize=7)
-        save(fig, "shallow_vs_deep.png")
+        from matplotlib import cm
 
-    # Qualitative comparison: GT, FERL, ME-IRL rewards on test states (EE positions), seed 0 at N = n_full
+        shades = [cm.Greys(v) for v in np.linspace(0.35, 0.9, len(ks))]
+        fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(3.4, 2.8), title="Shallow (random features) vs deep ME-IRL")
+        for ax, task in zip(axes, tasks):
+            for kk, color in zip(ks, shades):
+                m = f"shallow{kk}"
+                ns = sorted({r["N"] for r in runs if r["task"] == task and r["method"] == m})
+                plot_curve(ax, ns, [_values(runs, task, m, "reward_accuracy", n) for n in ns],
+                           label=f"shallow, {kk} random", color=color, marker="s")
+            ns = sorted({r["N"] for r in runs if r["task"] == task and r["method"] == "meirl"})
+            plot_curve(ax, ns, [_values(runs, task, "meirl", "reward_accuracy", n) for n in ns], label="deep ME-IRL",
+                       color=BLUE)
+            style_panel(ax, TITLES[task], xlabel="N (demos per feature)", ylabel="MSE")
+        axes[0].legend(fontsize=6)
+        save_figure(fig, out / "shallow_vs_deep.png")
+        files.append("shallow_vs_deep.png")
+
+    # Qualitative comparison (Fig. OfflineVisualComparison): rewards of GT, FERL, ME-IRL at test states
     if test is not None and (out / "rewards").exists():
+        from matplotlib.figure import Figure
+
         from ferl.reward.io import load_reward
 
-        seed0 = results["config"]["seeds"][0]
-        above = test.states[:, 90] > -0.1016  # only states above the table, as the arm can be there
-        pts = test.states[above][:3000]
-        fig = plt.figure(figsize=(11, 3.3 * len(tasks)))
+        seed0 = cfg["seeds"][0]
+        pts = test.states[test.states[:, 90] > -0.1016][:3000]  # states above the table
+        fig = Figure(figsize=(10.5, 3.2 * len(tasks)))
+        sc = None
         for i, task in enumerate(tasks):
-            gt = LinearReward.ground_truth(TASKS[task], [1.0] * len(TASKS[task]))
-            models = [("GT", gt)]
+            models = [("GT", gt_reward(task, OfflineConfig()))]
             for m, label in (("ferl", "FERL"), ("meirl", "ME-IRL")):
-                p = out / "rewards" / f"{task}_{m}_seed{seed0}.reward"
-                if p.exists():
-                    models.append((label, load_reward(p)))
+                path = out / "rewards" / f"{task}_{m}_seed{seed0}.reward"
+                if path.exists():
+                    models.append((label, load_reward(path)))
             for j, (label, model) in enumerate(models):
                 ax = fig.add_subplot(len(tasks), 3, 3 * i + j + 1, projection="3d")
                 c = model.predict_cost(pts)
                 r = 1.0 - (c - c.min()) / max(c.max() - c.min(), 1e-12)  # normalised reward
                 sc = ax.scatter(pts[:, 88], pts[:, 89], pts[:, 90], c=r, s=2, cmap="viridis", vmin=0, vmax=1)
                 ax.set_title(f"{TITLES[task]}: {label}", fontsize=9)
-                ax.set_xlabel("x")
-                ax.set_ylabel("y")
-                ax.set_zlabel("z")
-        fig.colorbar(sc, ax=fig.axes, shrink=0.5, label="normalised reward")
+                ax.tick_params(labelsize=6)
+        if sc is not None:
+            fig.colorbar(sc, ax=fig.axes, shrink=0.5, label="normalised reward")
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+        FigureCanvasAgg(fig)
         fig.savefig(out / "reward_visual.png", dpi=110)
-        plt.close(fig)
         files.append("reward_visual.png")
     return files
 
