@@ -77,3 +77,12 @@ def test_experiment_registers_its_command_and_rejects_bad_configs():
         OfflineConfig(n_values=(2, 4), n_full=10)
     with pytest.raises(ValueError, match="trace_pool: must hold"):
         OfflineConfig(trace_pool=5)
+
+
+def test_replot_redraws_the_figures_of_a_finished_run(quick):
+    out, _, _ = quick
+    (out / "reward_accuracy.png").unlink()
+    files = offline.replot(out)
+    assert "reward_accuracy.png" in files and (out / "reward_accuracy.png").exists()
+    with pytest.raises(FileNotFoundError, match="no results.json"):
+        offline.replot(out / "nothing")

@@ -123,7 +123,7 @@ class OfflineConfig:
     table, laptop and proxemics)."""
     shallow_k: tuple[int, ...] = (1, 2, 3, 5, 10)
     shallow_seeds: tuple[int, ...] = (0, 1, 2)
-    shallow_n_values: tuple[int, ...] = (4, 10)
+    shallow_n_values: tuple[int, ...] = (4,)
     quick: bool = False
 
     def __post_init__(self) -> None:
@@ -175,9 +175,10 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
-def derived_seed(config: OfflineConfig, *key: int) -> int:
-    """A seed for one purpose and run, from ``seed_base`` and integer keys."""
-    return int(np.random.SeedSequence([config.seed_base, *[int(k) for k in key]]).generate_state(1)[0])
+def derived_seed(config: OfflineConfig | int, *key: int) -> int:
+    """A seed for one purpose and run, from ``seed_base`` (a config or the int) and integer keys."""
+    base = config if isinstance(config, int) else config.seed_base
+    return int(np.random.SeedSequence([base, *[int(k) for k in key]]).generate_state(1)[0])
 
 
 def gt_reward(task: str, config: OfflineConfig) -> LinearReward:
@@ -505,7 +506,7 @@ def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None
     # Behavior Accuracy and Test Probability at N = n_full (Figs. offline_InducedTrajectories, offlineFERL_Probabilities)
     n_full = cfg["n_full"]
     for metric, title, ylabel, name in (
-            ("behavior_accuracy", "Behavior Accuracy (1 = GT optimum)", "reward ratio to GT", "behavior_accuracy.png"),
+            ("behavior_accuracy", "Behavior Accuracy", "reward ratio to GT (1 = GT)", "behavior_accuracy.png"),
             ("test_probability", "Test Probability", "P(GT-optimal trajectory)", "test_probability.png")):
         fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(2.4, 2.6), title=title)
         for ax, task in zip(axes, tasks):
@@ -527,7 +528,15 @@ def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None
 
         shades = [cm.Greys(v) for v in np.linspace(0.35, 0.9, len(ks))]
         fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(3.4, 2.8), title="Shallow (random features) vs deep ME-IRL")
+        shallow_ns = sorted({r["N"] for r in runs if r["method"].startswith("shallow")})
         for ax, task in zip(axes, tasks):
+            if len(shallow_ns) == 1:  # one data size: bars per variant
+                n = shallow_ns[0]
+                plot_bars(ax, [f"{kk} random" for kk in ks] + ["deep"],
+                          [_values(runs, task, f"shallow{kk}", "reward_accuracy", n) for kk in ks]
+                          + [_values(runs, task, "meirl", "reward_accuracy", n)], colors=shades + [BLUE])
+                style_panel(ax, f"{TITLES[task]} (N = {n})", ylabel="MSE", integer_x=False)
+                continue
             for kk, color in zip(ks, shades):
                 m = f"shallow{kk}"
                 ns = sorted({r["N"] for r in runs if r["task"] == task and r["method"] == m})
@@ -537,7 +546,7 @@ def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None
             plot_curve(ax, ns, [_values(runs, task, "meirl", "reward_accuracy", n) for n in ns], label="deep ME-IRL",
                        color=BLUE)
             style_panel(ax, TITLES[task], xlabel="N (demos per feature)", ylabel="MSE")
-        axes[0].legend(fontsize=6)
+            ax.legend(fontsize=6)
         save_figure(fig, out / "shallow_vs_deep.png")
         files.append("shallow_vs_deep.png")
 
@@ -588,10 +597,30 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
     p.add_argument("--cache", default="results/cache/traces",
                    help="trace cache directory (default: results/cache/traces; 'none' to disable)")
+    p.add_argument("--replot", action="store_true", help="only redraw the figures of --out from its results.json")
     p.set_defaults(func=_cli)
 
 
+def replot(out: str | Path) -> list[str]:
+    """Redraw the figures of a finished run from its ``results.json`` (and saved rewards)."""
+    out = Path(out)
+    path = out / "results.json"
+    if not path.exists():
+        raise FileNotFoundError(f"--replot: no results.json in {out}")
+    results = json.loads(path.read_text())
+    cfg = results["config"]
+    states = test_states(cfg["n_test_states"], seed=derived_seed(int(cfg["seed_base"]), 5) % 2**31, scene=DEFAULT_SCENE)
+    empty = np.zeros((0, 7))
+    files = make_figures(results, out, TestSet(states, empty, empty, np.zeros((0, 0, 2, 97))))
+    results["figures"] = files
+    path.write_text(json.dumps(results, indent=1) + "\n")
+    return files
+
+
 def _cli(args: argparse.Namespace) -> int:
+    if args.replot:
+        print("\n".join(replot(args.out)))
+        return 0
     config = OfflineConfig.quick_config() if args.quick else OfflineConfig()
     changes: dict[str, Any] = {}
     if args.seeds is not None:
