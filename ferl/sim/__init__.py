@@ -21,9 +21,11 @@ from ferl.sim.commands import (
     Stop,
     command_from_parts,
 )
+from ferl.sim.interaction import Interaction, InteractionConfig, InteractionDetector, InteractionEvent, Tracking
 from ferl.sim.simulator import HOME, PHYSICS_RATE, SimConfig, SimState, Simulator
 
 __all__ = [
-    "COMMANDS", "Command", "CommandError", "EEVelocity", "ExecuteTrajectory", "HOME", "JointTarget", "JointVelocity",
-    "PHYSICS_RATE", "Push", "Reset", "SetObjects", "SimConfig", "SimState", "Simulator", "Stop", "command_from_parts",
+    "COMMANDS", "Command", "CommandError", "EEVelocity", "ExecuteTrajectory", "HOME", "Interaction", "InteractionConfig",
+    "InteractionDetector", "InteractionEvent", "JointTarget", "JointVelocity",
+    "PHYSICS_RATE", "Push", "Reset", "SetObjects", "SimConfig", "SimState", "Simulator", "Stop", "Tracking", "command_from_parts",
 ]

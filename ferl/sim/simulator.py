@@ -33,6 +33,7 @@ from ferl.sim.commands import (
     SetObjects,
     Stop,
 )
+from ferl.sim.interaction import Tracking
 from ferl.world.scene import DEFAULT_SCENE, Scene
 
 HOME = (2.89, 1.77, 4.27, 2.43, 3.31, 3.47, 2.15)
@@ -133,6 +134,18 @@ class _Motion:
 
 
 @dataclass
+class _Tracked:
+    """The last trajectory command, as given (for :meth:`Simulator.tracking`)."""
+
+    cmd_id: int
+    waypoints: np.ndarray
+    times: np.ndarray
+    start: float
+    stopped: float | None = None
+    """Sim time it was interrupted (another motion command, a yield push, stop), else None."""
+
+
+@dataclass
 class _PushState:
     force: np.ndarray
     torque: np.ndarray
@@ -165,6 +178,7 @@ class Simulator:
         self._acc = np.zeros(N_JOINTS)
         self._accv = np.zeros(self.model.nv)
         self._mv = np.zeros(self.model.nv)
+        self._tracked: _Tracked | None = None
         self._reset(np.asarray(config.home))
 
     # --- properties ----------------------------------------------------------------------------
@@ -190,6 +204,8 @@ class Simulator:
     def apply(self, command: Command, cmd_id: int = -1) -> None:
         """Apply ``command`` now (at the current sim time); raises CommandError if it cannot run."""
         now = self.time
+        running = self._motion.kind == "trajectory"
+        before = self._motion
         if isinstance(command, JointTarget):
             self._hold()
             self._set_target(command.q)
@@ -211,6 +227,10 @@ class Simulator:
             if np.any(LIMITED & ((w < LOWER) | (w > UPPER)).any(axis=0)):
                 raise CommandError("trajectory.waypoints: outside the joint limits of joints 2, 4, 6")
             self._motion = _Motion("trajectory", now, now + float(t[-1]), waypoints=w, times=t)
+            if running:
+                self._tracked.stopped = now
+            running = False
+            self._tracked = _Tracked(int(cmd_id), np.asarray(command.waypoints), np.asarray(command.times), now)
         elif isinstance(command, Push):
             torque = np.zeros(3) if command.torque is None else np.asarray(command.torque, dtype=float)
             self._push = _PushState(np.asarray(command.force, dtype=float), torque, now + command.duration, command.mode)
@@ -230,6 +250,10 @@ class Simulator:
             self._set_target(self.jaco.configuration(self.data))
         else:
             raise CommandError(f"command: unsupported type {type(command).__name__}")
+        if running and self._motion is not before and self._tracked is not None:
+            self._tracked.stopped = now
+        if isinstance(command, Reset):
+            self._tracked = None
         self.cmd_id = int(cmd_id)
         self.applied[command.kind] = self.applied.get(command.kind, 0) + 1
 
@@ -337,6 +361,26 @@ class Simulator:
             self.data.qfrc_applied[:] = 0.0
         mujoco.mj_kinematics(self.model, self.data)  # link poses of the new qpos (mj_step leaves them one step old)
         mujoco.mj_comPos(self.model, self.data)  # and the Jacobians used for external torques
+
+    def tracking(self) -> Tracking | None:
+        """Progress on the last trajectory command (None: none since the start or the last reset).
+
+        The waypoint index counts the command's own waypoints (not the current target the sim
+        prepends when ``times[0] > 0``); once the trajectory was interrupted (a yield push, stop,
+        another motion command) or finished, its time stays where it ended.
+        """
+        tr = self._tracked
+        if tr is None:
+            return None
+        end = tr.start + float(tr.times[-1])
+        running = tr.stopped is None and self._motion.kind == "trajectory" and self.time < end
+        t = min(self.time if tr.stopped is None else tr.stopped, end) - tr.start
+        index = int(np.clip(np.searchsorted(tr.times, t + 1e-9, side="right") - 1, 0, len(tr.times) - 1))
+        if t <= tr.times[0] and tr.times[0] > 0:
+            q_ref = self.data.ctrl[:N_JOINTS].copy() if running else tr.waypoints[0].copy()
+        else:
+            q_ref = np.array([np.interp(t, tr.times, tr.waypoints[:, k]) for k in range(N_JOINTS)])
+        return Tracking(tr.cmd_id, index, q_ref, float(t), len(tr.times), running)
 
     def external_torques(self) -> np.ndarray:
         """(7,) joint torques, at the current pose, of the push and of ``xfrc_applied`` forces on the arm (at each body's COM)."""

@@ -7,6 +7,14 @@ as possible), and applies commands from ``ferl/<session>/sim/cmd`` between steps
 rejected and counted). With a display (``DISPLAY``) and ``--viewer auto|on`` it opens the MuJoCo
 passive viewer, where a double-click selects a link and Ctrl + right-drag pushes it (the arm yields
 and stays where it is left). Logs the arm, objects and EE path to Rerun at ``--rerun-rate``.
+
+Pushes are detected here, where the torques are (:mod:`ferl.sim.interaction`): an interaction
+begins when any joint's external torque exceeds its threshold (``--interaction-thresholds``) and
+is recorded at ``--interaction-rate`` (100 Hz of sim time, also when the state rate is lower)
+until the torques have stayed below the thresholds for ``--interaction-release`` s; each sample
+holds the torques, the configuration, the tracked trajectory's reference configuration and
+waypoint, the EE position and force. Published on ``ferl/<session>/sim/interaction``
+(``phase: start`` at once, ``phase: end`` with the whole record).
 """
 
 from __future__ import annotations
@@ -22,9 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ferl.sim import CommandError, SimConfig, Simulator
+from ferl.sim.interaction import DEFAULT_THRESHOLDS, InteractionConfig, InteractionDetector, InteractionError
 from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE
 from services.common import messages
 from services.common.service import ConfigError, ServiceContext, run_service
+from services.sim.interaction import encode_interaction, interaction_key
 
 SCENES = {"default": DEFAULT_SCENE, "between-objects": BETWEEN_OBJECTS_SCENE}
 MAX_RATE = 1000.0
@@ -49,6 +59,8 @@ class SimServiceConfig:
     """Stop after this much simulated time (s); 0 = run until stopped."""
     ee_path: int = 300
     """EE path points kept for Rerun."""
+    interactions: InteractionConfig | None = InteractionConfig()
+    """Push detection (None: off)."""
 
     @property
     def steps_per_state(self) -> int:
@@ -64,6 +76,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default="default", choices=sorted(SCENES), help="objects at start")
     p.add_argument("--rerun-rate", type=float, default=30.0, help="Rerun logs per simulated second")
     p.add_argument("--max-time", type=float, default=0.0, help="stop after this much simulated time (s); 0: never")
+    d = InteractionConfig()
+    p.add_argument("--interaction-thresholds", default=",".join(f"{x:g}" for x in DEFAULT_THRESHOLDS), metavar="T1,..,T7",
+                   help="per-joint |external torque| (N m) above which the arm is being pushed")
+    p.add_argument("--interaction-rate", type=float, default=d.rate, help="samples per second recorded during a push")
+    p.add_argument("--interaction-release", type=float, default=d.release,
+                   help="seconds below every threshold that end an interaction")
+    p.add_argument("--no-interactions", action="store_true", help="do not detect or publish interactions")
 
 
 def configure(args: argparse.Namespace) -> SimServiceConfig:
@@ -82,8 +101,23 @@ def configure(args: argparse.Namespace) -> SimServiceConfig:
         raise ConfigError(f"--max-time: expected seconds >= 0, got {args.max_time}")
     if args.viewer == "on" and not os.environ.get("DISPLAY"):
         raise ConfigError("--viewer on: no display (DISPLAY is not set); use --viewer off or auto")
+    interactions = None
+    if not args.no_interactions:
+        try:
+            thresholds = tuple(float(x) for x in str(args.interaction_thresholds).split(","))
+        except ValueError:
+            raise ConfigError(f"--interaction-thresholds: expected 7 comma-separated torques, "
+                              f"got {args.interaction_thresholds!r}") from None
+        try:
+            interactions = InteractionConfig(thresholds=thresholds, rate=args.interaction_rate,
+                                             release=args.interaction_release)
+        except InteractionError as exc:
+            raise ConfigError(str(exc).replace("InteractionConfig.", "--interaction-").replace("_", "-")) from None
+        if interactions.rate > physics:
+            raise ConfigError(f"--interaction-rate: at most the physics rate {physics:g} Hz, got {interactions.rate:g}")
     return SimServiceConfig(rate=args.rate, physics_rate=physics, realtime=not args.fast, viewer=args.viewer,
-                            scene=args.scene, rerun_rate=args.rerun_rate, max_time=args.max_time)
+                            scene=args.scene, rerun_rate=args.rerun_rate, max_time=args.max_time,
+                            interactions=interactions)
 
 
 def _open_viewer(cfg: SimServiceConfig, sim: Simulator, ctx: ServiceContext):
@@ -122,6 +156,37 @@ def body(ctx: ServiceContext) -> int:
         viz.log_static_scene(sim.scene)
     viewer = _open_viewer(cfg, sim, ctx)
     k = cfg.steps_per_state
+    detector = InteractionDetector(cfg.interactions) if cfg.interactions is not None else None
+    inter_pub = bus.publisher(interaction_key(keys), "interaction") if detector is not None else None
+    # Physics steps between detector updates: every state, or more often when states are rarer
+    # than the recording rate (the chunks must divide the steps per state).
+    sub = k
+    if detector is not None:
+        per_sample = max(1, int(cfg.physics_rate / cfg.interactions.rate))
+        sub = next(d for d in range(min(per_sample, k), 0, -1) if k % d == 0)
+
+    def detect() -> None:
+        st_q = sim.data.qpos[sim.jaco.qpos_adr]
+        for event in detector.update(sim.time, sim.external_torques(), st_q, sim.data.xpos[sim.ee_body],
+                                     sim.tracking, lambda q: sim.ee_jacobian(q)[:3]):
+            inter_pub.put_bytes(encode_interaction(event, bus.instance, cfg.interactions))
+            it = event.interaction
+            ctx.counters.inc(f"interactions.{event.phase}")
+            ctx.log.info("interaction", phase=event.phase, id=it.id, cmd_id=it.cmd_id, index=it.first_index,
+                         samples=len(it.t), start_time=round(it.start_time, 4),
+                         duration=round(it.duration, 4), peak_torque=round(it.peak_torque, 3))
+            if viz is not None and event.phase == "end":
+                viz.log_event(f"interaction {it.id}: {it.duration:.2f} s, {len(it.t)} samples, peak "
+                              f"{it.peak_torque:.1f} N m, waypoint {it.first_index} of trajectory {it.cmd_id}",
+                              sim_time=sim.time)
+
+    def advance() -> None:
+        if detector is None:
+            sim.step(k)
+            return
+        for _ in range(k // sub):
+            sim.step(sub)
+            detect()
     period = 1.0 / cfg.rate
     rerun_every = max(1, int(round(cfg.rate / cfg.rerun_rate)))
     ee_path: deque = deque(maxlen=cfg.ee_path)
@@ -154,9 +219,9 @@ def body(ctx: ServiceContext) -> int:
             ctx.log.event("command", level, kind=cmd.kind, id=cmd_id, sim_time=round(sim.time, 4))
         if viewer is not None:
             with viewer.lock():
-                sim.step(k)
+                advance()
         else:
-            sim.step(k)
+            advance()
         st = sim.state()
         state_pub.put_bytes(messages.encode_state(st, seq, bus.instance, rate=cfg.rate, physics_rate=cfg.physics_rate))
         if viz is not None and seq % rerun_every == 0:
