@@ -18,7 +18,8 @@ weight decay 1e-3) per pair on
 
 the sample-based MaxEnt gradient of Eq. 8 for that pair (divided by T, as the reference averages
 the cost over waypoints). :func:`deep_maxent_many` trains several independent runs in lockstep:
-one planner call per iteration for all of them.
+one planner call per iteration for all of them, their networks evaluated together by
+:class:`StackedDeepCost` (a snapshot of the weights; the Adam steps stay one per run and pair).
 """
 
 from __future__ import annotations
