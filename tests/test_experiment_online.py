@@ -11,6 +11,7 @@ import pytest
 
 from ferl.experiments import online
 from ferl.experiments.online import OnlineExperimentConfig, format_table
+from ferl.reward.io import load_reward
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +29,7 @@ def test_quick_run_writes_config_results_and_figures(quick):
     config = saved["config"]
     assert config["quick"] is True and config["seeds"] == [0, 1] and config["seed_base"] == 2022
     assert config["true_weights"] == [0.0, 10.0, 10.0] and config["online"]["epsilon"] == 0.1
-    for name in ("reward_accuracy.png", "behavior_accuracy.png", "test_probability.png", "confidence.png"):
+    for name in ("reward_accuracy.png", "behavior_accuracy.png", "test_probability.png", "confidence.png", "weights.png"):
         assert (out / name).stat().st_size > 1000, name
     runs = saved["runs"]
     assert {(r["method"], r["seed"], r["N"]) for r in runs} == {(m, s, n) for m in ("ferl", "meirl") for s in (0, 1)
@@ -49,6 +50,8 @@ def test_quick_run_writes_config_results_and_figures(quick):
             assert r["learned_feature"] == any(p["missing"] for p in r["pushes"])
     assert saved["summary"]["laptop"]["ferl"]["reward_accuracy"][str(config["n_full"])]["n"] == 2
     assert "Laptop Missing" in format_table(saved)
+    reward = load_reward(out / "rewards" / "laptop_ferl_seed0.reward")
+    assert reward.names[:2] == ("coffee", "table") and reward.info["task"] == "laptop"
 
 
 def test_the_online_runs_are_deterministic():

@@ -29,7 +29,8 @@ feature (:func:`ferl.teach.expert.expert_traces`), cached on disk (``--cache``);
 the first N of a seeded permutation of the pool. Metrics (:mod:`ferl.metrics`): Reward Accuracy
 for every run; Behavior Accuracy and Test Probability at N = ``n_full`` on test start/goal pairs
 shared by all tasks. Output (``--out``): ``results.json`` (config, seeds, every number per run,
-every push and confidence, summaries, timings) and PNG figures.
+every push and confidence, summaries, timings), PNG figures and the learned rewards at N =
+``n_full`` under ``rewards/`` (``ferl plan --reward``).
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ from ferl.metrics import behavior_ratios, normalised_trajectory_rewards, reward_
 from ferl.planning import PlannerConfig, plan, trajectory_cost
 from ferl.reward.deep_maxent import DeepMaxEntConfig, DeepMaxEntProblem, deep_maxent_many
 from ferl.reward.demos import expert_demos, sample_start_goal
+from ferl.reward.io import save_reward
 from ferl.reward.linear import GroundTruthFeature, LinearReward
 from ferl.reward.online import OnlineConfig, OnlineFERL, ee_push, jsonable
 from ferl.state import EE_POSITION, make_states
@@ -124,8 +126,9 @@ class OnlineExperimentConfig:
     tasks: tuple[str, ...] = ("laptop", "table", "proxemics")
     true_weights: tuple[float, float, float] = (0.0, 10.0, 10.0)
     """Cost weights over (coffee, known, unknown), the paper's r_true."""
-    n_values: tuple[int, ...] = tuple(range(1, 11))
-    """N: traces (FERL) / demonstrations (ME-IRL) of the Reward Accuracy sweep."""
+    n_values: tuple[int, ...] = (1, 2, 4, 6, 8, 10)
+    """N: traces (FERL) / demonstrations (ME-IRL) of the Reward Accuracy sweep (``--n-values
+    1,2,3,4,5,6,7,8,9,10`` for every N; the default keeps the full run within an hour on 2 cores)."""
     n_full: int = 10
     """N of the Behavior Accuracy / Test Probability runs (must be in ``n_values``)."""
     seeds: tuple[int, ...] = tuple(range(10))
@@ -642,6 +645,14 @@ def run(config: OnlineExperimentConfig = OnlineExperimentConfig(), out: str | Pa
                     row["behavior_ratios"] = ratios.tolist()
                     row["behavior_accuracy"] = float(np.mean(ratios))
                     row.update(evaluate_probability(model, gt_plan.states, test))
+                    if out is not None:
+                        extra = {"task": task, "N": n, "seed": s}
+                        if isinstance(model, LinearReward):
+                            saved = model.with_weights(model.weights, **extra)
+                        else:
+                            model.info = {**model.info, **extra}
+                            saved = model
+                        save_reward(out / "rewards" / f"{task}_{method}_seed{s}.reward", saved)
                 runs.append(row)
         timed("metrics", t0)
         progress(f"{TITLES[task]} done ({time.perf_counter() - t_start:.0f} s so far)")
@@ -706,78 +717,76 @@ def summarise(runs: list[dict[str, Any]], config: OnlineExperimentConfig) -> dic
 
 
 # ---------------------------------------------------------------------------------------------
-# Figures (the paper's style: FERL orange, ME-IRL gray, mean and standard error over seeds)
+# Figures (the paper's style, :mod:`ferl.experiments.plotting`: FERL orange, ME-IRL grey)
 
-FERL_COLOR = "#f28e2b"
-MEIRL_COLOR = "#7f7f7f"
+
+def _values(runs: list[dict[str, Any]], task: str, method: str, metric: str, n: int) -> list[float]:
+    return [r[metric] for r in runs if r["task"] == task and r["method"] == method and r["N"] == n
+            and r.get(metric) is not None]
 
 
 def make_figures(results: dict[str, Any], out: Path) -> list[str]:
-    import matplotlib
+    from ferl.experiments.plotting import BLUE, GREY, ORANGE, YELLOW, panel_grid, plot_bars, plot_curve, save_figure, style_panel
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tasks = results["config"]["tasks"]
-    summary = results["summary"]
+    config = results["config"]
+    tasks, runs, n_full = config["tasks"], results["runs"], config["n_full"]
+    main = (("ferl", "online FERL", ORANGE), ("meirl", "ME-IRL", GREY))
     files: list[str] = []
 
-    def save(fig, name: str) -> None:
-        fig.tight_layout()
-        fig.savefig(out / name, dpi=130)
-        plt.close(fig)
+    fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(3.4, 2.8), title="Reward Accuracy: MSE to the GT reward")
+    for ax, task in zip(axes, tasks):
+        ns = config["n_values"]
+        for m, label, color in main:
+            plot_curve(ax, ns, [_values(runs, task, m, "reward_accuracy", n) for n in ns], label=label, color=color)
+        style_panel(ax, TITLES[task], xlabel="N (traces / demonstrations)", ylabel="MSE")
+    axes[0].legend(fontsize=7)
+    save_figure(fig, out / "reward_accuracy.png")
+    files.append("reward_accuracy.png")
+
+    for metric, title, name in (("behavior_accuracy", f"Behavior Accuracy (N = {n_full}): reward ratio to GT", "behavior_accuracy.png"),
+                                ("test_probability", f"Test Probability (N = {n_full})", "test_probability.png")):
+        fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(2.4, 2.6), title=title)
+        for ax, task in zip(axes, tasks):
+            plot_bars(ax, [label for _, label, _ in main], [_values(runs, task, m, metric, n_full) for m, _, _ in main],
+                      colors=[c for _, _, c in main])
+            if metric == "behavior_accuracy":
+                ax.axhline(1.0, color="k", lw=0.8, ls="--")
+            style_panel(ax, TITLES[task], integer_x=False)
+        save_figure(fig, out / name)
         files.append(name)
 
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        for m, color, label in (("ferl", FERL_COLOR, "online FERL"), ("meirl", MEIRL_COLOR, "ME-IRL")):
-            ra = summary[task][m].get("reward_accuracy", {})
-            ns = sorted(int(n) for n in ra)
-            mean = np.array([ra[str(n)]["mean"] for n in ns], dtype=float)
-            se = np.array([ra[str(n)]["se"] for n in ns], dtype=float)
-            ax.plot(ns, mean, "o-", color=color, label=label)
-            ax.fill_between(ns, mean - se, mean + se, color=color, alpha=0.25)
-        ax.set_title(TITLES[task])
-        ax.set_xlabel("N (traces / demonstrations)")
-        ax.set_ylabel("MSE to GT reward")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend()
-    save(fig, "reward_accuracy.png")
+    # the confidence of each feature for the first push of every seed, against epsilon
+    eps = config["online"]["epsilon"]
+    fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(2.6, 2.6), title=f"First-push confidence (eps {eps})")
+    for ax, task in zip(axes, tasks):
+        firsts = [r["pushes"][0]["confidence"] for r in runs if r["task"] == task and r["method"] == "ferl"
+                  and r["N"] == n_full and r["pushes"]]
+        names = list(firsts[0]) if firsts else []
+        for j, name in enumerate(names):
+            v = np.maximum([c[name] for c in firsts], 1e-5)
+            x = j + np.linspace(-0.15, 0.15, len(v))
+            ax.scatter(x, v, s=12, color=(BLUE, YELLOW, ORANGE)[j % 3])
+        ax.axhline(eps, color="k", lw=0.8, ls="--")
+        ax.set_yscale("log")
+        ax.set_xticks(range(len(names)))
+        ax.set_xticklabels(names, fontsize=7)
+        style_panel(ax, TITLES[task], ylabel="beta", integer_x=False)
+    save_figure(fig, out / "confidence.png")
+    files.append("confidence.png")
 
-    n_full = str(results["config"]["n_full"])
-    for metric, ylabel, name in (("behavior_accuracy", "reward ratio to GT (1 = GT)", "behavior_accuracy.png"),
-                                 ("test_probability", "probability of GT-optimal trajectories", "test_probability.png")):
-        fig, ax = plt.subplots(figsize=(1.6 + 1.9 * len(tasks), 3.4))
-        x = np.arange(len(tasks))
-        for j, (m, color, label) in enumerate((("ferl", FERL_COLOR, "online FERL"), ("meirl", MEIRL_COLOR, "ME-IRL"))):
-            vals = [summary[t][m].get(metric, {}).get(n_full, {"mean": np.nan, "se": 0.0}) for t in tasks]
-            ax.bar(x + (j - 0.5) * 0.36, [v["mean"] if v["mean"] is not None else np.nan for v in vals], 0.34,
-                   yerr=[v["se"] or 0.0 for v in vals], color=color, label=label, capsize=3)
-        if metric == "behavior_accuracy":
-            ax.axhline(1.0, color="k", lw=0.8, ls="--")
-        ax.set_xticks(x, [TITLES[t] for t in tasks])
-        ax.set_ylabel(ylabel)
-        ax.legend()
-        ax.grid(alpha=0.3, axis="y")
-        save(fig, name)
-
-    # confidence of the first push per task (log scale) against epsilon
-    eps = results["config"]["online"]["epsilon"]
-    fig, ax = plt.subplots(figsize=(1.6 + 1.9 * len(tasks), 3.4))
-    for i, task in enumerate(tasks):
-        rows = [r for r in results["runs"] if r["task"] == task and r["method"] == "ferl" and r["N"] == int(n_full) and r["pushes"]]
-        for r in rows:
-            conf = r["pushes"][0]["confidence"]
-            for j, (name, b) in enumerate(conf.items()):
-                ax.scatter(i + (j - 0.5) * 0.25 + np.random.default_rng(r["seed"]).uniform(-0.05, 0.05), max(b, 1e-5),
-                           color=("#4e79a7", "#59a14f", "#e15759")[j % 3], s=14, label=name if (r is rows[0]) else None)
-    ax.axhline(eps, color="k", ls="--", lw=0.8, label=f"epsilon = {eps}")
-    ax.set_yscale("log")
-    ax.set_xticks(range(len(tasks)), [TITLES[t] for t in tasks])
-    ax.set_ylabel("confidence of the first push")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3, axis="y")
-    save(fig, "confidence.png")
+    # weights after each push (N = n_full): the learned feature's weight against the known one
+    fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(3.0, 2.6), title=f"Weights after each push (N = {n_full})")
+    for ax, task in zip(axes, tasks):
+        for r in (r for r in runs if r["task"] == task and r["method"] == "ferl" and r["N"] == n_full):
+            w = [config["true_weights"][:2] + [0.0]] + [p["weights_after"] + [0.0] * (3 - len(p["weights_after"]))
+                                                       for p in r["pushes"]]
+            w = np.asarray(w)
+            ax.plot(range(len(w)), w[:, 2], "o-", color=ORANGE, ms=3, lw=1, alpha=0.7)
+            ax.plot(range(len(w)), w[:, 0], "s:", color=BLUE, ms=2, lw=0.8, alpha=0.5)
+        ax.axhline(config["true_weights"][2], color="k", lw=0.8, ls="--")
+        style_panel(ax, TITLES[task], xlabel="push", ylabel="weight (orange: learned, blue: coffee)")
+    save_figure(fig, out / "weights.png")
+    files.append("weights.png")
     return files
 
 
@@ -815,6 +824,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=int, help="number of seeds (default: 10, quick: 2)")
     p.add_argument("--tasks", help="comma-separated subset of laptop,table,proxemics")
     p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
+    p.add_argument("--n-values", help="comma-separated N of the sweep (default: 1,2,4,6,8,10; the last is n_full)")
     p.set_defaults(func=_cli)
 
 
@@ -829,6 +839,12 @@ def _cli(args: argparse.Namespace) -> int:
         changes["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
     if args.teacher:
         changes["teacher"] = args.teacher
+    if args.n_values:
+        try:
+            ns = tuple(sorted({int(v) for v in args.n_values.split(",") if v.strip()}))
+        except ValueError:
+            raise ValueError(f"--n-values: expected comma-separated integers, got {args.n_values!r}") from None
+        changes["n_values"], changes["n_full"] = ns, ns[-1]
     if changes:
         config = dataclasses.replace(config, **changes)
     cache = None if args.cache in (None, "", "none") else args.cache
