@@ -1,0 +1,1 @@
+"""Scripted people playing whole scenarios against the live services (``ferl up --scenario ...``)."""
