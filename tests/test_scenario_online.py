@@ -89,3 +89,16 @@ def test_bad_person_settings_name_the_field():
         PersonConfig(force=0.0)
     with pytest.raises(ValueError, match="--traces"):
         OnlineScenarioConfig(traces=0)
+
+
+def test_ferl_up_options_map_onto_the_scenario(tmp_path):
+    from ferl.cli.main import build_parser
+    from services.scenarios.online import config_from_up_args
+
+    args = build_parser("up").parse_args(["up", "--scenario", "online", "--quick", "--seed", "3", "--rerun", "off",
+                                          "--recordings", str(tmp_path), "--traces", "5"])
+    c = config_from_up_args(args)
+    assert c.quick and c.seed == 3 and c.rerun == "off" and c.recordings == tmp_path and c.traces == 5
+    assert c.epochs == OnlineScenarioConfig.quick_config().epochs and c.person.feature == "laptop"
+    full = config_from_up_args(build_parser("up").parse_args(["up", "--scenario", "online"]))
+    assert not full.quick and full.traces == 10 and full.epochs == 100 and full.duration == 20.0

@@ -475,6 +475,24 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
     return result
 
 
+def config_from_up_args(args: Any) -> OnlineScenarioConfig:
+    """The scenario's configuration from ``ferl up``'s options (``--session --rerun --rerun-url
+    --recordings --traces --epochs --seed --quick``; ``--feature`` is the person's feature)."""
+    kw: dict[str, Any] = {"session": getattr(args, "session", "") or "", "rerun": getattr(args, "rerun", "save"),
+                          "rerun_url": getattr(args, "rerun_url", None),
+                          "recordings": Path(getattr(args, "recordings", "recordings")), "seed": int(getattr(args, "seed", 0))}
+    if getattr(args, "traces", None):
+        kw["traces"] = int(args.traces)
+    if getattr(args, "epochs", None):
+        kw["epochs"] = int(args.epochs)
+    features = list(getattr(args, "feature", None) or [])
+    if len(features) > 1:
+        raise ValueError("--feature: the online scenario teaches one feature (the one the robot is missing)")
+    if features:
+        kw["person"] = PersonConfig(feature=features[0])
+    return OnlineScenarioConfig.quick_config(**kw) if getattr(args, "quick", False) else OnlineScenarioConfig(**kw)
+
+
 def run_online_scenario(config: OnlineScenarioConfig | None = None, **kw: Any) -> int:
     """``ferl up --scenario online``: play the scenario, print its summary; returns the exit code."""
     config = config or OnlineScenarioConfig(**kw)
