@@ -13,7 +13,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "teaches the scenario's features by teleoperation, prints MSE_norm of what was learned "
                     "and where the recordings are, then stops everything (what `make demo` runs).",
     )
-    p.add_argument("--scenario", default="default", help="what to teach (default: laptop and table)")
+    p.add_argument("--scenario", default="default",
+                   help="default: teach laptop and table; online: Alg. 3 end to end (a push the robot cannot "
+                        "explain, a query for traces, the new feature learned, weights updated, replanned)")
     p.add_argument("--session", default="", help="session name (default: up-<date>-<time>-<random>)")
     p.add_argument("--rerun", default="save", choices=("save", "connect", "off"),
                    help="save recordings/<session>/*.rrd, stream to a viewer (--rerun-url), or off")
@@ -28,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _up(args: argparse.Namespace) -> int:
+    if args.scenario == "online":
+        from services.scenarios.online import config_from_up_args, run_online_scenario
+
+        return run_online_scenario(config_from_up_args(args))
     from services.teacher.up import UpConfig, run_up
 
     config = UpConfig(

@@ -67,7 +67,7 @@ class UpConfig:
         from services.common.keys import check_name
 
         if self.scenario not in SCENARIOS:
-            raise ValueError(f"--scenario: unknown {self.scenario!r}; known: {sorted(SCENARIOS)}")
+            raise ValueError(f"--scenario: unknown {self.scenario!r}; known: {sorted(SCENARIOS) + ['online']}")
         if self.session:
             check_name("--session", self.session)
         if self.rerun not in ("save", "connect", "off"):
