@@ -1,7 +1,7 @@
 # ferl across machines: one Zenoh router (the only thing that must be reachable) and one container
 # per service in client mode, multicast scouting off, recordings on the `recordings` volume.
 #
-#   docker compose up --build            # router, sim, capture, feature-learner (until Ctrl-C)
+#   docker compose up --build            # router, sim, capture, feature-learner, reward-learner (until Ctrl-C)
 #   docker compose run --rm teacher      # a scripted person teaches laptop and table
 #   FERL_SESSION=lab2 docker compose up  # another session name (key prefix and recordings folder)
 #
@@ -45,6 +45,18 @@ services:
   feature-learner:
     image: ferl:0.1.0
     command: ["serve", "feature-learner", "--session", "${FERL_SESSION:-demo}", "--mode", "client", "--connect", "tcp/router:7447", "--recordings", "/recordings", "--rerun", "save", "--feature", "laptop", "--feature", "table", "--n-traces", "10"]
+    volumes:
+      - recordings:/recordings
+    depends_on:
+      - router
+      - sim
+    restart: on-failure
+    stop_signal: SIGINT
+    stop_grace_period: 30s
+
+  reward-learner:
+    image: ferl:0.1.0
+    command: ["serve", "reward-learner", "--session", "${FERL_SESSION:-demo}", "--mode", "client", "--connect", "tcp/router:7447", "--recordings", "/recordings", "--rerun", "save", "--wait-for", "sim", "--wait-timeout", "120"]
     volumes:
       - recordings:/recordings
     depends_on:
