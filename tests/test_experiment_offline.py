@@ -56,13 +56,28 @@ def test_traces_come_from_the_cache_the_second_time(quick):
     assert len(pool) == 3 and "from the cache" in lines[0]
 
 
-def test_offline_experiment_is_deterministic(tmp_path):
-    config = dataclasses.replace(OfflineConfig.quick_config(), tasks=("one",), seeds=(0,), shallow_k=(),
+def test_offline_experiment_is_deterministic_with_any_number_of_jobs(tmp_path):
+    config = dataclasses.replace(OfflineConfig.quick_config(), tasks=("one", "two"), seeds=(0,), shallow_k=(),
                                  n_test_samples=2, n_test_pairs=2)
     a = run(config, None, progress=lambda line: None)
-    b = run(config, None, progress=lambda line: None)
+    b = run(config, None, progress=lambda line: None, jobs=2)
     assert [r["reward_accuracy"] for r in a["runs"]] == [r["reward_accuracy"] for r in b["runs"]]
+    assert [r["test_probability"] for r in a["runs"]] == [r["test_probability"] for r in b["runs"]]
     np.testing.assert_array_equal(a["runs"][0]["weights"], b["runs"][0]["weights"])
+
+
+def test_resume_reuses_finished_tasks(quick):
+    out, results, _ = quick
+    lines: list[str] = []
+    again = run(OfflineConfig.quick_config(), out, progress=lines.append, cache=out / "cache", resume=True)
+    assert any("results reused" in line for line in lines)
+    assert not any("FERL: iteration" in line for line in lines)
+    assert [r["reward_accuracy"] for r in again["runs"]] == [r["reward_accuracy"] for r in results["runs"]]
+
+
+def test_tasks_are_balanced_over_jobs():
+    assert offline.task_groups(("one", "two", "three"), 2) == [["three"], ["two", "one"]]
+    assert offline.task_groups(("one",), 4) == [["one"]]
 
 
 def test_experiment_registers_its_command_and_rejects_bad_configs():

@@ -39,7 +39,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -122,8 +122,10 @@ class OfflineConfig:
     """Feature learning (App. C.1; the 27-D Euclidean subspace, where the subspace heuristic puts
     table, laptop and proxemics)."""
     shallow_k: tuple[int, ...] = (1, 2, 3, 5, 10)
-    shallow_seeds: tuple[int, ...] = (0, 1, 2)
-    shallow_n_values: tuple[int, ...] = (4,)
+    shallow_seeds: tuple[int, ...] = (0, 1)
+    shallow_n_values: tuple[int, ...] = (2,)
+    """The shallow baseline is costly (K = 10 random 2 x 256 networks are ~36 times the work of ME-IRL's
+    network per planned state), so it runs at one data size and two seeds."""
     quick: bool = False
 
     def __post_init__(self) -> None:
@@ -265,12 +267,14 @@ def trace_pool(feature: str, config: OfflineConfig, progress: Progress, cache: P
     return traces
 
 
-def make_features(config: OfflineConfig, progress: Progress, out: Path | None,
-                  cache: Path | None = None) -> dict[tuple[str, int, int], Any]:
+def make_features(config: OfflineConfig, progress: Progress, out: Path | None, cache: Path | None = None,
+                  names: Sequence[str] | None = None) -> dict[tuple[str, int, int], Any]:
     """(feature, seed, N) -> feature learned from the first N traces of the seed's permutation of the pool."""
-    names = [f for f in FEATURE_ORDER if any(f in TASKS[t] for t in config.tasks)]
+    if names is None:
+        names = [f for f in FEATURE_ORDER if any(f in TASKS[t] for t in config.tasks)]
     learned: dict[tuple[str, int, int], Any] = {}
-    for f_idx, name in enumerate(names):
+    for name in names:
+        f_idx = FEATURE_ORDER.index(name)
         pool = trace_pool(name, config, progress, cache)
         for s in config.seeds:
             order = np.random.default_rng(derived_seed(config, 11, f_idx, s)).permutation(len(pool))
@@ -296,18 +300,31 @@ class TestSet:
     """(P, S, T, 97) trajectories optimal for random objectives."""
 
 
-def make_test_set(config: OfflineConfig, progress: Progress) -> TestSet:
-    """S_test, the evaluation start/goal pairs (focused in turn on table, laptop, proxemics) and samples."""
+def make_test_states_and_pairs(config: OfflineConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """S_test and the evaluation start/goal pairs (focused in turn on table, laptop, proxemics)."""
     states = test_states(config.n_test_states, seed=derived_seed(config, 5) % 2**31, scene=DEFAULT_SCENE)
-    focus = [GroundTruthFeature(f) for f in ("table", "laptop", "proxemics")]
+    focus = [GroundTruthFeature(f) for f in FEATURE_ORDER]
     starts, goals = sample_start_goal(config.n_test_pairs, np.random.default_rng(derived_seed(config, 6)),
                                       DEFAULT_SCENE, focus=focus)
+    return states, starts, goals
+
+
+def make_samples(config: OfflineConfig, objectives: Sequence[int], seed: int, progress: Progress) -> np.ndarray:
+    """(P, len(objectives), T, 97) Test Probability samples: objective j of every pair has its own seed."""
+    _, starts, goals = make_test_states_and_pairs(config)
     t0 = time.perf_counter()
-    samples = sample_trajectories(starts, goals, DEFAULT_SCENE.objects, config.n_test_samples, config.planner,
-                                  seed=derived_seed(config, 7), progress=progress)
-    progress(f"test set: {len(states)} states, {len(starts)} pairs, {config.n_test_samples} samples each "
+    parts = [sample_trajectories(starts, goals, DEFAULT_SCENE.objects, 1, config.planner,
+                                 seed=derived_seed(seed, 12, int(j))) for j in objectives]
+    progress(f"test set: {len(parts)} sampled trajectories for each of {len(starts)} pairs "
              f"({time.perf_counter() - t0:.1f} s)")
-    return TestSet(states, starts, goals, samples)
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def make_test_set(config: OfflineConfig, progress: Progress) -> TestSet:
+    """S_test, the evaluation pairs and their samples (in this process)."""
+    states, starts, goals = make_test_states_and_pairs(config)
+    return TestSet(states, starts, goals, make_samples(config, range(config.n_test_samples), derived_seed(config, 7),
+                                                       progress))
 
 
 def evaluate_behavior(model: Any, gt: LinearReward, test: TestSet, gt_plan_cost: np.ndarray,
@@ -338,112 +355,211 @@ def _mean_se(values: list[float]) -> dict[str, float]:
 # The experiment
 
 
-def run(config: OfflineConfig = OfflineConfig(), out: str | Path | None = None,
-        progress: Progress = stderr_progress, cache: str | Path | None = None) -> dict[str, Any]:
-    """Run the whole experiment; returns (and writes to ``out``) the results dictionary.
+def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tuple[str, int, int], Any],
+             out: Path | None, progress: Progress) -> dict[str, Any]:
+    """Everything of one task: demonstrations, FERL, ME-IRL, metrics, shallow baseline.
 
-    ``cache``: a directory holding the trace pools between runs (the simulated teacher is slow).
+    Returns ``{"task", "ground_truth", "runs", "timings_s"}``; with ``out`` also writes it to
+    ``out/tasks/<task>.json`` (with the config's fingerprint, so ``resume`` can reuse it).
     """
     torch.set_num_threads(1)
-    out = Path(out) if out is not None else None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-    t_start = time.perf_counter()
+    t_idx = list(TASKS).index(task)
     timings: dict[str, float] = {}
 
     def timed(name: str, t0: float) -> None:
         timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
 
-    progress(f"config: tasks {config.tasks}, N {config.n_values}, {len(config.seeds)} seeds"
-             f"{' (quick)' if config.quick else ''}")
+    gt = gt_reward(task, config)
+    k = len(TASKS[task])
+    gt_test_cost = gt.predict_cost(test.states)
     t0 = time.perf_counter()
-    test = make_test_set(config, progress)
-    timed("test_set", t0)
+    demos = make_demos(task, config, progress)
+    gt_plan = plan(test.starts, test.goals, gt.cost, DEFAULT_SCENE.objects.copy(), config.planner)
+    ground_truth = {"weights": gt.weights.tolist(), "features": list(TASKS[task]),
+                    "gt_plan_cost_mean": float(gt_plan.cost.mean()), **evaluate_probability(gt, gt_plan.states, test)}
+    timed("demos_and_gt", t0)
+    keys = [(s, n) for s in config.seeds for n in config.n_values]
+
+    # FERL: learned features + k demonstrations, all (seed, N) in lockstep
     t0 = time.perf_counter()
-    features = make_features(config, progress, out, None if cache is None else Path(cache))
-    timed("features", t0)
+    problems = [MaxEntProblem(tuple(features[(f, s, n)] for f in TASKS[task]), demos[(s, n)][:k],
+                              derived_seed(config, 8, t_idx, s, n), f"ferl {task} s{s} N{n}") for s, n in keys]
+    ferl = offline_ferl_many(problems, config.maxent, progress, label=f"{TITLES[task]} FERL")
+    timed("ferl", t0)
+    # deep ME-IRL: N k demonstrations
+    t0 = time.perf_counter()
+    dproblems = [DeepMaxEntProblem(demos[(s, n)], derived_seed(config, 9, t_idx, s, n), name=f"meirl {task} s{s} N{n}")
+                 for s, n in keys]
+    meirl = deep_maxent_many(dproblems, config.deep, progress, label=f"{TITLES[task]} ME-IRL")
+    timed("meirl", t0)
 
     runs: list[dict[str, Any]] = []
-    ground_truth: dict[str, Any] = {}
-    for t_idx, task in enumerate(config.tasks):
-        gt = gt_reward(task, config)
-        k = len(TASKS[task])
-        gt_test_cost = gt.predict_cost(test.states)
-        t0 = time.perf_counter()
-        demos = make_demos(task, config, progress)
-        gt_plan = plan(test.starts, test.goals, gt.cost, DEFAULT_SCENE.objects.copy(), config.planner)
-        gt_info = evaluate_probability(gt, gt_plan.states, test)
-        ground_truth[task] = {"weights": gt.weights.tolist(), "features": list(TASKS[task]),
-                              "gt_plan_cost_mean": float(gt_plan.cost.mean()), **gt_info}
-        timed("demos_and_gt", t0)
-        keys = [(s, n) for s in config.seeds for n in config.n_values]
+    t0 = time.perf_counter()
+    for method, results in (("ferl", ferl), ("meirl", meirl)):
+        for (s, n), res in zip(keys, results):
+            model = res.reward
+            row: dict[str, Any] = {
+                "task": task, "method": method, "seed": s, "N": n,
+                "n_traces_per_feature": n if method == "ferl" else 0,
+                "n_demos": k if method == "ferl" else n * k,
+                "reward_accuracy": reward_accuracy(model.predict_cost(test.states), gt_test_cost),
+            }
+            if method == "ferl":
+                row["weights"] = model.weights.tolist()
+                row["weight_history"] = res.weights.tolist()
+            else:
+                row["loss_history"] = res.losses.tolist()
+            if n == config.n_full:
+                ratios = evaluate_behavior(model, gt, test, gt_plan.cost, config)
+                row["behavior_ratios"] = ratios.tolist()
+                row["behavior_accuracy"] = float(np.mean(ratios))
+                row.update(evaluate_probability(model, gt_plan.states, test))
+                if out is not None:
+                    if isinstance(model, LinearReward):
+                        model = model.with_weights(model.weights, task=task, N=n)
+                    else:
+                        model.info = {**model.info, "task": task, "N": n}
+                    save_reward(out / "rewards" / f"{task}_{method}_seed{s}.reward", model)
+            runs.append(row)
+        progress(f"{TITLES[task]} {method}: metrics done")
+    timed("metrics", t0)
 
-        # FERL: learned features + k demonstrations, all (seed, N) in lockstep
+    # shallow baseline (App. D.2)
+    t0 = time.perf_counter()
+    skeys = [(s, n) for s in config.shallow_seeds for n in config.shallow_n_values]
+    for kk in config.shallow_k:
+        sproblems = [shallow_problem(demos[(s, n)], kk, derived_seed(config, 10, t_idx, s, n, kk), f"shallow{kk} s{s} N{n}")
+                     for s, n in skeys]
+        shallow = offline_ferl_many(sproblems, config.maxent, progress, label=f"{TITLES[task]} shallow K={kk}")
+        for (s, n), res in zip(skeys, shallow):
+            runs.append({"task": task, "method": f"shallow{kk}", "seed": s, "N": n, "K": kk, "n_demos": n * k,
+                         "reward_accuracy": reward_accuracy(res.reward.predict_cost(test.states), gt_test_cost),
+                         "weights": res.reward.weights.tolist()})
+    timed("shallow", t0)
+    result = _jsonable({"task": task, "fingerprint": fingerprint(config), "ground_truth": ground_truth,
+                        "runs": runs, "timings_s": timings})
+    if out is not None:
+        (out / "tasks").mkdir(parents=True, exist_ok=True)
+        (out / "tasks" / f"{task}.json").write_text(json.dumps(result) + "\n")
+    progress(f"{TITLES[task]} done ({sum(timings.values()):.0f} s)")
+    return result
+
+
+def fingerprint(config: OfflineConfig) -> str:
+    """A short hash of the configuration (which per-task results belong to which run)."""
+    return hashlib.sha1(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
+
+
+def task_groups(tasks: Sequence[str], jobs: int) -> list[list[str]]:
+    """Tasks split over ``jobs`` workers, balancing the work (about proportional to the number of features)."""
+    groups: list[list[str]] = [[] for _ in range(max(1, min(jobs, len(tasks))))]
+    load = [0] * len(groups)
+    for t in sorted(tasks, key=lambda t: -len(TASKS[t])):
+        i = int(np.argmin(load))
+        groups[i].append(t)
+        load[i] += len(TASKS[t])
+    return [g for g in groups if g]
+
+
+def _worker(kind: str, payload: tuple) -> Any:
+    """Entry point of the worker processes (``jobs`` > 1)."""
+    torch.set_num_threads(1)
+    if kind == "samples":
+        config, objectives = payload
+        test_seed = derived_seed(config, 7)
+        return make_samples(config, objectives, test_seed, stderr_progress)
+    if kind == "features":
+        config, names, out, cache = payload
+        return make_features(config, stderr_progress, out, cache, names)
+    config, tasks, test, features, out = payload
+    return [run_task(t, config, test, features, out, stderr_progress) for t in tasks]
+
+
+def run(config: OfflineConfig = OfflineConfig(), out: str | Path | None = None,
+        progress: Progress = stderr_progress, cache: str | Path | None = None, jobs: int = 1,
+        resume: bool = False) -> dict[str, Any]:
+    """Run the whole experiment; returns (and writes to ``out``) the results dictionary.
+
+    ``cache``: a directory holding the trace pools between runs (the simulated teacher is slow).
+    ``jobs`` > 1: test samples, features and tasks in that many worker processes (one thread each).
+    ``resume``: reuse the per-task results already in ``out/tasks`` of a run with the same config.
+    """
+    if not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs: expected a positive integer, got {jobs!r}")
+    torch.set_num_threads(1)
+    out = Path(out) if out is not None else None
+    cache = None if cache is None else Path(cache)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    progress(f"config: tasks {config.tasks}, N {config.n_values}, {len(config.seeds)} seeds, {jobs} job(s)"
+             f"{' (quick)' if config.quick else ''}")
+    done: dict[str, dict[str, Any]] = {}
+    if resume and out is not None:
+        for task in config.tasks:
+            f = out / "tasks" / f"{task}.json"
+            if f.exists():
+                saved = json.loads(f.read_text())
+                if saved.get("fingerprint") == fingerprint(config):
+                    done[task] = saved
+                    progress(f"{TITLES[task]}: results reused from {f}")
+    todo = [t for t in config.tasks if t not in done]
+    pool = None
+    if jobs > 1 and todo:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+    try:
         t0 = time.perf_counter()
-        problems = [MaxEntProblem(tuple(features[(f, s, n)] for f in TASKS[task]), demos[(s, n)][:k],
-                                  derived_seed(config, 8, t_idx, s, n), f"ferl {task} s{s} N{n}") for s, n in keys]
-        ferl = offline_ferl_many(problems, config.maxent, progress, label=f"{TITLES[task]} FERL")
-        timed("ferl", t0)
-        # deep ME-IRL: N k demonstrations
-        t0 = time.perf_counter()
-        dproblems = [DeepMaxEntProblem(demos[(s, n)], derived_seed(config, 9, t_idx, s, n), name=f"meirl {task} s{s} N{n}")
-                     for s, n in keys]
-        meirl = deep_maxent_many(dproblems, config.deep, progress, label=f"{TITLES[task]} ME-IRL")
-        timed("meirl", t0)
+        states, starts, goals = make_test_states_and_pairs(config)
+        test = TestSet(states, starts, goals, np.zeros((len(starts), 0, 2, 97)))
+        names = [f for f in FEATURE_ORDER if any(f in TASKS[t] for t in todo)]
+        if pool is None:
+            if todo:
+                test.samples = make_samples(config, range(config.n_test_samples), derived_seed(config, 7), progress)
+            features = make_features(config, progress, out, cache, names)
+        else:
+            chunks = [list(c) for c in np.array_split(np.arange(config.n_test_samples), jobs) if len(c)]
+            sample_jobs = [pool.submit(_worker, "samples", (config, c)) for c in chunks]
+            feature_jobs = [pool.submit(_worker, "features", (config, [n], out, cache)) for n in names]
+            test.samples = np.concatenate([j.result() for j in sample_jobs], axis=1)
+            features = {}
+            for j in feature_jobs:
+                features.update(j.result())
+        timings["test_set_and_features"] = time.perf_counter() - t0
+        progress(f"test set ({test.samples.shape[1]} samples per pair) and {len(features)} features ready")
 
         t0 = time.perf_counter()
-        for method, results in (("ferl", ferl), ("meirl", meirl)):
-            for (s, n), res in zip(keys, results):
-                model = res.reward
-                row: dict[str, Any] = {
-                    "task": task, "method": method, "seed": s, "N": n,
-                    "n_traces_per_feature": n if method == "ferl" else 0,
-                    "n_demos": k if method == "ferl" else n * k,
-                    "reward_accuracy": reward_accuracy(model.predict_cost(test.states), gt_test_cost),
-                }
-                if method == "ferl":
-                    row["weights"] = model.weights.tolist()
-                    row["weight_history"] = res.weights.tolist()
-                else:
-                    row["loss_history"] = res.losses.tolist()
-                if n == config.n_full:
-                    ratios = evaluate_behavior(model, gt, test, gt_plan.cost, config)
-                    row["behavior_ratios"] = ratios.tolist()
-                    row["behavior_accuracy"] = float(np.mean(ratios))
-                    row.update(evaluate_probability(model, gt_plan.states, test))
-                    if out is not None:
-                        if isinstance(model, LinearReward):
-                            model = model.with_weights(model.weights, task=task, N=n)
-                        else:
-                            model.info = {**model.info, "task": task, "N": n}
-                        save_reward(out / "rewards" / f"{task}_{method}_seed{s}.reward", model)
-                runs.append(row)
-            progress(f"{TITLES[task]} {method}: metrics done")
-        timed("metrics", t0)
+        if pool is None:
+            for task in todo:
+                done[task] = run_task(task, config, test, features, out, progress)
+        else:
+            groups = task_groups(todo, jobs)
+            task_jobs = [pool.submit(_worker, "tasks", (config, g, test,
+                                                        {k: v for k, v in features.items()
+                                                         if any(k[0] in TASKS[t] for t in g)}, out)) for g in groups]
+            for j in task_jobs:
+                for result in j.result():
+                    done[result["task"]] = result
+        timings["tasks"] = time.perf_counter() - t0
+    finally:
+        if pool is not None:
+            pool.shutdown()
 
-        # shallow baseline (App. D.2)
-        t0 = time.perf_counter()
-        skeys = [(s, n) for s in config.shallow_seeds for n in config.shallow_n_values]
-        for kk in config.shallow_k:
-            sproblems = [shallow_problem(demos[(s, n)], kk, derived_seed(config, 10, t_idx, s, n, kk), f"shallow{kk} s{s} N{n}")
-                         for s, n in skeys]
-            shallow = offline_ferl_many(sproblems, config.maxent, progress, label=f"{TITLES[task]} shallow K={kk}")
-            for (s, n), res in zip(skeys, shallow):
-                runs.append({"task": task, "method": f"shallow{kk}", "seed": s, "N": n, "K": kk, "n_demos": n * k,
-                             "reward_accuracy": reward_accuracy(res.reward.predict_cost(test.states), gt_test_cost),
-                             "weights": res.reward.weights.tolist()})
-        timed("shallow", t0)
-        progress(f"{TITLES[task]} done ({time.perf_counter() - t_start:.0f} s so far)")
-
+    runs = [r for t in config.tasks for r in done[t]["runs"]]
     timings["total"] = time.perf_counter() - t_start
     results = {
         "experiment": "offline",
         "description": "Offline FERL vs deep ME-IRL (Sec. 7.1) and shallow random-feature ME-IRL (App. D.2)",
         "config": config.to_dict(),
-        "ground_truth": ground_truth,
+        "fingerprint": fingerprint(config),
+        "jobs": jobs,
+        "ground_truth": {t: done[t]["ground_truth"] for t in config.tasks},
         "runs": runs,
         "summary": summarise(runs, config),
-        "timings_s": timings,
+        "timings_s": {**timings, "per_task": {t: done[t]["timings_s"] for t in config.tasks}},
     }
     results = _jsonable(results)
     if out is not None:
@@ -451,7 +567,7 @@ def run(config: OfflineConfig = OfflineConfig(), out: str | Path | None = None,
         figures = make_figures(results, out, test)
         results["figures"] = figures
         (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-        progress(f"wrote {out / 'results.json'} and {len(figures)} figures")
+        progress(f"wrote {out / 'results.json'} and {len(figures)} figures ({timings['total']:.0f} s in all)")
     return results
 
 
@@ -597,6 +713,8 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
     p.add_argument("--cache", default="results/cache/traces",
                    help="trace cache directory (default: results/cache/traces; 'none' to disable)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1; 2 on a 2-core machine)")
+    p.add_argument("--resume", action="store_true", help="reuse finished tasks in --out/tasks of the same config")
     p.add_argument("--replot", action="store_true", help="only redraw the figures of --out from its results.json")
     p.set_defaults(func=_cli)
 
@@ -634,7 +752,8 @@ def _cli(args: argparse.Namespace) -> int:
         changes["teacher"] = args.teacher
     if changes:
         config = dataclasses.replace(config, **changes)
-    results = run(config, args.out, cache=None if args.cache == "none" else args.cache)
+    results = run(config, args.out, cache=None if args.cache == "none" else args.cache, jobs=args.jobs,
+                  resume=args.resume)
     print(format_table(results))
     return 0
 
