@@ -25,6 +25,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/feature_learning.py
+	$(PY) bench/planner.py
+	$(PY) bench/stream.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache
