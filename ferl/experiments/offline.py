@@ -320,13 +320,6 @@ def make_samples(config: OfflineConfig, objectives: Sequence[int], seed: int, pr
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
-def make_test_set(config: OfflineConfig, progress: Progress) -> TestSet:
-    """S_test, the evaluation pairs and their samples (in this process)."""
-    states, starts, goals = make_test_states_and_pairs(config)
-    return TestSet(states, starts, goals, make_samples(config, range(config.n_test_samples), derived_seed(config, 7),
-                                                       progress))
-
-
 def evaluate_behavior(model: Any, gt: LinearReward, test: TestSet, gt_plan_cost: np.ndarray,
                       config: OfflineConfig) -> np.ndarray:
     """Behavior Accuracy ratios of ``model`` on the test pairs."""
@@ -464,6 +457,7 @@ def task_groups(tasks: Sequence[str], jobs: int) -> list[list[str]]:
 def _worker(kind: str, payload: tuple) -> Any:
     """Entry point of the worker processes (``jobs`` > 1)."""
     torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
     if kind == "samples":
         config, objectives = payload
         test_seed = derived_seed(config, 7)
@@ -487,6 +481,16 @@ def run(config: OfflineConfig = OfflineConfig(), out: str | Path | None = None,
     if not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs: expected a positive integer, got {jobs!r}")
     torch.set_num_threads(1)
+    flush = torch.set_flush_denormal(True)  # denormal floats in the planner's gradients cost ~25 % of its time
+    try:
+        return _run(config, out, progress, cache, jobs, resume)
+    finally:
+        if flush:
+            torch.set_flush_denormal(False)
+
+
+def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cache: str | Path | None, jobs: int,
+         resume: bool) -> dict[str, Any]:
     out = Path(out) if out is not None else None
     cache = None if cache is None else Path(cache)
     if out is not None:
