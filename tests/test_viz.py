@@ -176,6 +176,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _points_so_far(path: Path, entity: str) -> int:
+    """Points of ``entity`` in a file the server may be writing (a half-written frame reads as 0)."""
+    try:
+        return read_rrd(path).points(entity) if path.exists() else 0
+    except RuntimeError:
+        return 0
+
+
 def test_connect_mode_streams_to_a_running_rerun_server(tmp_path):
     """Start the rerun binary itself (not the Python wrapper) as a gRPC server that saves what it gets."""
     import rerun_cli
@@ -197,7 +205,7 @@ def test_connect_mode_streams_to_a_running_rerun_server(tmp_path):
         with V.init_rerun("feature-learner", "live", "connect", url=f"rerun+http://127.0.0.1:{port}/proxy") as v:
             v.log_feature_field("table", np.random.default_rng(0).random((500, 3)), np.arange(500.0))
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and not (out.exists() and read_rrd(out).points("features/table/learned")):
+        while time.monotonic() < deadline and not _points_so_far(out, "features/table/learned"):
             time.sleep(0.1)
     finally:
         server.send_signal(signal.SIGINT)
