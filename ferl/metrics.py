@@ -116,7 +116,7 @@ def behavior_accuracy(model_state_cost: Callable[[torch.Tensor], torch.Tensor], 
 # Test Probability
 # ---------------------------------------------------------------------------------------------
 
-def boltzmann_log_prob(r_opt: np.ndarray, r_samples: np.ndarray, beta: float) -> np.ndarray:
+def boltzmann_log_prob(r_opt: np.ndarray, r_samples: np.ndarray, beta: float) -> np.ndarray:  # Eq. 7
     """log P(tau* | theta, beta) of Eq. 7 per pair, the integral over {tau*} + the pair's samples.
 
     ``r_opt`` (P,): R(tau*) per pair; ``r_samples`` (P, S): R of the pair's sampled trajectories.
@@ -126,7 +126,7 @@ def boltzmann_log_prob(r_opt: np.ndarray, r_samples: np.ndarray, beta: float) ->
     z = beta * r_all
     zmax = z.max(axis=1, keepdims=True)
     log_norm = zmax[:, 0] + np.log(np.exp(z - zmax).sum(axis=1))
-    return beta * r_opt - log_norm  # Eq. 7
+    return beta * r_opt - log_norm
 
 
 def fit_beta(r_opt: np.ndarray, r_samples: np.ndarray, beta_max: float = BETA_MAX, tol: float = 1e-6) -> float:

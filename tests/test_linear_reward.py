@@ -1,4 +1,4 @@
-"""Linear rewards (Eq. 9) in the cost convention, and reward files (save/load round trip)."""
+"""Linear rewards (Sec. 5.1) in the cost convention, and reward files (save/load round trip)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Reward learning on top of features: linear rewards (Eq. 9), offline FERL (Alg. 2), deep MaxEnt IRL.
+"""Reward learning on top of features: linear rewards (Sec. 5.1), offline FERL (Alg. 2), deep MaxEnt IRL.
 
 Costs convention: every reward here is stored as a state cost c(s) (what the planner minimises);
 the reward is r(s) = -c(s). See :mod:`ferl.reward.linear`.

@@ -5,7 +5,7 @@ Schema ``ferl.reward`` version ``1.0``. The safetensors header metadata holds ``
 descriptions, ``objects`` (6,), ``info`` (learner, config, seed, demonstrations) and, for deep
 rewards, the network shape. Tensors:
 
-* ``weights`` (F,) float64 - the cost weights of a linear reward (Eq. 9; see :mod:`ferl.reward.linear`);
+* ``weights`` (F,) float64 - the cost weights of a linear reward (see :mod:`ferl.reward.linear`);
 * ``net.<name>`` - the reward network's ``state_dict`` of a deep reward;
 * ``feature.<i>`` (uint8) - a learned feature's own safetensors file (:mod:`ferl.features.learned`),
   embedded byte for byte, so a reward file never refers to other files.

@@ -1,4 +1,4 @@
-"""Linear rewards over a feature set (Eq. 9), in the planner's cost convention.
+"""Linear rewards over a feature set (Sec. 5.1, the paper's ``eq:linear_reward``), in the planner's cost convention.
 
 Sign convention (used throughout :mod:`ferl.reward` and :mod:`ferl.metrics`)
 --------------------------------------------------------------------------
@@ -7,7 +7,7 @@ table, high ``laptop`` = above the laptop). A reward stores **cost weights** the
 
     c_theta(s) = theta^T phi(s)              (state cost, what the planner minimises)
     r_theta(s) = -c_theta(s)                 (state reward)
-    R_theta(tau) = -theta^T Phi(tau),  Phi(tau) = sum_{s in tau} phi(s)     (Eq. 9)
+    R_theta(tau) = -theta^T Phi(tau),  Phi(tau) = sum_{s in tau} phi(s)     (eq:linear_reward)
 
 so theta_i > 0 means "avoid feature i". The paper's true rewards, e.g. r_true = (0, 10, 10) over
 (coffee, known, unknown), are weights in exactly this convention (the reference code hands them
@@ -92,7 +92,7 @@ def feature_values(features: Sequence[Feature], states: torch.Tensor) -> torch.T
 
 
 def feature_counts(features: Sequence[Feature], states: torch.Tensor) -> torch.Tensor:
-    """Phi(tau) = sum_{s in tau} phi(s) (Eq. 9): trajectories (..., T, 97) -> (..., F)."""
+    """Phi(tau) = sum_{s in tau} phi(s): trajectories (..., T, 97) -> (..., F)."""
     states = _check_states_tensor(states, "feature_counts")
     if states.ndim < 2:
         raise InvalidReward(f"feature_counts: expected trajectories (..., T, 97), got shape {tuple(states.shape)}")
@@ -101,7 +101,7 @@ def feature_counts(features: Sequence[Feature], states: torch.Tensor) -> torch.T
 
 @dataclass(frozen=True)
 class LinearReward:
-    """r_theta(s) = -theta^T phi(s) over a feature set (Eq. 9); ``weights`` are cost weights.
+    """r_theta(s) = -theta^T phi(s) over a feature set; ``weights`` are cost weights.
 
     ``objects`` (6,) are the object centres of the scene the reward was learned in: ``ferl plan``
     builds its states with them.
@@ -155,7 +155,7 @@ class LinearReward:
         return feature_values(self.features, states)
 
     def feature_counts(self, states: torch.Tensor) -> torch.Tensor:
-        """Phi(tau): (..., T, 97) -> (..., F) (Eq. 9)."""
+        """Phi(tau): (..., T, 97) -> (..., F)."""
         return feature_counts(self.features, states)
 
     def cost(self, states: torch.Tensor) -> torch.Tensor:
@@ -167,7 +167,7 @@ class LinearReward:
     """The planner's ``StateCost``: states (..., T, 97) -> per-waypoint cost (..., T)."""
 
     def reward(self, states: torch.Tensor) -> torch.Tensor:
-        """R_theta(tau) = -theta^T Phi(tau) (Eq. 9): trajectories (..., T, 97) -> (...)."""
+        """R_theta(tau) = -theta^T Phi(tau): trajectories (..., T, 97) -> (...)."""
         counts = self.feature_counts(states)
         return -(counts @ torch.tensor(self.weights, dtype=counts.dtype))
 

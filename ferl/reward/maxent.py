@@ -12,7 +12,7 @@ log-likelihood with respect to theta (equivalently the log-likelihood's gradient
 the reward weights -theta), and Eq. 9, theta' = theta - alpha * (that), ascends the likelihood:
 features the demonstrations show less of than the current optimum get a higher cost weight.
 
-Feature counts Phi(tau) (``counts``): ``"states"`` (default) is Eq. 9 literally, the sum of
+Feature counts Phi(tau) (``counts``): ``"states"`` (default) is the linear reward's definition literally, the sum of
 phi over the states of tau (all trajectories have the planner's 41 waypoints; real
 demonstrations are resampled to them); with it the paper's lr 1.0 converges in a few tens of
 iterations. ``"path"`` is the planner's own quadrature of the feature along the path (sum_t
@@ -23,7 +23,10 @@ point when the demonstrations come from the same planner.
 
 Many independent runs (seeds, data sizes) can be learned in lockstep by
 :func:`offline_ferl_many`: every iteration plans the pairs of all runs in one call, each run's
-trajectories costed by its own reward (:class:`SegmentedCost`).
+trajectories costed by its own reward: a trajectory's run is found from its fixed start and goal
+(:class:`ProblemIndex`, as the planner evaluates any subset of its problems), and the runs'
+learned features are evaluated together (:class:`StackedLinearCost`, :class:`StackedMLP`; a
+per-run loop, :class:`SegmentedCost`, when the features differ in structure).
 """
 
 from __future__ import annotations
@@ -52,8 +55,8 @@ def stderr_progress(line: str) -> None:
 # Eq. 8, Eq. 9 and the feature counts
 
 
-def maxent_gradient(demo_counts: np.ndarray, sample_counts: np.ndarray) -> np.ndarray:
-    """mean_{D*} Phi - mean_{D^theta} Phi: (n*, F), (n_theta, F) -> (F,)."""  # Eq. 8
+def maxent_gradient(demo_counts: np.ndarray, sample_counts: np.ndarray) -> np.ndarray:  # Eq. 8
+    """mean_{D*} Phi - mean_{D^theta} Phi: (n*, F), (n_theta, F) -> (F,)."""
     d = np.asarray(demo_counts, dtype=np.float64)
     s = np.asarray(sample_counts, dtype=np.float64)
     if d.ndim != 2 or s.ndim != 2 or d.shape[1] != s.shape[1] or len(d) == 0 or len(s) == 0:
@@ -62,13 +65,13 @@ def maxent_gradient(demo_counts: np.ndarray, sample_counts: np.ndarray) -> np.nd
     return d.mean(axis=0) - s.mean(axis=0)
 
 
-def sferl_update(theta: np.ndarray, gradient: np.ndarray, lr: float) -> np.ndarray:
-    """theta' = theta - alpha * gradient (gradient of Eq. 8)."""  # Eq. 9
+def sferl_update(theta: np.ndarray, gradient: np.ndarray, lr: float) -> np.ndarray:  # Eq. 9
+    """theta' = theta - alpha * gradient (gradient of Eq. 8)."""
     return np.asarray(theta, dtype=np.float64) - lr * np.asarray(gradient, dtype=np.float64)
 
 
 def trajectory_integral(states: torch.Tensor, per_state: torch.Tensor, counts: str = "states") -> torch.Tensor:
-    """Sum of per-state values (..., T) along trajectories (..., T, 97) -> (...) (the Phi of Eq. 9)."""
+    """Sum of per-state values (..., T) along trajectories (..., T, 97) -> (...) (Phi of the linear reward)."""
     if counts == "path":
         return feature_cost(states[..., 0:7], per_state)
     if counts == "states":
@@ -77,7 +80,7 @@ def trajectory_integral(states: torch.Tensor, per_state: torch.Tensor, counts: s
 
 
 def trajectory_counts(features: Sequence[Any], states: torch.Tensor | np.ndarray, counts: str = "states") -> np.ndarray:
-    """Phi(tau) of trajectories (n, T, 97) over ``features`` -> (n, F) numpy (Eq. 9)."""
+    """Phi(tau) of trajectories (n, T, 97) over ``features`` -> (n, F) numpy."""
     s = torch.as_tensor(np.asarray(states, dtype=np.float64)) if not isinstance(states, torch.Tensor) else states
     if s.ndim != 3 or s.shape[-1] != STATE_DIM or s.shape[1] < 2:
         raise InvalidReward(f"trajectories: expected shape (n, T >= 2, {STATE_DIM}), got {tuple(s.shape)}")
