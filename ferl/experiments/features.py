@@ -660,6 +660,7 @@ def make_figures(results: dict[str, Any], out: Path) -> list[str]:
                 P.plot_random(ax, ns, random.get(f, {}).get("values", []))
                 P.style_panel(ax, f"{TITLES[f]} ({'heuristic' if variant == 'auto' else '36D'})",
                               xlabel="N" if r == len(rows) - 1 else None, ylabel="MSE_norm" if c == 0 else None)
+                ax.set_ylim(bottom=0.0)
         files.append(P.save_figure(fig, out / f"mse_{source}.png").name)
     gen = summary["generalisation"]
     for source, feats in gen.items():
