@@ -52,6 +52,8 @@ from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE, LAPTOP_MOVING
 FEATURES = ("table", "coffee", "laptop", "proxemics", "between_objects", "test_laptop_location")
 TITLES = {"table": "table", "coffee": "coffee", "laptop": "laptop", "proxemics": "proxemics",
           "between_objects": "between objects", "test_laptop_location": "test laptop location", "human": "human"}
+ORDER = FEATURES + ("human",)
+"""Display order of every feature the experiment accepts."""
 REAL_FEATURES = ("laptop", "coffee", "proxemics")
 """Features with published traces (``traces_<feature>.p``)."""
 SOURCES = ("sim", "real")
@@ -108,8 +110,8 @@ class FeatureExperimentConfig:
         from ferl.features.spaces import space_names
 
         for f in self.features:
-            if f not in FEATURES + ("human",):
-                raise ValueError(f"features: unknown feature {f!r}; known: {list(FEATURES) + ['human']}")
+            if f not in ORDER:
+                raise ValueError(f"features: unknown feature {f!r}; known: {list(ORDER)}")
         for s in self.sources:
             if s not in SOURCES:
                 raise ValueError(f"sources: expected names from {SOURCES}, got {s!r}")
@@ -647,7 +649,7 @@ def make_figures(results: dict[str, Any], out: Path) -> list[str]:
     files: list[str] = []
     summary, random = results["summary"], results["random_baseline"]
     for source, variants in summary["mse"].items():
-        feats = [f for f in FEATURES if any(f in v for v in variants.values())]
+        feats = [f for f in ORDER if any(f in v for v in variants.values())]
         rows = [v for v in VARIANTS if v in variants]
         fig, axes = P.panel_grid(len(feats) * len(rows), ncols=len(feats),
                                  title=f"MSE_norm vs N ({source} traces)")
@@ -664,7 +666,7 @@ def make_figures(results: dict[str, Any], out: Path) -> list[str]:
         files.append(P.save_figure(fig, out / f"mse_{source}.png").name)
     gen = summary["generalisation"]
     for source, feats in gen.items():
-        names = [f for f in FEATURES if f in feats]
+        names = [f for f in ORDER if f in feats]
         for metric, ylabel in (("mse_norm_36d", "MSE_norm (36d random)"), ("rank_gt", "held-out rank acc. (GT)")):
             fig, axes = P.panel_grid(len(names), ncols=min(6, len(names)),
                                      title=f"N = {results['config']['study_n']}, {source}: {ylabel}")
@@ -704,7 +706,7 @@ def hypotheses(results: dict[str, Any]) -> list[str]:
     runs = [r for r in results["runs"] if r["kind"] == "mse"]
     for source, variants in s.items():
         for var, feats in variants.items():
-            for f in FEATURES:
+            for f in ORDER:
                 if f not in feats:
                     continue
                 ns = sorted(int(n) for n in feats[f])
@@ -738,7 +740,7 @@ def format_tables(results: dict[str, Any]) -> str:
         lines += ["## MSE_norm (mean ± s.e. over subsets; 1 = random)", "", head,
                   "|" + "---|" * (3 + 2 * len(show))]
         for source, variants in s["mse"].items():
-            for f in FEATURES:
+            for f in ORDER:
                 if not any(f in v for v in variants.values()):
                     continue
                 cells = []
@@ -754,7 +756,7 @@ def format_tables(results: dict[str, Any]) -> str:
         for source, feats in s["generalisation"].items():
             spaces = list(next(iter(feats.values())))
             lines += [f"### {source}", "", "| feature | " + " | ".join(spaces) + " |", "|" + "---|" * (1 + len(spaces))]
-            for f in FEATURES:
+            for f in ORDER:
                 if f in feats:
                     lines.append(f"| {TITLES[f]} MSE_norm | " + " | ".join(_fmt(feats[f][sp]["mse_norm_36d"]) for sp in spaces) + " |")
                     lines.append(f"| {TITLES[f]} rank acc. | " + " | ".join(_fmt(feats[f][sp]["rank_gt"]) for sp in spaces) + " |")
