@@ -8,11 +8,14 @@ Driver API (what a live service calls; everything else here is the maths behind 
     q = ferl.plan()                                   # (T, 7) trajectory to execute
     d = ferl.observe_correction(q, index, u_h)        # Decision: confidence per feature, missing?
     if d.missing:
-        ferl.add_feature(*learn_missing())            # appended with weight 0
+        ferl.add_feature(name, learned_feature)       # appended with weight 0
     ferl.apply_correction()                           # Eq. 10 + Eq. 11 with the stored push
     q = ferl.replan()                                 # optimal under the new weights
-    # or all four in one: d = ferl.correct(q, index, u_h)
+    # or all four in one (learning through the hook): d = ferl.correct(q, index, u_h)
+    # more samples of the same push, recorded against the new plan (no new confidence):
+    ferl.observe_correction(q, index2, u_h2, estimate=False); ferl.apply_correction(); q = ferl.replan()
     ferl.history                                      # list of dicts, one per step (jsonable())
+    ferl.reward                                       # LinearReward of the current features/weights
 
 Conventions: trajectories are (T, 7) joint angles equally spaced in time (the planner's 41
 waypoints, dt = 0.5 s); a push ``u_h`` is joint torques (7,) - e.g. J(q)^T F for a force F at the
@@ -38,8 +41,13 @@ The method:
   confidence, then one Eq. 11 step per sample, each against the trajectory that was being
   tracked (so a longer or stronger push moves the weights further), then one replan.
 
-Calibration (``OnlineConfig`` defaults; measured on pushes of 10-40 N at the end effector,
-u_H = J^T F, along plans of the Sec. 6 tasks): see ``penalty``.
+Calibration (``OnlineConfig`` defaults): on pushes of 10-40 N at the end effector (u_H = J^T F)
+along plans of the Laptop Missing task, with mu = 0.01 and the reference's penalty 5000 about half
+of the pushes away from the laptop looked explained by table or coffee (beta > 0.1); with 500,
+about 80-90 % are detected as missing while pushes down to the table keep beta_table > 0.1 (see
+``OnlineConfig.penalty`` and tests/test_online.py). In the linear regime beta does not depend on
+the push's magnitude; it depends on penalty * mu^2 (the shrinkage of u*) and on the angle in joint
+space between the push and each feature's gradient.
 """
 
 from __future__ import annotations
