@@ -66,13 +66,27 @@ def test_offline_experiment_is_deterministic_with_any_number_of_jobs(tmp_path):
     np.testing.assert_array_equal(a["runs"][0]["weights"], b["runs"][0]["weights"])
 
 
-def test_resume_reuses_finished_tasks(quick):
+def test_resume_reuses_stored_parts_and_reruns_only_what_changed(quick):
     out, results, _ = quick
     lines: list[str] = []
     again = run(OfflineConfig.quick_config(), out, progress=lines.append, cache=out / "cache", resume=True)
-    assert any("results reused" in line for line in lines)
-    assert not any("FERL: iteration" in line for line in lines)
+    assert sum("reused from" in line for line in lines) == 4  # ground truth, ferl, meirl, shallow
+    assert not any("iteration" in line for line in lines)
     assert [r["reward_accuracy"] for r in again["runs"]] == [r["reward_accuracy"] for r in results["runs"]]
+    # other feature-learning settings: only FERL is learned again
+    changed = dataclasses.replace(OfflineConfig.quick_config(),
+                                  features=dataclasses.replace(OfflineConfig.quick_config().features, epochs=4))
+    for part in offline.PARTS:
+        dst = offline.part_file(out / "changed", "two", part)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_text(offline.part_file(out, "two", part).read_text())
+    lines.clear()
+    third = run(changed, out / "changed", progress=lines.append, cache=out / "cache", resume=True)
+    assert any("FERL: iteration" in line for line in lines)
+    assert not any("ME-IRL: iteration" in line or "shallow K" in line for line in lines)
+    assert any("samples from the cache" in line for line in lines)
+    meirl = [r["reward_accuracy"] for r in third["runs"] if r["method"] == "meirl"]
+    assert meirl == [r["reward_accuracy"] for r in results["runs"] if r["method"] == "meirl"]
 
 
 def test_tasks_are_balanced_over_jobs():

@@ -118,9 +118,10 @@ class OfflineConfig:
     """Offline FERL (and shallow) settings; its planner is replaced by ``planner``."""
     deep: DeepMaxEntConfig = field(default_factory=DeepMaxEntConfig)
     """Deep ME-IRL settings; its planner is replaced by ``planner``."""
-    features: TrainConfig = field(default_factory=lambda: TrainConfig(space="27d"))
-    """Feature learning (App. C.1; the 27-D Euclidean subspace, where the subspace heuristic puts
-    table, laptop and proxemics)."""
+    features: TrainConfig = field(default_factory=TrainConfig)
+    """Feature learning (App. C.1 defaults, on the paper's 36-D raw state). The 27-D position subspace
+    (where the App. B.3 heuristic mostly puts table, laptop and proxemics) learns clearly worse table
+    and proxemics features from the simulated expert (see the features experiment), so it is not used."""
     shallow_k: tuple[int, ...] = (1, 2, 3, 5, 10)
     shallow_seeds: tuple[int, ...] = (0, 1)
     shallow_n_values: tuple[int, ...] = (2,)
@@ -348,19 +349,64 @@ def _mean_se(values: list[float]) -> dict[str, float]:
 # The experiment
 
 
+COMMON_FIELDS = ("gt_weight", "n_values", "n_full", "seeds", "seed_base", "n_test_states", "n_test_pairs",
+                 "n_test_samples", "demo_noise", "planner")
+PARTS: dict[str, tuple[str, ...]] = {
+    "ground_truth": (),
+    "ferl": ("teacher", "trace_pool", "features", "maxent"),
+    "meirl": ("deep",),
+    "shallow": ("shallow_k", "shallow_seeds", "shallow_n_values", "maxent"),
+}
+"""The separately stored (and resumable) parts of a task, with the config fields each depends on
+besides ``COMMON_FIELDS`` (test set, demonstrations and planner)."""
+
+
+def fingerprint(config: OfflineConfig, part: str | None = None, task: str | None = None) -> str:
+    """A short hash of the configuration (all of it, or what one part of one task depends on)."""
+    d = config.to_dict()
+    if part is not None:
+        d = {"part": part, "task": task, **{k: d[k] for k in COMMON_FIELDS + PARTS[part]}}
+    return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def part_file(out: Path, task: str, part: str) -> Path:
+    return out / "tasks" / f"{task}_{part}.json"
+
+
+def load_part(out: Path | None, task: str, part: str, config: OfflineConfig) -> dict[str, Any] | None:
+    """A stored part of a task whose fingerprint matches ``config``, else None."""
+    if out is None or not part_file(out, task, part).exists():
+        return None
+    saved = json.loads(part_file(out, task, part).read_text())
+    return saved if saved.get("fingerprint") == fingerprint(config, part, task) else None
+
+
+def _save_part(out: Path | None, task: str, part: str, config: OfflineConfig, content: dict[str, Any]) -> dict[str, Any]:
+    content = _jsonable({"task": task, "part": part, "fingerprint": fingerprint(config, part, task), **content})
+    if out is not None:
+        part_file(out, task, part).parent.mkdir(parents=True, exist_ok=True)
+        part_file(out, task, part).write_text(json.dumps(content) + "\n")
+    return content
+
+
 def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tuple[str, int, int], Any],
-             out: Path | None, progress: Progress) -> dict[str, Any]:
+             out: Path | None, progress: Progress, resume: bool = False) -> dict[str, Any]:
     """Everything of one task: demonstrations, FERL, ME-IRL, metrics, shallow baseline.
 
-    Returns ``{"task", "ground_truth", "runs", "timings_s"}``; with ``out`` also writes it to
-    ``out/tasks/<task>.json`` (with the config's fingerprint, so ``resume`` can reuse it).
+    Returns ``{"task", "ground_truth", "runs", "timings_s"}``. With ``out`` each part (ground truth,
+    ferl, meirl, shallow) is also written to ``out/tasks/<task>_<part>.json`` with the fingerprint of
+    the config fields it depends on; with ``resume`` such stored parts are reused.
     """
     torch.set_num_threads(1)
     t_idx = list(TASKS).index(task)
-    timings: dict[str, float] = {}
-
-    def timed(name: str, t0: float) -> None:
-        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+    parts = {p: load_part(out, task, p, config) if resume else None for p in PARTS}
+    for p, saved in parts.items():
+        if saved is not None:
+            progress(f"{TITLES[task]} {p}: reused from {part_file(out, task, p)}")
+    if all(v is not None for v in parts.values()):
+        return {"task": task, "ground_truth": parts["ground_truth"]["ground_truth"],
+                "runs": [r for p in ("ferl", "meirl", "shallow") for r in parts[p]["runs"]],
+                "timings_s": {p: parts[p]["seconds"] for p in PARTS}}
 
     gt = gt_reward(task, config)
     k = len(TASKS[task])
@@ -370,31 +416,17 @@ def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tup
     gt_plan = plan(test.starts, test.goals, gt.cost, DEFAULT_SCENE.objects.copy(), config.planner)
     ground_truth = {"weights": gt.weights.tolist(), "features": list(TASKS[task]),
                     "gt_plan_cost_mean": float(gt_plan.cost.mean()), **evaluate_probability(gt, gt_plan.states, test)}
-    timed("demos_and_gt", t0)
+    parts["ground_truth"] = _save_part(out, task, "ground_truth", config,
+                                       {"ground_truth": ground_truth, "seconds": time.perf_counter() - t0})
     keys = [(s, n) for s in config.seeds for n in config.n_values]
 
-    # FERL: learned features + k demonstrations, all (seed, N) in lockstep
-    t0 = time.perf_counter()
-    problems = [MaxEntProblem(tuple(features[(f, s, n)] for f in TASKS[task]), demos[(s, n)][:k],
-                              derived_seed(config, 8, t_idx, s, n), f"ferl {task} s{s} N{n}") for s, n in keys]
-    ferl = offline_ferl_many(problems, config.maxent, progress, label=f"{TITLES[task]} FERL")
-    timed("ferl", t0)
-    # deep ME-IRL: N k demonstrations
-    t0 = time.perf_counter()
-    dproblems = [DeepMaxEntProblem(demos[(s, n)], derived_seed(config, 9, t_idx, s, n), name=f"meirl {task} s{s} N{n}")
-                 for s, n in keys]
-    meirl = deep_maxent_many(dproblems, config.deep, progress, label=f"{TITLES[task]} ME-IRL")
-    timed("meirl", t0)
-
-    runs: list[dict[str, Any]] = []
-    t0 = time.perf_counter()
-    for method, results in (("ferl", ferl), ("meirl", meirl)):
+    def evaluate(method: str, results: list, k_demos: Callable[[int], int]) -> list[dict[str, Any]]:
+        rows = []
         for (s, n), res in zip(keys, results):
             model = res.reward
             row: dict[str, Any] = {
                 "task": task, "method": method, "seed": s, "N": n,
-                "n_traces_per_feature": n if method == "ferl" else 0,
-                "n_demos": k if method == "ferl" else n * k,
+                "n_traces_per_feature": n if method == "ferl" else 0, "n_demos": k_demos(n),
                 "reward_accuracy": reward_accuracy(model.predict_cost(test.states), gt_test_cost),
             }
             if method == "ferl":
@@ -413,34 +445,41 @@ def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tup
                     else:
                         model.info = {**model.info, "task": task, "N": n}
                     save_reward(out / "rewards" / f"{task}_{method}_seed{s}.reward", model)
-            runs.append(row)
+            rows.append(row)
         progress(f"{TITLES[task]} {method}: metrics done")
-    timed("metrics", t0)
+        return rows
 
-    # shallow baseline (App. D.2)
-    t0 = time.perf_counter()
-    skeys = [(s, n) for s in config.shallow_seeds for n in config.shallow_n_values]
-    for kk in config.shallow_k:
-        sproblems = [shallow_problem(demos[(s, n)], kk, derived_seed(config, 10, t_idx, s, n, kk), f"shallow{kk} s{s} N{n}")
-                     for s, n in skeys]
-        shallow = offline_ferl_many(sproblems, config.maxent, progress, label=f"{TITLES[task]} shallow K={kk}")
-        for (s, n), res in zip(skeys, shallow):
-            runs.append({"task": task, "method": f"shallow{kk}", "seed": s, "N": n, "K": kk, "n_demos": n * k,
-                         "reward_accuracy": reward_accuracy(res.reward.predict_cost(test.states), gt_test_cost),
-                         "weights": res.reward.weights.tolist()})
-    timed("shallow", t0)
-    result = _jsonable({"task": task, "fingerprint": fingerprint(config), "ground_truth": ground_truth,
-                        "runs": runs, "timings_s": timings})
-    if out is not None:
-        (out / "tasks").mkdir(parents=True, exist_ok=True)
-        (out / "tasks" / f"{task}.json").write_text(json.dumps(result) + "\n")
+    if parts["ferl"] is None:  # FERL: learned features + k demonstrations, all (seed, N) in lockstep
+        t0 = time.perf_counter()
+        problems = [MaxEntProblem(tuple(features[(f, s, n)] for f in TASKS[task]), demos[(s, n)][:k],
+                                  derived_seed(config, 8, t_idx, s, n), f"ferl {task} s{s} N{n}") for s, n in keys]
+        ferl = offline_ferl_many(problems, config.maxent, progress, label=f"{TITLES[task]} FERL")
+        rows = evaluate("ferl", ferl, lambda n: k)
+        parts["ferl"] = _save_part(out, task, "ferl", config, {"runs": rows, "seconds": time.perf_counter() - t0})
+    if parts["meirl"] is None:  # deep ME-IRL: N k demonstrations
+        t0 = time.perf_counter()
+        dproblems = [DeepMaxEntProblem(demos[(s, n)], derived_seed(config, 9, t_idx, s, n), name=f"meirl {task} s{s} N{n}")
+                     for s, n in keys]
+        meirl = deep_maxent_many(dproblems, config.deep, progress, label=f"{TITLES[task]} ME-IRL")
+        rows = evaluate("meirl", meirl, lambda n: n * k)
+        parts["meirl"] = _save_part(out, task, "meirl", config, {"runs": rows, "seconds": time.perf_counter() - t0})
+    if parts["shallow"] is None:  # shallow baseline (App. D.2)
+        t0 = time.perf_counter()
+        skeys = [(s, n) for s in config.shallow_seeds for n in config.shallow_n_values]
+        rows = []
+        for kk in config.shallow_k:
+            sproblems = [shallow_problem(demos[(s, n)], kk, derived_seed(config, 10, t_idx, s, n, kk),
+                                         f"shallow{kk} s{s} N{n}") for s, n in skeys]
+            shallow = offline_ferl_many(sproblems, config.maxent, progress, label=f"{TITLES[task]} shallow K={kk}")
+            for (s, n), res in zip(skeys, shallow):
+                rows.append({"task": task, "method": f"shallow{kk}", "seed": s, "N": n, "K": kk, "n_demos": n * k,
+                             "reward_accuracy": reward_accuracy(res.reward.predict_cost(test.states), gt_test_cost),
+                             "weights": res.reward.weights.tolist()})
+        parts["shallow"] = _save_part(out, task, "shallow", config, {"runs": rows, "seconds": time.perf_counter() - t0})
+    timings = {p: parts[p]["seconds"] for p in PARTS}
     progress(f"{TITLES[task]} done ({sum(timings.values()):.0f} s)")
-    return result
-
-
-def fingerprint(config: OfflineConfig) -> str:
-    """A short hash of the configuration (which per-task results belong to which run)."""
-    return hashlib.sha1(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
+    return {"task": task, "ground_truth": parts["ground_truth"]["ground_truth"],
+            "runs": [r for p in ("ferl", "meirl", "shallow") for r in parts[p]["runs"]], "timings_s": timings}
 
 
 def task_groups(tasks: Sequence[str], jobs: int) -> list[list[str]]:
@@ -465,8 +504,8 @@ def _worker(kind: str, payload: tuple) -> Any:
     if kind == "features":
         config, names, out, cache = payload
         return make_features(config, stderr_progress, out, cache, names)
-    config, tasks, test, features, out = payload
-    return [run_task(t, config, test, features, out, stderr_progress) for t in tasks]
+    config, tasks, test, features, out, resume = payload
+    return [run_task(t, config, test, features, out, stderr_progress, resume) for t in tasks]
 
 
 def run(config: OfflineConfig = OfflineConfig(), out: str | Path | None = None,
@@ -476,7 +515,9 @@ def run(config: OfflineConfig = OfflineConfig(), out: str | Path | None = None,
 
     ``cache``: a directory holding the trace pools between runs (the simulated teacher is slow).
     ``jobs`` > 1: test samples, features and tasks in that many worker processes (one thread each).
-    ``resume``: reuse the per-task results already in ``out/tasks`` of a run with the same config.
+    ``resume``: reuse the parts of tasks already in ``out/tasks`` whose config fields are unchanged
+    (e.g. rerun only FERL after changing the feature-learning settings). The Test Probability samples
+    are kept in ``cache`` too.
     """
     if not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs: expected a positive integer, got {jobs!r}")
@@ -499,16 +540,10 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
     timings: dict[str, float] = {}
     progress(f"config: tasks {config.tasks}, N {config.n_values}, {len(config.seeds)} seeds, {jobs} job(s)"
              f"{' (quick)' if config.quick else ''}")
+    stored = {t: {p: load_part(out, t, p, config) is not None for p in PARTS} if resume else {} for t in config.tasks}
+    todo = [t for t in config.tasks if not all(stored[t].get(p, False) for p in PARTS)]
+    need_features = [t for t in todo if not stored[t].get("ferl", False)]
     done: dict[str, dict[str, Any]] = {}
-    if resume and out is not None:
-        for task in config.tasks:
-            f = out / "tasks" / f"{task}.json"
-            if f.exists():
-                saved = json.loads(f.read_text())
-                if saved.get("fingerprint") == fingerprint(config):
-                    done[task] = saved
-                    progress(f"{TITLES[task]}: results reused from {f}")
-    todo = [t for t in config.tasks if t not in done]
     pool = None
     if jobs > 1 and todo:
         import multiprocessing
@@ -518,32 +553,45 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
     try:
         t0 = time.perf_counter()
         states, starts, goals = make_test_states_and_pairs(config)
-        test = TestSet(states, starts, goals, np.zeros((len(starts), 0, 2, 97)))
-        names = [f for f in FEATURE_ORDER if any(f in TASKS[t] for t in todo)]
+        test = TestSet(states, starts, goals, np.zeros((len(starts), 0, 2, 97), dtype=np.float32))
+        names = [f for f in FEATURE_ORDER if any(f in TASKS[t] for t in need_features)]
+        cached = None if cache is None else cache / f"offline_test_samples_{fingerprint(config, 'ground_truth')}.npy"
+        have_samples = cached is not None and cached.exists()
+        if todo and have_samples:
+            test.samples = np.load(cached)
+            progress(f"test set: samples from the cache {cached}")
+        features: dict[tuple[str, int, int], Any] = {}
         if pool is None:
-            if todo:
+            if todo and not have_samples:
                 test.samples = make_samples(config, range(config.n_test_samples), derived_seed(config, 7), progress)
-            features = make_features(config, progress, out, cache, names)
+            features = make_features(config, progress, out, cache, names) if names else {}
         else:
             chunks = [list(c) for c in np.array_split(np.arange(config.n_test_samples), jobs) if len(c)]
-            sample_jobs = [pool.submit(_worker, "samples", (config, c)) for c in chunks]
+            sample_jobs = [] if have_samples else [pool.submit(_worker, "samples", (config, c)) for c in chunks]
             feature_jobs = [pool.submit(_worker, "features", (config, [n], out, cache)) for n in names]
-            test.samples = np.concatenate([j.result() for j in sample_jobs], axis=1)
-            features = {}
+            if sample_jobs:
+                test.samples = np.concatenate([j.result() for j in sample_jobs], axis=1)
             for j in feature_jobs:
                 features.update(j.result())
+        if todo and cached is not None and not have_samples:
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            np.save(cached, test.samples)
         timings["test_set_and_features"] = time.perf_counter() - t0
         progress(f"test set ({test.samples.shape[1]} samples per pair) and {len(features)} features ready")
 
         t0 = time.perf_counter()
+        for t in config.tasks:
+            if t not in todo:
+                done[t] = run_task(t, config, test, features, out, progress, resume=True)
         if pool is None:
             for task in todo:
-                done[task] = run_task(task, config, test, features, out, progress)
+                done[task] = run_task(task, config, test, features, out, progress, resume)
         else:
             groups = task_groups(todo, jobs)
             task_jobs = [pool.submit(_worker, "tasks", (config, g, test,
                                                         {k: v for k, v in features.items()
-                                                         if any(k[0] in TASKS[t] for t in g)}, out)) for g in groups]
+                                                         if any(k[0] in TASKS[t] for t in g)}, out, resume))
+                         for g in groups]
             for j in task_jobs:
                 for result in j.result():
                     done[result["task"]] = result
