@@ -32,11 +32,11 @@ def test_quick_run_writes_results_figures_and_rewards(quick):
     assert set(saved["figures"]) >= {"reward_accuracy.png", "shallow_vs_deep.png"}
     runs = saved["runs"]
     methods = {r["method"] for r in runs}
-    assert methods == {"ferl", "meirl", "shallow1", "shallow2"}
+    assert methods == {"ferl", "ferl_gt", "meirl", "shallow1", "shallow2"}
     for r in runs:
         assert {"task", "method", "seed", "N", "reward_accuracy"} <= set(r)
         assert 0.0 <= r["reward_accuracy"] <= 1.0
-    full = [r for r in runs if r["method"] in ("ferl", "meirl")]
+    full = [r for r in runs if r["method"] in ("ferl", "ferl_gt", "meirl")]
     assert all(len(r["behavior_ratios"]) == 4 and 0 < r["test_probability"] <= 1 for r in full)
     assert {r["n_demos"] for r in full if r["method"] == "ferl"} == {2}  # k demonstrations
     assert {r["n_demos"] for r in full if r["method"] == "meirl"} == {4}  # N * k demonstrations
@@ -70,7 +70,7 @@ def test_resume_reuses_stored_parts_and_reruns_only_what_changed(quick):
     out, results, _ = quick
     lines: list[str] = []
     again = run(OfflineConfig.quick_config(), out, progress=lines.append, cache=out / "cache", resume=True)
-    assert sum("reused from" in line for line in lines) == 4  # ground truth, ferl, meirl, shallow
+    assert sum("reused from" in line for line in lines) == len(offline.PARTS)  # ground truth, ferl, ferl_gt, ...
     assert not any("iteration" in line for line in lines)
     assert [r["reward_accuracy"] for r in again["runs"]] == [r["reward_accuracy"] for r in results["runs"]]
     # other feature-learning settings: only FERL is learned again
@@ -83,7 +83,7 @@ def test_resume_reuses_stored_parts_and_reruns_only_what_changed(quick):
     lines.clear()
     third = run(changed, out / "changed", progress=lines.append, cache=out / "cache", resume=True)
     assert any("FERL: iteration" in line for line in lines)
-    assert not any("ME-IRL: iteration" in line or "shallow K" in line for line in lines)
+    assert not any("ME-IRL: iteration" in line or "shallow K" in line or "GT features" in line for line in lines)
     assert any("samples from the cache" in line for line in lines)
     meirl = [r["reward_accuracy"] for r in third["runs"] if r["method"] == "meirl"]
     assert meirl == [r["reward_accuracy"] for r in results["runs"] if r["method"] == "meirl"]

@@ -192,3 +192,17 @@ def test_noisy_expert_demonstrations_differ_from_optimal_ones():
     np.testing.assert_array_equal(clean.starts, noisy.starts)
     assert not np.allclose(noisy.weights, 10.0) and np.allclose(clean.weights, 10.0)
     assert np.abs(clean.states - noisy.states).max() > 1e-3
+
+
+def test_optional_clipping_and_averaging_of_the_weights():
+    gt = LinearReward.ground_truth(("table",), (10.0,))
+    cfg = PlannerConfig(n_inits=1, iterations=10)
+    demos = simulated_demos(gt, 2, seed=5, config=cfg).states
+    anti = LinearReward.ground_truth(("table",), (-5.0,))  # demonstrations that seek height push theta < 0
+    high = simulated_demos(anti, 2, seed=5, config=cfg).states
+    clipped = offline_ferl(gt.features, high, MaxEntConfig(iterations=3, planner=cfg, min_weight=0.0), seed=0)
+    assert np.all(clipped.weights >= 0.0) and clipped.reward.weights[0] == 0.0
+    avg = offline_ferl(gt.features, demos, MaxEntConfig(iterations=4, planner=cfg, average_last=2), seed=0)
+    np.testing.assert_allclose(avg.reward.weights, avg.weights[-2:].mean(0))
+    with pytest.raises(InvalidReward, match="average_last"):
+        MaxEntConfig(iterations=3, average_last=5)

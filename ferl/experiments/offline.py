@@ -72,7 +72,6 @@ TASKS: dict[str, tuple[str, ...]] = {
 TITLES = {"one": "One Feature", "two": "Two Features", "three": "Three Features"}
 FEATURE_ORDER = ("table", "laptop", "proxemics")
 TEACHERS = ("expert", "oracle")
-METHODS = ("ferl", "meirl")
 Progress = Callable[[str], None]
 
 
@@ -118,10 +117,11 @@ class OfflineConfig:
     """Offline FERL (and shallow) settings; its planner is replaced by ``planner``."""
     deep: DeepMaxEntConfig = field(default_factory=DeepMaxEntConfig)
     """Deep ME-IRL settings; its planner is replaced by ``planner``."""
-    features: TrainConfig = field(default_factory=TrainConfig)
-    """Feature learning (App. C.1 defaults, on the paper's 36-D raw state). The 27-D position subspace
-    (where the App. B.3 heuristic mostly puts table, laptop and proxemics) learns clearly worse table
-    and proxemics features from the simulated expert (see the features experiment), so it is not used."""
+    features: TrainConfig = field(default_factory=lambda: TrainConfig(space="27d"))
+    """Feature learning (App. C.1 defaults) on the 27-D position subspace, where the App. B.3 subspace
+    heuristic puts table, laptop and proxemics (9 of 10 times in the features experiment). On the full
+    36-D raw state the planner exploits the learned features' dependence on the EE orientation and
+    FERL's behaviour gets much worse (README: 36-D variant)."""
     shallow_k: tuple[int, ...] = (1, 2, 3, 5, 10)
     shallow_seeds: tuple[int, ...] = (0, 1)
     shallow_n_values: tuple[int, ...] = (2,)
@@ -354,6 +354,7 @@ COMMON_FIELDS = ("gt_weight", "n_values", "n_full", "seeds", "seed_base", "n_tes
 PARTS: dict[str, tuple[str, ...]] = {
     "ground_truth": (),
     "ferl": ("teacher", "trace_pool", "features", "maxent"),
+    "ferl_gt": ("maxent",),
     "meirl": ("deep",),
     "shallow": ("shallow_k", "shallow_seeds", "shallow_n_values", "maxent"),
 }
@@ -405,7 +406,7 @@ def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tup
             progress(f"{TITLES[task]} {p}: reused from {part_file(out, task, p)}")
     if all(v is not None for v in parts.values()):
         return {"task": task, "ground_truth": parts["ground_truth"]["ground_truth"],
-                "runs": [r for p in ("ferl", "meirl", "shallow") for r in parts[p]["runs"]],
+                "runs": [r for p in PARTS if p != "ground_truth" for r in parts[p]["runs"]],
                 "timings_s": {p: parts[p]["seconds"] for p in PARTS}}
 
     gt = gt_reward(task, config)
@@ -429,7 +430,7 @@ def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tup
                 "n_traces_per_feature": n if method == "ferl" else 0, "n_demos": k_demos(n),
                 "reward_accuracy": reward_accuracy(model.predict_cost(test.states), gt_test_cost),
             }
-            if method == "ferl":
+            if method.startswith("ferl"):
                 row["weights"] = model.weights.tolist()
                 row["weight_history"] = res.weights.tolist()
             else:
@@ -456,6 +457,14 @@ def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tup
         ferl = offline_ferl_many(problems, config.maxent, progress, label=f"{TITLES[task]} FERL")
         rows = evaluate("ferl", ferl, lambda n: k)
         parts["ferl"] = _save_part(out, task, "ferl", config, {"runs": rows, "seconds": time.perf_counter() - t0})
+    if parts["ferl_gt"] is None:  # FERL's reward learning on the ground-truth features (perfect features)
+        t0 = time.perf_counter()
+        feats = tuple(GroundTruthFeature(f) for f in TASKS[task])
+        problems = [MaxEntProblem(feats, demos[(s, n)][:k], derived_seed(config, 8, t_idx, s, n), f"ferl_gt {task} s{s} N{n}")
+                    for s, n in keys]
+        ferl_gt = offline_ferl_many(problems, config.maxent, progress, label=f"{TITLES[task]} FERL (GT features)")
+        rows = evaluate("ferl_gt", ferl_gt, lambda n: k)
+        parts["ferl_gt"] = _save_part(out, task, "ferl_gt", config, {"runs": rows, "seconds": time.perf_counter() - t0})
     if parts["meirl"] is None:  # deep ME-IRL: N k demonstrations
         t0 = time.perf_counter()
         dproblems = [DeepMaxEntProblem(demos[(s, n)], derived_seed(config, 9, t_idx, s, n), name=f"meirl {task} s{s} N{n}")
@@ -479,7 +488,7 @@ def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tup
     timings = {p: parts[p]["seconds"] for p in PARTS}
     progress(f"{TITLES[task]} done ({sum(timings.values()):.0f} s)")
     return {"task": task, "ground_truth": parts["ground_truth"]["ground_truth"],
-            "runs": [r for p in ("ferl", "meirl", "shallow") for r in parts[p]["runs"]], "timings_s": timings}
+            "runs": [r for p in PARTS if p != "ground_truth" for r in parts[p]["runs"]], "timings_s": timings}
 
 
 def task_groups(tasks: Sequence[str], jobs: int) -> list[list[str]]:
@@ -654,11 +663,23 @@ def _values(runs: list[dict[str, Any]], task: str, method: str, metric: str, n: 
 
 
 def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None) -> list[str]:
-    from ferl.experiments.plotting import BLUE, GREY, ORANGE, panel_grid, plot_bars, plot_curve, save_figure, style_panel
+    from ferl.experiments.plotting import (
+        BLUE,
+        GREY,
+        ORANGE,
+        YELLOW,
+        panel_grid,
+        plot_bars,
+        plot_curve,
+        save_figure,
+        style_panel,
+    )
 
     tasks, runs, cfg = results["config"]["tasks"], results["runs"], results["config"]
     files: list[str] = []
-    main = (("ferl", "FERL", ORANGE), ("meirl", "ME-IRL", GREY))
+    main = [(m, label, color) for m, label, color in
+            (("ferl", "FERL", ORANGE), ("ferl_gt", "FERL, GT features", YELLOW), ("meirl", "ME-IRL", GREY))
+            if any(r["method"] == m for r in runs)]
 
     # Reward Accuracy vs N (Fig. offline_FERL_Cost_MSE)
     fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(3.4, 2.8), title="Reward Accuracy: MSE to the GT reward")

@@ -401,6 +401,12 @@ class MaxEntConfig:
     """theta_0 ~ U(init_low, init_high)^F ("Initialize theta randomly")."""
     counts: Literal["path", "states"] = "states"
     """How Phi(tau) sums over a trajectory (module docstring)."""
+    min_weight: float | None = None
+    """If set, theta is clipped at this value after every step (e.g. 0: every feature a cost, as the
+    reference's online FERL does); None: Alg. 2 as written."""
+    average_last: int = 0
+    """If > 0, the learned theta is the mean of the last ``average_last`` iterates (Polyak averaging,
+    for an SGD that ends in a cycle); 0: the final iterate (Alg. 2 as written)."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
 
     def __post_init__(self) -> None:
@@ -412,6 +418,11 @@ class MaxEntConfig:
             raise InvalidReward(f"MaxEntConfig.init_low: must not exceed init_high, got {self.init_low} > {self.init_high}")
         if self.counts not in COUNTS:
             raise InvalidReward(f"MaxEntConfig.counts: expected one of {COUNTS}, got {self.counts!r}")
+        if self.min_weight is not None and not np.isfinite(self.min_weight):
+            raise InvalidReward(f"MaxEntConfig.min_weight: expected a finite number or None, got {self.min_weight!r}")
+        if not isinstance(self.average_last, int) or not 0 <= self.average_last <= max(self.iterations, 0):
+            raise InvalidReward(f"MaxEntConfig.average_last: expected an integer in [0, iterations], "
+                                f"got {self.average_last!r}")
         if not isinstance(self.planner, PlannerConfig):
             raise InvalidReward(f"MaxEntConfig.planner: expected a PlannerConfig, got {type(self.planner).__name__}")
 
@@ -486,6 +497,8 @@ def offline_ferl_many(problems: Sequence[MaxEntProblem], config: MaxEntConfig = 
             counts = trajectory_counts(p.features, d_theta, config.counts)
             g = maxent_gradient(demo_counts[i], counts)
             theta[i] = sferl_update(theta[i], g, config.lr)
+            if config.min_weight is not None:
+                theta[i] = np.maximum(theta[i], config.min_weight)
             grads[i].append(g)
             samples[i].append(counts)
             weights[i].append(theta[i].copy())
@@ -497,7 +510,8 @@ def offline_ferl_many(problems: Sequence[MaxEntProblem], config: MaxEntConfig = 
     for i, p in enumerate(problems):
         info = {"learner": "offline_ferl", "seed": int(p.seed), "name": p.name, "n_demos": int(len(p.demos)),
                 "config": config.to_dict()}
-        reward = LinearReward(p.features, theta[i], scenes[i], info)
+        final = np.mean(weights[i][-config.average_last:], axis=0) if config.average_last else theta[i]
+        reward = LinearReward(p.features, final, scenes[i], info)
         f = len(p.features)
         out.append(MaxEntResult(
             reward=reward,
