@@ -109,3 +109,17 @@ def test_single_trace_not_in_a_list_is_rejected():
 def test_bad_equiv_repeat_is_rejected(three, r):
     with pytest.raises(ValueError, match="equiv_repeat"):
         TupleDataset.from_traces(three, equiv_repeat=r)
+
+
+def test_a_level_trace_gives_no_ordered_tuples_but_keeps_its_equivalences():
+    # v0 == vn: the teacher says the feature is constant along the trace (e.g. between two objects)
+    traces = [_trace(3, 0, "a"), _trace(4, 100, "level", v0=1.0, vn=1.0)]
+    assert ordered_pairs(traces).tolist() == [[0, 1], [0, 2], [1, 2]]
+    d = TupleDataset.from_traces(traces, equiv_repeat=1)
+    assert len(d.ordered) == 3
+    assert d.equivalence.tolist() == [[0, 3], [2, 6]]
+
+
+def test_a_single_level_trace_is_rejected_as_giving_nothing_to_learn():
+    with pytest.raises(InvalidTrace, match="level"):
+        TupleDataset.from_traces([_trace(3, 0, "flat", v0=0.5, vn=0.5)])

@@ -3,8 +3,11 @@
 ``MSE_norm = MSE(learned, truth) / mean_r MSE(random_r, truth)`` where
 
 * learned and each random network's output are min/max-normalised to [0, 1] over the test states,
-* the ground truth is divided by its maximum over the test states (the paper's normalisation;
-  ``truth_norm="minmax"`` uses min/max instead),
+* the ground truth is min/max-normalised over the test states (``truth_norm="minmax"``, default).
+  The paper divides it by its maximum (``truth_norm="max"``), which is the same for features whose
+  minimum is 0, but the table height is negative on a third of the paper's test states: divided by
+  its maximum it spans [-0.5, 1] against predictions in [0, 1], and the exact ground truth itself
+  then scores MSE_norm 0.40,
 * ``random_r`` are randomly initialised, untrained networks of the same architecture and input
   subspace (``n_random`` of them, seeded).
 
@@ -31,8 +34,8 @@ def normalise01(values: np.ndarray) -> np.ndarray:
     return (v - lo) / (hi - lo) if hi > lo else np.zeros_like(v)
 
 
-def normalise_truth(truth: np.ndarray, how: str = "max") -> np.ndarray:
-    """Ground truth divided by its max (paper) or min/max-normalised (``how="minmax"``)."""
+def normalise_truth(truth: np.ndarray, how: str = "minmax") -> np.ndarray:
+    """Ground truth min/max-normalised (default) or divided by its max (``how="max"``, the paper)."""
     t = np.asarray(truth, dtype=np.float64)
     if how == "max":
         m = np.abs(t).max()
@@ -43,7 +46,7 @@ def normalise_truth(truth: np.ndarray, how: str = "max") -> np.ndarray:
 
 
 def mse_norm(predicted: np.ndarray, truth: np.ndarray, random_predictions: Sequence[np.ndarray] | np.ndarray,
-             truth_norm: str = "max") -> float:
+             truth_norm: str = "minmax") -> float:
     """MSE_norm of ``predicted`` (n,) against ``truth`` (n,), relative to ``random_predictions`` (r, n)."""
     p = np.asarray(predicted, dtype=np.float64).reshape(-1)
     t = normalise_truth(np.asarray(truth).reshape(-1), truth_norm)
@@ -68,7 +71,7 @@ def random_predictions(space: str, states: np.ndarray, hidden: Sequence[int] = (
 
 
 def evaluate(feature: LearnedFeature, states: np.ndarray, truth_feature: str | None = None, n_random: int = 10,
-             seed: int = 12345, truth_norm: str = "max") -> float:
+             seed: int = 12345, truth_norm: str = "minmax") -> float:
     """MSE_norm of a learned feature on ``states`` (n, 97) against ground truth ``truth_feature``."""
     name = truth_feature or feature.feature
     truth = ground_truth(name, states)

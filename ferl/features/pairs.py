@@ -16,6 +16,11 @@ and tuples gather their values by index.
   literally, App. A writes one ``v0`` for both states, whose shifts would cancel; the reference
   code also uses each trace's own label.) Ordered tuples are not altered, as in the paper; the
   reference code also shifts ordered tuples that contain a trace's first or last state.
+* A *level* trace (``v0 == vn``, e.g. moving along the segment between two objects, where the
+  feature stays at its maximum) says the feature is constant along it, so it gives no ordered
+  tuples; it still enters the start/start and end/end equivalence tuples. (The paper's rule, all
+  in-trace pairs ordered, would contradict its own labels; measured on between objects, 10 traces:
+  MSE_norm 0.61 -> 0.52.)
 """
 
 from __future__ import annotations
@@ -59,14 +64,23 @@ def unique_states(traces: Sequence[FeatureTrace]) -> tuple[np.ndarray, list[np.n
 
 
 def ordered_pairs(traces: Sequence[FeatureTrace]) -> np.ndarray:
-    """(m, 2) int64 in-trace pairs (earlier = higher, later = lower), ``m = sum_k C(n_k, 2)``."""
+    """(m, 2) int64 in-trace pairs (earlier = higher, later = lower), ``m = sum_k C(n_k, 2)`` over
+    the traces that are not level (``v0 == vn`` traces give none)."""
+    traces = _check_traces(traces)
     _, per_trace = unique_states(traces)
-    return _ordered(per_trace)
+    return _ordered(per_trace, _level(traces))
 
 
-def _ordered(per_trace: list[np.ndarray]) -> np.ndarray:
-    out = []
-    for idx in per_trace:
+def _level(traces: Sequence[FeatureTrace]) -> list[bool]:
+    """Per trace: its relative values say the feature is constant along it (``v0 == vn``)."""
+    return [t.v0 == t.vn for t in traces]
+
+
+def _ordered(per_trace: list[np.ndarray], level: Sequence[bool] | None = None) -> np.ndarray:
+    out = [np.zeros((0, 2), np.int64)]
+    for k, idx in enumerate(per_trace):
+        if level is not None and level[k]:
+            continue
         i, j = np.triu_indices(len(idx), k=1)
         out.append(np.stack([idx[i], idx[j]], axis=1))
     return np.concatenate(out).astype(np.int64)
@@ -127,9 +141,13 @@ class TupleDataset:
         states, per_trace = unique_states(traces)
         eq = _equivalence(per_trace)
         off = equivalence_offsets(traces)
+        ordered = _ordered(per_trace, _level(traces))
+        if len(ordered) + len(eq) == 0:
+            raise InvalidTrace(f"traces: {traces[0].name!r} alone is level (v0 == vn = {traces[0].v0}) and gives "
+                               "no training tuples; add traces")
         return cls(
             states=states,
-            ordered=_ordered(per_trace),
+            ordered=ordered,
             equivalence=np.repeat(eq, equiv_repeat, axis=0),
             equivalence_offsets=np.repeat(off, equiv_repeat, axis=0),
             trace_states=tuple(per_trace),

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ferl.features.loss import loss_equiv, loss_ord, total_loss
-from ferl.features.pairs import TupleDataset, _ordered, equivalence_offsets
+from ferl.features.pairs import TupleDataset, _level, _ordered, equivalence_offsets
 from ferl.features.traces import FeatureTrace, InvalidTrace
 from ferl.features.training import (
     _INIT,
@@ -106,7 +106,7 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
     if n == 1:
         train_tr, test_tr = _interleave(traces[0])
         train_traces, split = [train_tr], "interleaved"
-        test_ordered = _ordered([data.trace_states[0][1::2]])
+        test_ordered = _ordered([data.trace_states[0][1::2]], _level(traces))
         test_eq = np.zeros((0, 2), np.int64)
         test_off = np.zeros((0, 2))
         test_names = (test_tr.name,)
@@ -115,7 +115,7 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
         test = sorted(rng.choice(n, size=n // 2, replace=False).tolist())
         train = [i for i in range(n) if i not in test]
         train_traces, split = [traces[i] for i in train], "traces"
-        test_ordered = _ordered([data.trace_states[i] for i in test])
+        test_ordered = _ordered([data.trace_states[i] for i in test], [_level(traces)[i] for i in test])
         combos = list(itertools.combinations(range(n), 2))
         keep = np.array([a in test or b in test for a, b in combos] * 2, dtype=bool)
         eq = np.asarray([(data.trace_states[a][0], data.trace_states[b][0]) for a, b in combos]
