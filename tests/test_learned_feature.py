@@ -11,7 +11,7 @@ import torch
 from safetensors.torch import save_file
 
 from ferl.features.ground_truth import ground_truth
-from ferl.features.learned import SCHEMA, BadModel, LearnedFeature
+from ferl.features.learned import SCHEMA, SCHEMA_VERSION, BadModel, LearnedFeature
 from ferl.features.traces import FeatureTrace
 from ferl.features.training import TrainConfig, learn_feature
 from ferl.robot.fk import fk_torch
@@ -62,7 +62,7 @@ def test_file_is_safetensors_with_a_json_header_and_no_pickle(model, tmp_path):
     data = model.save(tmp_path / "m.safetensors").read_bytes()
     n = int.from_bytes(data[:8], "little")
     meta = json.loads(data[8 : 8 + n])["__metadata__"]
-    assert meta["format"] == SCHEMA and meta["schema_version"] == "1.0"
+    assert meta["format"] == SCHEMA and meta["schema_version"] == SCHEMA_VERSION == "1.1"
     assert json.loads(meta["model"])["space"] == model.space
     assert b"\x80\x04\x95" not in data  # no pickle protocol-4 stream anywhere
 

@@ -9,11 +9,11 @@ import torch
 from ferl.features.spaces import (
     RELATIVE_SPACES,
     input_space,
-    learn_in_space,
-    random_space_predictions,
     space_names,
 )
 from ferl.features.traces import FeatureTrace
+from ferl.features.evaluation import random_predictions
+from ferl.features.learned import LearnedFeature
 from ferl.features.training import TrainConfig, learn_feature
 from ferl.state import SUBSPACES, make_states
 from ferl.world.sampling import test_states
@@ -84,17 +84,31 @@ def _traces():
     return out
 
 
-def test_learn_in_space_matches_learn_feature_on_a_subspace(states):
-    traces, cfg = _traces(), TrainConfig(epochs=3)
-    a = learn_feature(traces, "laptop", cfg, seed=4, space="27d")
-    b = learn_in_space(traces, "laptop", "27d", cfg, seed=4)
-    assert np.allclose(a.predict(states), b.predict(states), atol=1e-5)
-
-
-def test_learn_in_a_relative_space_orders_its_traces(states):
+def test_a_feature_learned_in_a_relative_space_orders_its_traces_and_round_trips(states, tmp_path):
     traces = _traces()
-    f = learn_in_space(traces, "laptop", "rel-laptop", TrainConfig(epochs=200), seed=0)
+    f = learn_feature(traces, "laptop", TrainConfig(epochs=200), seed=0, space="rel-laptop")
+    assert f.space == "rel-laptop" and f.indices == () and f.net.input_dim == 4
     v = f.predict(traces[0].states)
     i, j = np.triu_indices(8, k=1)
     assert v.shape == (8,) and np.mean(v[i] > v[j]) >= 0.9
-    assert random_space_predictions("rel-laptop", states, n=2).shape == (2, 64)
+    g = LearnedFeature.load(f.save(tmp_path / "rel.safetensors"))
+    np.testing.assert_array_equal(g.predict(states), f.predict(states))
+    # differentiable through the transform, as the planner needs
+    x = torch.from_numpy(states[:3]).requires_grad_()
+    g.forward(x).sum().backward()
+    assert torch.all(torch.isfinite(x.grad)) and x.grad[:, 88:91].abs().sum() > 0
+    assert random_predictions("rel-laptop", states, n=2).shape == (2, 64)
+
+
+def test_a_relative_space_can_be_a_heuristic_candidate():
+    cfg = TrainConfig(epochs=3, heuristic_epochs=2, heuristic_candidates=("27d", "rel-laptop"))
+    f = learn_feature(_traces(), "laptop", cfg, seed=1, space="auto")
+    assert f.heuristic["chosen"] == f.space in ("27d", "rel-laptop")
+
+
+def test_an_unknown_space_without_indices_is_refused(states):
+    f = learn_feature(_traces(), "laptop", TrainConfig(epochs=1), seed=0, space="rel-laptop")
+    with pytest.raises(ValueError, match="not a known input space"):
+        LearnedFeature(net=f.net, space="rel-nothing", indices=(), normaliser=(0.0, 1.0))
+    with pytest.raises(ValueError, match="space: 'rel-objects' gives 11 inputs"):
+        LearnedFeature(net=f.net, space="rel-objects", indices=(), normaliser=(0.0, 1.0))

@@ -19,10 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from ferl.features.traces import FeatureTrace
-from ferl.state import SUBSPACES, check_states
+from ferl.features.spaces import space_names
+from ferl.state import check_states
 
 
-SPACES = tuple(SUBSPACES) + ("auto",)  # = ferl.features.training.SPACES, without importing torch here
+SPACES = space_names() + ("auto",)  # = ferl.features.training.SPACES, without importing torch here
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -33,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     learn.add_argument("--feature", required=True, help="name of the feature the traces teach")
     learn.add_argument("--n-traces", type=int, default=None, help="use only the first N traces (default: all)")
     learn.add_argument("--seed", type=int, default=0)
-    learn.add_argument("--space", choices=SPACES, default="36d", help="input subspace; auto = heuristic of App. B.3")
+    learn.add_argument("--space", choices=SPACES, default="36d", help="input space: a subspace of the paper, an object-relative space (rel-objects, ...), or auto = heuristic of App. B.3")
     learn.add_argument("--epochs", type=int, default=None, help="epochs (default 100, App. C.1)")
     learn.add_argument("--out", required=True, help="output model file (.safetensors)")
     learn.add_argument("--quiet", action="store_true", help="no per-epoch progress on stderr")

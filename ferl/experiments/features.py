@@ -254,9 +254,9 @@ class TestSet:
     def random(self, space: str) -> np.ndarray:
         """(n_random, n) outputs of untrained networks on ``space`` (cached)."""
         if space not in self._random:
-            from ferl.features.spaces import random_space_predictions
+            from ferl.features.evaluation import random_predictions
 
-            self._random[space] = random_space_predictions(space, self.states, self.hidden, self.n_random)
+            self._random[space] = random_predictions(space, self.states, self.hidden, self.n_random)
         return self._random[space]
 
     def mse_norm(self, predicted: np.ndarray, space: str) -> float:
@@ -332,7 +332,7 @@ def cv_select(traces: Sequence[FeatureTrace], feature: str, candidates: Sequence
               seed: int) -> tuple[str, dict[str, float]]:
     """Cross-validated input space: each candidate trains ``config.heuristic_epochs`` epochs on half the
     traces (N = 1: the even states) and is scored by ranking accuracy on the rest; best wins."""
-    from ferl.features.spaces import learn_in_space
+    from ferl.features.training import learn_feature
 
     traces = list(traces)
     if len(traces) == 1:
@@ -344,7 +344,7 @@ def cv_select(traces: Sequence[FeatureTrace], feature: str, candidates: Sequence
         test = [t for i, t in enumerate(traces) if i in held]
     scores = {}
     for c in candidates:
-        m = learn_in_space(train, feature, c, config, seed, epochs=config.heuristic_epochs)
+        m = learn_feature(train, feature, dataclasses.replace(config, epochs=config.heuristic_epochs), seed, space=c)
         vals = [ranking_accuracy(m.predict(t.states)) for t in test if t.v0 > t.vn]
         scores[c] = float(np.mean(vals)) if vals else 0.0
     chosen = max(candidates, key=lambda c: (scores[c], -list(candidates).index(c)))
@@ -354,9 +354,7 @@ def cv_select(traces: Sequence[FeatureTrace], feature: str, candidates: Sequence
 def learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureExperimentConfig,
           seed: int) -> tuple[Any, str, dict[str, Any]]:
     """(model, input space used, record) for one training on ``space`` (any study space)."""
-    from ferl.features.spaces import learn_in_space
     from ferl.features.training import learn_feature
-    from ferl.state import SUBSPACES
 
     name = traces[0].feature or feature
     record: dict[str, Any] = {}
@@ -365,14 +363,12 @@ def learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureE
     if space == "cv":
         chosen, scores = cv_select(traces, name, config.cv_candidates, config.train, seed)
         record["cv"] = {"chosen": chosen, "scores": scores}
-        return learn_in_space(traces, name, chosen, config.train, seed), chosen, record
-    if space == "auto" or space in SUBSPACES:
-        lf = learn_feature(traces, name, config.train, seed=seed, space=space)
-        if lf.heuristic is not None:
-            h = lf.heuristic
-            record["heuristic"] = {k: h[k] for k in ("chosen", "losses", "ordered_losses", "equivalence_losses")}
-        return lf, lf.space, record
-    return learn_in_space(traces, name, space, config.train, seed), space, record
+        return learn_feature(traces, name, config.train, seed=seed, space=chosen), chosen, record
+    lf = learn_feature(traces, name, config.train, seed=seed, space=space)
+    if lf.heuristic is not None:
+        h = lf.heuristic
+        record["heuristic"] = {k: h[k] for k in ("chosen", "losses", "ordered_losses", "equivalence_losses")}
+    return lf, lf.space, record
 
 
 # ---------------------------------------------------------------------------------------------

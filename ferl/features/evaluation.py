@@ -24,7 +24,7 @@ import torch
 from ferl.features.ground_truth import ground_truth
 from ferl.features.learned import LearnedFeature
 from ferl.features.network import make_net
-from ferl.state import SUBSPACES
+from ferl.features.spaces import input_space
 
 
 def normalise01(values: np.ndarray) -> np.ndarray:
@@ -61,8 +61,8 @@ def mse_norm(predicted: np.ndarray, truth: np.ndarray, random_predictions: Seque
 def random_predictions(space: str, states: np.ndarray, hidden: Sequence[int] = (64, 64), n: int = 10,
                        seed: int = 12345) -> np.ndarray:
     """(n, len(states)) outputs of ``n`` randomly initialised untrained networks on ``space``."""
-    sub = SUBSPACES[space]
-    x = torch.from_numpy(sub(np.asarray(states, dtype=np.float64))).float()
+    sub = input_space(space)
+    x = torch.from_numpy(np.ascontiguousarray(sub(np.asarray(states, dtype=np.float64)), dtype=np.float32))
     out = []
     with torch.no_grad():
         for r in range(n):

@@ -1,8 +1,9 @@
 """A learned feature: network + input subspace + min/max normaliser, saved as ONE safetensors file.
 
-File format (schema ``ferl.learned_feature``, version ``1.0``): a safetensors file whose tensors
+File format (schema ``ferl.learned_feature``, version ``1.1``): a safetensors file whose tensors
 are the network's ``state_dict`` (float32) and whose header metadata holds ``format``,
-``schema_version`` and ``model``: UTF-8 JSON with feature name, subspace name and indices,
+``schema_version`` and ``model``: UTF-8 JSON with feature name, input space name and indices
+(empty for an object-relative space of :mod:`ferl.features.spaces`, which version 1.1 added),
 hidden sizes, normaliser, training config, seed, provenance (trace names and files), the
 subspace-heuristic record and the per-epoch training loss. No pickle. Readers accept any minor
 version of the same major; anything else raises :class:`BadModel` naming the file.
@@ -26,10 +27,11 @@ import numpy as np
 import torch
 
 from ferl.features.network import FeatureNet
+from ferl.features.spaces import input_space
 from ferl.state import STATE_DIM
 
 SCHEMA = "ferl.learned_feature"
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"
 
 
 class BadModel(ValueError):
@@ -43,9 +45,10 @@ class LearnedFeature:
     net: FeatureNet
     """The network on the input subspace (un-normalised output)."""
     space: str
-    """Name of the input subspace (``ferl.state.SUBSPACES``)."""
+    """Name of the input space (``ferl.state.SUBSPACES`` or an object-relative space of :mod:`ferl.features.spaces`)."""
     indices: tuple[int, ...]
-    """Raw-state indices of the subspace (stored, so a file is self-contained)."""
+    """Raw-state indices of a plain subspace (stored, so a file is self-contained); empty for an
+    object-relative space, whose inputs ``ferl.features.spaces.input_space(space)`` computes."""
     normaliser: tuple[float, float]
     """(min, max) of the network's output over all training states."""
     feature: str = ""
@@ -62,7 +65,17 @@ class LearnedFeature:
 
     def __post_init__(self) -> None:
         self.indices = tuple(int(i) for i in self.indices)
-        if len(self.indices) != self.net.input_dim:
+        self._transform = None
+        if not self.indices:
+            try:
+                space = input_space(self.space)
+            except KeyError:
+                raise ValueError(f"space: {self.space!r} is not a known input space and no indices are given") from None
+            if space.indices is not None or space.dim != self.net.input_dim:
+                raise ValueError(f"space: {self.space!r} gives {space.dim} inputs (indices needed: "
+                                 f"{space.indices is not None}) for a network of input size {self.net.input_dim}")
+            self._transform = space
+        elif len(self.indices) != self.net.input_dim:
             raise ValueError(f"indices: {len(self.indices)} indices for a network of input size {self.net.input_dim}")
         if any(not 0 <= i < STATE_DIM for i in self.indices):
             raise ValueError(f"indices: must lie in [0, {STATE_DIM}), got {self.indices}")
@@ -78,6 +91,8 @@ class LearnedFeature:
         if states.shape[-1] != STATE_DIM:
             raise ValueError(f"states: expected last dimension {STATE_DIM}, got shape {tuple(states.shape)}")
         p = next(self.net.parameters())
+        if self._transform is not None:
+            return self._transform(states).to(p.dtype)
         return states.index_select(-1, self._index.to(states.device)).to(p.dtype)
 
     def raw(self, states: torch.Tensor) -> torch.Tensor:

@@ -19,10 +19,9 @@ between the objects):
 (Slot a holds the human or object 1, slot b the laptop or object 2.) Every space maps raw states
 (..., 97) to (..., dim) and works on numpy arrays and torch tensors alike (differentiable).
 
-:func:`input_space` resolves these and the paper's subspaces by name. ``ferl.features`` stores a
-learned feature's input as raw-state *indices*, which cannot express a transformed space; until it
-has a hook for that, :func:`learn_in_space` trains the very same network and loss
-(``ferl.features.training``'s trainer, on transformed inputs) and returns a :class:`SpaceFeature`.
+:func:`input_space` resolves these and the paper's subspaces by name; every part of
+``ferl.features`` takes any of them (``learn_feature(..., space="rel-objects")``, the heuristic's
+candidates, ``LearnedFeature`` files, ``ferl feature learn --space``).
 """
 
 from __future__ import annotations
@@ -144,85 +143,3 @@ def input_space(name: str) -> InputSpace:
     if name in SUBSPACES:
         return _selection(name)
     raise KeyError(f"unknown input space {name!r}; known: {list(space_names())}")
-
-
-# ---------------------------------------------------------------------------------------------
-# Learning on a transformed space (thin wrapper around ferl.features.training's trainer)
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass(eq=False)
-class SpaceFeature:
-    """A feature network on an :class:`InputSpace`, normalised by its min / max on the training states."""
-
-    net: Any
-    """``ferl.features.network.FeatureNet`` on the space's inputs."""
-    space: str
-    normaliser: tuple[float, float]
-    feature: str = ""
-    seed: int = 0
-    history: list[float] = field(default_factory=list)
-
-    def forward(self, states: Any) -> Any:
-        """(..., 97) tensor -> (...) normalised values (differentiable)."""
-        lo, hi = self.normaliser
-        p = next(self.net.parameters())
-        y = self.net(input_space(self.space)(states).to(p.dtype))
-        return (y - lo) / max(hi - lo, 1e-12)
-
-    def predict(self, states: np.ndarray) -> np.ndarray:
-        """(n, 97) numpy -> (n,) float64 normalised values."""
-        import torch
-
-        a = np.asarray(states, dtype=np.float64)
-        with torch.no_grad():
-            x = torch.from_numpy(np.ascontiguousarray(input_space(self.space)(a), dtype=np.float32))
-            y = self.net(x).double().numpy()
-        lo, hi = self.normaliser
-        return (y - lo) / max(hi - lo, 1e-12)
-
-
-def learn_in_space(traces: list, feature: str, space: str, config: Any = None, seed: int = 0,
-                   epochs: int | None = None) -> SpaceFeature:
-    """Learn ``feature`` from ``traces`` with the network on input space ``space`` (any name of
-    :func:`space_names`): the same tuples, loss, optimiser and normalisation as
-    :func:`ferl.features.training.learn_feature`, with the inputs transformed first.
-
-    Uses that module's trainer (``_Run``) and seed derivation, so for a plain subspace it trains
-    the same network as ``learn_feature(traces, feature, config, seed, space)``.
-    """
-    from ferl.features.network import make_net
-    from ferl.features.pairs import TupleDataset
-    from ferl.features.training import _INIT, _SHUFFLE, TrainConfig, _Run, check_traces, derive_seed, flush_denormals, one_torch_thread
-
-    config = TrainConfig() if config is None else config
-    sp = input_space(space)
-    traces = check_traces(traces, feature)
-    data = TupleDataset.from_traces(traces, config.equiv_repeat)
-    X = np.asarray(sp(data.states), dtype=np.float64)
-    net = make_net(sp.dim, config.hidden, derive_seed(seed, _INIT), standardise=config.standardise_inputs)
-    if config.standardise_inputs:  # as ferl.features.training.new_run
-        import torch
-
-        mean, std = X.mean(0), X.std(0)
-        net.set_standardisation(torch.from_numpy(mean).float(), torch.from_numpy(std).float())
-        X = (X - mean) / net.input_std.double().numpy()
-    run = _Run(net, X, config, np.random.default_rng(derive_seed(seed, _SHUFFLE)))
-    n_epochs = config.epochs if epochs is None else epochs
-    with flush_denormals(), one_torch_thread():
-        run.train(data, n_epochs, "train", space, None)
-        lo, hi = run.normaliser()
-    return SpaceFeature(run.sync(), space, (lo, hi), feature, int(seed), list(run.history))
-
-
-def random_space_predictions(space: str, states: np.ndarray, hidden: tuple[int, ...] = (64, 64), n: int = 10,
-                             seed: int = 12345) -> np.ndarray:
-    """(n, len(states)) outputs of ``n`` untrained networks on ``space`` (the MSE_norm baseline)."""
-    import torch
-
-    from ferl.features.network import make_net
-
-    sp = input_space(space)
-    x = torch.from_numpy(np.ascontiguousarray(sp(np.asarray(states, dtype=np.float64)), dtype=np.float32))
-    with torch.no_grad():
-        return np.stack([make_net(sp.dim, tuple(hidden), seed + r)(x).double().numpy() for r in range(n)])

@@ -42,7 +42,7 @@ from ferl.features.training import (
     derive_seed,
     new_run,
 )
-from ferl.state import SUBSPACES
+from ferl.features.spaces import space_names
 
 
 @dataclass(frozen=True)
@@ -97,8 +97,8 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
     """Run the heuristic; returns its record and the chosen candidate's training state (to continue)."""
     traces = list(traces)
     candidates = tuple(config.heuristic_candidates if candidates is None else candidates)
-    if len(candidates) < 1 or any(c not in SUBSPACES for c in candidates):
-        raise ValueError(f"candidates: expected names from {tuple(SUBSPACES)}, got {candidates!r}")
+    if len(candidates) < 1 or any(c not in space_names() for c in candidates):
+        raise ValueError(f"candidates: expected names from {space_names()}, got {candidates!r}")
     if data is None:
         data = TupleDataset.from_traces(traces, config.equiv_repeat)
     n = len(traces)

@@ -41,9 +41,12 @@ from ferl.features.learned import LearnedFeature
 from ferl.features.network import LEAKY_SLOPE, FeatureNet, make_net
 from ferl.features.pairs import TupleDataset, _check_traces
 from ferl.features.traces import FeatureTrace, InvalidTrace
-from ferl.state import HEURISTIC_SPLIT, SUBSPACES
+from ferl.features.spaces import input_space, space_names
+from ferl.state import HEURISTIC_SPLIT
 
-SPACES = tuple(SUBSPACES) + ("auto",)
+SPACES = space_names() + ("auto",)
+"""Names ``learn_feature`` takes: the paper's subspaces, the object-relative spaces of
+:mod:`ferl.features.spaces`, and ``auto`` (the heuristic of App. B.3)."""
 TRAINERS = ("fast", "torch")
 CHUNK_BATCHES = 1024
 """Batches planned at a time (memory of a plan ~ CHUNK_BATCHES x (unique states + 8 kB))."""
@@ -71,7 +74,8 @@ class TrainConfig:
     lam: float = 10.0
     """lambda of Eq. 6 (paper 10; see the module docstring for the reference's 11)."""
     space: str = "36d"
-    """Input subspace (``ferl.state.SUBSPACES``) or ``"auto"`` for the heuristic of App. B.3."""
+    """Input space (a ``ferl.state.SUBSPACES`` subspace or an object-relative space of
+    :mod:`ferl.features.spaces`) or ``"auto"`` for the heuristic of App. B.3."""
     normalise_every_epoch: bool = True
     """Track the min/max normaliser every epoch (paper); False: once, from the initial network."""
     heuristic_epochs: int = 10
@@ -102,8 +106,8 @@ class TrainConfig:
                 raise ValueError(f"{f}: expected a finite non-negative number{' > 0' if f == 'lr' else ''}, got {v!r}")
         if self.space not in SPACES:
             raise ValueError(f"space: expected one of {SPACES}, got {self.space!r}")
-        if len(self.heuristic_candidates) < 2 or any(c not in SUBSPACES for c in self.heuristic_candidates):
-            raise ValueError(f"heuristic_candidates: expected 2+ names from {tuple(SUBSPACES)}, got {self.heuristic_candidates!r}")
+        if len(self.heuristic_candidates) < 2 or any(c not in SPACES[:-1] for c in self.heuristic_candidates):
+            raise ValueError(f"heuristic_candidates: expected 2+ names from {SPACES[:-1]}, got {self.heuristic_candidates!r}")
         if self.trainer not in TRAINERS:
             raise ValueError(f"trainer: expected one of {TRAINERS}, got {self.trainer!r}")
 
@@ -480,7 +484,7 @@ def check_traces(traces: Sequence[FeatureTrace], feature: str) -> list[FeatureTr
 
 def new_run(space: str, states: np.ndarray, config: TrainConfig, init_seed: int, shuffle_seed: int) -> _Run:
     """A freshly initialised network on ``space`` and its training state for ``states`` (u, 97)."""
-    return _new_run_on(SUBSPACES[space](states), config, init_seed, shuffle_seed)
+    return _new_run_on(input_space(space)(states), config, init_seed, shuffle_seed)
 
 
 def _new_run_on(inputs: np.ndarray, config: TrainConfig, init_seed: int, shuffle_seed: int) -> _Run:
@@ -509,7 +513,7 @@ def fit_inputs(inputs: np.ndarray, data: TupleDataset, config: TrainConfig = Tra
     """Alg. 1 on any per-state inputs: ``inputs`` (u, d) row i = the network input of ``data.states[i]``.
 
     For input spaces that are not a subset of the raw state (e.g. positions relative to an object).
-    Same network, steps and seeds as :func:`learn_feature`: with ``inputs = SUBSPACES[s](data.states)``
+    Same network, steps and seeds as :func:`learn_feature`: with ``inputs = input_space(s)(data.states)``
     it trains exactly the network ``learn_feature(..., space=s)`` trains.
     """
     X = np.asarray(inputs)
@@ -581,7 +585,7 @@ def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig 
     return LearnedFeature(
         net=net,
         space=chosen,
-        indices=SUBSPACES[chosen].indices,
+        indices=input_space(chosen).indices or (),
         normaliser=(lo, hi),
         feature=feature,
         config=_config_dict(config),

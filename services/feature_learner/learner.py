@@ -36,7 +36,7 @@ class LearnerConfig:
     """Train automatically each time this many new traces of a feature have arrived (0: only when asked)."""
     epochs: int = 100
     space: str = "36d"
-    """Input subspace (``ferl.state.SUBSPACES``) or ``auto`` (the heuristic of App. B.3)."""
+    """Input space (``ferl.features.spaces.space_names()``) or ``auto`` (the heuristic of App. B.3)."""
     hidden: tuple[int, ...] = (64, 64)
     seed: int = 0
     field_points: int = 10_000
@@ -48,9 +48,9 @@ class LearnerConfig:
     """How long a catch-up query to capture's stored traces waits for replies (s)."""
 
     def __post_init__(self) -> None:
-        from ferl.state import SUBSPACES
+        from ferl.features.spaces import space_names
 
-        spaces = tuple(SUBSPACES) + ("auto",)
+        spaces = space_names() + ("auto",)
         if not isinstance(self.n_traces, int) or self.n_traces < 0:
             raise ValueError(f"--n-traces: expected an integer >= 0, got {self.n_traces!r}")
         if not isinstance(self.epochs, int) or self.epochs < 1:
