@@ -106,6 +106,20 @@ def test_experiment_registers_its_command_and_rejects_bad_configs():
         OfflineConfig(n_values=(2, 4), n_full=10)
     with pytest.raises(ValueError, match="trace_pool: must hold"):
         OfflineConfig(trace_pool=5)
+    with pytest.raises(ValueError, match="feature_spaces: expected"):
+        OfflineConfig(feature_spaces=(("laptop", "rel-nowhere"),))
+    args = parser.parse_args(["offline", "--feature-spaces", "laptop=rel-objects,proxemics=rel-objects"])
+    assert args.feature_spaces == "laptop=rel-objects,proxemics=rel-objects"
+
+
+def test_features_can_be_learned_in_object_relative_spaces(tmp_path):
+    config = dataclasses.replace(OfflineConfig.quick_config(), seeds=(0,), feature_spaces=(("laptop", "rel-objects"),))
+    learned = offline.make_features(config, lambda line: None, None, tmp_path, names=("table", "laptop"))
+    assert learned[("laptop", 0, 2)].space == "rel-objects" and learned[("table", 0, 2)].space == "27d"
+    # only FERL depends on the feature spaces
+    base = dataclasses.replace(config, feature_spaces=())
+    assert offline.fingerprint(config, "ferl", "two") != offline.fingerprint(base, "ferl", "two")
+    assert offline.fingerprint(config, "meirl", "two") == offline.fingerprint(base, "meirl", "two")
 
 
 def test_replot_redraws_the_figures_of_a_finished_run(quick):

@@ -122,6 +122,9 @@ class OfflineConfig:
     heuristic puts table, laptop and proxemics (9 of 10 times in the features experiment). On the full
     36-D raw state the planner exploits the learned features' dependence on the EE orientation and
     FERL's behaviour gets much worse (README: 36-D variant)."""
+    feature_spaces: tuple[tuple[str, str], ...] = ()
+    """Per-feature input space overriding ``features.space``, e.g. ``(("laptop", "rel-objects"),)``:
+    the object-relative spaces of :mod:`ferl.features.spaces` (beyond the paper). Empty: the paper's."""
     shallow_k: tuple[int, ...] = (1, 2, 3, 5, 10)
     shallow_seeds: tuple[int, ...] = (0, 1)
     shallow_n_values: tuple[int, ...] = (2,)
@@ -147,6 +150,13 @@ class OfflineConfig:
         for name in ("n_test_states", "n_test_pairs", "n_test_samples"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"OfflineConfig.{name}: expected a positive integer, got {getattr(self, name)!r}")
+        from ferl.features.training import SPACES
+
+        object.__setattr__(self, "feature_spaces", tuple((str(f), str(s)) for f, s in self.feature_spaces))
+        for f, s in self.feature_spaces:
+            if f not in FEATURE_ORDER or s not in SPACES:
+                raise ValueError(f"OfflineConfig.feature_spaces: expected (feature in {FEATURE_ORDER}, space in "
+                                 f"{SPACES}), got {(f, s)!r}")
         object.__setattr__(self, "maxent", dataclasses.replace(self.maxent, planner=self.planner))
         object.__setattr__(self, "deep", dataclasses.replace(self.deep, planner=self.planner))
 
@@ -274,6 +284,7 @@ def make_features(config: OfflineConfig, progress: Progress, out: Path | None, c
     if names is None:
         names = [f for f in FEATURE_ORDER if any(f in TASKS[t] for t in config.tasks)]
     learned: dict[tuple[str, int, int], Any] = {}
+    spaces = dict(config.feature_spaces)
     for name in names:
         f_idx = FEATURE_ORDER.index(name)
         pool = trace_pool(name, config, progress, cache)
@@ -282,7 +293,8 @@ def make_features(config: OfflineConfig, progress: Progress, out: Path | None, c
             t0 = time.perf_counter()
             for n in config.n_values:
                 traces = [pool[i] for i in order[:n]]
-                lf = learn_feature(traces, name, config.features, seed=derived_seed(config, 4, f_idx, s, n))
+                lf = learn_feature(traces, name, config.features, seed=derived_seed(config, 4, f_idx, s, n),
+                                   space=spaces.get(name))
                 learned[(name, s, n)] = lf
                 if out is not None and n == config.n_full:
                     lf.save(out / "features" / f"{name}_seed{s}_N{n}.safetensors")
@@ -353,7 +365,7 @@ COMMON_FIELDS = ("gt_weight", "n_values", "n_full", "seeds", "seed_base", "n_tes
                  "n_test_samples", "demo_noise", "planner")
 PARTS: dict[str, tuple[str, ...]] = {
     "ground_truth": (),
-    "ferl": ("teacher", "trace_pool", "features", "maxent"),
+    "ferl": ("teacher", "trace_pool", "features", "feature_spaces", "maxent"),
     "ferl_gt": ("maxent",),
     "meirl": ("deep",),
     "shallow": ("shallow_k", "shallow_seeds", "shallow_n_values", "maxent"),
@@ -367,6 +379,8 @@ def fingerprint(config: OfflineConfig, part: str | None = None, task: str | None
     d = config.to_dict()
     if part is not None:
         d = {"part": part, "task": task, **{k: d[k] for k in COMMON_FIELDS + PARTS[part]}}
+        if not d.get("feature_spaces"):  # the default leaves the fingerprints of earlier runs unchanged
+            d.pop("feature_spaces", None)
     return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -786,6 +800,9 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
     p.add_argument("--cache", default="results/cache/traces",
                    help="trace cache directory (default: results/cache/traces; 'none' to disable)")
+    p.add_argument("--feature-spaces", metavar="F=SPACE,...",
+                   help="per-feature input spaces of FERL's features, e.g. laptop=rel-objects,proxemics=rel-objects "
+                        "(default: the 27-D subspace for all)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1; 2 on a 2-core machine)")
     p.add_argument("--resume", action="store_true", help="reuse finished tasks in --out/tasks of the same config")
     p.add_argument("--replot", action="store_true", help="only redraw the figures of --out from its results.json")
@@ -823,6 +840,11 @@ def _cli(args: argparse.Namespace) -> int:
         changes["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
     if args.teacher:
         changes["teacher"] = args.teacher
+    if args.feature_spaces:
+        pairs = [item.split("=", 1) for item in args.feature_spaces.split(",") if item.strip()]
+        if any(len(p) != 2 for p in pairs):
+            raise ValueError(f"--feature-spaces: expected F=SPACE,..., got {args.feature_spaces!r}")
+        changes["feature_spaces"] = tuple((f.strip(), s.strip()) for f, s in pairs)
     if changes:
         config = dataclasses.replace(config, **changes)
     results = run(config, args.out, cache=None if args.cache == "none" else args.cache, jobs=args.jobs,
