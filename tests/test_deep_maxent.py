@@ -116,3 +116,16 @@ def test_stacked_reward_networks_equal_each_network(task):
     (g1,) = torch.autograd.grad(c.sum(), traj)
     (g2,) = torch.autograd.grad(expected.sum(), traj)
     torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-6)
+
+
+def test_lockstep_runs_sharing_demonstrations_equal_separate_runs(task):
+    # two runs on the same start/goal pairs (different seeds, so different rewards) need separate
+    # planner calls: one call would plan both under one run's reward
+    _, demos, _, _ = task
+    config = DeepMaxEntConfig(iterations=2, planner=PlannerConfig(n_inits=1, iterations=5))
+    problems = [DeepMaxEntProblem(demos.states[:2], seed=0), DeepMaxEntProblem(demos.states[:2], seed=1),
+                DeepMaxEntProblem(demos.states[2:], seed=2)]
+    together = deep_maxent_many(problems, config)
+    for p, r in zip(problems, together):
+        alone = deep_maxent_many([p], config)[0]
+        np.testing.assert_allclose(r.losses, alone.losses, rtol=1e-5, atol=1e-7)

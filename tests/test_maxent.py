@@ -18,6 +18,7 @@ from ferl.reward.maxent import (
     maxent_gradient,
     offline_ferl,
     offline_ferl_many,
+    planner_calls,
     sferl_update,
     trajectory_counts,
 )
@@ -90,6 +91,9 @@ def test_lockstep_runs_equal_separate_runs():
     alone = [offline_ferl(gt.features, d1, cfg, 0), offline_ferl(gt.features, d2, cfg, 1)]
     for a, b in zip(together, alone):
         np.testing.assert_allclose(a.weights, b.weights, rtol=1e-6, atol=1e-6)
+    # the same demonstrations in two runs (other seeds): separate planner calls, same as alone
+    shared = offline_ferl_many([MaxEntProblem(gt.features, d1, 0), MaxEntProblem(gt.features, d1, 5)], cfg)
+    np.testing.assert_allclose(shared[1].weights, offline_ferl(gt.features, d1, cfg, 5).weights, rtol=1e-6, atol=1e-6)
 
 
 def test_segmented_cost_routes_every_problem_to_its_own_cost():
@@ -206,3 +210,11 @@ def test_optional_clipping_and_averaging_of_the_weights():
     np.testing.assert_allclose(avg.reward.weights, avg.weights[-2:].mean(0))
     with pytest.raises(InvalidReward, match="average_last"):
         MaxEntConfig(iterations=3, average_last=5)
+
+
+def test_runs_sharing_a_start_and_goal_are_planned_in_separate_calls():
+    a, b = np.zeros((2, 7)), np.ones((2, 7))
+    c = np.full((1, 7), 2.0)
+    # runs 0 and 1 share both pairs, run 2 shares none
+    assert planner_calls([a, a, c], [b, b, c]) == [[0, 2], [1]]
+    assert planner_calls([a, c], [b, c]) == [[0, 1]]

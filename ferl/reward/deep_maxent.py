@@ -37,6 +37,7 @@ from ferl.planning import PlannerConfig
 from ferl.reward.linear import InvalidReward, feature_values
 from ferl.reward.maxent import (
     ProblemIndex,
+    planner_calls,
     Progress,
     StackedMLP,
     demo_array,
@@ -185,6 +186,8 @@ class StackedDeepCost:
         self.mlp = StackedMLP(layers, F.relu, rewards[0].indices.tolist())
         self.group = np.concatenate([np.full(len(s), i) for i, s in enumerate(starts)])
         self.index = ProblemIndex(np.concatenate(starts), np.concatenate(goals))
+        if np.any(self.group[self.index.first_of()] != self.group):
+            raise InvalidReward("StackedDeepCost: two problems of different runs have the same start and goal")
 
     @staticmethod
     def possible(rewards: Sequence[DeepReward]) -> bool:
@@ -252,23 +255,29 @@ def deep_maxent_many(problems: Sequence[DeepMaxEntProblem], config: DeepMaxEntCo
     pairs = [start_goal(p.demos) for p in problems]
     demos = [torch.as_tensor(p.demos) for p in problems]
     losses: list[list[float]] = [[] for _ in problems]
+    starts, goals, objs = [s for s, _, _ in pairs], [g for _, g, _ in pairs], [o for _, _, o in pairs]
+    calls = planner_calls(starts, goals)  # runs sharing a start/goal pair need separate calls
+    n_plans = sum(len(s) for s in starts)
     for k in range(config.iterations):
         # D^w: the optimum under the current reward for every demonstration's start/goal pair
-        starts, goals, objs = [s for s, _, _ in pairs], [g for _, g, _ in pairs], [o for _, _, o in pairs]
-        if StackedDeepCost.possible(rewards):
-            with torch.no_grad():
-                stacked = StackedDeepCost(rewards, starts, goals)
-            result, sizes = plan_with(stacked, starts, goals, objs, config.planner), [len(v) for v in starts]
-        else:
-            with contextlib.ExitStack() as stack:
-                for r in rewards:
-                    stack.enter_context(frozen(r.net))
-                result, sizes = plan_many([r.cost for r in rewards], starts, goals, objs, config.planner)
-        offsets = np.concatenate([[0], np.cumsum(sizes)])
-        samples = torch.as_tensor(result.states)
+        samples: list[torch.Tensor] = [torch.empty(0)] * len(problems)
+        for call in calls:
+            rs, st, gl, ob = ([x[i] for i in call] for x in (rewards, starts, goals, objs))
+            if StackedDeepCost.possible(rs):
+                with torch.no_grad():
+                    stacked = StackedDeepCost(rs, st, gl)
+                result, sizes = plan_with(stacked, st, gl, ob, config.planner), [len(v) for v in st]
+            else:
+                with contextlib.ExitStack() as stack:
+                    for r in rs:
+                        stack.enter_context(frozen(r.net))
+                    result, sizes = plan_many([r.cost for r in rs], st, gl, ob, config.planner)
+            offsets = np.concatenate([[0], np.cumsum(sizes)])
+            for j, i in enumerate(call):
+                samples[i] = torch.as_tensor(result.states[offsets[j]:offsets[j + 1]])
         # one Adam step per start/goal pair, pairs in random order
         for i, (r, opt) in enumerate(zip(rewards, optims)):
-            mine = samples[offsets[i]:offsets[i + 1]]
+            mine = samples[i]
             step_losses = []
             for j in rngs[i].permutation(len(mine)):
                 loss = pair_loss(r, demos[i][j], mine[j], config.counts)
@@ -278,7 +287,7 @@ def deep_maxent_many(problems: Sequence[DeepMaxEntProblem], config: DeepMaxEntCo
                 step_losses.append(loss.item())
             losses[i].append(float(np.mean(step_losses)))
         if progress is not None:
-            progress(f"{label}: iteration {k + 1}/{config.iterations}, {len(problems)} runs, {int(offsets[-1])} plans, "
+            progress(f"{label}: iteration {k + 1}/{config.iterations}, {len(problems)} runs, {n_plans} plans, "
                      f"mean loss {np.mean([l[-1] for l in losses]):.4g}")
     out = []
     for p, r, l in zip(problems, rewards, losses):

@@ -378,6 +378,27 @@ def plan_many(costs: Sequence[Callable], starts: Sequence[np.ndarray], goals: Se
     return plan_with(cost, starts, goals, objects, config), sizes
 
 
+def planner_calls(starts: Sequence[np.ndarray], goals: Sequence[np.ndarray]) -> list[list[int]]:
+    """Runs (run i: problems ``starts[i], goals[i]``) grouped into planner calls, usually one for all.
+
+    :class:`ProblemIndex` identifies a problem by its start and goal, so two runs that share a
+    start/goal pair cannot be planned in one call under their different costs; such runs go into
+    different calls (greedily, in order). Pairs repeated within one run are fine.
+    """
+    calls: list[tuple[list[int], set[bytes]]] = []
+    for i, (s, g) in enumerate(zip(starts, goals)):
+        rows = np.concatenate([np.atleast_2d(s), np.atleast_2d(g)], axis=1).astype(np.float32)
+        keys = {r.tobytes() for r in rows}
+        for members, taken in calls:
+            if not keys & taken:
+                members.append(i)
+                taken |= keys
+                break
+        else:
+            calls.append(([i], set(keys)))
+    return [members for members, _ in calls]
+
+
 def plan_with(cost: Callable, starts: Sequence[np.ndarray], goals: Sequence[np.ndarray],
               objects: Sequence[np.ndarray], config: PlannerConfig):
     """One planner call for the concatenated groups under one (multi-run) state cost."""
@@ -482,19 +503,25 @@ def offline_ferl_many(problems: Sequence[MaxEntProblem], config: MaxEntConfig = 
     weights = [[t.copy()] for t in theta]
     grads: list[list[np.ndarray]] = [[] for _ in problems]
     samples: list[list[np.ndarray]] = [[] for _ in problems]
+    starts, goals, objs = [s for s, _, _ in pairs], [g for _, g, _ in pairs], [o for _, _, o in pairs]
+    calls = planner_calls(starts, goals)
+    n_plans = sum(len(s) for s in starts)
     for k in range(config.iterations):
         rewards = [LinearReward(p.features, t, o) for p, t, o in zip(problems, theta, scenes)]
         # D^theta: one optimal trajectory per demonstration start/goal pair, every run in one call
-        starts, goals, objs = [s for s, _, _ in pairs], [g for _, g, _ in pairs], [o for _, _, o in pairs]
-        stacked = StackedLinearCost.build(rewards, starts, goals) if len(rewards) > 1 else None
-        if stacked is not None:
-            result, sizes = plan_with(stacked, starts, goals, objs, config.planner), [len(v) for v in starts]
-        else:
-            result, sizes = plan_many([r.cost for r in rewards], starts, goals, objs, config.planner)
-        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        d_thetas: list[np.ndarray] = [np.empty(0)] * len(problems)
+        for call in calls:
+            rs, st, gl, ob = ([x[i] for i in call] for x in (rewards, starts, goals, objs))
+            stacked = StackedLinearCost.build(rs, st, gl) if len(rs) > 1 else None
+            if stacked is not None:
+                result, sizes = plan_with(stacked, st, gl, ob, config.planner), [len(v) for v in st]
+            else:
+                result, sizes = plan_many([r.cost for r in rs], st, gl, ob, config.planner)
+            offsets = np.concatenate([[0], np.cumsum(sizes)])
+            for j, i in enumerate(call):
+                d_thetas[i] = result.states[offsets[j]:offsets[j + 1]]
         for i, p in enumerate(problems):
-            d_theta = result.states[offsets[i]:offsets[i + 1]]
-            counts = trajectory_counts(p.features, d_theta, config.counts)
+            counts = trajectory_counts(p.features, d_thetas[i], config.counts)
             g = maxent_gradient(demo_counts[i], counts)
             theta[i] = sferl_update(theta[i], g, config.lr)
             if config.min_weight is not None:
@@ -505,7 +532,7 @@ def offline_ferl_many(problems: Sequence[MaxEntProblem], config: MaxEntConfig = 
         if progress is not None:
             gn = float(np.mean([np.linalg.norm(gs[-1]) for gs in grads]))
             progress(f"{label}: iteration {k + 1}/{config.iterations}, {len(problems)} runs, "
-                     f"{int(offsets[-1])} plans, mean |grad| {gn:.3g}")
+                     f"{n_plans} plans, mean |grad| {gn:.3g}")
     out = []
     for i, p in enumerate(problems):
         info = {"learner": "offline_ferl", "seed": int(p.seed), "name": p.name, "n_demos": int(len(p.demos)),
