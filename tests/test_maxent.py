@@ -146,7 +146,8 @@ def test_resampled_demonstration_keeps_its_ends_and_gets_41_states():
     np.testing.assert_allclose(t.timestamps[[0, -1]], [0.0, 20.0])
 
 
-def test_stacked_cost_of_many_learned_rewards_equals_each_reward():
+@pytest.mark.parametrize("space", ["27d", "rel-objects"])
+def test_stacked_cost_of_many_learned_rewards_equals_each_reward(space):
     """Many runs' rewards over learned features evaluated together give each run's own costs and gradients."""
     from ferl.features.traces import FeatureTrace
     from ferl.features.training import TrainConfig, learn_feature
@@ -160,7 +161,7 @@ def test_stacked_cost_of_many_learned_rewards_equals_each_reward():
     rewards = []
     for seed in range(3):
         traces = [FeatureTrace(states[order[i::3][:15]], feature="table", name=f"t{i}") for i in range(2)]
-        lf = learn_feature(traces, "table", TrainConfig(epochs=1 + seed, space="27d"), seed=seed)
+        lf = learn_feature(traces, "table", TrainConfig(epochs=1 + seed, space=space), seed=seed)
         rewards.append(LinearReward((lf, GroundTruthFeature("coffee")), np.array([1.0 + seed, 2.0])))
     s, g = sample_start_goal(5, 9)
     groups = ([s[:2], s[2:3], s[3:]], [g[:2], g[2:3], g[3:]])

@@ -255,8 +255,11 @@ def trace_pool(feature: str, config: OfflineConfig, progress: Progress, cache: P
     """The ``trace_pool`` traces of ``feature`` the runs draw from (read from ``cache`` when it has them)."""
     from ferl.io.format import load_traces, save_trace
 
+    from ferl.teach.expert import TEACHER_VERSION
+
     seed = derived_seed(config, 3, FEATURE_ORDER.index(feature))
-    key = hashlib.sha1(json.dumps([config.teacher, feature, seed, config.trace_pool]).encode()).hexdigest()[:10]
+    version = [TEACHER_VERSION] if config.teacher == "expert" else []  # a changed teacher invalidates its cache
+    key = hashlib.sha1(json.dumps([config.teacher, *version, feature, seed, config.trace_pool]).encode()).hexdigest()[:10]
     folder = None if cache is None else Path(cache) / f"{config.teacher}_{feature}_{key}"
     if folder is not None and folder.is_dir():
         traces = sorted(load_traces(folder), key=lambda t: t.name)

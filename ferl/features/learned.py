@@ -87,7 +87,8 @@ class LearnedFeature:
         self.net.eval()
 
     # ---- evaluation ----------------------------------------------------------------------
-    def _select(self, states: torch.Tensor) -> torch.Tensor:
+    def inputs(self, states: torch.Tensor) -> torch.Tensor:
+        """(..., 97) -> (..., input_dim) network inputs (the subspace, or the object-relative transform)."""
         if states.shape[-1] != STATE_DIM:
             raise ValueError(f"states: expected last dimension {STATE_DIM}, got shape {tuple(states.shape)}")
         p = next(self.net.parameters())
@@ -97,7 +98,7 @@ class LearnedFeature:
 
     def raw(self, states: torch.Tensor) -> torch.Tensor:
         """(..., 97) -> (...) un-normalised network output (differentiable)."""
-        return self.net(self._select(states))
+        return self.net(self.inputs(states))
 
     def forward(self, states: torch.Tensor) -> torch.Tensor:
         """(..., 97) -> (...) normalised feature values, differentiable w.r.t. ``states``; dtype of ``states``."""

@@ -340,7 +340,8 @@ class _Run:
             for c0 in range(0, len(perm), chunk):
                 plan = plan_epoch(data, perm[c0 : c0 + chunk], cfg.batch_size)
                 if cfg.trainer == "fast":
-                    d = self._steps_fast(X_aug, plan, value_range)
+                    with np.errstate(over="ignore"):  # exp(-d) = inf for d << 0 gives sigmoid(d) = 0, as it should
+                        d = self._steps_fast(X_aug, plan, value_range)
                 else:
                     d = self._steps_torch(X, plan, value_range)
                 losses = tuple_losses(d, plan.is_eq, cfg.lam)

@@ -256,13 +256,20 @@ class StackedMLP:
     layer's single output ``softplus``. Rows of a call are grouped by model and padded to the largest
     group, so one batched matmul per layer serves every model (the planner evaluates many runs'
     trajectories together; a loop over runs would cost a few torch calls per run per evaluation).
+    ``inputs``: the raw-state indices every model reads, or a function states -> inputs (e.g. an
+    object-relative input space, :meth:`ferl.features.learned.LearnedFeature.inputs`).
     """
 
     def __init__(self, layers: Sequence[tuple[torch.Tensor, torch.Tensor]], activation: Callable,
-                 indices: Sequence[int], mean: torch.Tensor | None = None, std: torch.Tensor | None = None) -> None:
+                 inputs: Sequence[int] | Callable[[torch.Tensor], torch.Tensor], mean: torch.Tensor | None = None,
+                 std: torch.Tensor | None = None) -> None:
         self.layers = [(w.detach().transpose(1, 2).contiguous(), b.detach()[:, None, :]) for w, b in layers]
         self.activation = activation
-        self.indices = torch.as_tensor(list(indices), dtype=torch.long)
+        if callable(inputs):
+            self.inputs = inputs
+        else:
+            index = torch.as_tensor(list(inputs), dtype=torch.long)
+            self.inputs = lambda states: states.index_select(-1, index)
         self.mean, self.std = mean, std  # (R, in) input standardisation, or None
 
     def __call__(self, states: torch.Tensor, model: np.ndarray) -> torch.Tensor:
@@ -277,7 +284,7 @@ class StackedMLP:
         slot[order] = np.arange(n) - np.repeat(starts, counts)
         flat = torch.as_tensor(model * m + slot)  # position of each row in the padded (R, M) layout
         dtype = self.layers[0][0].dtype
-        x = states.index_select(-1, self.indices).to(dtype)  # (N, T, d)
+        x = self.inputs(states).to(dtype)  # (N, T, d)
         padded = x.new_zeros((r * m, t, x.shape[-1])).index_copy(0, flat, x).reshape(r, m * t, -1)
         if self.mean is not None:
             padded = (padded - self.mean[:, None, :]) / self.std[:, None, :]
@@ -297,8 +304,8 @@ def stack_learned_features(features: Sequence[Any]) -> tuple[StackedMLP, np.ndar
     if not all(isinstance(f, LearnedFeature) and type(f.net) is FeatureNet for f in features):
         return None
     first = features[0]
-    if any(f.indices != first.indices or f.net.hidden != first.net.hidden or f.net.standardise != first.net.standardise
-           for f in features):
+    if any(f.space != first.space or f.indices != first.indices or f.net.hidden != first.net.hidden
+           or f.net.standardise != first.net.standardise for f in features):
         return None
     layers = [(torch.stack([f.net.layers[i].weight for f in features]), torch.stack([f.net.layers[i].bias for f in features]))
               for i in range(len(first.net.layers))]
@@ -307,7 +314,7 @@ def stack_learned_features(features: Sequence[Any]) -> tuple[StackedMLP, np.ndar
         mean = torch.stack([f.net.input_mean for f in features])
         std = torch.stack([f.net.input_std for f in features])
     act = lambda h: torch.nn.functional.leaky_relu(h, LEAKY_SLOPE)  # noqa: E731
-    return StackedMLP(layers, act, first.indices, mean, std), np.array([f.normaliser for f in features])
+    return StackedMLP(layers, act, first.inputs, mean, std), np.array([f.normaliser for f in features])
 
 
 class StackedLinearCost:
