@@ -26,7 +26,7 @@ def test_the_exact_ground_truth_scores_zero_and_random_networks_about_one(states
 
 def test_table_height_is_negative_below_the_table_so_dividing_by_the_max_leaves_a_floor(states):
     truth = ground_truth("table", states)
-    assert truth.min() < 0  # a third of the paper's test states put the EE below the table surface
+    assert truth.min() < 0  # 16 % of the paper's test states put the EE below the table surface
     rand = random_predictions("36d", states, n=4, seed=1)
     assert mse_norm(truth, truth, rand, truth_norm="max") > 0.2  # the paper's normalisation
     assert mse_norm(truth, truth, rand, truth_norm="minmax") == pytest.approx(0.0, abs=1e-12)

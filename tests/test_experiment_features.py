@@ -114,3 +114,39 @@ def test_render_redraws_from_results_json(quick_run, tmp_path):
     assert r["seed"] == 3
     with pytest.raises(FileNotFoundError, match="results.json"):
         render(tmp_path / "missing")
+
+
+def _between_traces():
+    from ferl.features.traces import FeatureTrace
+    from ferl.state import make_states
+    from ferl.world.sampling import sample_realistic_configs
+    from ferl.world.scene import BETWEEN_OBJECTS_SCENE
+
+    states = make_states(sample_realistic_configs(40, 3), BETWEEN_OBJECTS_SCENE.objects)
+    level = FeatureTrace(states[:20], v0=1.0, vn=1.0, feature="between_objects", name="level")
+    falling = FeatureTrace(states[20:], feature="between_objects", name="falling")
+    return level, falling
+
+
+def test_one_level_trace_teaches_nothing_and_gives_the_untrained_network():
+    from ferl.experiments.features import FeatureExperimentConfig, learn
+    from ferl.features.training import TrainConfig
+
+    level, falling = _between_traces()
+    config = FeatureExperimentConfig(train=TrainConfig(epochs=2, heuristic_epochs=1))
+    model, used, record = learn([level], "between_objects", "auto", config, seed=0)
+    assert used == "36d" and "level" in record["untrained"]
+    assert model.predict(level.states).shape == (20,)
+    # with a second, falling trace the heuristic and cv train on the informative one
+    for space in ("auto", "cv"):
+        model, used, record = learn([level, falling], "between_objects", space, config, seed=0)
+        assert "untrained" not in record
+
+
+def test_the_heuristic_split_never_trains_on_a_single_level_trace():
+    from ferl.features.subspace import informative_split
+
+    level, falling = _between_traces()
+    assert informative_split([level, falling], [1]) == [0]  # swapped: train on the falling trace
+    assert informative_split([level, falling], [0]) == [0]
+    assert informative_split([level, level, falling], [2]) == [2]  # two level traces still give equivalences

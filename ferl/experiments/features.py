@@ -338,8 +338,10 @@ def cv_select(traces: Sequence[FeatureTrace], feature: str, candidates: Sequence
     if len(traces) == 1:
         train, test = map(lambda x: [x], _interleaved(traces[0]))
     else:
+        from ferl.features.subspace import informative_split
+
         rng = np.random.default_rng(derived_seed(seed, 7))
-        held = set(rng.choice(len(traces), size=len(traces) // 2, replace=False).tolist())
+        held = set(informative_split(traces, rng.choice(len(traces), size=len(traces) // 2, replace=False).tolist()))
         train = [t for i, t in enumerate(traces) if i not in held]
         test = [t for i, t in enumerate(traces) if i in held]
     scores = {}
@@ -353,7 +355,39 @@ def cv_select(traces: Sequence[FeatureTrace], feature: str, candidates: Sequence
 
 def learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureExperimentConfig,
           seed: int) -> tuple[Any, str, dict[str, Any]]:
-    """(model, input space used, record) for one training on ``space`` (any study space)."""
+    """(model, input space used, record) for one training on ``space`` (any study space).
+
+    Traces that imply no tuple (one level trace of *between objects*, N = 1) teach nothing: the
+    result is the untrained network (chance level), recorded as ``untrained``.
+    """
+    from ferl.features.pairs import NoTuples
+
+    try:
+        return _learn(traces, feature, space, config, seed)
+    except NoTuples as exc:
+        used = ORACLE[feature] if space == "oracle" else config.train.space if space in ("auto", "cv") else space
+        return untrained_feature(traces, feature, used, config.train, seed), used, {"untrained": str(exc)}
+
+
+def untrained_feature(traces: Sequence[FeatureTrace], feature: str, space: str, config: TrainConfig,
+                      seed: int) -> Any:
+    """The network ``learn_feature`` would start from, normalised on the traces' states."""
+    from ferl.features.learned import LearnedFeature
+    from ferl.features.network import make_net
+    from ferl.features.spaces import input_space
+    from ferl.features.training import _INIT, derive_seed
+
+    sp = input_space(space)
+    net = make_net(sp.dim, tuple(config.hidden), derive_seed(seed, _INIT))
+    states = np.concatenate([t.states for t in traces])
+    lf = LearnedFeature(net=net, space=space, indices=sp.indices or (), normaliser=(0.0, 1.0), feature=feature, seed=seed)
+    raw = lf.predict(states)
+    lf.normaliser = (float(raw.min()), float(raw.max()))
+    return lf
+
+
+def _learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureExperimentConfig,
+           seed: int) -> tuple[Any, str, dict[str, Any]]:
     from ferl.features.training import learn_feature
 
     name = traces[0].feature or feature
@@ -506,8 +540,12 @@ def run_jobs(jobs: list[Job], config: FeatureExperimentConfig, pools, progress: 
         with ProcessPoolExecutor(config.workers, mp_context=ctx, initializer=_init_worker,
                                  initargs=(config, pools)) as ex:
             futures = {ex.submit(_run_job, job): i for i, job in enumerate(jobs)}
-            for done, fut in enumerate(as_completed(futures), start=1):
-                report(futures[fut], fut.result(), done)
+            try:
+                for done, fut in enumerate(as_completed(futures), start=1):
+                    report(futures[fut], fut.result(), done)
+            except BaseException:
+                ex.shutdown(wait=False, cancel_futures=True)  # fail now, not after every other job
+                raise
     return [r for r in results if r is not None]
 
 

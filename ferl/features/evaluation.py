@@ -5,9 +5,9 @@
 * learned and each random network's output are min/max-normalised to [0, 1] over the test states,
 * the ground truth is min/max-normalised over the test states (``truth_norm="minmax"``, default).
   The paper divides it by its maximum (``truth_norm="max"``), which is the same for features whose
-  minimum is 0, but the table height is negative on a third of the paper's test states: divided by
-  its maximum it spans [-0.5, 1] against predictions in [0, 1], and the exact ground truth itself
-  then scores MSE_norm 0.40,
+  minimum is 0, but the table height is negative on 16 % of the paper's test states: divided by
+  its maximum it spans [-0.37, 1] against predictions in [0, 1], and the exact ground truth itself
+  then scores MSE_norm 0.39 (36d random nets),
 * ``random_r`` are randomly initialised, untrained networks of the same architecture and input
   subspace (``n_random`` of them, seeded).
 

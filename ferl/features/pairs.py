@@ -116,6 +116,10 @@ def equivalence_offsets(traces: Sequence[FeatureTrace]) -> np.ndarray:
     return np.asarray(starts + ends, dtype=np.float64).reshape(-1, 2)
 
 
+class NoTuples(InvalidTrace):
+    """The traces imply no training tuple (a single level trace): there is nothing to learn from."""
+
+
 @dataclass(frozen=True)
 class TupleDataset:
     """The tuple dataset T = T_ord U T_equiv of a set of traces, as indices into ``states``."""
@@ -143,7 +147,7 @@ class TupleDataset:
         off = equivalence_offsets(traces)
         ordered = _ordered(per_trace, _level(traces))
         if len(ordered) + len(eq) == 0:
-            raise InvalidTrace(f"traces: {traces[0].name!r} alone is level (v0 == vn = {traces[0].v0}) and gives "
+            raise NoTuples(f"traces: {traces[0].name!r} alone is level (v0 == vn = {traces[0].v0}) and gives "
                                "no training tuples; add traces")
         return cls(
             states=states,

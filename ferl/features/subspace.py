@@ -91,6 +91,18 @@ def _interleave(trace: FeatureTrace) -> tuple[FeatureTrace, FeatureTrace]:
             FeatureTrace(trace.states[1::2], name=f"{trace.name}[1::2]", **kw))
 
 
+def informative_split(traces: Sequence[FeatureTrace], test: Sequence[int]) -> list[int]:
+    """Held-out trace indices ``test``, changed if the training part would be one level trace
+    (``v0 == vn``, no tuples): it swaps places with the first held-out trace that is not level."""
+    test = sorted(int(i) for i in test)
+    train = [i for i in range(len(traces)) if i not in test]
+    if len(train) == 1 and traces[train[0]].v0 == traces[train[0]].vn:
+        swap = next((i for i in test if traces[i].v0 != traces[i].vn), None)
+        if swap is not None:
+            test = sorted([train[0]] + [i for i in test if i != swap])
+    return test
+
+
 def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainConfig(), seed: int = 0,
                     candidates: Sequence[str] | None = None, progress: Progress | None = None,
                     data: TupleDataset | None = None) -> tuple[HeuristicResult, _Run]:
@@ -112,7 +124,7 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
         test_names = (test_tr.name,)
     else:
         rng = np.random.default_rng(derive_seed(seed, _SPLIT))
-        test = sorted(rng.choice(n, size=n // 2, replace=False).tolist())
+        test = informative_split(traces, rng.choice(n, size=n // 2, replace=False).tolist())
         train = [i for i in range(n) if i not in test]
         train_traces, split = [traces[i] for i in train], "traces"
         test_ordered = _ordered([data.trace_states[i] for i in test], [_level(traces)[i] for i in test])
