@@ -19,8 +19,9 @@ and tuples gather their values by index.
 * A *level* trace (``v0 == vn``, e.g. moving along the segment between two objects, where the
   feature stays at its maximum) says the feature is constant along it, so it gives no ordered
   tuples; it still enters the start/start and end/end equivalence tuples. (The paper's rule, all
-  in-trace pairs ordered, would contradict its own labels; measured on between objects, 10 traces:
-  MSE_norm 0.61 -> 0.52.)
+  in-trace pairs ordered, would contradict its own labels. On between objects the difference was
+  within one standard error in the full features experiment.) One level trace alone implies no
+  tuple at all: :class:`NoTuples`.
 """
 
 from __future__ import annotations

@@ -513,7 +513,7 @@ def fit_inputs(inputs: np.ndarray, data: TupleDataset, config: TrainConfig = Tra
                progress: Progress | None = None, label: str = "custom") -> Fit:
     """Alg. 1 on any per-state inputs: ``inputs`` (u, d) row i = the network input of ``data.states[i]``.
 
-    For input spaces that are not a subset of the raw state (e.g. positions relative to an object).
+    For inputs that no named input space computes (named ones: ``learn_feature(..., space=...)``).
     Same network, steps and seeds as :func:`learn_feature`: with ``inputs = input_space(s)(data.states)``
     it trains exactly the network ``learn_feature(..., space=s)`` trains.
     """
