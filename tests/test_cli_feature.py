@@ -54,6 +54,14 @@ def test_learn_then_predict(trace_dir, tmp_path):
     assert m.seed == 3 and m.config["epochs"] == 2 and len(m.provenance["trace_files"]) == 3
 
 
+def test_learn_on_an_object_relative_space(trace_dir, tmp_path):
+    model = tmp_path / "rel.safetensors"
+    assert main(["feature", "learn", "--traces", str(trace_dir), "--feature", "table", "--epochs", "1",
+                 "--space", "rel-objects", "--quiet", "--out", str(model)]) == 0
+    m = LearnedFeature.load(model)
+    assert m.space == "rel-objects" and m.indices == () and m.net.input_dim == 11
+
+
 def test_learn_from_an_original_dataset_pickle_with_the_heuristic(dataset_dir, tmp_path):
     out = tmp_path / "laptop.safetensors"
     code = main(["feature", "learn", "--traces", str(dataset_dir / "traces_laptop.p"), "--feature", "laptop",
