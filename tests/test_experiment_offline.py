@@ -110,6 +110,9 @@ def test_experiment_registers_its_command_and_rejects_bad_configs():
         OfflineConfig(feature_spaces=(("laptop", "rel-nowhere"),))
     args = parser.parse_args(["offline", "--feature-spaces", "laptop=rel-objects,proxemics=rel-objects"])
     assert args.feature_spaces == "laptop=rel-objects,proxemics=rel-objects"
+    args = parser.parse_args(["offline", "--n-values", "2,x"])
+    with pytest.raises(ValueError, match="--n-values: expected comma-separated integers"):
+        args.func(args)
 
 
 def test_features_can_be_learned_in_object_relative_spaces(tmp_path):

@@ -89,9 +89,9 @@ class OfflineConfig:
     tasks: tuple[str, ...] = ("one", "two", "three")
     gt_weight: float = 10.0
     """Cost weight of every ground-truth feature of a task (the paper's 10)."""
-    n_values: tuple[int, ...] = (2, 4, 6, 8, 10)
+    n_values: tuple[int, ...] = tuple(range(2, 11))
     """N: traces per feature (FERL) and demonstrations per feature (ME-IRL) of the Reward Accuracy sweep
-    (the paper skips N = 1)."""
+    (2..10: the paper skips N = 1)."""
     n_full: int = 10
     """N of the Behavior Accuracy / Test Probability runs (must be in ``n_values``)."""
     seeds: tuple[int, ...] = tuple(range(10))
@@ -800,6 +800,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="results/offline", help="output directory (default: results/offline)")
     p.add_argument("--seeds", type=int, help="number of seeds (default: 10, quick: 2)")
     p.add_argument("--tasks", help="comma-separated subset of one,two,three")
+    p.add_argument("--n-values", help="comma-separated N of the sweep (default 2,3,...,10; must contain 10)")
     p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
     p.add_argument("--cache", default="results/cache/traces",
                    help="trace cache directory (default: results/cache/traces; 'none' to disable)")
@@ -841,6 +842,11 @@ def _cli(args: argparse.Namespace) -> int:
         changes["shallow_seeds"] = tuple(s for s in config.shallow_seeds if s < args.seeds) or (0,)
     if args.tasks:
         changes["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    if args.n_values:
+        try:
+            changes["n_values"] = tuple(int(n) for n in args.n_values.split(",") if n.strip())
+        except ValueError:
+            raise ValueError(f"--n-values: expected comma-separated integers, got {args.n_values!r}") from None
     if args.teacher:
         changes["teacher"] = args.teacher
     if args.feature_spaces:
