@@ -59,6 +59,9 @@ class SimServiceConfig:
     """Stop after this much simulated time (s); 0 = run until stopped."""
     ee_path: int = 300
     """EE path points kept for Rerun."""
+    ee_path_step: float = 0.002
+    """A new EE path point (and a new logged strip) only after the EE moved this far (m): a resting
+    arm adds nothing to the recording (the strip is re-logged whole, up to ``ee_path`` points)."""
     interactions: InteractionConfig | None = InteractionConfig()
     """Push detection (None: off)."""
 
@@ -225,10 +228,11 @@ def body(ctx: ServiceContext) -> int:
         st = sim.state()
         state_pub.put_bytes(messages.encode_state(st, seq, bus.instance, rate=cfg.rate, physics_rate=cfg.physics_rate))
         if viz is not None and seq % rerun_every == 0:
-            ee_path.append(st.ee.copy())
             viz.log_arm(st.rot, st.pos, sim_time=st.time, step=seq)
-            if len(ee_path) >= 2:
-                viz.log_ee_path(np.array(ee_path), sim_time=st.time, step=seq)
+            if not ee_path or np.linalg.norm(st.ee - ee_path[-1]) >= cfg.ee_path_step:
+                ee_path.append(st.ee.copy())
+                if len(ee_path) >= 2:
+                    viz.log_ee_path(np.array(ee_path), sim_time=st.time, step=seq)
             obj = (tuple(st.objects), st.object_labels)
             if obj != objects_logged:
                 viz.log_objects(dict(zip(st.object_labels, (st.objects[:3], st.objects[3:]))), sim_time=st.time, step=seq)
