@@ -64,6 +64,10 @@ _VIRIDIS = np.array(
 )
 
 
+SAVE_FLUSH_TICK_S = 1.0
+"""Chunk batching period of saved recordings (s); a viewer connection keeps rerun's default."""
+
+
 class RerunConfigError(ValueError):
     """A Rerun option (mode, session, service, url) is invalid; the message names it."""
 
@@ -413,7 +417,10 @@ def open_viz(service: str, session: str, config: RerunConfig) -> Viz:
         return Viz(service, session, "off")
     import rerun as rr
 
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid)
+    # A file needs no low latency: chunks flushed every 1 s instead of rerun's 0.2 s. Every chunk
+    # carries its own schema, which was most of sim.rrd (30 Hz arm poses: 15 MB per 150 s).
+    batcher = rr.ChunkBatcherConfig(flush_tick=SAVE_FLUSH_TICK_S) if config.mode == "save" else None
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid, batcher_config=batcher)
     bp = blueprint(config.features)
     path = None
     if config.mode == "save":

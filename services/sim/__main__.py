@@ -60,8 +60,10 @@ class SimServiceConfig:
     ee_path: int = 300
     """EE path points kept for Rerun."""
     ee_path_step: float = 0.002
-    """A new EE path point (and a new logged strip) only after the EE moved this far (m): a resting
-    arm adds nothing to the recording (the strip is re-logged whole, up to ``ee_path`` points)."""
+    """A new EE path point only after the EE moved this far (m): a resting arm adds nothing."""
+    ee_path_rate: float = 5.0
+    """EE path strips logged per simulated second at most. Each holds the whole path (up to
+    ``ee_path`` points), so at the arm's 30 Hz the path was 90 % of sim.rrd (15 MB per 150 s)."""
     interactions: InteractionConfig | None = InteractionConfig()
     """Push detection (None: off)."""
 
@@ -193,6 +195,7 @@ def body(ctx: ServiceContext) -> int:
     period = 1.0 / cfg.rate
     rerun_every = max(1, int(round(cfg.rate / cfg.rerun_rate)))
     ee_path: deque = deque(maxlen=cfg.ee_path)
+    path_changed, path_logged = False, -np.inf
     ctx.info.update({"rate": cfg.rate, "physics_rate": cfg.physics_rate, "realtime": cfg.realtime})
     if ctx.options.wait_for and not state_pub.wait_matching(ctx.options.wait_timeout):
         ctx.log.warning("no-subscriber", key=keys.sim_state, timeout=ctx.options.wait_timeout)
@@ -231,8 +234,10 @@ def body(ctx: ServiceContext) -> int:
             viz.log_arm(st.rot, st.pos, sim_time=st.time, step=seq)
             if not ee_path or np.linalg.norm(st.ee - ee_path[-1]) >= cfg.ee_path_step:
                 ee_path.append(st.ee.copy())
-                if len(ee_path) >= 2:
-                    viz.log_ee_path(np.array(ee_path), sim_time=st.time, step=seq)
+                path_changed = True
+            if path_changed and len(ee_path) >= 2 and st.time - path_logged >= 1.0 / cfg.ee_path_rate:
+                viz.log_ee_path(np.array(ee_path), sim_time=st.time, step=seq)
+                path_changed, path_logged = False, st.time
             obj = (tuple(st.objects), st.object_labels)
             if obj != objects_logged:
                 viz.log_objects(dict(zip(st.object_labels, (st.objects[:3], st.objects[3:]))), sim_time=st.time, step=seq)
