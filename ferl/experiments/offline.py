@@ -45,18 +45,12 @@ import numpy as np
 import torch
 
 from ferl.features.traces import FeatureTrace
+from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, mean_se, save_tagged_reward
 from ferl.features.training import TrainConfig, learn_feature
-from ferl.metrics import (
-    behavior_ratios,
-    normalised_trajectory_rewards,
-    reward_accuracy,
-    sample_trajectories,
-    test_probability,
-)
-from ferl.planning import PlannerConfig, plan, trajectory_cost
+from ferl.metrics import reward_accuracy, sample_trajectories
+from ferl.planning import PlannerConfig, plan
 from ferl.reward.deep_maxent import DeepMaxEntConfig, DeepMaxEntProblem, deep_maxent_many
 from ferl.reward.demos import expert_demos, sample_start_goal
-from ferl.reward.io import save_reward
 from ferl.reward.linear import GroundTruthFeature, LinearReward
 from ferl.reward.maxent import MaxEntConfig, MaxEntProblem, offline_ferl_many
 from ferl.reward.shallow import shallow_problem
@@ -305,17 +299,6 @@ def make_features(config: OfflineConfig, progress: Progress, out: Path | None, c
     return learned
 
 
-@dataclass
-class TestSet:
-    __test__ = False
-
-    states: np.ndarray
-    starts: np.ndarray
-    goals: np.ndarray
-    samples: np.ndarray
-    """(P, S, T, 97) trajectories optimal for random objectives."""
-
-
 def make_test_states_and_pairs(config: OfflineConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """S_test and the evaluation start/goal pairs (focused in turn on table, laptop, proxemics)."""
     states = test_states(config.n_test_states, seed=derived_seed(config, 5) % 2**31, scene=DEFAULT_SCENE)
@@ -334,34 +317,6 @@ def make_samples(config: OfflineConfig, objectives: Sequence[int], seed: int, pr
     progress(f"test set: {len(parts)} sampled trajectories for each of {len(starts)} pairs "
              f"({time.perf_counter() - t0:.1f} s)")
     return np.concatenate(parts, axis=1).astype(np.float32)
-
-
-def evaluate_behavior(model: Any, gt: LinearReward, test: TestSet, gt_plan_cost: np.ndarray,
-                      config: OfflineConfig) -> np.ndarray:
-    """Behavior Accuracy ratios of ``model`` on the test pairs."""
-    p = plan(test.starts, test.goals, model.cost, DEFAULT_SCENE.objects.copy(), config.planner)
-    with torch.no_grad():
-        gt_cost = trajectory_cost(torch.as_tensor(p.q), gt.cost, DEFAULT_SCENE.objects.copy(), config.planner).numpy()
-    return behavior_ratios(gt_cost, gt_plan_cost)
-
-
-def evaluate_probability(model: Any, gt_plans: np.ndarray, test: TestSet) -> dict[str, Any]:
-    r_opt = normalised_trajectory_rewards(model.predict_cost, gt_plans, test.states)
-    r_samples = normalised_trajectory_rewards(model.predict_cost, test.samples, test.states)
-    tp = test_probability(r_opt, r_samples)
-    return {"test_probability": tp.mean, "test_log_probability": tp.mean_log, "beta": tp.beta}
-
-
-def _mean_se(values: list[float]) -> dict[str, float]:
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
-    if len(v) == 0:
-        return {"mean": float("nan"), "se": float("nan"), "n": 0}
-    se = float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
-    return {"mean": float(v.mean()), "se": se, "n": int(len(v))}
-
-
-# ---------------------------------------------------------------------------------------------
-# The experiment
 
 
 COMMON_FIELDS = ("gt_weight", "n_values", "n_full", "seeds", "seed_base", "n_test_states", "n_test_pairs",
@@ -453,16 +408,9 @@ def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tup
             else:
                 row["loss_history"] = res.losses.tolist()
             if n == config.n_full:
-                ratios = evaluate_behavior(model, gt, test, gt_plan.cost, config)
-                row["behavior_ratios"] = ratios.tolist()
-                row["behavior_accuracy"] = float(np.mean(ratios))
-                row.update(evaluate_probability(model, gt_plan.states, test))
+                row.update(full_metrics(model, gt, test, gt_plan, config.planner))
                 if out is not None:
-                    if isinstance(model, LinearReward):
-                        model = model.with_weights(model.weights, task=task, N=n)
-                    else:
-                        model.info = {**model.info, "task": task, "N": n}
-                    save_reward(out / "rewards" / f"{task}_{method}_seed{s}.reward", model)
+                    save_tagged_reward(out / "rewards" / f"{task}_{method}_seed{s}.reward", model, task=task, N=n)
             rows.append(row)
         progress(f"{TITLES[task]} {method}: metrics done")
         return rows
@@ -663,7 +611,7 @@ def summarise(runs: list[dict[str, Any]], config: OfflineConfig) -> dict[str, An
                 for n in sorted({r["N"] for r in mine}):
                     vals = [r[metric] for r in mine if r["N"] == n and metric in r]
                     if vals:
-                        by_n[str(n)] = _mean_se(vals)
+                        by_n[str(n)] = mean_se(vals)
                 if by_n:
                     entry[metric] = by_n
             out[task][m] = entry

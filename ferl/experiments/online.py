@@ -50,13 +50,13 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, mean_se, save_tagged_reward
 from ferl.features.traces import FeatureTrace
 from ferl.features.training import TrainConfig, learn_feature
-from ferl.metrics import behavior_ratios, normalised_trajectory_rewards, reward_accuracy, sample_trajectories, test_probability
+from ferl.metrics import reward_accuracy, sample_trajectories
 from ferl.planning import PlannerConfig, plan, trajectory_cost
 from ferl.reward.deep_maxent import DeepMaxEntConfig, DeepMaxEntProblem, deep_maxent_many
 from ferl.reward.demos import expert_demos, sample_start_goal
-from ferl.reward.io import save_reward
 from ferl.reward.linear import GroundTruthFeature, LinearReward
 from ferl.reward.online import OnlineConfig, OnlineFERL, ee_push, jsonable
 from ferl.state import EE_POSITION, make_states
@@ -501,17 +501,6 @@ def run_online(task: str, seed: int, online_task: OnlineTask, pool: list[Feature
 # Evaluation
 
 
-@dataclass
-class TestSet:
-    __test__ = False
-
-    states: np.ndarray
-    starts: np.ndarray
-    goals: np.ndarray
-    samples: np.ndarray
-    """(P, S, T, 97) trajectories optimal for random objectives."""
-
-
 def make_test_set(config: OnlineExperimentConfig, progress: Progress) -> TestSet:
     """S_test, the evaluation start/goal pairs (focused in turn on table, laptop, proxemics) and samples."""
     states = test_states(config.n_test_states, seed=derived_seed(config, 6) % 2**31, scene=DEFAULT_SCENE)
@@ -524,21 +513,6 @@ def make_test_set(config: OnlineExperimentConfig, progress: Progress) -> TestSet
     progress(f"test set: {len(states)} states, {len(starts)} pairs x {config.n_test_samples} samples "
              f"({time.perf_counter() - t0:.1f} s)")
     return TestSet(states, starts, goals, samples)
-
-
-def evaluate_behavior(model: Any, truth: LinearReward, test: TestSet, gt_plan_cost: np.ndarray,
-                      config: OnlineExperimentConfig) -> np.ndarray:
-    p = plan(test.starts, test.goals, model.cost, DEFAULT_SCENE.objects.copy(), config.planner)
-    with torch.no_grad():
-        c = trajectory_cost(torch.as_tensor(p.q), truth.cost, DEFAULT_SCENE.objects.copy(), config.planner).numpy()
-    return behavior_ratios(c, gt_plan_cost)
-
-
-def evaluate_probability(model: Any, gt_plans: np.ndarray, test: TestSet) -> dict[str, float]:
-    r_opt = normalised_trajectory_rewards(model.predict_cost, gt_plans, test.states)
-    r_samples = normalised_trajectory_rewards(model.predict_cost, test.samples, test.states)
-    tp = test_probability(r_opt, r_samples)
-    return {"test_probability": tp.mean, "test_log_probability": tp.mean_log, "beta": tp.beta}
 
 
 def make_demos(task: str, config: OnlineExperimentConfig, progress: Progress) -> dict[tuple[int, int], np.ndarray]:
@@ -563,13 +537,6 @@ def make_demos(task: str, config: OnlineExperimentConfig, progress: Progress) ->
         i += len(a)
     return out
 
-
-def _mean_se(values: list[float]) -> dict[str, float]:
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
-    if len(v) == 0:
-        return {"mean": float("nan"), "se": float("nan"), "n": 0}
-    se = float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
-    return {"mean": float(v.mean()), "se": se, "n": int(len(v))}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -641,18 +608,10 @@ def run(config: OnlineExperimentConfig = OnlineExperimentConfig(), out: str | Pa
                     row["n_demos"] = n
                     row["loss_history"] = meirl[(s, n)].losses.tolist()
                 if n == config.n_full:
-                    ratios = evaluate_behavior(model, truth, test, gt_plan.cost, config)
-                    row["behavior_ratios"] = ratios.tolist()
-                    row["behavior_accuracy"] = float(np.mean(ratios))
-                    row.update(evaluate_probability(model, gt_plan.states, test))
+                    row.update(full_metrics(model, truth, test, gt_plan, config.planner))
                     if out is not None:
-                        extra = {"task": task, "N": n, "seed": s}
-                        if isinstance(model, LinearReward):
-                            saved = model.with_weights(model.weights, **extra)
-                        else:
-                            model.info = {**model.info, **extra}
-                            saved = model
-                        save_reward(out / "rewards" / f"{task}_{method}_seed{s}.reward", saved)
+                        save_tagged_reward(out / "rewards" / f"{task}_{method}_seed{s}.reward", model,
+                                           task=task, N=n, seed=s)
                 runs.append(row)
         timed("metrics", t0)
         progress(f"{TITLES[task]} done ({time.perf_counter() - t_start:.0f} s so far)")
@@ -695,7 +654,7 @@ def summarise(runs: list[dict[str, Any]], config: OnlineExperimentConfig) -> dic
             mine = [r for r in runs if r["task"] == task and r["method"] == m]
             entry: dict[str, Any] = {}
             for metric in ("reward_accuracy", "behavior_accuracy", "test_probability", "test_log_probability"):
-                by_n = {str(n): _mean_se([r[metric] for r in mine if r["N"] == n and metric in r])
+                by_n = {str(n): mean_se([r[metric] for r in mine if r["N"] == n and metric in r])
                         for n in config.n_values if any(r["N"] == n and metric in r for r in mine)}
                 if by_n:
                     entry[metric] = by_n
@@ -706,11 +665,11 @@ def summarise(runs: list[dict[str, Any]], config: OnlineExperimentConfig) -> dic
                     "detected_first_push": float(np.mean([r["detected_first_push"] for r in full])) if full else None,
                     "learned_feature": float(np.mean([r["learned_feature"] for r in full])) if full else None,
                     "satisfied": float(np.mean([r["satisfied"] for r in full])) if full else None,
-                    "pushes": _mean_se([r["n_pushes"] for r in full]),
-                    "first_push_max_confidence": _mean_se([max(p["confidence"].values()) for p in first]),
-                    "initial_excess": _mean_se([r["initial_excess"] for r in full]),
-                    "final_excess": _mean_se([r["final_excess"] for r in full]),
-                    "unknown_weight": _mean_se([r["weights"][-1] for r in full if r["learned_feature"]]),
+                    "pushes": mean_se([r["n_pushes"] for r in full]),
+                    "first_push_max_confidence": mean_se([max(p["confidence"].values()) for p in first]),
+                    "initial_excess": mean_se([r["initial_excess"] for r in full]),
+                    "final_excess": mean_se([r["final_excess"] for r in full]),
+                    "unknown_weight": mean_se([r["weights"][-1] for r in full if r["learned_feature"]]),
                 }
             out[task][m] = entry
     return out
