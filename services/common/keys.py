@@ -25,6 +25,20 @@ def check_name(what: str, value: str) -> str:
     return value
 
 
+def check_run_options(session: str, rerun: str, **counts: int) -> None:
+    """The options every ``ferl up`` run shares: ``--session`` (empty: a generated one), ``--rerun``
+    mode and positive integer counts (``traces=..., epochs=...``); errors name the option."""
+    from services.common.viz import MODES
+
+    if session:
+        check_name("--session", session)
+    if rerun not in MODES:
+        raise ValueError(f"--rerun: expected {', '.join(MODES[:-1])} or {MODES[-1]}, got {rerun!r}")
+    for name, v in counts.items():
+        if not isinstance(v, int) or v < 1:
+            raise ValueError(f"--{name}: expected a positive integer, got {v!r}")
+
+
 KEY_TABLE: tuple[tuple[str, str, str, str], ...] = (
     # key expression, schema, who writes it, what it is
     ("ferl/<session>/sim/state", "state", "sim (put)", "full raw state at the state rate"),

@@ -102,16 +102,9 @@ class OnlineScenarioConfig:
     quick: bool = False
 
     def __post_init__(self) -> None:
-        from services.common.keys import check_name
+        from services.common.keys import check_run_options
 
-        if self.session:
-            check_name("--session", self.session)
-        if self.rerun not in ("save", "connect", "off"):
-            raise ValueError(f"--rerun: expected save, connect or off, got {self.rerun!r}")
-        for name in ("traces", "epochs"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"--{name}: expected a positive integer, got {v!r}")
+        check_run_options(self.session, self.rerun, traces=self.traces, epochs=self.epochs)
         if not self.duration > 0:
             raise ValueError(f"--duration: expected a positive number of seconds, got {self.duration!r}")
         if self.viewer not in ("auto", "on", "off"):

@@ -64,18 +64,11 @@ class UpConfig:
     """Override the scenario's features."""
 
     def __post_init__(self) -> None:
-        from services.common.keys import check_name
+        from services.common.keys import check_name, check_run_options
 
         if self.scenario not in SCENARIOS:
             raise ValueError(f"--scenario: unknown {self.scenario!r}; known: {sorted(SCENARIOS) + ['online']}")
-        if self.session:
-            check_name("--session", self.session)
-        if self.rerun not in ("save", "connect", "off"):
-            raise ValueError(f"--rerun: expected save, connect or off, got {self.rerun!r}")
-        if not isinstance(self.traces, int) or self.traces < 1:
-            raise ValueError(f"--traces: expected a positive integer, got {self.traces!r}")
-        if not isinstance(self.epochs, int) or self.epochs < 1:
-            raise ValueError(f"--epochs: expected a positive integer, got {self.epochs!r}")
+        check_run_options(self.session, self.rerun, traces=self.traces, epochs=self.epochs)
         for f in self.features:
             check_name("--feature", f)
 
