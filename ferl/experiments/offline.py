@@ -337,8 +337,6 @@ def fingerprint(config: OfflineConfig, part: str | None = None, task: str | None
     d = config.to_dict()
     if part is not None:
         d = {"part": part, "task": task, **{k: d[k] for k in COMMON_FIELDS + PARTS[part]}}
-        if not d.get("feature_spaces"):  # the default leaves the fingerprints of earlier runs unchanged
-            d.pop("feature_spaces", None)
     return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
