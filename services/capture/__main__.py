@@ -29,10 +29,10 @@ import numpy as np
 from ferl.capture import CaptureConfig, CaptureError, GapDetector, Segment, Segmenter, make_trace
 from ferl.features.traces import FeatureTrace
 from ferl.io.format import BadFile, load_trace, save_trace
-from services.common import codec, messages
-from services.common.codec import Message
-from services.common.keys import BadName, check_name
-from services.common.service import ConfigError, ServiceContext, run_service
+from ..common import codec, messages
+from ..common.codec import Message
+from ..common.keys import BadName, check_name
+from ..common.service import ConfigError, ServiceContext, run_service
 
 _ID = re.compile(r"^(\d{4,})-")
 

@@ -2,8 +2,8 @@
 
 How to use it in a service (``services/<name>/__main__.py``)::
 
-    from services.common import keys, messages
-    from services.common.service import ServiceContext, run_service
+    from . import keys, messages
+    from .service import ServiceContext, run_service
 
     def body(ctx: ServiceContext) -> int:
         k = ctx.bus.keys                                    # keys.Keys(session): every key expression

@@ -22,10 +22,10 @@ from typing import Any, Callable, Iterable, Mapping
 
 import zenoh
 
-from services.common import codec
-from services.common.codec import CodecError, Message
-from services.common.keys import Keys, check_name
-from services.common.log import Logger
+from . import codec
+from .codec import CodecError, Message
+from .keys import Keys, check_name
+from .log import Logger
 
 MODES = ("peer", "client")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"

@@ -28,7 +28,7 @@ def check_name(what: str, value: str) -> str:
 def check_run_options(session: str, rerun: str, **counts: int) -> None:
     """The options every ``ferl up`` run shares: ``--session`` (empty: a generated one), ``--rerun``
     mode and positive integer counts (``traces=..., epochs=...``); errors name the option."""
-    from services.common.viz import MODES
+    from .viz import MODES
 
     if session:
         check_name("--session", session)

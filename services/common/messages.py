@@ -11,10 +11,10 @@ from ferl.capture.segmentation import Sample
 from ferl.features.traces import FeatureTrace
 from ferl.sim.commands import Command, command_from_parts
 from ferl.sim.simulator import SimState
-from services.common.codec import Message, encode
+from .codec import Message, encode
 
 if TYPE_CHECKING:
-    from services.common.bus import Bus
+    from .bus import Bus
 
 
 # --- state ---------------------------------------------------------------------------------------

@@ -33,10 +33,10 @@ from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from services.common import codec
-from services.common.bus import Bus, BusConfig, BusError, Counters
-from services.common.keys import BadName, check_name
-from services.common.log import LEVELS, Logger
+from . import codec
+from .bus import Bus, BusConfig, BusError, Counters
+from .keys import BadName, check_name
+from .log import LEVELS, Logger
 
 RERUN_MODES = ("save", "connect", "off")
 EXIT_CONFIG = 2
@@ -206,7 +206,7 @@ class ServiceContext:
 def _open_viz(options: ServiceOptions, log: Logger) -> Any:
     if options.rerun == "off":
         return None
-    from services.common import viz
+    from . import viz
 
     kw = {"url": options.rerun_url} if options.rerun_url else {}
     handle = viz.init_rerun(options.service, options.session, options.rerun, options.recordings, **kw)

@@ -18,6 +18,9 @@ import tempfile
 from pathlib import Path
 from typing import IO
 
+_ROOT = __name__.split(".")[0]
+"""Import name of the services package: ``services`` in the source tree, ``ferl_services`` installed."""
+
 
 class ServiceProcess:
     """One ``python -m services.<name>`` child; stderr goes to a file (never a pipe that can fill)."""
@@ -37,7 +40,7 @@ class ServiceProcess:
         e.setdefault("OMP_NUM_THREADS", "1")
         e["PYTHONUNBUFFERED"] = "1"
         e.update(env or {})
-        module = f"services.{name.replace('-', '_')}"
+        module = f"{_ROOT}.{name.replace('-', '_')}"
         self.popen = subprocess.Popen([sys.executable, "-m", module, *self.args], stdout=subprocess.DEVNULL,
                                       stderr=self._err_file, env=e, cwd=cwd)
         self.pid = self.popen.pid

@@ -23,11 +23,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from services.common.codec import Message
-from services.common.keys import BadName, check_name
-from services.common.messages import trace as trace_of
-from services.common.service import ConfigError, ServiceContext, run_service
-from services.feature_learner.learner import LearnerConfig, TraceBook, TrainingCancelled, train
+from ..common.codec import Message
+from ..common.keys import BadName, check_name
+from ..common.messages import trace as trace_of
+from ..common.service import ConfigError, ServiceContext, run_service
+from .learner import LearnerConfig, TraceBook, TrainingCancelled, train
 
 SERVICE = "feature-learner"
 

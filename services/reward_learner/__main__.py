@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import sys
 
-from services.common.service import ServiceContext, run_service
-from services.reward_learner.config import add_arguments, configure
-from services.reward_learner.learner import SERVICE, RewardLearner
+from ..common.service import ServiceContext, run_service
+from .config import add_arguments, configure
+from .learner import SERVICE, RewardLearner
 
 
 def body(ctx: ServiceContext) -> int:

@@ -12,8 +12,8 @@ import numpy as np
 from ferl.planning import PlannerConfig
 from ferl.reward.online import OnlineConfig
 from ferl.sim.simulator import HOME
-from services.common.keys import BadName, check_name
-from services.common.service import ConfigError
+from ..common.keys import BadName, check_name
+from ..common.service import ConfigError
 
 
 def _turned(q1: float) -> tuple[float, ...]:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from services.common.keys import Keys
-from services.sim.interaction import interaction_key
+from ..common.keys import Keys
+from ..sim.interaction import interaction_key
 
 
 @dataclass(frozen=True)

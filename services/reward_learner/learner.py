@@ -40,14 +40,14 @@ from ferl.planning import plan as plan_trajectories
 from ferl.reward.online import InvalidCorrection, OnlineFERL, deform, jsonable
 from ferl.sim.commands import Command, ExecuteTrajectory, JointTarget, Reset, Stop
 from ferl.state import make_states
-from services.common import codec
-from services.common.codec import Message
-from services.common.messages import encode_command
-from services.common.service import ServiceContext
-from services.reward_learner import viz_online as V
-from services.reward_learner.config import RewardLearnerConfig
-from services.reward_learner.keys import OnlineKeys
-from services.sim.interaction import interaction as interaction_of
+from ..common import codec
+from ..common.codec import Message
+from ..common.messages import encode_command
+from ..common.service import ServiceContext
+from . import viz_online as V
+from .config import RewardLearnerConfig
+from .keys import OnlineKeys
+from ..sim.interaction import interaction as interaction_of
 
 SERVICE = "reward-learner"
 BETA_CAP = 1e12

@@ -23,7 +23,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from services.common.viz import SIM_TIME, Viz, check_name, colormap
+from ..common.viz import SIM_TIME, Viz, check_name, colormap
 
 PLAN_COLOURS = ((220, 50, 47), (38, 170, 80), (40, 120, 220), (200, 140, 20), (150, 60, 190))
 

@@ -37,10 +37,10 @@ from typing import Any, Callable
 import numpy as np
 
 from ferl.sim.commands import Push
-from services.common.bus import Bus, BusConfig, loopback_endpoint
-from services.common.codec import Message
-from services.common.testing import Collector, ServiceGroup
-from services.reward_learner.keys import OnlineKeys
+from ..common.bus import Bus, BusConfig, loopback_endpoint
+from ..common.codec import Message
+from ..common.testing import Collector, ServiceGroup
+from ..reward_learner.keys import OnlineKeys
 
 
 class ScenarioError(RuntimeError):
@@ -102,7 +102,7 @@ class OnlineScenarioConfig:
     quick: bool = False
 
     def __post_init__(self) -> None:
-        from services.common.keys import check_run_options
+        from ..common.keys import check_run_options
 
         check_run_options(self.session, self.rerun, traces=self.traces, epochs=self.epochs)
         if not self.duration > 0:
@@ -246,7 +246,7 @@ class OnlinePerson:
 
     def __init__(self, bus: Bus, config: OnlineScenarioConfig, viz=None, log: Callable[[str], None] = _say,
                  check: Callable[[], None] | None = None):
-        from services.teacher.teleop import Teacher, TeleopConfig
+        from ..teacher.teleop import Teacher, TeleopConfig
 
         self.bus, self.config, self.p, self.say = bus, config, config.person, log
         self.ok = OnlineKeys(bus.keys)
@@ -386,7 +386,7 @@ def _result(session: str, session_dir: Path, person: OnlinePerson) -> ScenarioRe
 
 def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None] = _say) -> ScenarioResult:
     """Run the scenario once (see the module docstring); raises ScenarioError when a step fails."""
-    from services.common import viz as V
+    from ..common import viz as V
 
     t_start = time.perf_counter()
     session = config.session or time.strftime("online-%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:4]

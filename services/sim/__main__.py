@@ -32,9 +32,9 @@ import numpy as np
 from ferl.sim import CommandError, SimConfig, Simulator
 from ferl.sim.interaction import DEFAULT_THRESHOLDS, InteractionConfig, InteractionDetector, InteractionError
 from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE
-from services.common import messages
-from services.common.service import ConfigError, ServiceContext, run_service
-from services.sim.interaction import encode_interaction, interaction_key
+from ..common import messages
+from ..common.service import ConfigError, ServiceContext, run_service
+from .interaction import encode_interaction, interaction_key
 
 SCENES = {"default": DEFAULT_SCENE, "between-objects": BETWEEN_OBJECTS_SCENE}
 MAX_RATE = 1000.0

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from ferl.sim.interaction import Interaction, InteractionConfig, InteractionEvent
-from services.common.codec import Message, encode
-from services.common.keys import Keys
+from ..common.codec import Message, encode
+from ..common.keys import Keys
 
 
 def interaction_key(keys: Keys) -> str:

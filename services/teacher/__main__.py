@@ -12,9 +12,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from services.common.keys import BadName, check_name
-from services.common.service import ConfigError, ServiceContext, run_service
-from services.common.testing import Collector
+from ..common.keys import BadName, check_name
+from ..common.service import ConfigError, ServiceContext, run_service
+from ..common.testing import Collector
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -41,7 +41,7 @@ def configure(args: argparse.Namespace) -> dict:
 
 
 def body(ctx: ServiceContext) -> int:
-    from services.teacher.teleop import Teacher, TeachingError, TeleopConfig
+    from .teleop import Teacher, TeachingError, TeleopConfig
 
     cfg = ctx.config
     bus = ctx.bus

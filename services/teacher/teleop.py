@@ -31,8 +31,8 @@ import numpy as np
 
 from ferl.robot.jaco import LIMITED
 from ferl.sim.commands import Command, JointVelocity, Reset, SetObjects, Stop
-from services.common.codec import Message
-from services.common.messages import encode_command
+from ..common.codec import Message
+from ..common.messages import encode_command
 
 
 class TeachingError(RuntimeError):

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.common.bus import Bus, BusConfig, loopback_endpoint
-from services.common.testing import Collector, ServiceGroup
+from ..common.bus import Bus, BusConfig, loopback_endpoint
+from ..common.testing import Collector, ServiceGroup
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,7 @@ class UpConfig:
     """Override the scenario's features."""
 
     def __post_init__(self) -> None:
-        from services.common.keys import check_name, check_run_options
+        from ..common.keys import check_name, check_run_options
 
         if self.scenario not in SCENARIOS:
             raise ValueError(f"--scenario: unknown {self.scenario!r}; known: {sorted(SCENARIOS) + ['online']}")
@@ -83,8 +83,8 @@ def _say(text: str) -> None:
 
 def run_up(config: UpConfig) -> int:
     """Run the live system once (see the module docstring); returns the exit code."""
-    from services.common import viz as V
-    from services.teacher.teleop import Teacher, TeleopConfig
+    from ..common import viz as V
+    from .teleop import Teacher, TeleopConfig
 
     t_start = time.perf_counter()
     session = config.session or time.strftime("up-%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:4]
