@@ -156,5 +156,7 @@ def test_help_and_ferl_serve(capsys):
         main(["serve", "--help"])
     assert info.value.code == 0
     out = capsys.readouterr().out
-    assert "Available: capture, sim" in out.replace("\n", " ") or ("capture" in out and "sim" in out)
-    assert main(["serve", "no-such-service"]) == 1
+    assert "Available: sim, capture, feature-learner" in " ".join(out.split())
+    with pytest.raises(SystemExit) as info:  # a usage error
+        main(["serve", "no-such-service"])
+    assert info.value.code == 2

@@ -1,25 +1,58 @@
-"""The ``ferl`` command. Each module ``ferl/cli/<area>.py`` adds its subcommands via ``register``.
+"""The ``ferl`` command.
 
-A module is named after the command it registers, so ``ferl serve ...`` imports only
-``ferl.cli.serve`` (start-up stays fast); ``ferl --help`` imports them all.
+Each built-in area is a module ``ferl/cli/<name>.py`` with a ``register(subparsers)`` function
+(listed in ``COMMANDS``). Commands of other installed packages are registered through the
+``ferl.commands`` entry points: the live system's ``up`` and ``serve`` come from ``ferl_services``
+(``services/cli.py``), so this library never imports the transport layer. ``ferl CMD ...`` imports
+only the module of CMD, which keeps start-up fast; ``ferl --help`` imports them all.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import pkgutil
 import sys
+from importlib.metadata import EntryPoint, entry_points
+from typing import Callable
 
-import ferl.cli
+COMMANDS = {
+    "dataset": "ferl.cli.dataset",
+    "experiment": "ferl.cli.experiment",
+    "feature": "ferl.cli.feature",
+    "plan": "ferl.cli.plan",
+    "reward": "ferl.cli.reward",
+}
+"""Built-in commands -> the module whose ``register`` adds them."""
+
+Register = Callable[[argparse._SubParsersAction], None]
+
+
+def plugin_commands() -> dict[str, EntryPoint]:
+    """Commands that installed packages add (entry point group ``ferl.commands``), by name."""
+    return {ep.name: ep for ep in entry_points(group="ferl.commands") if ep.name not in COMMANDS}
+
+
+def _register(name: str, plugins: dict[str, EntryPoint]) -> Register | None:
+    if name in COMMANDS:
+        return importlib.import_module(COMMANDS[name]).register
+    try:
+        return plugins[name].load()
+    except ImportError as exc:  # e.g. `ferl up` without the live extra installed
+        missing = getattr(exc, "name", None) or exc
+        print(f"ferl {name}: unavailable, {missing} is not installed (pip install 'ferl[live]')",
+              file=sys.stderr)
+        return None
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ferl", description="Feature Expansive Reward Learning on a JACO2 arm")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    names = sorted(m.name for m in pkgutil.iter_modules(ferl.cli.__path__) if m.name != "main")
+    plugins = plugin_commands()
+    names = sorted([*COMMANDS, *plugins])
     for name in [only] if only in names else names:
-        importlib.import_module(f"ferl.cli.{name}").register(sub)
+        register = _register(name, plugins)
+        if register is not None:
+            register(sub)
     return parser
 
 

@@ -16,6 +16,7 @@ services count.
 
 from __future__ import annotations
 
+import importlib.resources
 import json
 import math
 import re
@@ -33,7 +34,20 @@ _PREFIX = struct.Struct("<4sB3xI")
 MAX_HEADER = 1 << 20
 DTYPES = ("<f8", "<f4", "<i8", "<i4", "|u1", "|b1")
 """Array dtypes allowed on the wire."""
-SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
+
+
+def _schema_dir() -> Path:
+    """The message schemas: package data ``ferl_services/schemas/`` when installed (read through
+    importlib.resources), the repository's top-level ``schemas/`` in the source tree."""
+    root = importlib.resources.files(__name__.split(".")[0])
+    for d in (root / "schemas", root / ".." / "schemas"):
+        if d.is_dir():
+            return Path(str(d)).resolve()
+    raise FileNotFoundError(f"message schemas not found in {root}/schemas or {root}/../schemas; "
+                            "reinstall ferl (they ship as package data of ferl_services)")
+
+
+SCHEMA_DIR = _schema_dir()
 
 
 class CodecError(ValueError):
@@ -306,7 +320,7 @@ def schemas(directory: str | None = None) -> dict[str, Schema]:
     """Every schema in ``directory`` (default: the repository's ``schemas/``), by name."""
     d = Path(directory) if directory else SCHEMA_DIR
     if not d.is_dir():
-        raise FileNotFoundError(f"schema directory {d} not found (the services need the repository's schemas/)")
+        raise FileNotFoundError(f"schema directory {d} not found")
     out: dict[str, Schema] = {}
     for p in sorted(d.glob("*.json")):
         doc = json.loads(p.read_text())

@@ -1,12 +1,25 @@
-"""``ferl up``: start sim, capture and feature-learner on an embedded Zenoh network and teach them."""
+"""The ``ferl up`` and ``ferl serve`` commands: registered with the ``ferl`` CLI through the
+``ferl.commands`` entry points (pyproject.toml), so the library never imports the services."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 from pathlib import Path
 
+SERVICES = {
+    "sim": "sim",
+    "capture": "capture",
+    "feature-learner": "feature_learner",
+    "reward-learner": "reward_learner",
+    "teacher": "teacher",
+}
+"""``ferl serve NAME``: service name -> sub-package of this package with a ``__main__``."""
 
-def register(sub: argparse._SubParsersAction) -> None:
+_ROOT = __name__.rsplit(".", 1)[0]
+
+
+def register_up(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "up", help="run the live system: sim, capture, feature-learner, taught by a scripted person",
         description="Starts the services as separate processes on an embedded Zenoh network on loopback, "
@@ -31,10 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _up(args: argparse.Namespace) -> int:
     if args.scenario == "online":
-        from services.scenarios.online import config_from_up_args, run_online_scenario
+        from .scenarios.online import config_from_up_args, run_online_scenario
 
         return run_online_scenario(config_from_up_args(args))
-    from services.teacher.up import UpConfig, run_up
+    from .teacher.up import UpConfig, run_up
 
     config = UpConfig(
         scenario=args.scenario, session=args.session, rerun=args.rerun, rerun_url=args.rerun_url,
@@ -42,3 +55,20 @@ def _up(args: argparse.Namespace) -> int:
         epochs=args.epochs or (30 if args.quick else 100), seed=args.seed, features=tuple(args.feature),
     )
     return run_up(config)
+
+
+def register_serve(sub: argparse._SubParsersAction) -> None:
+    names = ", ".join(SERVICES)
+    p = sub.add_parser(
+        "serve", help="run a bus service (sim, capture, ...)",
+        description=f"Run a service until SIGINT/SIGTERM. Available: {names}. "
+                    "`ferl serve NAME --help` lists its options.",
+    )
+    p.add_argument("name", metavar="NAME", choices=list(SERVICES), help=f"service: {names}")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="the service's own options")
+    p.set_defaults(func=_serve)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    module = importlib.import_module(f"{_ROOT}.{SERVICES[args.name]}.__main__")
+    return int(module.main(list(args.args)) or 0)
