@@ -123,6 +123,30 @@ class ServiceGroup:
         self.close()
 
 
+class ServiceFailed(RuntimeError):
+    """A service process exited, or did not come up in time, while it was being started."""
+
+
+def wait_up(bus, procs: "dict[str, ServiceProcess]", timeout: float) -> None:
+    """Wait until each of ``procs`` (service name -> process) is alive on ``bus``; raise
+    :class:`ServiceFailed` at once when one of them exits, with the end of its stderr."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    pending = dict(procs)
+    while pending:
+        for name, p in list(pending.items()):
+            if not p.running:
+                tail = "\n".join(p.stderr().strip().splitlines()[-8:])
+                raise ServiceFailed(f"{name} exited with code {p.popen.poll()} while starting; "
+                                    f"the end of {p.stderr_path}:\n{tail}")
+            if bus.wait_for(name, 0.1):
+                del pending[name]
+        if pending and time.monotonic() > deadline:
+            raise ServiceFailed(f"{', '.join(pending)} did not come up within {timeout:.0f} s; "
+                                f"see {', '.join(str(p.stderr_path) for p in pending.values())}")
+
+
 def wait_until(condition, timeout: float = 20.0, interval: float = 0.01) -> bool:
     """Poll ``condition()`` until it is truthy (True) or ``timeout`` seconds pass (False)."""
     import time

@@ -39,7 +39,7 @@ import numpy as np
 from ferl.sim.commands import Push
 from ..common.bus import Bus, BusConfig, loopback_endpoint
 from ..common.codec import Message
-from ..common.testing import Collector, ServiceGroup
+from ..common.testing import Collector, ServiceFailed, ServiceGroup, wait_up
 from ..reward_learner.keys import OnlineKeys
 
 
@@ -430,10 +430,7 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
                 "--field-points", str(min(config.field_points, 4000)), "--query-timeout", str(config.step_timeout),
                 stderr_path=logs / "reward-learner.stderr"),
         }
-        for name, p in procs.items():
-            if not bus.wait_for(name, config.start_timeout):
-                raise ScenarioError(f"{name} did not come up within {config.start_timeout:.0f} s "
-                                    f"(rc {p.popen.poll()}); see {p.stderr_path}")
+        wait_up(bus, procs, config.start_timeout)
         person.mark("services_up")
         log(f"sim, capture, feature-learner and reward-learner are up ({time.perf_counter() - t_start:.1f} s)")
         person.play()
@@ -459,7 +456,7 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
            "error": None if error is None else f"{type(error).__name__}: {error}"}
     (session_dir / "online_scenario.json").write_text(json.dumps(doc, indent=1, default=str))
     if error is not None:
-        if isinstance(error, ScenarioError):
+        if isinstance(error, (ScenarioError, ServiceFailed)):
             raise ScenarioError(f"{error} (session {session_dir})") from None
         raise error
     bad = {n: c for n, c in codes.items() if c != 0}

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from ..common.bus import Bus, BusConfig, loopback_endpoint
-from ..common.testing import Collector, ServiceGroup
+from ..common.testing import Collector, ServiceGroup, wait_up
 
 
 @dataclass(frozen=True)
@@ -120,10 +120,7 @@ def run_up(config: UpConfig) -> int:
             "feature-learner": group.start("feature-learner", *common, *learner_args,
                                            stderr_path=logs / "feature-learner.stderr"),
         }
-        for name, p in procs.items():
-            if not bus.wait_for(name, config.start_timeout):
-                raise RuntimeError(f"{name} did not come up within {config.start_timeout:.0f} s "
-                                   f"(rc {p.popen.poll()}); see {p.stderr_path}")
+        wait_up(bus, procs, config.start_timeout)
         _say(f"sim, capture and feature-learner are up ({time.perf_counter() - t_start:.1f} s)")
         for f in features:
             def on_trace(tt, f=f):
