@@ -115,15 +115,27 @@ def test_trace_round_trip_keeps_order_values_and_provenance():
     assert back.provenance["start_seq"] == 4 and back.provenance["path"] == "traces/0001-laptop.npz"
 
 
-def test_other_message_types_encode_and_validate():
-    encode("trace-ack", {"event": "stored", "id": "0001-x", "by": "capture"})
-    encode("training-progress", {"name": "laptop", "phase": "training", "epoch": 3, "epochs": 100, "loss": 0.2})
-    encode("learned-feature", {"name": "laptop", "version": 1, "subspace": "27d", "n_traces": 10,
-                               "path": "features/laptop.safetensors", "format": "safetensors"},
-           {"model": np.frombuffer(b"\x00\x01\x02", dtype=np.uint8)})
-    encode("service-status", {"service": "sim", "instance": "a", "session": "s", "pid": 1, "state": "ready",
-                              "counters": {"rejected.malformed": 2}})
-    encode("capture-command", {"action": "configure", "auto": False})
+@pytest.mark.parametrize("name, fields, arrays, broken", [
+    ("trace-ack", {"event": "stored", "id": "0001-x", "by": "capture"}, {}, {"event": "eaten"}),
+    ("training-progress", {"name": "laptop", "phase": "training", "epoch": 3, "epochs": 100, "loss": 0.2}, {},
+     {"epoch": "three"}),
+    ("learned-feature", {"name": "laptop", "version": 1, "subspace": "27d", "n_traces": 10,
+                         "path": "features/laptop.safetensors", "format": "safetensors"},
+     {"model": np.frombuffer(b"\x00\x01\x02", dtype=np.uint8)}, {"version": -1}),
+    ("service-status", {"service": "sim", "instance": "a", "session": "s", "pid": 1, "state": "ready",
+                        "counters": {"rejected.malformed": 2}}, {}, {"state": "asleep"}),
+    ("capture-command", {"action": "configure", "auto": False}, {}, {"action": "explode"}),
+])
+def test_other_message_types_round_trip_and_their_schema_is_enforced(name, fields, arrays, broken):
+    back = decode(encode(name, fields, arrays), name)
+    assert back.schema == name and back.version == codec.schema(name).version
+    assert {k: back.fields[k] for k in fields} == fields
+    assert set(back.arrays) == set(arrays)
+    for k, a in arrays.items():
+        assert back.arrays[k].dtype == a.dtype
+        np.testing.assert_array_equal(back.arrays[k], a)
+    with pytest.raises(SchemaViolation, match=next(iter(broken))):
+        encode(name, {**fields, **broken}, arrays)
 
 
 @pytest.mark.parametrize("payload, error", [

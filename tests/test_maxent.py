@@ -82,33 +82,37 @@ def test_offline_ferl_recovers_the_weight_direction():
     assert result.reward.info["learner"] == "offline_ferl"
 
 
-def test_lockstep_runs_equal_separate_runs():
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_lockstep_runs_equal_separate_runs(dtype):
+    """Runs planned together in one call learn exactly what each learns alone (the planner mixes no
+    problems; see test_planner.test_batched_equals_unbatched)."""
     gt = LinearReward.ground_truth(("table",), (5.0,))
-    cfg = MaxEntConfig(iterations=3, planner=PlannerConfig(n_inits=1, iterations=15))
+    cfg = MaxEntConfig(iterations=3, planner=PlannerConfig(n_inits=1, iterations=15, dtype=dtype))
     d1 = simulated_demos(gt, 2, seed=2, config=cfg.planner).states
     d2 = simulated_demos(gt, 3, seed=3, config=cfg.planner).states
     together = offline_ferl_many([MaxEntProblem(gt.features, d1, 0), MaxEntProblem(gt.features, d2, 1)], cfg)
     alone = [offline_ferl(gt.features, d1, cfg, 0), offline_ferl(gt.features, d2, cfg, 1)]
     for a, b in zip(together, alone):
-        np.testing.assert_allclose(a.weights, b.weights, rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(a.weights, b.weights)
     # the same demonstrations in two runs (other seeds): separate planner calls, same as alone
     shared = offline_ferl_many([MaxEntProblem(gt.features, d1, 0), MaxEntProblem(gt.features, d1, 5)], cfg)
-    np.testing.assert_allclose(shared[1].weights, offline_ferl(gt.features, d1, cfg, 5).weights, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(shared[1].weights, offline_ferl(gt.features, d1, cfg, 5).weights)
 
 
-def test_segmented_cost_routes_every_problem_to_its_own_cost():
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_segmented_cost_routes_every_problem_to_its_own_cost(dtype):
     s, g = sample_start_goal(4, 5)
     cheap = LinearReward.ground_truth(("table",), (0.0,))
     dear = LinearReward.ground_truth(("table",), (20.0,))
-    cfg = PlannerConfig(n_inits=2, iterations=20)
+    cfg = PlannerConfig(n_inits=2, iterations=20, dtype=dtype)
     both = plan(s, g, SegmentedCost.of([cheap.cost, dear.cost], [s[:2], s[2:]], [g[:2], g[2:]]),
                 DEFAULT_SCENE.objects, cfg)
     a = plan(s[:2], g[:2], cheap.cost, DEFAULT_SCENE.objects, cfg)
     b = plan(s[2:], g[2:], dear.cost, DEFAULT_SCENE.objects, cfg)
-    np.testing.assert_allclose(both.q, np.concatenate([a.q, b.q]), atol=1e-6)
+    np.testing.assert_array_equal(both.q, np.concatenate([a.q, b.q]))
     rows = RowLinearCost(dear.features, np.array([[0.0], [0.0], [20.0], [20.0]]), s, g)
     c = plan(s, g, rows, DEFAULT_SCENE.objects, cfg)
-    np.testing.assert_allclose(c.q, both.q, atol=1e-6)
+    np.testing.assert_array_equal(c.q, both.q)
 
 
 def test_problem_index_rejects_foreign_trajectories_and_clashing_problems():

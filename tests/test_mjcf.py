@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import pickle
-from pathlib import Path
-
 import mujoco
 import numpy as np
 import pytest
@@ -22,6 +19,7 @@ from ferl.robot.mjcf import (
     build_mjcf,
     load_model,
 )
+from ferl.io.safe_pickle import load_restricted
 from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE, LAPTOP_HALF, TABLE_Z, Scene
 
 torch.set_num_threads(1)
@@ -32,7 +30,6 @@ FOLDED = np.array([3.7, 4.3, 5.9, 0.6, 0.5, 4.8, 0.8])
 """Hand folded back onto the upper arm (link_7 touches link_2)."""
 ON_TABLE = np.array([1.0, 5.1, 0.7, 0.9, 3.2, 4.9, 3.7])
 """Wrist pressed into the table and mount."""
-DATASET = Path(__file__).resolve().parents[2] / "shared" / "data" / "ferl-dataset"
 
 
 @pytest.fixture(scope="module")
@@ -226,17 +223,13 @@ def test_self_collision_check_agrees_with_a_full_forward_pass(jaco):
     assert np.array_equal(fast, full) and 0 < fast.sum() < len(q)
 
 
-class _ArraysOnly(pickle.Unpickler):
-    def find_class(self, module: str, name: str):
-        if module.split(".")[0] == "numpy" and name in {"_reconstruct", "ndarray", "dtype", "scalar"}:
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(f"refusing {module}.{name}")
-
-
-@pytest.mark.skipif(not DATASET.is_dir(), reason="FERL dataset not present")
-def test_recorded_robot_states_are_free_of_self_collision(jaco):
-    for path in sorted(DATASET.glob("*.p")):
-        with open(path, "rb") as fh:
-            arrays = _ArraysOnly(fh, encoding="latin1").load()
-        q = np.concatenate([np.asarray(a)[:, :7] for a in arrays])
+def test_recorded_robot_states_are_free_of_self_collision(jaco, dataset_dir):
+    """Every configuration the real arm visited in the published traces and demonstrations."""
+    files = sorted(dataset_dir.glob("*.p"))
+    assert len(files) == 6, [f.name for f in files]  # 3 trace files, 3 demonstration files
+    n = 0
+    for path in files:
+        q = np.concatenate([np.asarray(a)[:, :7] for a in load_restricted(path)])
+        n += len(q)
         assert not jaco.in_self_collision(q).any(), path.name
+    assert n > 1000

@@ -30,7 +30,7 @@ from ferl.planning import (
 from ferl.planning.trajopt import cost_terms, efficiency_cost
 from ferl.robot.fk import fk
 from ferl.robot.jaco import LIMITED, LOWER, UPPER, within_limits
-from ferl.state import make_states as make_states_np
+from ferl.state import EE_POSITION, make_states as make_states_np
 from ferl.world.sampling import sample_within_limits
 from ferl.world.scene import DEFAULT_SCENE, TABLE_Z
 
@@ -188,17 +188,42 @@ def test_beats_straight_line_and_random_shooting(spec):
     assert result.cost.sum() < 0.95 * line.sum()
 
 
-@pytest.mark.parametrize("dtype, rtol", [("float64", 1e-7), ("float32", 1e-3)])
-def test_batched_equals_unbatched(four, dtype, rtol):
-    """A problem's plan does not depend on the batch it is planned in (up to rounding)."""
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_batched_equals_unbatched(four, dtype):
+    """A problem's plan does not depend on the batch it is planned in, to the bit, in float32 too.
+
+    The planner mixes no problems and computes every problem element-wise (gathered upsampling,
+    FK, costs, L-BFGS); only a state cost built on matmuls (a network's GEMM rounds a row
+    differently with the batch's shape) brings the BLAS's rounding in. Before the upsampling was a
+    gather, its GEMM backward did: float32 plans then differed by up to 0.03 rad in a waypoint.
+    """
     start, goal = four
     objects = np.stack([OBJECTS, OBJECTS + [0, 0, 0, 0.2, 0.1, 0], OBJECTS, OBJECTS + [0, 0, 0, 0.1, -0.2, 0]])
     config = PlannerConfig(iterations=30, n_inits=2, dtype=dtype)
     batched = plan(start, goal, TABLE_LAPTOP, objects, config)
     for i in range(len(start)):
         alone = plan(start[i], goal[i], TABLE_LAPTOP, objects[i], config)
-        np.testing.assert_allclose(alone.cost, batched.cost[i : i + 1], rtol=rtol)
-        np.testing.assert_allclose(alone.waypoints[0], batched.waypoints[i], atol=1e-4 if dtype == "float64" else 2e-2)
+        np.testing.assert_array_equal(alone.cost, batched.cost[i : i + 1])
+        np.testing.assert_array_equal(alone.waypoints[0], batched.waypoints[i])
+
+
+def test_a_network_cost_keeps_plans_batch_invariant_to_its_blas_rounding(four):
+    """With a network as the state cost, float32 plans of one problem in different batches agree in
+    cost up to the GEMM's rounding as L-BFGS amplifies it. Measured on 16 problems under 4 kernel
+    settings: within 3e-8 relative; 1-ulp gradient differences have given up to 6e-4 (the GEMM
+    upsampling of an earlier version); held to 10x that."""
+    start, goal = four
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 32), torch.nn.Tanh(), torch.nn.Linear(32, 1)).requires_grad_(False)
+
+    def cost(states):
+        return torch.nn.functional.softplus(net(states[..., EE_POSITION].float()).squeeze(-1)).to(states.dtype)
+
+    config = PlannerConfig(iterations=30, n_inits=2)
+    batched = plan(start, goal, cost, OBJECTS, config)
+    for i in range(len(start)):
+        alone = plan(start[i], goal[i], cost, OBJECTS, config)
+        np.testing.assert_allclose(alone.cost, batched.cost[i : i + 1], rtol=6e-3)
 
 
 def test_same_seed_same_plan_and_float32_matches_float64(four):

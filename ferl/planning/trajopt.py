@@ -206,16 +206,38 @@ class Plan:
 # Upsampling and the objective
 
 
-def interpolation_matrix(k: int, n: int) -> np.ndarray:
-    """(n, k) matrix M with ``M @ waypoints`` the linear-in-time upsampling of k waypoints to n."""
+def interpolation_weights(k: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Upsampling of k waypoints to n, linear in time: (n,) index ``i0`` and weight ``frac`` with
+    sample t = (1 - frac_t) w[i0_t] + frac_t w[i0_t + 1] (i0 + 1 is clipped for k = 1)."""
     t = np.linspace(0.0, k - 1, n)
     i0 = np.minimum(np.floor(t).astype(int), k - 2) if k > 1 else np.zeros(n, int)
-    frac = t - i0
+    return i0, t - i0
+
+
+def interpolation_matrix(k: int, n: int) -> np.ndarray:
+    """(n, k) matrix M with ``M @ waypoints`` the linear-in-time upsampling of k waypoints to n."""
+    i0, frac = interpolation_weights(k, n)
     m = np.zeros((n, k))
     m[np.arange(n), i0] = 1.0 - frac
     if k > 1:
         m[np.arange(n), i0 + 1] += frac
     return m
+
+
+class _Upsample:
+    """Torch upsampling of waypoints (..., k, 7) to (..., n, 7) by gathering the two neighbours of
+    each sample, element-wise: unlike a matmul (whose GEMM kernels round a row differently with the
+    shape of the batch), forward and backward give every problem the same bits in any batch."""
+
+    def __init__(self, k: int, n: int, dtype: torch.dtype, device: torch.device | str = "cpu") -> None:
+        i0, frac = interpolation_weights(k, n)
+        self.i0 = torch.as_tensor(i0, device=device)
+        self.i1 = torch.as_tensor(np.minimum(i0 + 1, k - 1), device=device)
+        self.w1 = torch.as_tensor(frac, dtype=dtype, device=device)[:, None]
+        self.w0 = torch.as_tensor(1.0 - frac, dtype=dtype, device=device)[:, None]
+
+    def __call__(self, waypoints: torch.Tensor) -> torch.Tensor:
+        return waypoints[..., self.i0, :] * self.w0 + waypoints[..., self.i1, :] * self.w1
 
 
 def upsample(waypoints, n_upsampled: int = 41):
@@ -227,9 +249,7 @@ def upsample(waypoints, n_upsampled: int = 41):
     if isinstance(waypoints, torch.Tensor):
         if waypoints.ndim < 2 or waypoints.shape[-1] != N_JOINTS:
             raise PlannerInputError(f"waypoints: expected shape (..., K, 7), got {tuple(waypoints.shape)}")
-        m = torch.as_tensor(interpolation_matrix(waypoints.shape[-2], n_upsampled), dtype=waypoints.dtype,
-                            device=waypoints.device)
-        return torch.matmul(m, waypoints)
+        return _Upsample(waypoints.shape[-2], n_upsampled, waypoints.dtype, waypoints.device)(waypoints)
     w = np.asarray(waypoints, dtype=np.float64)
     if w.ndim < 2 or w.shape[-1] != N_JOINTS:
         raise PlannerInputError(f"waypoints: expected shape (..., K, 7), got {w.shape}")
@@ -430,7 +450,7 @@ class _Evaluator:
         self.objects = rep(problem.objects)[:, None, :]
         self.goal_xyz = None if problem.goal_xyz is None else rep(problem.goal_xyz)
         self.n_free = k - 1 if self.free_goal else k - 2
-        self.m = torch.as_tensor(interpolation_matrix(k, config.n_upsampled), dtype=dt)
+        self.upsample = _Upsample(k, config.n_upsampled, dt)
 
     def waypoints(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """(n, K, 7) waypoints of free variables x (n, n_free * 7)."""
@@ -440,7 +460,7 @@ class _Evaluator:
         return torch.cat(parts, dim=1)
 
     def __call__(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        q = torch.matmul(self.m, self.waypoints(x, idx))  # (n, T, 7)
+        q = self.upsample(self.waypoints(x, idx))  # (n, T, 7)
         states = make_states(q, self.objects[idx])
         gx = None if self.goal_xyz is None else self.goal_xyz[idx]
         return sum(cost_terms(q, states, self.state_cost, self.config, gx).values())

@@ -161,7 +161,8 @@ class LinearReward:
     def cost(self, states: torch.Tensor) -> torch.Tensor:
         """c_theta(s) = theta^T phi(s): (..., 97) -> (...), differentiable in the states."""
         phi = self.feature_values(states)
-        return phi @ torch.tensor(self.weights, dtype=phi.dtype)
+        # element-wise, not a GEMV: each state's cost is rounded the same in any batch
+        return (phi * torch.tensor(self.weights, dtype=phi.dtype)).sum(-1)
 
     state_cost = cost
     """The planner's ``StateCost``: states (..., T, 97) -> per-waypoint cost (..., T)."""
@@ -169,7 +170,7 @@ class LinearReward:
     def reward(self, states: torch.Tensor) -> torch.Tensor:
         """R_theta(tau) = -theta^T Phi(tau): trajectories (..., T, 97) -> (...)."""
         counts = self.feature_counts(states)
-        return -(counts @ torch.tensor(self.weights, dtype=counts.dtype))
+        return -(counts * torch.tensor(self.weights, dtype=counts.dtype)).sum(-1)
 
     def predict_cost(self, states: np.ndarray, batch: int = 65536) -> np.ndarray:
         """c_theta(s) in numpy, no gradient: (n, 97) -> (n,)."""
