@@ -43,7 +43,21 @@ def test_quick_run_writes_results_with_config_and_seed(quick_run):
     mse = [x for x in r["runs"] if x["kind"] == "mse"]
     assert len(mse) == len(cfg.features) * len(cfg.n_values) * cfg.subsets * len(cfg.variants)
     for x in mse:
-        assert 0.0 <= x["mse_norm"] < 5.0 and len(x["traces"]) == x["n"] and "seed" in x
+        assert x["mse_norm"] >= 0.0 and len(x["traces"]) == x["n"] and "seed" in x
+    # learning works: at the largest N every feature and variant is far from the untrained network
+    # (MSE_norm 1; measured 0.16-0.53), and more traces help (measured: mean 0.97 at N = 1, 0.29 at N = 4)
+    by: dict[tuple, list[float]] = {}
+    for x in mse:
+        by.setdefault((x["space"], x["feature"], x["n"]), []).append(x["mse_norm"])
+    lo, hi = min(cfg.n_values), max(cfg.n_values)
+    for (space, feature, n), values in by.items():
+        if n == hi:
+            assert np.mean(values) < 0.75, (space, feature, values)
+    mean_at = lambda n: np.mean([v for (_, _, m), vs in by.items() if m == n for v in vs])  # noqa: E731
+    assert mean_at(hi) < 0.6 * mean_at(lo)
+    # object-relative inputs generalise to a moved laptop, the 36-D state does not (measured 0.015 vs 0.56)
+    gen = {x["space"]: x["mse_norm"] for x in r["runs"] if x["kind"] == "gen" and x["feature"] == "test_laptop_location"}
+    assert gen["rel-objects"] < 0.5 * gen["36d"] and gen["cv"] < 0.5 * gen["36d"]
     table = r["summary"]["mse"]["sim"]["36d"]["table"]["4"]
     assert len(table["values"]) == cfg.subsets and table["mean"] == pytest.approx(np.mean(table["values"]))
     assert r["pools"]["sim/table"]["n"] == cfg.pool

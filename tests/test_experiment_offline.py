@@ -40,6 +40,10 @@ def test_quick_run_writes_results_figures_and_rewards(quick):
     assert all(len(r["behavior_ratios"]) == 4 and 0 < r["test_probability"] <= 1 for r in full)
     assert {r["n_demos"] for r in full if r["method"] == "ferl"} == {2}  # k demonstrations
     assert {r["n_demos"] for r in full if r["method"] == "meirl"} == {4}  # N * k demonstrations
+    # with the exact features, 2 demonstrations recover the reward far better than deep ME-IRL from 4
+    # (measured: 0.0002 vs 0.015 and 0.029): offline FERL's weight learning works
+    accuracy = lambda method: [r["reward_accuracy"] for r in full if r["method"] == method]  # noqa: E731
+    assert max(accuracy("ferl_gt")) < 0.2 * min(accuracy("meirl"))
     summary = saved["summary"]["two"]
     assert summary["ferl"]["reward_accuracy"]["2"]["n"] == 2
     reward = load_reward(out / "rewards" / "two_ferl_seed0.reward")

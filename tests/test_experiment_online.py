@@ -45,9 +45,13 @@ def test_quick_run_writes_config_results_and_figures(quick):
         for p in r["pushes"]:
             assert set(p["confidence"]) <= {"coffee", "table", "laptop (learned)"} and p["forces_n"]
             assert p["missing"] == (max(p["confidence"].values()) < 0.1)
-        if r["pushes"]:
-            assert r["detected_first_push"] == r["pushes"][0]["missing"]
-            assert r["learned_feature"] == any(p["missing"] for p in r["pushes"])
+        assert r["pushes"], f"seed {r['seed']}: the simulated person never corrected the robot"
+        assert r["detected_first_push"] == r["pushes"][0]["missing"]
+        assert r["learned_feature"] == any(p["missing"] for p in r["pushes"])
+    # the laptop push is unexplained in some seed, the robot learns the laptop and weighs it
+    # (measured: seed 1 asks, with confidences 0.0 / 0.0, and learns a weight of 15-18)
+    learned = [r for r in runs if r["method"] == "ferl" and r["learned_feature"]]
+    assert learned and all(r["weights"][2] > 1.0 for r in learned)
     assert saved["summary"]["laptop"]["ferl"]["reward_accuracy"][str(config["n_full"])]["n"] == 2
     assert "Laptop Missing" in format_table(saved)
     reward = load_reward(out / "rewards" / "laptop_ferl_seed0.reward")
