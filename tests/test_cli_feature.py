@@ -36,6 +36,7 @@ def trace_dir(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_learn_then_predict(trace_dir, tmp_path):
     model = tmp_path / "table.safetensors"
     r = _ferl("feature", "learn", "--traces", str(trace_dir), "--feature", "table", "--epochs", "2", "--seed", "3",

@@ -48,6 +48,7 @@ def workdir(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_demos_learn_eval_plan(workdir):
     assert len(list((workdir / "demos").glob("*.npz"))) == 3
     out = ferl("reward", "learn", "--features", "gt:table", "gt:coffee", "--demos", "demos", "--out", "r.reward",
@@ -76,6 +77,7 @@ def test_demos_learn_eval_plan(workdir):
     assert len(planned["q"]) == 41 and planned["objects"] == reward.objects.tolist()
 
 
+@pytest.mark.slow
 def test_deep_maxent_from_the_command_line(workdir):
     out = ferl("reward", "learn", "--method", "meirl", "--demos", "demos", "--out", "d.reward", "--iterations", "1",
                *FAST, cwd=workdir)

@@ -123,6 +123,7 @@ def test_one_client_mode_container_per_service_through_the_router_with_recording
     assert "recordings" in compose["volumes"]
 
 
+@pytest.mark.slow
 def test_every_service_command_exists_and_starts_with_help(compose):
     """Each container's command (after the image's ENTRYPOINT ``ferl``) runs here with ``--help``."""
     procs = {}

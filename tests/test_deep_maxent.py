@@ -40,6 +40,7 @@ def log_likelihood(cost, demos, samples, states) -> float:
     return test_probability(r_opt, r_samples).mean_log
 
 
+@pytest.mark.slow
 def test_deep_maxent_improves_the_likelihood_of_its_demonstrations(task):
     gt, demos, samples, states = task
     config = DeepMaxEntConfig(iterations=8, planner=FAST)

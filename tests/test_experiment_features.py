@@ -33,6 +33,7 @@ def quick_run(tmp_path_factory):
     return out / "run", proc
 
 
+@pytest.mark.slow
 def test_quick_run_writes_results_with_config_and_seed(quick_run):
     out, proc = quick_run
     r = json.loads((out / "results.json").read_text())
@@ -66,6 +67,7 @@ def test_quick_run_writes_results_with_config_and_seed(quick_run):
     assert "[features" in proc.stderr  # progress lines
 
 
+@pytest.mark.slow
 def test_quick_run_writes_figures(quick_run):
     out, _ = quick_run
     r = json.loads((out / "results.json").read_text())
@@ -102,6 +104,7 @@ def test_bad_config_is_a_clear_error():
         FeatureExperimentConfig(pool=5)
 
 
+@pytest.mark.slow
 def test_plotting_helpers(tmp_path):
     assert mean_se([1.0, 3.0]) == (2.0, 1.0)
     assert mean_se([2.0]) == (2.0, 0.0)
@@ -113,6 +116,7 @@ def test_plotting_helpers(tmp_path):
     assert p.read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.slow
 def test_render_redraws_from_results_json(quick_run, tmp_path):
     import shutil
 

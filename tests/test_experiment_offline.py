@@ -22,6 +22,7 @@ def quick(tmp_path_factory):
     return out, results, lines
 
 
+@pytest.mark.slow
 def test_quick_run_writes_results_figures_and_rewards(quick):
     out, results, lines = quick
     saved = json.loads((out / "results.json").read_text())
@@ -53,6 +54,7 @@ def test_quick_run_writes_results_figures_and_rewards(quick):
     assert saved["ground_truth"]["two"]["weights"] == [10.0, 10.0]
 
 
+@pytest.mark.slow
 def test_traces_come_from_the_cache_the_second_time(quick):
     out, _, _ = quick
     lines: list[str] = []
@@ -60,6 +62,7 @@ def test_traces_come_from_the_cache_the_second_time(quick):
     assert len(pool) == 3 and "from the cache" in lines[0]
 
 
+@pytest.mark.slow
 def test_offline_experiment_is_deterministic_with_any_number_of_jobs(tmp_path):
     config = dataclasses.replace(OfflineConfig.quick_config(), tasks=("one", "two"), seeds=(0,), shallow_k=(),
                                  n_test_samples=2, n_test_pairs=2)
@@ -70,6 +73,7 @@ def test_offline_experiment_is_deterministic_with_any_number_of_jobs(tmp_path):
     np.testing.assert_array_equal(a["runs"][0]["weights"], b["runs"][0]["weights"])
 
 
+@pytest.mark.slow
 def test_resume_reuses_stored_parts_and_reruns_only_what_changed(quick):
     out, results, _ = quick
     lines: list[str] = []
@@ -129,6 +133,7 @@ def test_features_can_be_learned_in_object_relative_spaces(tmp_path):
     assert offline.fingerprint(config, "meirl", "two") == offline.fingerprint(base, "meirl", "two")
 
 
+@pytest.mark.slow
 def test_replot_redraws_the_figures_of_a_finished_run(quick):
     out, _, _ = quick
     (out / "reward_accuracy.png").unlink()

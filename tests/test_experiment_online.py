@@ -24,6 +24,7 @@ def quick(tmp_path_factory):
     return out, json.loads((out / "results.json").read_text())
 
 
+@pytest.mark.slow
 def test_quick_run_writes_config_results_and_figures(quick):
     out, saved = quick
     config = saved["config"]
@@ -58,6 +59,7 @@ def test_quick_run_writes_config_results_and_figures(quick):
     assert reward.names[:2] == ("coffee", "table") and reward.info["task"] == "laptop"
 
 
+@pytest.mark.slow
 def test_the_online_runs_are_deterministic():
     config = dataclasses.replace(OnlineExperimentConfig.quick_config(), n_values=(2,), n_full=2, seeds=(1,))
     pool = online.oracle_traces("laptop", config.trace_pool, seed=0, pool_size=2000)
@@ -68,6 +70,7 @@ def test_the_online_runs_are_deterministic():
     assert np.array_equal(a["reward"].weights, b["reward"].weights)
 
 
+@pytest.mark.slow
 def test_the_simulated_person_pushes_away_from_the_laptop_until_satisfied():
     config = OnlineExperimentConfig.quick_config()
     task = online.make_online_tasks("laptop", config)[0]

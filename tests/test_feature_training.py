@@ -182,6 +182,7 @@ def test_relative_values_place_partial_starts_inside_the_range():
     assert starts_full.mean() > 0.8 and 0.25 < starts_half.mean() < 0.75
 
 
+@pytest.mark.slow
 def test_learned_laptop_feature_from_real_traces_beats_random_and_ranks_held_out_traces(dataset_dir):
     from ferl.io.dataset import read_dataset_traces
 

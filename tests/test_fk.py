@@ -32,6 +32,7 @@ def test_fk_rejects_wrong_width():
         fk(np.zeros((3, 6)))
 
 
+@pytest.mark.slow
 def test_torch_fk_gradient_matches_finite_differences():
     q = torch.tensor(np.random.default_rng(2).uniform(0, 6, size=(3, 7)), requires_grad=True)
     assert torch.autograd.gradcheck(lambda x: fk_torch(x)[1], (q,), eps=1e-6, atol=1e-6)

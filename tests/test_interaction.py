@@ -191,6 +191,7 @@ def _run_trajectory(bus, states, cmd_id: int, push=None, push_after: float = 0.8
     return q
 
 
+@pytest.mark.slow
 def test_the_sim_service_reports_a_push_during_a_trajectory_but_not_a_quiet_execution(live):
     bus, states, events = live
     before = len(events)
@@ -213,6 +214,7 @@ def test_the_sim_service_reports_a_push_during_a_trajectory_but_not_a_quiet_exec
     np.testing.assert_allclose(it.ee[0], fk(it.q[0])[1][-1], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_a_touch_below_the_thresholds_is_not_an_interaction(live):
     bus, states, events = live
     before = len(events)

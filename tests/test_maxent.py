@@ -66,6 +66,7 @@ def test_feature_counts_sum_each_feature_over_the_states():
     assert path.shape == (3, 2) and np.all(path >= 0)
 
 
+@pytest.mark.slow
 def test_offline_ferl_recovers_the_weight_direction():
     """Demos optimal under (table 10, coffee 10): the learned weights point within 10 degrees of it."""
     gt = LinearReward.ground_truth(("table", "coffee"), (10.0, 10.0))
@@ -83,6 +84,7 @@ def test_offline_ferl_recovers_the_weight_direction():
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.slow
 def test_lockstep_runs_equal_separate_runs(dtype):
     """Runs planned together in one call learn exactly what each learns alone (the planner mixes no
     problems; see test_planner.test_batched_equals_unbatched)."""

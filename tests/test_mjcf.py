@@ -121,6 +121,7 @@ def test_link_poses_are_read_from_the_link_bodies(jaco):
     assert np.abs(rot - fk(FOLDED)[0]).max() < 1e-12
 
 
+@pytest.mark.slow
 def test_torch_fk_gradient_matches_finite_differences():
     q = torch.tensor(np.random.default_rng(2).uniform(-7, 7, (3, 7)), dtype=torch.float64, requires_grad=True)
 

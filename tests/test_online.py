@@ -219,6 +219,7 @@ def _min_laptop_distance(q: np.ndarray) -> float:
     return float(np.linalg.norm(ee - OBJECTS[3:5], axis=1).min())
 
 
+@pytest.mark.slow
 def test_alg3_learns_the_missing_laptop_feature_and_the_new_plan_keeps_away_from_the_laptop():
     calls: list[int] = []
     driver = OnlineFERL([("coffee", COFFEE), ("table", TABLE)], [0.0, 10.0], OBJECTS, START, GOAL,

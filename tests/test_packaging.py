@@ -35,6 +35,7 @@ def test_every_package_folder_of_the_checkout_is_in_the_wheel_list():
     assert listed == _package_dirs()
 
 
+@pytest.mark.slow
 def test_the_method_imports_without_zenoh_rerun_or_matplotlib():
     code = ("import sys; sys.modules.update(zenoh=None, rerun=None, matplotlib=None)\n"
             "import ferl.features, ferl.reward, ferl.planning, ferl.capture, ferl.teach, ferl.sim, ferl.io\n"

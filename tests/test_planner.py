@@ -189,6 +189,7 @@ def test_beats_straight_line_and_random_shooting(spec):
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.slow
 def test_batched_equals_unbatched(four, dtype):
     """A problem's plan does not depend on the batch it is planned in, to the bit, in float32 too.
 
@@ -226,6 +227,7 @@ def test_a_network_cost_keeps_plans_batch_invariant_to_its_blas_rounding(four):
         np.testing.assert_allclose(alone.cost, batched.cost[i : i + 1], rtol=6e-3)
 
 
+@pytest.mark.slow
 def test_same_seed_same_plan_and_float32_matches_float64(four):
     start, goal = four
     a = plan(start, goal, TABLE_LAPTOP, OBJECTS, QUICK)
@@ -254,6 +256,7 @@ def test_state_cost_sees_whole_trajectories_from_the_exact_start_to_the_exact_go
         assert all(tuple(e.reshape(-1).astype(dtype)) in keys for e in ends)
 
 
+@pytest.mark.slow
 def test_goal_position_as_a_soft_constraint():
     start, goal = problems(2, seed=9)
     target = fk(goal)[1][:, -1] + [0.05, -0.05, 0.03]
@@ -342,6 +345,7 @@ def _fmt(q: np.ndarray) -> str:
     return ",".join(f"{v:.6f}" for v in q)
 
 
+@pytest.mark.slow
 def test_cli_plans_under_a_ground_truth_spec(tmp_path):
     start, goal = GOOD
     out = tmp_path / "plan.json"

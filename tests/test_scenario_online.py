@@ -12,6 +12,8 @@ import pytest
 from services.common.rrd import read_rrd
 from services.scenarios.online import OnlineScenarioConfig, PersonConfig, play_online_scenario
 
+pytestmark = pytest.mark.slow  # the whole online scenario, four services end to end
+
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):

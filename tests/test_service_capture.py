@@ -142,6 +142,7 @@ def recording(session):
     return read_session(hub.session_dir)
 
 
+@pytest.mark.slow
 def test_an_automatic_trace_from_rest_to_rest(session):
     _, traces, _ = session
     auto = traces.messages[0]
@@ -202,6 +203,7 @@ def test_the_session_folder_holds_its_configuration(session):
     assert config["services"]["capture"]["config"]["capture"]["n_states"] == 30
 
 
+@pytest.mark.slow
 def test_the_session_is_recorded_to_rerun(session, recording):
     _, traces, _ = session
     assert {p.name for p in recording.paths} == {"sim.rrd", "capture.rrd"}
@@ -218,6 +220,7 @@ def test_the_session_is_recorded_to_rerun(session, recording):
 
 
 # --- driven by a synthetic stream -------------------------------------------------------------------
+@pytest.mark.slow
 def test_gaps_in_the_stream_are_counted_logged_and_kept_in_the_trace(hub):
     traces = hub.announcements()
     hub.start_capture("--feature", "table")
@@ -261,6 +264,7 @@ def test_invalid_capture_commands_are_rejected_and_acknowledged(hub):
     assert hub.status()["counters"]["rejected.invalid-command"] == 1
 
 
+@pytest.mark.slow
 def test_sigkill_mid_session_loses_no_announced_trace_and_a_restart_serves_them(hub):
     traces = hub.announcements()
     capture = hub.start_capture("--feature", "table")
@@ -288,6 +292,7 @@ def test_sigkill_mid_session_loses_no_announced_trace_and_a_restart_serves_them(
     assert new_id not in announced and int(new_id[:4]) > max(int(i[:4]) for i in announced)
 
 
+@pytest.mark.slow
 def test_bad_configuration_exits_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "services.capture", "--rerun", "off", "--recordings", str(tmp_path),
                         "--n-states", "1"], capture_output=True, text=True, timeout=60)

@@ -90,6 +90,7 @@ def hub(tmp_path):
     h.close()
 
 
+@pytest.mark.slow
 def test_learns_stores_and_publishes_a_feature_after_n_traces(hub):
     models = hub.collect(hub.keys.feature_model("table"), "learned-feature")
     progress = hub.collect(hub.keys.feature_progress("table"), "training-progress")
@@ -129,6 +130,7 @@ def test_learns_stores_and_publishes_a_feature_after_n_traces(hub):
     assert rec.points("features/table/ground_truth") == 10_000
 
 
+@pytest.mark.slow
 def test_trains_when_asked_and_keeps_running_after_bad_messages(hub):
     models = hub.collect(hub.keys.feature_model("laptop"), "learned-feature")
     progress = hub.collect(hub.keys.feature_progress("laptop"), "training-progress")
@@ -150,6 +152,7 @@ def test_trains_when_asked_and_keeps_running_after_bad_messages(hub):
     assert learner.wait(30) == 0
 
 
+@pytest.mark.slow
 def test_a_late_learner_catches_up_with_the_traces_capture_stored(hub):
     traces = ordered_traces("table", 2, seed=3)
     for i, t in enumerate(traces, start=1):  # stored by an earlier capture run of this session
@@ -162,6 +165,7 @@ def test_a_late_learner_catches_up_with_the_traces_capture_stored(hub):
     assert models.messages[0].fields["trace_ids"] == ["0001-table", "0002-table"]
 
 
+@pytest.mark.slow
 def test_bad_configuration_exits_2_naming_the_option(tmp_path):
     r = subprocess.run([sys.executable, "-m", "services.feature_learner", "--space", "7d", "--recordings", str(tmp_path)],
                        capture_output=True, text=True, timeout=60)

@@ -22,6 +22,8 @@ from services.common.rrd import read_rrd
 from services.common.testing import Collector, ServiceGroup, wait_until
 from services.reward_learner.keys import OnlineKeys
 
+pytestmark = pytest.mark.slow  # live sim + reward learner, pushes and replans
+
 DURATION = 5.0
 LAPTOP = np.array([-0.8, 0.0, 0.0])
 

@@ -40,6 +40,7 @@ def _status(bus: Bus, service: str) -> dict:
     return replies[0].fields
 
 
+@pytest.mark.slow
 def test_publishes_a_contiguous_stream_of_full_raw_states(hub):
     bus, common, group, _ = hub
     states = Collector()
@@ -57,6 +58,7 @@ def test_publishes_a_contiguous_stream_of_full_raw_states(hub):
     assert set(m.arrays) == {"q", "dq", "tau", "tau_ext", "fingers", "rot", "pos", "objects"}
 
 
+@pytest.mark.slow
 def test_teleoperation_commands_move_the_arm_and_are_echoed(hub):
     bus, common, group, _ = hub
     states = Collector()
@@ -75,6 +77,7 @@ def test_teleoperation_commands_move_the_arm_and_are_echoed(hub):
     assert _status(bus, "sim")["counters"]["commands.ee_velocity"] == 1
 
 
+@pytest.mark.slow
 def test_bad_commands_are_rejected_and_counted_while_the_sim_keeps_working(hub):
     bus, common, group, _ = hub
     states = Collector()
@@ -96,6 +99,7 @@ def test_bad_commands_are_rejected_and_counted_while_the_sim_keeps_working(hub):
     assert c["rejected"] == 4 and c["commands.ee_velocity"] == 1
 
 
+@pytest.mark.slow
 def test_sigterm_stops_with_a_final_status_and_a_log(hub):
     bus, common, group, session_dir = hub
     statuses = Collector()
@@ -110,6 +114,7 @@ def test_sigterm_stops_with_a_final_status_and_a_log(hub):
     assert bus.alive("sim") == []
 
 
+@pytest.mark.slow
 def test_a_second_signal_while_stopping_does_not_hang(hub):
     bus, common, group, _ = hub
     sim = group.start("sim", *common, "--rate", "100")
@@ -120,6 +125,7 @@ def test_a_second_signal_while_stopping_does_not_hang(hub):
     assert sim.wait(20) == 0
 
 
+@pytest.mark.slow
 def test_fast_mode_at_1_khz_runs_to_max_time_on_its_own(hub):
     bus, common, group, session_dir = hub
     states = Collector()
@@ -140,6 +146,7 @@ def test_fast_mode_at_1_khz_runs_to_max_time_on_its_own(hub):
     (["--session", "a/b"], "--session"),
     (["--listen", "localhost"], "endpoint like"),
 ])
+@pytest.mark.slow
 def test_bad_configuration_exits_2_with_a_clear_message(tmp_path, args, message):
     r = subprocess.run([sys.executable, "-m", "services.sim", "--rerun", "off", "--recordings", str(tmp_path), *args],
                        capture_output=True, text=True, timeout=60)

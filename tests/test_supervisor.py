@@ -16,6 +16,7 @@ def bus():
     b.close()
 
 
+@pytest.mark.slow
 def test_a_service_that_dies_while_starting_is_reported_at_once_with_its_error(bus, tmp_path):
     b, ep = bus
     with ServiceGroup() as group:
@@ -29,6 +30,7 @@ def test_a_service_that_dies_while_starting_is_reported_at_once_with_its_error(b
         assert "endpoint like" in msg  # the service's own error, from its stderr
 
 
+@pytest.mark.slow
 def test_services_that_come_up_pass_and_a_silent_one_times_out(bus, tmp_path):
     b, ep = bus
     with ServiceGroup() as group:

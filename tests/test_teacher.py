@@ -47,6 +47,7 @@ def test_ik_reaches_a_pose_within_limits():
     assert within_limits(res.q)
 
 
+@pytest.mark.slow
 def test_traces_are_deterministic_and_independent_of_n():
     a = expert_traces("laptop", 2, seed=5)
     b = expert_traces("laptop", 1, seed=5)
@@ -57,6 +58,7 @@ def test_traces_are_deterministic_and_independent_of_n():
 
 
 @pytest.mark.parametrize("feature", FEATURES)
+@pytest.mark.slow
 def test_start_high_end_low_and_about_30_states(traces, feature):
     # The protocol starts where the feature is highly expressed and ends where it is (about) zero.
     start_min = {"table": 0.5, "coffee": 0.9}.get(feature, 0.8)  # table: person starts "up at a height"
@@ -82,6 +84,7 @@ def test_traces_are_noisy_like_a_person(traces):
     assert min(fr) < 1.0
 
 
+@pytest.mark.slow
 def test_motion_respects_limits_table_and_speed():
     m = expert_motion("table", np.random.default_rng(3))
     t, q, v0, vn, scene = m

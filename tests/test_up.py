@@ -17,6 +17,8 @@ from services.common.rrd import read_session
 from services.common.viz import recording_id
 from services.teacher.teleop import joint_error, paced, teleop_velocity
 
+pytestmark = pytest.mark.slow  # `ferl up --quick`, the whole live system
+
 SESSION = "uptest"
 
 

@@ -144,6 +144,7 @@ def test_colormap_spans_its_range():
     assert tuple(V.colormap(np.array([2.0, 2.0]))[0]) == tuple(V.colormap(np.array([0.5]), 0, 1)[0])
 
 
+@pytest.mark.slow
 def test_recording_survives_a_killed_writer(tmp_path):
     """A service killed with SIGKILL leaves an .rrd without footer that still reads back."""
     script = textwrap.dedent(
