@@ -1,0 +1,1 @@
+"""The session recorder service (``ferl serve recorder``)."""

@@ -1,0 +1,1 @@
+"""Session tools: ``ferl session ls|info|play|export|view|recover``."""
