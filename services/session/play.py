@@ -1,0 +1,92 @@
+"""``ferl session play``: republish a recording onto a live bus under a new session name, paced in time.
+
+Each recorded frame is rebuilt byte for byte (:func:`services.common.recording.frame`) and put on
+its key with the session chunk replaced (``ferl/<old>/sim/state`` -> ``ferl/<new>/sim/state``), in
+log-time order, at the recorded intervals divided by ``rate`` (0: as fast as the bus takes them),
+reliably (congestion control BLOCK: a replay loses nothing). By default only the session's inputs
+are played (:data:`DEFAULT_KEYS`: the sensor stream and what people sent to capture, the learners
+and the robot), so capture and the learners of the new session recompute their outputs from them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import zenoh
+
+from ..common.bus import Bus
+from ..common.keys import check_name
+from .reader import Entry, Recording
+
+DEFAULT_KEYS = ("sim/state", "sim/interaction", "capture/cmd", "feature/*/cmd", "reward/cmd")
+"""Key expressions (relative to ``ferl/<session>/``) played by default: the inputs of capture and
+the learners. Outputs (traces, acks, models, status) are what a replay recomputes."""
+
+
+@dataclass(frozen=True)
+class PlayConfig:
+    """What to replay, how fast."""
+
+    keys: tuple[str, ...] = DEFAULT_KEYS
+    rate: float = 1.0
+    """Speed factor over the recorded timing; 0 = as fast as possible."""
+
+    def __post_init__(self) -> None:
+        if not self.rate >= 0:
+            raise ValueError(f"--rate: expected a speed factor >= 0 (0: as fast as possible), got {self.rate!r}")
+        for k in self.keys:
+            if not k or k.startswith("/") or k.startswith("ferl/"):
+                raise ValueError(f"--keys: expected a key expression relative to ferl/<session>/ "
+                                 f"(e.g. sim/state, feature/*/cmd), got {k!r}")
+            try:
+                zenoh.KeyExpr(f"ferl/s/{k}")
+            except zenoh.ZError as exc:
+                raise ValueError(f"--keys: {k!r} is not a key expression ({exc})") from None
+
+
+def recorded_session(rec: Recording) -> str:
+    return rec.meta("ferl.recording").get("session") or rec.path.parent.name
+
+
+def selected(rec: Recording, keys: tuple[str, ...]) -> list[str]:
+    """Recorded topics (bus keys) that match ``keys``."""
+    old = recorded_session(rec)
+    exprs = [zenoh.KeyExpr(f"ferl/{old}/{k}") for k in keys]
+    topics = sorted({c.topic for c in rec.channels.values() if not c.topic.startswith(f"ferl/{old}/recorder/")})
+    return [t for t in topics if any(x.intersects(zenoh.KeyExpr(t)) for x in exprs)]
+
+
+def play(rec: Recording, bus: Bus, config: PlayConfig, on_progress: Callable[[int], None] | None = None) -> dict[str, int]:
+    """Replay ``rec`` onto ``bus`` (whose session is the new name); returns frames put per key (new)."""
+    old = recorded_session(rec)
+    check_name("session", bus.keys.session)
+    topics = selected(rec, config.keys)
+    old_prefix, new_prefix = f"ferl/{old}/", f"{bus.keys.prefix}/"
+    pubs: dict[str, zenoh.Publisher] = {}
+    counts: dict[str, int] = {}
+    t0_rec: int | None = None
+    t0 = time.perf_counter()
+    n = 0
+    entry: Entry
+    for entry in rec.entries(topics):
+        key = new_prefix + entry.topic[len(old_prefix):]
+        pub = pubs.get(key)
+        if pub is None:
+            pub = pubs[key] = bus.zenoh.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                          reliability=zenoh.Reliability.RELIABLE)
+        if t0_rec is None:
+            t0_rec = entry.log_time
+        if config.rate > 0:
+            delay = t0 + (entry.log_time - t0_rec) / 1e9 / config.rate - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        pub.put(entry.frame())
+        counts[key] = counts.get(key, 0) + 1
+        n += 1
+        if on_progress is not None and n % 1000 == 0:
+            on_progress(n)
+    for pub in pubs.values():
+        pub.undeclare()
+    return counts
