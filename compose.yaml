@@ -1,7 +1,8 @@
 # ferl across machines: one Zenoh router (the only thing that must be reachable) and one container
-# per service in client mode, multicast scouting off, recordings on the `recordings` volume.
+# per service in client mode, multicast scouting off, recordings on the `recordings` volume (the
+# recorder writes every message of the session to /recordings/<session>/session.mcap).
 #
-#   docker compose up --build            # router, sim, capture, feature-learner, reward-learner (until Ctrl-C)
+#   docker compose up --build            # router, recorder, sim, capture, feature-learner, reward-learner (until Ctrl-C)
 #   docker compose run --rm teacher      # a scripted person teaches laptop and table
 #   FERL_SESSION=lab2 docker compose up  # another session name (key prefix and recordings folder)
 #
@@ -17,6 +18,17 @@ services:
     ports:
       - "7447:7447"
     restart: unless-stopped
+
+  recorder:
+    image: ferl:0.1.0
+    command: ["serve", "recorder", "--session", "${FERL_SESSION:-demo}", "--mode", "client", "--connect", "tcp/router:7447", "--recordings", "/recordings", "--rerun", "off", "--scenario", "compose"]
+    volumes:
+      - recordings:/recordings
+    depends_on:
+      - router
+    restart: on-failure
+    stop_signal: SIGINT
+    stop_grace_period: 30s
 
   sim:
     build: .

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-FERL_SERVICES = ("sim", "capture", "feature-learner", "reward-learner", "teacher")
+FERL_SERVICES = ("sim", "capture", "feature-learner", "reward-learner", "teacher", "recorder")
 
 
 # --- a parser for the YAML subset compose.yaml keeps to -----------------------------------------

@@ -105,6 +105,21 @@ class ServiceGroup:
         self.processes.append(p)
         return p
 
+    def interrupt(self, timeout: float = 30.0, last: tuple[str, ...] = ("recorder",)) -> dict[str, int]:
+        """SIGINT every process (those named in ``last`` only once the others have exited, so the
+        recorder sees their final messages) and wait; returns each one's exit code (killed after
+        ``timeout``)."""
+        codes: dict[str, int] = {}
+        for group in ([p for p in self.processes if p.name not in last], [p for p in self.processes if p.name in last]):
+            for p in group:
+                p.signal(signal.SIGINT)
+            for p in group:
+                try:
+                    codes[p.name] = p.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    codes[p.name] = p.kill()
+        return codes
+
     def close(self) -> None:
         for p in reversed(self.processes):
             p.signal(signal.SIGTERM)

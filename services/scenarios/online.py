@@ -25,7 +25,6 @@ feature-learner and reward-learner run as separate processes that connect to it.
 from __future__ import annotations
 
 import json
-import signal
 import sys
 import threading
 import time
@@ -177,8 +176,8 @@ class ScenarioResult:
         keys = ("services_up", "first_push", "query", "taught", "feature_added", "replanned", "done", "total")
         lines.append("  timings (s from the start): " + ", ".join(f"{k} {self.timings[k]:.1f}" for k in keys if k in self.timings))
         rrds = sorted(p.name for p in self.session_dir.glob("*.rrd"))
-        lines.append(f"Recordings in {self.session_dir}/: {', '.join(rrds) or '(Rerun off)'}; online_scenario.json, "
-                     f"reward-learner/online.json, logs/")
+        lines.append(f"Recordings in {self.session_dir}/: session.mcap (every message), {', '.join(rrds) or '(Rerun off)'}; "
+                     f"online_scenario.json, reward-learner/online.json, logs/")
         if rrds:
             lines.append(f"Open them with: rerun {self.session_dir}/*.rrd")
         return "\n".join(lines)
@@ -417,7 +416,10 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
     error: BaseException | None = None
     try:
         procs = {
-            "sim": group.start("sim", *common, "--viewer", config.viewer, stderr_path=logs / "sim.stderr"),
+            "recorder": group.start("recorder", *common, "--rerun", "off", "--scenario", "online",
+                                    stderr_path=logs / "recorder.stderr"),
+            "sim": group.start("sim", *common, "--viewer", config.viewer, "--wait-for", "recorder",
+                               stderr_path=logs / "sim.stderr"),
             "capture": group.start("capture", *common, "--no-auto", stderr_path=logs / "capture.stderr"),
             "feature-learner": group.start(
                 "feature-learner", *common, "--n-traces", "0", "--epochs", str(config.epochs), "--space", config.space,
@@ -435,19 +437,13 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
                 raise ScenarioError(f"{name} did not come up within {config.start_timeout:.0f} s "
                                     f"(rc {p.popen.poll()}); see {p.stderr_path}")
         person.mark("services_up")
-        log(f"sim, capture, feature-learner and reward-learner are up ({time.perf_counter() - t_start:.1f} s)")
+        log(f"recorder, sim, capture, feature-learner and reward-learner are up ({time.perf_counter() - t_start:.1f} s)")
         person.play()
     except BaseException as exc:  # noqa: BLE001 - re-raised after the services are stopped
         error = exc
     finally:
         person.close()
-        for p in group.processes:
-            p.signal(signal.SIGINT)
-        for p in group.processes:
-            try:
-                codes[p.name] = p.wait(30)
-            except Exception:
-                codes[p.name] = p.kill()
+        codes.update(group.interrupt(30))
         group.close()
         viz.close()
         bus.close()

@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import signal
 import sys
 import time
 import uuid
@@ -114,8 +113,10 @@ def run_up(config: UpConfig) -> int:
             "--n-traces", str(config.traces), "--epochs", str(config.epochs), "--seed", str(config.seed),
             "--space", config.space]
         procs = {
+            "recorder": group.start("recorder", *common, "--rerun", "off", "--scenario", scenario.name,
+                                    stderr_path=logs / "recorder.stderr"),
             "sim": group.start("sim", *common, "--scene", scenario.sim_scene, "--viewer", "auto",
-                               stderr_path=logs / "sim.stderr"),
+                               "--wait-for", "recorder", stderr_path=logs / "sim.stderr"),
             "capture": group.start("capture", *common, "--no-auto", stderr_path=logs / "capture.stderr"),
             "feature-learner": group.start("feature-learner", *common, *learner_args,
                                            stderr_path=logs / "feature-learner.stderr"),
@@ -124,7 +125,7 @@ def run_up(config: UpConfig) -> int:
             if not bus.wait_for(name, config.start_timeout):
                 raise RuntimeError(f"{name} did not come up within {config.start_timeout:.0f} s "
                                    f"(rc {p.popen.poll()}); see {p.stderr_path}")
-        _say(f"sim, capture and feature-learner are up ({time.perf_counter() - t_start:.1f} s)")
+        _say(f"recorder, sim, capture and feature-learner are up ({time.perf_counter() - t_start:.1f} s)")
         for f in features:
             def on_trace(tt, f=f):
                 _say(f"taught {f} trace {tt.trace_id} (v0 {tt.v0:.2f}, vn {tt.vn:.2f}, "
@@ -150,14 +151,7 @@ def run_up(config: UpConfig) -> int:
         learned = {}
     finally:
         teacher.close()
-        for p in group.processes:
-            p.signal(signal.SIGINT)
-        codes = {}
-        for p in group.processes:
-            try:
-                codes[p.name] = p.wait(30)
-            except Exception:
-                codes[p.name] = p.kill()
+        codes = group.interrupt(30)
         group.close()
         viz.close()
         bus.close()
@@ -181,8 +175,9 @@ def summary(session_dir: Path, learned: dict[str, dict[str, Any]], seconds: floa
                      f"-> {session_dir / m['path']}")
     rrds = sorted(p.name for p in session_dir.glob("*.rrd"))
     traces = len(list((session_dir / "traces").glob("*.npz")))
-    lines.append(f"Recordings in {session_dir}/: {', '.join(rrds) or '(Rerun off)'}; {traces} traces in traces/; "
-                 f"logs/ and config.json")
+    lines.append(f"Recordings in {session_dir}/: session.mcap (every message), {', '.join(rrds) or '(Rerun off)'}; "
+                 f"{traces} traces in traces/; logs/ and config.json")
+    lines.append(f"Inspect the session with: ferl session info {session_dir.name} --recordings {session_dir.parent}")
     if rrds:
         lines.append(f"Open them with: rerun {session_dir}/*.rrd")
     return "\n".join(lines)
