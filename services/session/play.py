@@ -3,7 +3,11 @@
 Each recorded frame is rebuilt byte for byte (:func:`services.common.recording.frame`) and put on
 its key with the session chunk replaced (``ferl/<old>/sim/state`` -> ``ferl/<new>/sim/state``), in
 log-time order, at the recorded intervals divided by ``rate`` (0: as fast as the bus takes them),
-reliably (congestion control BLOCK: a replay loses nothing). By default only the session's inputs
+reliably (congestion control BLOCK: a replay loses nothing). zenoh-python runs each subscription's
+callbacks on a thread of its own, so a receiver with two subscriptions (capture: states and
+commands) sees messages of different keys in publish order only if they are not too close: play
+leaves ``switch_gap`` seconds of quiet before each message on another key than the one before
+(a command between two runs of states), which also holds at ``rate`` 0. By default only the session's inputs
 are played (:data:`DEFAULT_KEYS`: the sensor stream and what people sent to capture, the learners
 and the robot), so capture and the learners of the new session recompute their outputs from them.
 """
@@ -32,8 +36,12 @@ class PlayConfig:
     keys: tuple[str, ...] = DEFAULT_KEYS
     rate: float = 1.0
     """Speed factor over the recorded timing; 0 = as fast as possible."""
+    switch_gap: float = 0.1
+    """Seconds of quiet before a message on another key than the previous one (see the module docstring)."""
 
     def __post_init__(self) -> None:
+        if not self.switch_gap >= 0:
+            raise ValueError(f"--switch-gap: expected seconds >= 0, got {self.switch_gap!r}")
         if not self.rate >= 0:
             raise ValueError(f"--rate: expected a speed factor >= 0 (0: as fast as possible), got {self.rate!r}")
         for k in self.keys:
@@ -69,9 +77,13 @@ def play(rec: Recording, bus: Bus, config: PlayConfig, on_progress: Callable[[in
     t0_rec: int | None = None
     t0 = time.perf_counter()
     n = 0
+    previous = None
     entry: Entry
     for entry in rec.entries(topics):
         key = new_prefix + entry.topic[len(old_prefix):]
+        if previous is not None and key != previous and config.switch_gap > 0:
+            time.sleep(config.switch_gap)
+        previous = key
         pub = pubs.get(key)
         if pub is None:
             pub = pubs[key] = bus.zenoh.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,

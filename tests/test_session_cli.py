@@ -1,0 +1,222 @@
+"""``ferl session``: ls, info, play (a replay rebuilds the traces exactly), export, view, recover, bad files."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+import pytest
+
+from ferl.io.format import load_traces
+from ferl.sim import EEVelocity, JointVelocity
+from services.common import messages
+from services.common.bus import Bus, BusConfig, loopback_endpoint
+from services.common.testing import Collector, ServiceGroup, wait_until
+from services.session.reader import open_recording
+
+CAPTURE_ARGS = ("--feature", "table")
+
+
+def session_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.session", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+class Hub:
+    """The test process as the listening peer; services connect to it."""
+
+    def __init__(self, recordings: Path, session: str):
+        self.endpoint = loopback_endpoint()
+        self.recordings, self.session = recordings, session
+        self.bus = Bus(BusConfig(listen=(self.endpoint,)), session, "tester")
+        self.group = ServiceGroup()
+        self.common = ["--session", session, "--connect", self.endpoint, "--rerun", "off", "--recordings",
+                       str(recordings), "--status-period", "0.2"]
+
+    def start(self, name: str, *args: str, session: str | None = None):
+        common = list(self.common)
+        if session is not None:
+            common[1] = session
+        return self.group.start(name, *common, *args)
+
+    def close(self) -> None:
+        self.group.close()
+        self.bus.close()
+
+
+@pytest.fixture(scope="module")
+def original(tmp_path_factory):
+    """A recorded session: sim, capture and recorder; an automatic trace, then a recorded (explicit) one."""
+    root = tmp_path_factory.mktemp("recordings")
+    hub = Hub(root, f"orig{uuid.uuid4().hex[:6]}")
+    try:
+        traces, states, acks = Collector(), Collector(), Collector()
+        k = hub.bus.keys
+        hub.bus.subscribe(k.traces_pattern, "trace", traces)
+        hub.bus.subscribe(k.sim_state, "state", states)
+        hub.bus.subscribe(k.capture_ack, "trace-ack", acks)
+        hub.start("recorder", "--chunk-seconds", "0.2", "--scenario", "test")
+        hub.start("capture", *CAPTURE_ARGS)
+        for s in ("recorder", "capture"):
+            assert hub.bus.wait_for(s, 30)
+        hub.start("sim", "--rate", "100", "--wait-for", "capture", "--wait-for", "recorder")
+        assert hub.bus.wait_for("sim", 30)
+        assert wait_until(lambda: len(states) >= 50, 20)
+        hub.bus.put_encoded(k.sim_cmd, "command", messages.encode_command(EEVelocity(v=(0, 0, -0.1), duration=1.0), 1))
+        assert traces.wait(1, timeout=20)
+        hub.bus.put(k.capture_cmd, "capture-command", {"action": "record", "feature": "laptop", "v0": 0.8, "vn": 0.1, "id": 11})
+        assert wait_until(lambda: any(a.fields["event"] == "recording" for a in acks.messages), 10)
+        hub.bus.put_encoded(k.sim_cmd, "command", messages.encode_command(JointVelocity(np.array([0.3, 0, 0, 0, 0, 0, 0]), 1.0), 2))
+        assert wait_until(lambda: states.messages[-1].fields["cmd_id"] == 2, 10)
+        t_cmd = states.messages[-1].fields["sim_time"]
+        assert wait_until(lambda: states.messages[-1].fields["sim_time"] > t_cmd + 1.6, 20)
+        hub.bus.put(k.capture_cmd, "capture-command", {"action": "stop", "id": 12})
+        assert traces.wait(2, timeout=20)
+        hub.bus.zenoh.put(k.capture_cmd, b"not a ferl frame")  # quarantined, not lost
+        codes = hub.group.interrupt(30)
+        assert codes == {"recorder": 0, "capture": 0, "sim": 0}, codes
+        yield hub, root / hub.session
+    finally:
+        hub.close()
+
+
+def test_ls_lists_the_session_with_its_traces_and_recording(original):
+    hub, session_dir = original
+    r = session_cli("ls", "--recordings", str(hub.recordings))
+    assert r.returncode == 0, r.stderr
+    line = next(x for x in r.stdout.splitlines() if x.startswith(hub.session))
+    assert "table 1, laptop 1" in line and " test " in line and line.endswith(" ok")
+
+
+def test_info_shows_channels_counts_rates_gaps_schemas_and_services(original):
+    hub, session_dir = original
+    r = session_cli("info", hub.session, "--recordings", str(hub.recordings))
+    assert r.returncode == 0, r.stderr
+    rec = open_recording(session_dir / "session.mcap")
+    n_states = sum(1 for _ in rec.entries([f"ferl/{hub.session}/sim/state"]))
+    row = next(x for x in r.stdout.splitlines() if x.startswith(f"ferl/{hub.session}/sim/state "))
+    cols = row.split()
+    assert cols[1:4] == ["state", "1.0", str(n_states)] and abs(float(cols[4]) - 100.0) < 15 and cols[6:8] == ["0", "(0)"]
+    for text in ("complete", "capture/trace/0001-table", "capture/trace/0002-laptop", "recorder/quarantine",
+                 "schema versions: ", "state 1.0", "services:", "capture ", "--feature table"):
+        assert text in r.stdout, text
+
+
+def test_play_into_a_new_session_rebuilds_the_same_traces_exactly(original):
+    hub, session_dir = original
+    new = f"{hub.session}-replay"
+    recorder = hub.start("recorder", session=new)
+    capture = hub.start("capture", *CAPTURE_ARGS, session=new)
+    r = session_cli("play", hub.session, "--as", new, "--rate", "0", "--connect", hub.endpoint, "--wait-for", "capture",
+                    "--wait-for", "recorder", "--recordings", str(hub.recordings))
+    assert r.returncode == 0, r.stderr
+    assert "sim/state" in r.stdout and "capture/cmd" in r.stdout
+    replay_dir = hub.recordings / new
+    assert wait_until(lambda: len(list((replay_dir / "traces").glob("*.npz"))) >= 2, 30)
+    for p in (capture, recorder):
+        p.signal(2)
+        assert p.wait(30) == 0
+    before = {t.name: t for t in load_traces(session_dir / "traces")}
+    after = {t.name: t for t in load_traces(replay_dir / "traces")}
+    assert sorted(after) == sorted(before) == ["0001-table", "0002-laptop"]
+    for name, t in before.items():
+        u = after[name]
+        assert np.array_equal(u.states, t.states) and np.array_equal(u.timestamps, t.timestamps)
+        assert (u.feature, u.v0, u.vn) == (t.feature, t.v0, t.vn)
+        # (not recorded_samples: live, capture and the recorder may see a button press one state apart,
+        # which the trimming of the still ends makes irrelevant to the trace)
+        for key in ("source", "start_seq", "end_seq", "start_time", "end_time", "trimmed_samples", "sim"):
+            assert u.provenance[key] == t.provenance[key], key
+    # the replayed session is recorded too, and says where it came from
+    cfg = json.loads((replay_dir / "config.json").read_text())
+    assert cfg["services"]["session-play"]["source"] == hub.session
+    replayed = open_recording(replay_dir / "session.mcap")
+    original_frames = [e.frame() for e in open_recording(session_dir / "session.mcap").entries([f"ferl/{hub.session}/sim/state"])]
+    assert [e.frame() for e in replayed.entries([f"ferl/{new}/sim/state"])] == original_frames
+
+
+@pytest.mark.parametrize("fmt", ["parquet", "csv"])
+def test_export_writes_states_traces_and_events_tables(original, tmp_path, fmt):
+    hub, session_dir = original
+    r = session_cli("export", hub.session, "--format", fmt, "--out", str(tmp_path), "--recordings", str(hub.recordings))
+    assert r.returncode == 0, r.stderr
+    read = pq.read_table if fmt == "parquet" else pacsv.read_csv
+
+    def columns(table, names):
+        return np.column_stack([table.column(n).to_numpy() for n in names])
+
+    states = read(tmp_path / f"states.{fmt}")
+    rec = open_recording(session_dir / "session.mcap")
+    recorded = [e.record() for e in rec.entries([f"ferl/{hub.session}/sim/state"])]
+    assert states.num_rows == len(recorded)
+    assert states.column("seq").to_pylist() == [x["fields"]["seq"] for x in recorded]
+    assert np.array_equal(columns(states, [f"q_{j}" for j in range(7)]), [x["values"]["q"] for x in recorded])
+    traces = read(tmp_path / f"traces.{fmt}")
+    ids = np.array(traces.column("trace_id").to_pylist())
+    for t in load_traces(session_dir / "traces"):
+        rows = traces.filter(pa.array(ids == t.name))
+        assert rows.column("index").to_pylist() == list(range(30))
+        assert set(rows.column("feature").to_pylist()) == {t.feature} and set(rows.column("v0").to_pylist()) == {t.v0}
+        assert np.array_equal(columns(rows, [f"s_{j}" for j in range(97)]), t.states)
+    events = read(tmp_path / f"events.{fmt}")
+    assert {"capture-command", "trace-ack", "service-status", "recorder-quarantine"} <= set(events.column("schema").to_pylist())
+
+
+def test_view_writes_the_joint_angles_for_rerun_and_opens_everything(original):
+    hub, session_dir = original
+    r = session_cli("view", hub.session, "--dry-run", "--recordings", str(hub.recordings))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[1:3] == ["-m", "rerun"] and r.stdout.split()[-1] == str(session_dir / "session.mcap")
+    from services.common.rrd import read_session
+
+    rec = read_session(session_dir)
+    n_states = sum(1 for _ in open_recording(session_dir / "session.mcap").entries([f"ferl/{hub.session}/sim/state"]))
+    assert rec.count("mcap/state/q/joint_1", "Scalars:scalars") == n_states
+
+
+def test_missing_cut_and_foreign_files_exit_2_with_one_line_naming_the_problem(original, tmp_path):
+    hub, session_dir = original
+    data = (session_dir / "session.mcap").read_bytes()
+    (tmp_path / "cut").mkdir()
+    (tmp_path / "cut" / "session.mcap").write_bytes(data[: len(data) // 2])
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "session.mcap").write_bytes(b"PK\x03\x04 a zip file, not a recording")
+    (tmp_path / "ros").mkdir()
+    from mcap.writer import Writer
+
+    with open(tmp_path / "ros" / "session.mcap", "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="ros2", library="test")
+        w.finish()
+    for name, problem in (("nothing", "missing"), ("cut", "cut"), ("foreign", "foreign"), ("ros", "foreign")):
+        for command in ("info", "export"):
+            extra = ["--out", str(tmp_path / "out")] if command == "export" else []
+            r = session_cli(command, name, "--recordings", str(tmp_path), *extra)
+            assert r.returncode == 2, (name, command, r.stderr)
+            lines = r.stderr.strip().splitlines()
+            assert len(lines) == 1 and f": {problem}" in lines[0] and "Traceback" not in r.stderr, r.stderr
+    assert "ferl session recover cut" in session_cli("info", "cut", "--recordings", str(tmp_path)).stderr
+
+
+def test_recover_keeps_every_message_before_the_cut(original, tmp_path):
+    hub, session_dir = original
+    data = (session_dir / "session.mcap").read_bytes()
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "session.mcap").write_bytes(data[: int(len(data) * 0.7)])
+    readable = open_recording(tmp_path / "s" / "session.mcap", allow_cut=True)
+    kept = [(e.topic, e.log_time, e.data) for e in readable.entries()]
+    assert 0 < len(kept) < open_recording(session_dir / "session.mcap").message_count
+    r = session_cli("recover", "s", "--recordings", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    fixed = open_recording(tmp_path / "s" / "session.mcap")
+    assert fixed.complete and [(e.topic, e.log_time, e.data) for e in fixed.entries()] == kept
+    assert (tmp_path / "s" / "session.mcap.cut").stat().st_size == int(len(data) * 0.7)
+    shutil.rmtree(tmp_path / "s")
