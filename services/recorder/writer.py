@@ -208,8 +208,12 @@ def open_session_file(path: Path, session: str, config: WriterConfig, log: Any =
     writer = SessionWriter(path, session, config, attach=old is None)
     carried = 0
     if old is not None:
-        carried = copy_into(old, writer)
-        writer.flush()
+        try:
+            carried = copy_into(old, writer)
+            writer.flush()
+        except OSError:
+            writer.abandon()  # the .resume file stays: the next attempt copies it again
+            raise
         os.unlink(resume)
         if log is not None:
             log.info("resumed", path=str(path), messages=carried, complete=old.complete, cut_at=old.cut_at)

@@ -177,6 +177,10 @@ def _scan(path: Path, rec: Recording) -> None:
 def open_recording(path: str | Path, *, allow_cut: bool = False) -> Recording:
     """Open and check a session recording (see the module docstring)."""
     path = Path(path)
+    resume = path.with_name(path.name + ".resume")
+    if resume.exists() and not allow_cut:
+        raise RecordingError("cut", f"{path}: cut: the recorder stopped while carrying over {resume.name} (after a "
+                                    f"crash or a write error); `ferl session recover {path.parent.name}` keeps it")
     size, closed = _check_head(path)
     rec = Recording(path=path, profile="", library="", complete=closed, size=size)
     if closed:
@@ -233,10 +237,14 @@ def recover(path: str | Path) -> tuple[Path, int]:
     from ..recorder.writer import SessionWriter, WriterConfig
 
     path = Path(path)
+    resume = path.with_name(path.name + ".resume")
+    cut = path.with_name(path.name + ".cut")
+    if resume.exists():  # the recorder stopped while copying it: session.mcap holds only part of it
+        path.unlink(missing_ok=True)
+        os.replace(resume, path)
     rec = open_recording(path, allow_cut=True)
     if rec.complete:
         raise RecordingError("complete", f"{path}: nothing to recover: the file is complete")
-    cut = path.with_name(path.name + ".cut")
     os.replace(path, cut)
     rec.path = cut
     session = path.parent.name
