@@ -55,7 +55,7 @@ def test_traces_were_taught_by_teleoperation_and_captured_high_to_low(up_run):
 
 def test_every_service_stopped_cleanly(up_run):
     r, session = up_run
-    for service in ("sim", "capture", "feature-learner"):
+    for service in ("sim", "capture", "feature-learner", "recorder"):
         events = [json.loads(x) for x in (session / "logs" / f"{service}.jsonl").read_text().splitlines()]
         assert events[-1]["event"] == "stopped" and events[-1]["rc"] == 0, service
 
@@ -74,6 +74,37 @@ def test_the_session_recording_holds_arm_traces_fields_and_losses(up_run):
         assert rec.points(f"features/{f}/learned") == 10_000
         assert rec.points(f"features/{f}/ground_truth") == 10_000
         assert rec.count(f"training/{f}/loss", "Scalars:scalars") == 30
+
+
+def test_the_session_mcap_holds_every_message_and_a_replay_rebuilds_the_traces_exactly(up_run):
+    from services.common.bus import Bus, BusConfig, loopback_endpoint
+    from services.common.testing import ServiceGroup, wait_until
+    from services.session.reader import open_recording
+
+    r, session = up_run
+    rec = open_recording(session / "session.mcap")
+    topics = {rec.channels[c].topic: n for c, n in rec.counts().items()}
+    assert rec.complete and topics[f"ferl/{SESSION}/sim/state"] > 1000
+    assert len([t for t in topics if "/capture/trace/" in t]) == 6
+    assert {f"ferl/{SESSION}/feature/laptop/model", f"ferl/{SESSION}/feature/table/model"} <= set(topics)
+    assert {"capture", "sim", "feature-learner", "recorder"} <= set(rec.meta("ferl.services"))
+    new = f"{SESSION}-replay"
+    ep = loopback_endpoint()
+    with Bus(BusConfig(listen=(ep,)), new, "tester") as bus, ServiceGroup() as group:
+        common = ["--session", new, "--connect", ep, "--rerun", "off", "--recordings", str(session.parent)]
+        group.start("capture", *common, "--no-auto")
+        assert bus.wait_for("capture", 30)
+        play = subprocess.run([sys.executable, "-m", "services.session", "play", SESSION, "--as", new, "--rate", "0",
+                               "--connect", ep, "--wait-for", "capture", "--recordings", str(session.parent)],
+                              capture_output=True, text=True, timeout=300)
+        assert play.returncode == 0, play.stderr
+        assert wait_until(lambda: len(list((session.parent / new / "traces").glob("*.npz"))) == 6, 60)
+    before = {t.name: t for t in load_traces(session / "traces")}
+    after = {t.name: t for t in load_traces(session.parent / new / "traces")}
+    assert sorted(before) == sorted(after)
+    for name, t in before.items():
+        assert np.array_equal(after[name].states, t.states) and np.array_equal(after[name].timestamps, t.timestamps)
+        assert (after[name].feature, after[name].v0, after[name].vn) == (t.feature, t.v0, t.vn)
 
 
 def test_bad_options_are_a_clean_error():

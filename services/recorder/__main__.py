@@ -99,6 +99,8 @@ class WriterThread(threading.Thread):
         self.writer: SessionWriter | None = None
         self.error: str | None = None
         self._failures = 0
+        self.queue_high = 0
+        """Most frames seen waiting for the writer."""
 
     # --- file ----------------------------------------------------------------------------------
     def _open(self) -> bool:
@@ -168,6 +170,7 @@ class WriterThread(threading.Thread):
                         return  # still cannot write: what is queued is lost (logged above)
                 continue
             due = self.writer.due()
+            self.queue_high = max(self.queue_high, self.inbox.qsize())
             try:
                 item = self.inbox.get(timeout=0.25 if due is None else max(due, 0.0))
             except queue.Empty:
@@ -192,7 +195,8 @@ class WriterThread(threading.Thread):
             w = self.writer
             if w is not None:
                 self.ctx.info.update(messages=w.messages, chunks=w.chunks, quarantined=w.quarantined,
-                                     queued=self.inbox.qsize(), not_round_trip=w.not_round_trip)
+                                     queued=self.inbox.qsize(), queue_high=self.queue_high,
+                                     not_round_trip=w.not_round_trip)
 
 
 class Dropped:
@@ -242,7 +246,7 @@ def body(ctx: ServiceContext) -> int:
 
     ctx.info.update({"path": str(ctx.session_dir / R.FILE_NAME), "scenario": cfg.scenario,
                      "chunk_seconds": cfg.writer.chunk_seconds, "writing": "ok", "error": None, "messages": 0,
-                     "chunks": 0, "quarantined": 0, "queued": 0, "not_round_trip": 0})  # every key, before the writer runs
+                     "chunks": 0, "quarantined": 0, "queued": 0, "queue_high": 0, "not_round_trip": 0})  # every key, before the writer runs
     thread = WriterThread(ctx, inbox, dropped)
     thread.start()
     sub = bus.zenoh.declare_subscriber(f"{bus.keys.prefix}/**", on_sample)
