@@ -56,7 +56,7 @@ def _status(bus: Bus, service: str) -> dict:
 
 def state_seqs(path: Path) -> list[int]:
     rec = open_recording(path, allow_cut=True)
-    return [json.loads(e.data)["fields"]["seq"] for e in rec.entries() if e.schema == "state"]
+    return [e.record()["fields"]["seq"] for e in rec.entries() if e.schema == "state"]
 
 
 def run_rate(rate: float, seconds: float, root: Path, chunk: float) -> dict:

@@ -9,11 +9,11 @@ the frame's JSON header with the decoded arrays beside it, so tools that know MC
     {"schema": "state", "version": "1.0", "fields": {...}, "arrays": {"q": {"dtype": "<f8", "shape": [7],
      "offset": 0}, ...}, "values": {"q": [0.1, ...], ...}}
 
-Arrays of numbers become (nested) JSON lists; float64 survives because JSON numbers are written
-with Python's shortest round-trip repr, float32 because every float32 is a float64; ``|u1`` arrays
-(model files) become base64 strings. :func:`frame` rebuilds the original frame from such a record;
-the recorder checks that it equals the received bytes and, when it does not (a frame that our
-encoder would not have written), also stores ``"frame_base64"``, which :func:`frame` then returns.
+Arrays of numbers become (nested) JSON lists; float64 survives because the numbers are written in
+their shortest round-trip form, float32 because every float32 is a float64; ``|u1`` arrays (model
+files) become base64 strings. :func:`frame` rebuilds the original frame from such a record; the
+recorder checks that it equals the received bytes and, when it does not (a frame that our encoder
+would not have written), also stores ``"frame_base64"``, which :func:`frame` then returns.
 Log time = receive time at the recorder; publish time = the message's ``wall_time`` when it has one,
 else the zenoh timestamp, else the log time (nanoseconds since the epoch).
 """
@@ -27,6 +27,7 @@ import struct
 from typing import Any, Mapping
 
 import numpy as np
+import orjson
 
 from . import codec
 
@@ -72,19 +73,27 @@ def _pad(n: int) -> int:
     return (-n) % 8
 
 
-def record(msg: codec.Message, header: Mapping[str, Any]) -> dict[str, Any]:
-    """The JSON record of a decoded message (``header``: its frame header, as decoded)."""
-    values: dict[str, Any] = {}
-    for name, a in msg.arrays.items():
-        values[name] = base64.b64encode(a.tobytes()).decode() if a.dtype == np.uint8 else a.tolist()
-    return {"schema": header["schema"], "version": header["version"], "fields": header["fields"],
-            "arrays": header["arrays"], "values": values}
+def _values(msg: codec.Message) -> bytes:
+    arrays = {k: base64.b64encode(a.tobytes()).decode() if a.dtype.kind == "u" else a for k, a in msg.arrays.items()}
+    return orjson.dumps(arrays, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
-def header_of(payload: bytes) -> dict[str, Any]:
-    """The JSON header of a frame that :func:`codec.decode` accepted."""
+def record_bytes(msg: codec.Message, payload: bytes) -> bytes:
+    """The JSON record (MCAP message data) of a frame that :func:`codec.decode` turned into ``msg``:
+    the frame's header text itself, with ``values`` added (orjson writes the numbers: shortest
+    round-trip floats, 10x faster than ``json`` for a state)."""
     _, _, hlen = _PREFIX.unpack_from(payload)
-    return json.loads(payload[_PREFIX.size:_PREFIX.size + hlen])
+    text = payload[_PREFIX.size:_PREFIX.size + hlen].rstrip()
+    if text.endswith(b"}") and b'"values"' not in text and b'"frame_base64"' not in text:
+        return text[:-1] + b',"values":' + _values(msg) + b"}"
+    header = json.loads(text)  # a header our encoder would not write: rebuild the record from its parts
+    return encode({"schema": header["schema"], "version": header["version"], "fields": header["fields"],
+                   "arrays": header["arrays"], "values": orjson.loads(_values(msg))})
+
+
+def parse(data: bytes) -> dict[str, Any]:
+    """A JSON record back as a dict."""
+    return orjson.loads(data)
 
 
 def frame(rec: Mapping[str, Any]) -> bytes:
@@ -115,7 +124,7 @@ def frame(rec: Mapping[str, Any]) -> bytes:
 
 def encode(rec: Mapping[str, Any]) -> bytes:
     """The MCAP message data of a record (compact JSON)."""
-    return json.dumps(rec, separators=(",", ":"), allow_nan=False).encode()
+    return orjson.dumps(rec)
 
 
 def _rank(node: Mapping[str, Any]) -> int:

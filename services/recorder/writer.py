@@ -116,10 +116,9 @@ class SessionWriter:
                                             "frame_base64": base64.b64encode(payload).decode()}, log_ns)
             self.quarantined += 1
             return "quarantine"
-        header = R.header_of(payload)
-        rec = R.record(msg, header)
-        data = R.encode(rec)
-        if R.frame(json.loads(data)) != payload:  # the record alone would not replay this frame exactly
+        data = R.record_bytes(msg, payload)
+        if R.frame(R.parse(data)) != payload:  # the record alone would not replay this frame exactly
+            rec = R.parse(data)
             rec["frame_base64"] = base64.b64encode(payload).decode()
             data = R.encode(rec)
             self.not_round_trip += 1

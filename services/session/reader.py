@@ -9,7 +9,6 @@ with everything before the cut and a proper index, keeping the cut original besi
 
 from __future__ import annotations
 
-import json
 import os
 import struct
 import zlib
@@ -49,7 +48,7 @@ class Entry:
     data: bytes
 
     def record(self) -> dict[str, Any]:
-        return json.loads(self.data)
+        return R.parse(self.data)
 
     def frame(self) -> bytes:
         """The bus frame, byte for byte (for a bus channel)."""

@@ -156,7 +156,7 @@ def channel_infos(rec: Recording) -> list[ChannelInfo]:
         ci.last = e.log_time
         ci.messages += 1
         if e.schema == "state":
-            f = json.loads(e.data)["fields"]
+            f = R.parse(e.data)["fields"]
             prev = ci._prev_seq.get(f["instance"])
             if prev is not None and f["seq"] > prev + 1:
                 ci.seq_gaps += 1
