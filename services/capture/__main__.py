@@ -236,8 +236,11 @@ def body(ctx: ServiceContext) -> int:
         for segment in seg.push(messages.sample(msg)):
             finish(segment)
 
-    bus.subscribe(keys.sim_state, "state", on_state)
-    bus.subscribe(keys.capture_cmd, "capture-command", lambda msg, key: inbox.put(("cmd", msg)))
+    # one subscription for both, so a button press never overtakes states still queued (and replays
+    # of a recording, which send them faster than real time, give the same traces)
+    bus.subscribe_in_order(f"{keys.prefix}/*/*", {
+        keys.sim_state: ("state", on_state),
+        keys.capture_cmd: ("capture-command", lambda msg, key: inbox.put(("cmd", msg)))})
     bus.serve(keys.capture_traces, lambda key, params: store.reply(params))
     ctx.info.update({"traces": len(store), "dir": str(store.dir)})
     log.info("store", traces=len(store), dir=str(store.dir))

@@ -211,6 +211,27 @@ class Bus:
 
     def subscribe(self, key: str, schema: str | Iterable[str], callback: Callable[[Message, str], None]) -> Any:
         """Call ``callback(message, key)`` for each valid message on ``key``; reject the rest (counted)."""
+        sub = self.zenoh.declare_subscriber(key, self._decoding(schema, callback))
+        self._entities.append(sub)
+        return sub
+
+    def subscribe_in_order(self, pattern: str, routes: Mapping[str, tuple[str, Callable[[Message, str], None]]]) -> Any:
+        """One subscription on ``pattern`` for several keys ``{key: (schema, callback)}`` (others are
+        ignored undecoded), so that their callbacks run in arrival order: zenoh-python runs each
+        subscription's callbacks on a thread of its own, where a message of one key can overtake
+        queued messages of another."""
+        handlers = {k: self._decoding(schema, cb) for k, (schema, cb) in routes.items()}
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            handler = handlers.get(str(sample.key_expr))
+            if handler is not None:
+                handler(sample)
+
+        sub = self.zenoh.declare_subscriber(pattern, on_sample)
+        self._entities.append(sub)
+        return sub
+
+    def _decoding(self, schema: str | Iterable[str], callback: Callable[[Message, str], None]) -> Callable[[zenoh.Sample], None]:
         expect = schema if isinstance(schema, str) else tuple(schema)
         label = expect if isinstance(expect, str) else "|".join(expect)
 
@@ -229,9 +250,7 @@ class Bus:
                 self.log.error("handler-error", key=k, schema=label, error=f"{type(exc).__name__}: {exc}",
                                traceback=traceback.format_exc(limit=5))
 
-        sub = self.zenoh.declare_subscriber(key, on_sample)
-        self._entities.append(sub)
-        return sub
+        return on_sample
 
     def serve(self, key: str, handler: Callable[[str, dict[str, str]], Iterable[bytes]]) -> Any:
         """A queryable on ``key``: ``handler(key, parameters)`` yields encoded replies (any number)."""
