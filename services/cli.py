@@ -13,6 +13,7 @@ SERVICES = {
     "feature-learner": "feature_learner",
     "reward-learner": "reward_learner",
     "teacher": "teacher",
+    "recorder": "recorder",
 }
 """``ferl serve NAME``: service name -> sub-package of this package with a ``__main__``."""
 
