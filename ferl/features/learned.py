@@ -17,16 +17,16 @@ Outputs are normalised by the min / max of the network over its training states,
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from safetensors.torch import load, save
 
 from ferl.features.network import FeatureNet
+from ferl.fileio import safetensors_metadata, write_atomic
 from ferl.features.spaces import input_space
 from ferl.state import STATE_DIM
 
@@ -142,31 +142,14 @@ class LearnedFeature:
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write one self-contained safetensors file, durably (temp file, fsync, rename)."""
-        from safetensors.torch import save
-
-        path = Path(path)
+        """Write one self-contained safetensors file, durably (:func:`ferl.fileio.write_atomic`)."""
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.net.state_dict().items()}
         meta = {"format": SCHEMA, "schema_version": SCHEMA_VERSION, "model": json.dumps(self._model_meta())}
-        data = save(tensors, metadata=meta)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return write_atomic(path, save(tensors, metadata=meta))
 
     @classmethod
     def load(cls, path: str | Path) -> "LearnedFeature":
         """Read a file written by :meth:`save`; raises :class:`BadModel` naming the file and problem."""
-        from safetensors.torch import load
-
         path = Path(path)
         try:
             data = path.read_bytes()
@@ -174,22 +157,7 @@ class LearnedFeature:
             raise BadModel(f"{path}: no such file") from None
         except OSError as exc:
             raise BadModel(f"{path}: cannot be read ({exc})") from None
-        if len(data) < 8:
-            raise BadModel(f"{path}: truncated or not a learned-feature file ({len(data)} bytes)")
-        n = int.from_bytes(data[:8], "little")
-        if n > len(data) - 8:
-            raise BadModel(f"{path}: truncated or not a learned-feature file (header of {n} bytes, file of {len(data)})")
-        try:
-            header = json.loads(data[8 : 8 + n].decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError):
-            raise BadModel(f"{path}: not a learned-feature file (no safetensors header)") from None
-        meta = header.get("__metadata__") if isinstance(header, dict) else None
-        if not isinstance(meta, dict) or meta.get("format") != SCHEMA:
-            got = meta.get("format") if isinstance(meta, dict) else None
-            raise BadModel(f"{path}: format is {got!r}, expected {SCHEMA!r} (not a learned-feature file)")
-        version = str(meta.get("schema_version", ""))
-        if version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
-            raise BadModel(f"{path}: schema_version {version!r} is not supported (this reader: {SCHEMA_VERSION})")
+        meta = safetensors_metadata(data, path, SCHEMA, SCHEMA_VERSION, "learned-feature file", BadModel)
         try:
             m = json.loads(meta["model"])
             net = FeatureNet(int(m["input_dim"]), tuple(int(h) for h in m["hidden"]), bool(m.get("standardise", False)))

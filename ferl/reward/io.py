@@ -19,15 +19,17 @@ Ground-truth features are stored by name. :func:`load_reward` returns a :class:`
 from __future__ import annotations
 
 import json
-import math
-import os
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from safetensors.torch import load, save
 
+from ferl.features.learned import BadModel, LearnedFeature
+from ferl.fileio import safetensors_metadata, write_atomic
+from ferl.jsonable import jsonable
 from ferl.reward.deep_maxent import DeepReward, RewardNet
 from ferl.reward.linear import GroundTruthFeature, LinearReward
 
@@ -39,27 +41,9 @@ class BadReward(ValueError):
     """A reward file is missing, truncated, of another schema version, or malformed."""
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else str(x)
-    if isinstance(x, (str, int, bool)) or x is None:
-        return x
-    return str(x)
-
-
 def _feature_entry(feature: Any, i: int, tensors: dict[str, torch.Tensor]) -> dict[str, Any]:
     if isinstance(feature, GroundTruthFeature):
         return {"type": "ground_truth", "name": feature.name}
-    from ferl.features.learned import LearnedFeature
-
     if isinstance(feature, LearnedFeature):
         with tempfile.TemporaryDirectory() as tmp:
             data = feature.save(Path(tmp) / "feature.safetensors").read_bytes()
@@ -74,8 +58,6 @@ def _load_feature(entry: dict[str, Any], tensors: dict[str, torch.Tensor], path:
     if kind == "ground_truth":
         return GroundTruthFeature(str(entry["name"]))
     if kind == "learned":
-        from ferl.features.learned import BadModel, LearnedFeature
-
         key = str(entry["tensor"])
         if key not in tensors:
             raise BadReward(f"{path}: missing tensor {key!r} of a learned feature")
@@ -91,8 +73,6 @@ def _load_feature(entry: dict[str, Any], tensors: dict[str, torch.Tensor], path:
 
 def save_reward(path: str | Path, reward: LinearReward | DeepReward) -> Path:
     """Write ``reward`` to one safetensors file (see the module docstring); returns the path."""
-    from safetensors.torch import save
-
     path = Path(path)
     tensors: dict[str, torch.Tensor] = {}
     if isinstance(reward, LinearReward):
@@ -108,27 +88,13 @@ def save_reward(path: str | Path, reward: LinearReward | DeepReward) -> Path:
     else:
         raise BadReward(f"reward: expected a LinearReward or DeepReward, got {type(reward).__name__}")
     desc["objects"] = np.asarray(reward.objects, dtype=np.float64).tolist()
-    desc["info"] = _jsonable(reward.info)
+    desc["info"] = jsonable(reward.info)
     meta = {"format": FORMAT, "schema_version": SCHEMA_VERSION, "reward": json.dumps(desc)}
-    data = save(tensors, metadata=meta)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomic(path, save(tensors, metadata=meta))
 
 
 def load_reward(path: str | Path) -> LinearReward | DeepReward:
     """Read a file written by :func:`save_reward`; raises :class:`BadReward` naming the file and problem."""
-    from safetensors.torch import load
-
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -136,22 +102,7 @@ def load_reward(path: str | Path) -> LinearReward | DeepReward:
         raise FileNotFoundError(f"reward: no such file {str(path)!r}") from None
     except IsADirectoryError:
         raise BadReward(f"{path}: is a directory, not a reward file") from None
-    if len(data) < 8:
-        raise BadReward(f"{path}: truncated or not a reward file ({len(data)} bytes)")
-    n = int.from_bytes(data[:8], "little")
-    if n > len(data) - 8:
-        raise BadReward(f"{path}: truncated or not a reward file (header of {n} bytes, file of {len(data)})")
-    try:
-        header = json.loads(data[8:8 + n].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise BadReward(f"{path}: not a reward file (no safetensors header)") from None
-    meta = header.get("__metadata__") if isinstance(header, dict) else None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        got = meta.get("format") if isinstance(meta, dict) else None
-        raise BadReward(f"{path}: format is {got!r}, expected {FORMAT!r} (not a reward file)")
-    version = str(meta.get("schema_version", ""))
-    if version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
-        raise BadReward(f"{path}: schema_version {version!r} is not supported (this reader: {SCHEMA_VERSION})")
+    meta = safetensors_metadata(data, path, FORMAT, SCHEMA_VERSION, "reward file", BadReward)
     try:
         tensors = load(data)
     except Exception as exc:  # safetensors raises its own error type

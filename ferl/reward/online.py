@@ -58,6 +58,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
+from ferl.jsonable import jsonable
 from ferl.planning import Plan, PlannerConfig, plan
 from ferl.planning.states import fk_fast, make_states
 from ferl.reward.linear import LinearReward
@@ -367,19 +368,6 @@ class Decision:
     def to_dict(self) -> dict[str, Any]:
         return {"confidence": dict(zip(self.names, map(float, self.confidence))), "epsilon": self.epsilon,
                 "missing": self.missing, "best": self.best}
-
-
-def jsonable(value: Any) -> Any:
-    """``value`` with numpy arrays and scalars turned into lists and floats (for JSON logs)."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    return value
 
 
 # ---------------------------------------------------------------------------------------------

@@ -25,13 +25,14 @@ import os
 import signal
 import socket
 import sys
-import tempfile
 import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 from typing import Any, Callable
+
+from ferl.fileio import write_atomic
 
 from . import codec
 from .bus import Bus, BusConfig, BusError, Counters
@@ -151,13 +152,7 @@ def write_session_config(session_dir: Path, service: str, config: dict[str, Any]
 
         data["trace_format_version"] = TRACE_FORMAT_VERSION
         data.setdefault("services", {})[service] = _jsonable(config)
-        fd, tmp = tempfile.mkstemp(dir=session_dir, prefix=".config.", suffix=".tmp")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2, sort_keys=True)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
+        write_atomic(path, json.dumps(data, indent=2, sort_keys=True).encode(), mode=0o644)
     return path
 
 

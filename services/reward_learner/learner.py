@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import os
 import queue
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -36,6 +35,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ferl.fileio import write_atomic
 from ferl.planning import plan as plan_trajectories
 from ferl.reward.online import InvalidCorrection, OnlineFERL, deform, jsonable
 from ferl.sim.commands import Command, ExecuteTrajectory, JointTarget, Reset, Stop
@@ -246,12 +246,7 @@ class RewardLearner:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         doc = {"service": SERVICE, "session": self.ctx.options.session, "config": jsonable(self.cfg.to_dict()),
                "records": self.records}
-        fd, tmp = tempfile.mkstemp(dir=self.out_dir, prefix=".online.", suffix=".tmp")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(doc, fh, indent=1, default=str)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, self.out_dir / "online.json")
+        write_atomic(self.out_dir / "online.json", json.dumps(doc, indent=1, default=str).encode())
 
     # --- Alg. 3 -----------------------------------------------------------------------------------
     def _new_driver(self, objects: np.ndarray) -> OnlineFERL:
