@@ -41,7 +41,9 @@ from ferl.features.learned import LearnedFeature  # noqa: E402
 from ferl.features.loss import naive_tuple_loss  # noqa: E402
 from ferl.features.network import make_net  # noqa: E402
 from ferl.features.pairs import TupleDataset  # noqa: E402
-from ferl.features.training import _INIT, _SHUFFLE, TrainConfig, derive_seed, flush_denormals, learn_feature  # noqa: E402
+from ferl.features.engine import flush_denormals  # noqa: E402
+from ferl.features.training import TrainConfig, learn_feature  # noqa: E402
+from ferl.seeding import Learning, derive_seed  # noqa: E402
 from ferl.io.dataset import read_dataset_traces  # noqa: E402
 from ferl.state import SUBSPACES  # noqa: E402
 from ferl.world.sampling import test_states  # noqa: E402
@@ -59,10 +61,10 @@ def train_reference(data: TupleDataset, cfg: TrainConfig, seed: int, epochs: int
     """The reference's steps (network evaluated per tuple element); returns the model and its step count."""
     sub = SUBSPACES[cfg.space]
     X = torch.from_numpy(sub(data.states)).float()
-    net = make_net(sub.dim, cfg.hidden, derive_seed(seed, _INIT))
+    net = make_net(sub.dim, cfg.hidden, derive_seed(seed, Learning.INIT))
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    rng = np.random.default_rng(derive_seed(seed, _SHUFFLE))
+    rng = np.random.default_rng(derive_seed(seed, Learning.SHUFFLE))
     tuples, is_eq, offs = data.tuples, data.is_equivalence, data.offsets
     steps = 0
     for _ in range(epochs):

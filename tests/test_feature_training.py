@@ -13,7 +13,8 @@ from ferl.features.ground_truth import ground_truth
 from ferl.features.pairs import TupleDataset
 from ferl.features.subspace import select_subspace
 from ferl.features.traces import FeatureTrace, InvalidTrace
-from ferl.features.training import TrainConfig, learn_feature, plan_epoch
+from ferl.features.engine import FusedAdam, plan_epoch
+from ferl.features.training import TrainConfig, learn_feature
 from ferl.state import make_states
 from ferl.world.sampling import sample_within_limits, test_states
 from ferl.world.scene import DEFAULT_SCENE
@@ -51,12 +52,10 @@ def test_fast_trainer_takes_the_same_steps_as_autograd_with_torch_adam():
 
 @pytest.mark.parametrize("kernel", ["fused", "numpy"])
 def test_flat_adam_equals_torch_adam(kernel):
-    from ferl.features.training import _FusedAdam
-
     rng = np.random.default_rng(0)
     theta = rng.normal(size=300).astype(np.float32)
     grad = np.zeros_like(theta)
-    ours = _FusedAdam(theta, grad, lr=1e-3, weight_decay=1e-3)
+    ours = FusedAdam(theta, grad, lr=1e-3, weight_decay=1e-3)
     if kernel == "numpy":
         ours._fused = None  # the fallback for a torch without the fused kernel
     p = torch.nn.Parameter(torch.from_numpy(theta.copy()))
@@ -88,11 +87,11 @@ def test_epoch_plan_reconstructs_every_batch_of_the_permutation():
 
 
 def test_planning_an_epoch_in_chunks_takes_exactly_the_same_steps(monkeypatch):
-    import ferl.features.training as training
+    import ferl.features.engine as engine
 
     traces = synthetic_traces(3, 10)
     whole = learn_feature(traces, "table", TINY, seed=4)
-    monkeypatch.setattr(training, "CHUNK_BATCHES", 2)  # 64-tuple chunks instead of 1024 batches
+    monkeypatch.setattr(engine, "CHUNK_BATCHES", 2)  # 64-tuple chunks instead of 1024 batches
     chunked = learn_feature(traces, "table", TINY, seed=4)
     assert all(torch.equal(v, _weights(chunked)[k]) for k, v in _weights(whole).items())
     assert chunked.history == whole.history

@@ -375,10 +375,10 @@ def untrained_feature(traces: Sequence[FeatureTrace], feature: str, space: str, 
     from ferl.features.learned import LearnedFeature
     from ferl.features.network import make_net
     from ferl.features.spaces import input_space
-    from ferl.features.training import _INIT, derive_seed
+    from ferl.seeding import Learning, derive_seed
 
     sp = input_space(space)
-    net = make_net(sp.dim, tuple(config.hidden), derive_seed(seed, _INIT))
+    net = make_net(sp.dim, tuple(config.hidden), derive_seed(seed, Learning.INIT))
     states = np.concatenate([t.states for t in traces])
     lf = LearnedFeature(net=net, space=space, indices=sp.indices or (), normaliser=(0.0, 1.0), feature=feature, seed=seed)
     raw = lf.predict(states)

@@ -35,7 +35,8 @@ import numpy as np
 from ferl.features.traces import FeatureTrace, InvalidTrace
 
 
-def _check_traces(traces: Sequence[FeatureTrace]) -> list[FeatureTrace]:
+def as_trace_list(traces: Sequence[FeatureTrace]) -> list[FeatureTrace]:
+    """``traces`` as a non-empty list of :class:`FeatureTrace`; raises InvalidTrace naming the problem."""
     if isinstance(traces, FeatureTrace):
         raise InvalidTrace("traces: expected a list of FeatureTrace, got a single FeatureTrace")
     try:
@@ -52,7 +53,7 @@ def _check_traces(traces: Sequence[FeatureTrace]) -> list[FeatureTrace]:
 
 def unique_states(traces: Sequence[FeatureTrace]) -> tuple[np.ndarray, list[np.ndarray]]:
     """Unique states (u, 97) of the concatenated traces and, per trace, the index of each of its states."""
-    traces = _check_traces(traces)
+    traces = as_trace_list(traces)
     cat = np.concatenate([t.states for t in traces])
     _, first, inverse = np.unique(cat, axis=0, return_index=True, return_inverse=True)
     order = np.argsort(first, kind="stable")  # unique rows in order of first occurrence
@@ -67,17 +68,18 @@ def unique_states(traces: Sequence[FeatureTrace]) -> tuple[np.ndarray, list[np.n
 def ordered_pairs(traces: Sequence[FeatureTrace]) -> np.ndarray:
     """(m, 2) int64 in-trace pairs (earlier = higher, later = lower), ``m = sum_k C(n_k, 2)`` over
     the traces that are not level (``v0 == vn`` traces give none)."""
-    traces = _check_traces(traces)
+    traces = as_trace_list(traces)
     _, per_trace = unique_states(traces)
-    return _ordered(per_trace, _level(traces))
+    return ordered_index_pairs(per_trace, level_traces(traces))
 
 
-def _level(traces: Sequence[FeatureTrace]) -> list[bool]:
+def level_traces(traces: Sequence[FeatureTrace]) -> list[bool]:
     """Per trace: its relative values say the feature is constant along it (``v0 == vn``)."""
     return [t.v0 == t.vn for t in traces]
 
 
-def _ordered(per_trace: list[np.ndarray], level: Sequence[bool] | None = None) -> np.ndarray:
+def ordered_index_pairs(per_trace: list[np.ndarray], level: Sequence[bool] | None = None) -> np.ndarray:
+    """(m, 2) in-trace pairs of state indices (earlier, later) of every trace not marked ``level``."""
     out = [np.zeros((0, 2), np.int64)]
     for k, idx in enumerate(per_trace):
         if level is not None and level[k]:
@@ -110,7 +112,7 @@ def equivalence_offsets(traces: Sequence[FeatureTrace]) -> np.ndarray:
     The altered value of an element is ``phi(s) + c * phi_range``: ``c = 1 - v0`` of the state's
     own trace for a start state, ``c = -vn`` of its own trace for an end state.
     """
-    traces = _check_traces(traces)
+    traces = as_trace_list(traces)
     pairs = _trace_pairs(len(traces))
     starts = [(1.0 - traces[a].v0, 1.0 - traces[b].v0) for a, b in pairs]
     ends = [(-traces[a].vn, -traces[b].vn) for a, b in pairs]
@@ -142,11 +144,11 @@ class TupleDataset:
     def from_traces(cls, traces: Sequence[FeatureTrace], equiv_repeat: int = 5) -> "TupleDataset":
         if not isinstance(equiv_repeat, (int, np.integer)) or equiv_repeat < 1:
             raise ValueError(f"equiv_repeat: expected a positive integer, got {equiv_repeat!r}")
-        traces = _check_traces(traces)
+        traces = as_trace_list(traces)
         states, per_trace = unique_states(traces)
         eq = _equivalence(per_trace)
         off = equivalence_offsets(traces)
-        ordered = _ordered(per_trace, _level(traces))
+        ordered = ordered_index_pairs(per_trace, level_traces(traces))
         if len(ordered) + len(eq) == 0:
             raise NoTuples(f"traces: {traces[0].name!r} alone is level (v0 == vn = {traces[0].v0}) and gives "
                                "no training tuples; add traces")

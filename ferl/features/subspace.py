@@ -30,19 +30,11 @@ import numpy as np
 import torch
 
 from ferl.features.loss import loss_equiv, loss_ord, total_loss
-from ferl.features.pairs import TupleDataset, _level, _ordered, equivalence_offsets
+from ferl.features.pairs import TupleDataset, level_traces, ordered_index_pairs, equivalence_offsets
 from ferl.features.traces import FeatureTrace, InvalidTrace
-from ferl.features.training import (
-    _INIT,
-    _SHUFFLE,
-    _SPLIT,
-    Progress,
-    TrainConfig,
-    _Run,
-    derive_seed,
-    new_run,
-)
+from ferl.features.engine import Progress, Run, TrainConfig, new_run
 from ferl.features.spaces import space_names
+from ferl.seeding import Learning, derive_seed
 
 
 @dataclass(frozen=True)
@@ -105,7 +97,7 @@ def informative_split(traces: Sequence[FeatureTrace], test: Sequence[int]) -> li
 
 def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainConfig(), seed: int = 0,
                     candidates: Sequence[str] | None = None, progress: Progress | None = None,
-                    data: TupleDataset | None = None) -> tuple[HeuristicResult, _Run]:
+                    data: TupleDataset | None = None) -> tuple[HeuristicResult, Run]:
     """Run the heuristic; returns its record and the chosen candidate's training state (to continue)."""
     traces = list(traces)
     candidates = tuple(config.heuristic_candidates if candidates is None else candidates)
@@ -118,16 +110,16 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
     if n == 1:
         train_tr, test_tr = _interleave(traces[0])
         train_traces, split = [train_tr], "interleaved"
-        test_ordered = _ordered([data.trace_states[0][1::2]], _level(traces))
+        test_ordered = ordered_index_pairs([data.trace_states[0][1::2]], level_traces(traces))
         test_eq = np.zeros((0, 2), np.int64)
         test_off = np.zeros((0, 2))
         test_names = (test_tr.name,)
     else:
-        rng = np.random.default_rng(derive_seed(seed, _SPLIT))
+        rng = np.random.default_rng(derive_seed(seed, Learning.SPLIT))
         test = informative_split(traces, rng.choice(n, size=n // 2, replace=False).tolist())
         train = [i for i in range(n) if i not in test]
         train_traces, split = [traces[i] for i in train], "traces"
-        test_ordered = _ordered([data.trace_states[i] for i in test], [_level(traces)[i] for i in test])
+        test_ordered = ordered_index_pairs([data.trace_states[i] for i in test], [level_traces(traces)[i] for i in test])
         combos = list(itertools.combinations(range(n), 2))
         keep = np.array([a in test or b in test for a, b in combos] * 2, dtype=bool)
         eq = np.asarray([(data.trace_states[a][0], data.trace_states[b][0]) for a, b in combos]
@@ -141,7 +133,7 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
 
     losses, train_losses, ord_losses, eq_losses, runs = {}, {}, {}, {}, {}
     for ci, cand in enumerate(candidates):
-        run = new_run(cand, data.states, config, derive_seed(seed, _INIT, 1 + ci), derive_seed(seed, _SHUFFLE, 1 + ci))
+        run = new_run(cand, data.states, config, derive_seed(seed, Learning.INIT, 1 + ci), derive_seed(seed, Learning.SHUFFLE, 1 + ci))
         run.train(train_data, config.heuristic_epochs, "heuristic", cand, progress, state_rows=rows)
         values = torch.from_numpy(run.values())
         value_range = float(values.max() - values.min())

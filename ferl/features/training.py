@@ -27,475 +27,41 @@ batches of ``batch_size`` = 32 tuples (the last batch may be smaller); each batc
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import math
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
+from ferl.features.engine import (
+    SPACES,
+    Progress,
+    TrainConfig,
+    flush_denormals,
+    new_run,
+    new_run_on,
+    one_torch_thread,
+)
 from ferl.features.learned import LearnedFeature
-from ferl.features.network import LEAKY_SLOPE, FeatureNet, make_net
-from ferl.features.pairs import TupleDataset, _check_traces
+from ferl.features.network import FeatureNet
+from ferl.features.pairs import TupleDataset, as_trace_list
+from ferl.features.spaces import input_space
+from ferl.features.subspace import select_subspace
 from ferl.features.traces import FeatureTrace, InvalidTrace
-from ferl.features.spaces import input_space, space_names
-from ferl.state import HEURISTIC_SPLIT
+from ferl.seeding import Learning, derive_seed
 
-SPACES = space_names() + ("auto",)
-"""Names ``learn_feature`` takes: the paper's subspaces, the object-relative spaces of
-:mod:`ferl.features.spaces`, and ``auto`` (the heuristic of App. B.3)."""
-TRAINERS = ("fast", "torch")
-CHUNK_BATCHES = 1024
-"""Batches planned at a time (memory of a plan ~ CHUNK_BATCHES x (unique states + 8 kB))."""
-Progress = Callable[[dict], None]
-
-# purposes of derived seeds (SeedSequence spawn keys)
-_INIT, _SHUFFLE, _SPLIT = 0, 1, 2
+__all__ = ["SPACES", "Fit", "TrainConfig", "check_traces", "fit_inputs", "learn_feature"]
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """Hyper-parameters of feature learning (App. C.1 defaults)."""
-
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer sizes (paper: 2 x 64; the reference config: 3 x 128)."""
-    epochs: int = 100
-    """Epochs K over all tuples."""
-    batch_size: int = 32
-    """Tuples per Adam step."""
-    lr: float = 1e-3
-    weight_decay: float = 1e-3
-    """L2 weight decay added to the gradient (torch ``Adam(weight_decay=...)``)."""
-    equiv_repeat: int = 5
-    """Copies of each equivalence tuple in the dataset (data augmentation, App. C.1)."""
-    lam: float = 10.0
-    """lambda of Eq. 6 (paper 10; see the module docstring for the reference's 11)."""
-    space: str = "36d"
-    """Input space (a ``ferl.state.SUBSPACES`` subspace or an object-relative space of
-    :mod:`ferl.features.spaces`) or ``"auto"`` for the heuristic of App. B.3."""
-    normalise_every_epoch: bool = True
-    """Track the min/max normaliser every epoch (paper); False: once, from the initial network."""
-    heuristic_epochs: int = 10
-    """Epochs per candidate subspace in the heuristic."""
-    heuristic_candidates: tuple[str, ...] = HEURISTIC_SPLIT
-    """Candidate subspaces of the heuristic (paper: the 9-D orientation and 27-D position halves of 36d)."""
-    standardise_inputs: bool = False
-    """Standardise network inputs with the training states' mean / std (not in the paper). Measured on
-    10 real traces (36d, 3 seeds): MSE_norm laptop 0.018 -> 0.009, proxemics 0.40 -> 0.32, coffee
-    0.05 -> 0.40; hence off by default."""
-    trainer: str = "fast"
-    """``"fast"`` (NumPy kernel + fused Adam) or ``"torch"`` (autograd; same steps)."""
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden", tuple(self.hidden))
-        object.__setattr__(self, "heuristic_candidates", tuple(self.heuristic_candidates))
-        if not self.hidden or not all(isinstance(h, int) and h > 0 for h in self.hidden):
-            raise ValueError(f"hidden: expected positive layer sizes, got {self.hidden!r}")
-        for f in ("epochs", "batch_size", "equiv_repeat"):
-            v = getattr(self, f)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"{f}: expected a positive integer, got {v!r}")
-        if not isinstance(self.heuristic_epochs, int) or self.heuristic_epochs < 1:
-            raise ValueError(f"heuristic_epochs: expected a positive integer, got {self.heuristic_epochs!r}")
-        for f in ("lr", "weight_decay", "lam"):
-            v = getattr(self, f)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (f == "lr" and v == 0):
-                raise ValueError(f"{f}: expected a finite non-negative number{' > 0' if f == 'lr' else ''}, got {v!r}")
-        if self.space not in SPACES:
-            raise ValueError(f"space: expected one of {SPACES}, got {self.space!r}")
-        if len(self.heuristic_candidates) < 2 or any(c not in SPACES[:-1] for c in self.heuristic_candidates):
-            raise ValueError(f"heuristic_candidates: expected 2+ names from {SPACES[:-1]}, got {self.heuristic_candidates!r}")
-        if self.trainer not in TRAINERS:
-            raise ValueError(f"trainer: expected one of {TRAINERS}, got {self.trainer!r}")
-
-
-def derive_seed(seed: int, purpose: int, index: int = 0) -> int:
-    """An independent 63-bit seed for (``seed``, purpose, index)."""
-    return int(np.random.SeedSequence(seed, spawn_key=(purpose, index)).generate_state(2, np.uint64)[0] >> np.uint64(1))
-
-
-# ---------------------------------------------------------------------------------------------
-# Batch plans: per epoch, everything a step needs, computed vectorised.
-# ---------------------------------------------------------------------------------------------
-@dataclass
-class EpochPlan:
-    """The batches of one epoch: unique states per batch and how tuples index them."""
-
-    starts: np.ndarray
-    """(nb + 1,) offsets into ``unique``: batch b uses ``unique[starts[b]:starts[b+1]]``."""
-    unique: np.ndarray
-    """Concatenated unique state indices of every batch."""
-    ia: np.ndarray
-    """(nb, B) local index (into the batch's unique states) of each tuple's first element."""
-    ib: np.ndarray
-    valid: np.ndarray
-    """(nb, B) bool: a real tuple (False for the padding of the last batch)."""
-    is_eq: np.ndarray
-    """(nb, B) bool equivalence tuple."""
-    offdiff: np.ndarray
-    """(nb, B) ``c_a - c_b`` relative-value coefficients (times the range gives the logit shift)."""
-    count: np.ndarray
-    """(nb,) tuples per batch."""
-
-    @property
-    def n_batches(self) -> int:
-        return len(self.count)
-
-
-def plan_epoch(data: TupleDataset, perm: np.ndarray, batch_size: int) -> EpochPlan:
-    """Cut the permuted tuples into batches and find each batch's unique states (no Python loop).
-
-    A (batches x states) presence bitmap gives each batch's unique states in ascending order and,
-    through its running count, the local index of every tuple element.
-    """
-    tuples = data.tuples
-    n, u = len(perm), len(data.states)
-    nb = -(-n // batch_size)
-    flat = np.zeros(nb * batch_size, bool)
-    flat[:n] = True
-    valid = flat.reshape(nb, batch_size)
-    ids = tuples[perm]  # (n, 2)
-    batch = np.arange(n) // batch_size
-    keys = batch[:, None] * u + ids  # (n, 2) positions in the bitmap
-    present = np.zeros(nb * u, bool)
-    present[keys.reshape(-1)] = True
-    where = np.flatnonzero(present)
-    unique = where % u
-    position = np.empty(nb * u, np.int64)
-    position[where] = np.arange(len(where))  # index of each present (batch, state) in ``unique``
-    starts = np.zeros(nb + 1, np.int64)
-    np.cumsum(present.reshape(nb, u).sum(1), out=starts[1:])
-    local = position[keys] - starts[batch][:, None]
-
-    def full(x, fill, dtype):
-        out = np.full(nb * batch_size, fill, dtype=dtype)
-        out[:n] = x
-        return out.reshape(nb, batch_size)
-
-    offs = data.offsets[perm]
-    return EpochPlan(
-        starts=starts,
-        unique=unique,
-        ia=full(local[:, 0], 0, np.int64),
-        ib=full(local[:, 1], 0, np.int64),
-        valid=valid,
-        is_eq=full(data.is_equivalence[perm], False, bool),
-        offdiff=full(offs[:, 0] - offs[:, 1], 0.0, np.float64),
-        count=np.minimum(batch_size, n - np.arange(nb) * batch_size),
-    )
-
-
-def tuple_losses(d: np.ndarray, is_eq: np.ndarray, lam: float) -> np.ndarray:
-    """Per-tuple loss of Eq. 6 from logits ``d``: softplus(-d), or lam (softplus(-d) + softplus(d))."""
-    sp_neg = np.logaddexp(0.0, -d)
-    return np.where(is_eq, lam * (2.0 * sp_neg + d), sp_neg)  # softplus(d) = softplus(-d) + d
-
-
-# ---------------------------------------------------------------------------------------------
-# The fast kernel: FeatureNet forward / backward in float32 NumPy, fused Adam.
-# ---------------------------------------------------------------------------------------------
-_F32 = np.float32
-
-
-class _FusedAdam:
-    """torch.optim.Adam (L2 weight decay, bias-corrected) on one flat float32 vector, in place.
-
-    One call of torch's fused Adam kernel per step. Its bias corrections are folded into the
-    learning rate and eps, ``lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
-    = (lr sqrt(bc2) / bc1) * m / (sqrt(v) + eps sqrt(bc2))``, and the kernel is given a step count
-    so large that its own corrections are exactly 1: no step tensor has to be made per step.
-    """
-
-    _NO_CORRECTION = 2.0**40  # beta**step underflows to 0 for both betas
-
-    def __init__(self, theta: np.ndarray, grad: np.ndarray, lr: float, weight_decay: float,
-                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
-        self.theta, self.grad = theta, grad
-        self.m = np.zeros_like(theta)
-        self.v = np.zeros_like(theta)
-        self.step = 0
-        self.lr, self.wd, self.betas, self.eps = lr, weight_decay, betas, eps
-        self._t = [[torch.from_numpy(a)] for a in (theta, grad, self.m, self.v)]
-        self._fused = getattr(torch, "_fused_adam_", None)
-        self._step_t = [torch.tensor(self._NO_CORRECTION)]
-
-    def __call__(self) -> None:
-        self.step += 1
-        b1, b2 = self.betas
-        bc1, bc2_sqrt = 1 - b1**self.step, math.sqrt(1 - b2**self.step)
-        if self._fused is not None:
-            p, g, m, v = self._t
-            self._fused(p, g, m, v, [], self._step_t, lr=self.lr * bc2_sqrt / bc1, beta1=b1, beta2=b2,
-                        weight_decay=self.wd, eps=self.eps * bc2_sqrt, amsgrad=False, maximize=False)
-            return
-        g = self.grad  # NumPy fallback, the formula of torch's single-tensor Adam
-        g += _F32(self.wd) * self.theta
-        self.m *= _F32(b1)
-        self.m += _F32(1 - b1) * g
-        self.v *= _F32(b2)
-        self.v += _F32(1 - b2) * g * g
-        denom = np.sqrt(self.v) / _F32(bc2_sqrt) + _F32(self.eps)
-        self.theta -= _F32(self.lr / bc1) * self.m / denom
-
-
-class MLPKernel:
-    """A :class:`FeatureNet`'s weights as one flat float32 vector with (in, out) matrix views."""
-
-    def __init__(self, net: FeatureNet) -> None:
-        dims = (net.input_dim,) + tuple(net.hidden) + (1,)
-        sizes = [(a * b, b) for a, b in zip(dims[:-1], dims[1:])]
-        n = sum(w + b for w, b in sizes)
-        self.theta = np.zeros(n, _F32)
-        self.grad = np.zeros(n, _F32)
-        self.W, self.b, self.gW, self.gb = [], [], [], []
-        o = 0
-        for (a, b_) in zip(dims[:-1], dims[1:]):
-            for arr, W_list, b_list in ((self.theta, self.W, self.b), (self.grad, self.gW, self.gb)):
-                W_list.append(arr[o : o + a * b_].reshape(a, b_))
-                b_list.append(arr[o + a * b_ : o + a * b_ + b_])
-            o += a * b_ + b_
-        self.w_last, self.gw_last = self.W[-1][:, 0], self.gW[-1][:, 0]
-        # [W_1; b_1] as one (d + 1, h_1) matrix (the layout stores b_1 right after W_1): inputs
-        # with a column of ones then need no separate bias add, and one matmul gives both gradients
-        d, h1 = dims[0], dims[1]
-        self.W1_aug = self.theta[: (d + 1) * h1].reshape(d + 1, h1)
-        self.gW1_aug = self.grad[: (d + 1) * h1].reshape(d + 1, h1)
-        self.n_hidden = len(dims) - 2
-        self.load_from(net)
-
-    def load_from(self, net: FeatureNet) -> None:
-        with torch.no_grad():
-            for k, layer in enumerate(net.layers):
-                self.W[k][...] = layer.weight.detach().numpy().T
-                self.b[k][...] = layer.bias.detach().numpy()
-
-    def store_to(self, net: FeatureNet) -> None:
-        with torch.no_grad():
-            for k, layer in enumerate(net.layers):
-                layer.weight.copy_(torch.from_numpy(np.ascontiguousarray(self.W[k].T)))
-                layer.bias.copy_(torch.from_numpy(self.b[k].copy()))
-
-    def values(self, X: np.ndarray) -> np.ndarray:
-        """Forward only: (n, d) float32 -> (n,) float32."""
-        x = X
-        for k in range(self.n_hidden):
-            h = x @ self.W[k]
-            h += self.b[k]
-            x = np.maximum(h, h * _F32(LEAKY_SLOPE))
-        return np.logaddexp(_F32(0), x @ self.w_last + self.b[-1][0])
-
-
-class _Run:
-    """Training state of one network: net, kernel / optimiser, shuffle RNG, normaliser."""
-
-    def __init__(self, net: FeatureNet, X: np.ndarray, config: TrainConfig, rng: np.random.Generator) -> None:
-        self.net, self.config, self.rng = net, config, rng
-        self.X = np.ascontiguousarray(X, dtype=_F32)
-        if config.trainer == "fast":
-            self.kernel = MLPKernel(net)
-            self.adam = _FusedAdam(self.kernel.theta, self.kernel.grad, config.lr, config.weight_decay)
-        else:
-            self.net.train()
-            self.opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-            self.Xt = torch.from_numpy(self.X)
-        self.history: list[float] = []
-
-    # values of all given rows (no grad), float64
-    def values(self, X: np.ndarray | None = None) -> np.ndarray:
-        X = self.X if X is None else np.ascontiguousarray(X, dtype=_F32)
-        if self.config.trainer == "fast":
-            return self.kernel.values(X).astype(np.float64)
-        with torch.no_grad():
-            return self.net(torch.from_numpy(X)).double().numpy()
-
-    def normaliser(self, rows: np.ndarray | None = None) -> tuple[float, float]:
-        v = self.values(None if rows is None else self.X[rows])
-        return float(v.min()), float(v.max())
-
-    def sync(self) -> FeatureNet:
-        if self.config.trainer == "fast":
-            self.kernel.store_to(self.net)
-        self.net.eval()
-        return self.net
-
-    def train(self, data: TupleDataset, epochs: int, phase: str, space: str, progress: Progress | None,
-              state_rows: np.ndarray | None = None) -> None:
-        """``epochs`` epochs over ``data`` (whose state indices are rows of ``self.X`` via ``state_rows``)."""
-        cfg = self.config
-        rows = np.arange(len(data.states)) if state_rows is None else state_rows
-        X = self.X[rows]
-        if cfg.trainer == "fast":
-            X_aug = np.concatenate([X, np.ones((len(X), 1), _F32)], axis=1)
-        value_range = None
-        for epoch in range(epochs):
-            if value_range is None or cfg.normalise_every_epoch:
-                lo, hi = self.normaliser(rows)
-                value_range = hi - lo
-            perm = self.rng.permutation(data.n_tuples)
-            chunk = CHUNK_BATCHES * cfg.batch_size  # plans are built per chunk of batches (bounded memory)
-            batch_means = []
-            for c0 in range(0, len(perm), chunk):
-                plan = plan_epoch(data, perm[c0 : c0 + chunk], cfg.batch_size)
-                if cfg.trainer == "fast":
-                    with np.errstate(over="ignore"):  # exp(-d) = inf for d << 0 gives sigmoid(d) = 0, as it should
-                        d = self._steps_fast(X_aug, plan, value_range)
-                else:
-                    d = self._steps_torch(X, plan, value_range)
-                losses = tuple_losses(d, plan.is_eq, cfg.lam)
-                batch_means.append(np.where(plan.valid, losses, 0.0).sum(1) / plan.count)
-            loss = float(np.concatenate(batch_means).mean())
-            self.history.append(loss)
-            if progress is not None:
-                progress({"phase": phase, "space": space, "epoch": epoch + 1, "epochs": epochs, "loss": loss,
-                          "range": value_range})
-
-    def _incidence(self, plan: EpochPlan) -> np.ndarray:
-        """(nb, 2B, B) +-1 incidence matrices M[b, u, t] (d = phi @ M, dphi = M @ dd), in a reused buffer."""
-        nb, B = plan.ia.shape
-        M = getattr(self, "_M", None)
-        if M is None or M.shape[0] < nb or M.shape[1:] != (2 * B, B):
-            M = self._M = np.zeros((max(nb, min(CHUNK_BATCHES, 64)), 2 * B, B), _F32)
-            self._M_set: tuple[np.ndarray, ...] = ()
-        Mf = M.reshape(-1)
-        for idx in self._M_set:  # clear only what the previous plan set
-            Mf[idx] = 0
-        n = int(plan.count.sum())
-        t = np.arange(n)
-        base = (t // B) * (2 * B * B) + t % B  # batch t // B, column t % B
-        flat_a = base + plan.ia.reshape(-1)[:n] * B
-        flat_b = base + plan.ib.reshape(-1)[:n] * B
-        Mf[flat_a] = 1  # one entry per tuple: no duplicates within flat_a, nor within flat_b
-        Mf[flat_b] -= 1  # (a tuple whose two elements are the same state gets 0)
-        self._M_set = (flat_a, flat_b)
-        return M[:nb]
-
-    def _steps_fast(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
-        """The Adam steps of ``plan``'s batches with the NumPy kernel; returns the (nb, B) logits seen.
-
-        ``X`` carries a trailing column of ones (the first layer's bias is folded into its matrix).
-        """
-        cfg, k = self.config, self.kernel
-        nb, B = plan.ia.shape
-        lam = cfg.lam
-        # dL/dd = A * sigmoid(d) + C per tuple (batch mean): ordered (s - 1)/n, equiv lam (2s - 1)/n
-        scale = (1.0 / plan.count)[:, None] * plan.valid
-        A = (np.where(plan.is_eq, 2 * lam, 1.0) * scale).astype(_F32)
-        C = (np.where(plan.is_eq, -lam, -1.0) * scale).astype(_F32)
-        shift = (plan.offdiff * value_range).astype(_F32)
-        use_shift = bool(np.any(shift))
-        M = self._incidence(plan)
-        Xall = X[plan.unique]
-        D = np.zeros((nb, B), _F32)
-        starts = plan.starts.tolist()
-        W, b, gW, gb = k.W, k.b, k.gW, k.gb
-        W0, gW0 = k.W1_aug, k.gW1_aug
-        w_last, gw_last, gb_last = k.w_last, k.gw_last, gb[-1]
-        b_last = b[-1][0:1]
-        nh = k.n_hidden
-        ones = np.ones(2 * B, _F32)
-        zero, one, slope, rest = _F32(0), _F32(1), _F32(LEAKY_SLOPE), _F32(1 - LEAKY_SLOPE)
-        exp, expm1, logaddexp, dot = np.exp, np.expm1, np.logaddexp, np.dot
-        adam = self.adam
-        for j in range(nb):
-            u0, u1 = starts[j], starts[j + 1]
-            nu = u1 - u0
-            x = Xall[u0:u1]
-            # forward; leaky ReLU as h * s with s = 0.01 + 0.99 [h > 0] (s is kept for the backward)
-            h = x @ W0
-            s = (h > zero).astype(_F32)
-            s *= rest
-            s += slope
-            h *= s
-            acts, slopes = [x, h], [s]
-            for layer in range(1, nh):
-                h = h @ W[layer]
-                h += b[layer]
-                s = (h > zero).astype(_F32)
-                s *= rest
-                s += slope
-                h *= s
-                acts.append(h)
-                slopes.append(s)
-            z = h @ w_last
-            z += b_last
-            phi = logaddexp(zero, z)  # softplus
-            # loss gradient w.r.t. each state's value, through the incidence matrix
-            Mb = M[j, :nu]
-            d = phi @ Mb
-            if use_shift:
-                d += shift[j]
-            D[j] = d
-            gd = A[j] / (exp(-d) + one)  # A * sigmoid(d) + C
-            gd += C[j]
-            gz = Mb @ gd
-            gz *= -expm1(-phi)  # softplus' = sigmoid(z) = 1 - exp(-softplus(z))
-            # backward
-            dot(h.T, gz, out=gw_last)
-            gb_last[0] = ones[:nu] @ gz
-            g = gz[:, None] * w_last
-            for layer in range(nh - 1, 0, -1):
-                g *= slopes[layer]
-                dot(acts[layer].T, g, out=gW[layer])
-                dot(ones[:nu], g, out=gb[layer])
-                g = g @ W[layer].T.copy()  # a contiguous copy multiplies faster than the transposed view
-            g *= slopes[0]
-            dot(x.T, g, out=gW0)  # weights and bias of layer 1
-            adam()
-        return D
-
-    def _steps_torch(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
-        """The same steps with autograd and torch.optim.Adam (the specification of the fast path)."""
-        cfg, net, opt = self.config, self.net, self.opt
-        nb, B = plan.ia.shape
-        Xt = torch.from_numpy(X)
-        D = np.zeros((nb, B))
-        for j in range(nb):
-            n = int(plan.count[j])
-            u = torch.from_numpy(plan.unique[plan.starts[j] : plan.starts[j + 1]])
-            phi = net(Xt[u])
-            ia = torch.from_numpy(plan.ia[j, :n])
-            ib = torch.from_numpy(plan.ib[j, :n])
-            d = phi[ia] - phi[ib] + torch.from_numpy(plan.offdiff[j, :n] * value_range).float()
-            eq = torch.from_numpy(plan.is_eq[j, :n])
-            per = torch.where(eq, cfg.lam * (F.softplus(-d) + F.softplus(d)), F.softplus(-d))
-            loss = per.mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            D[j, :n] = d.detach().double().numpy()
-        return D
-
-
-# ---------------------------------------------------------------------------------------------
-# learn_feature
-# ---------------------------------------------------------------------------------------------
 def check_traces(traces: Sequence[FeatureTrace], feature: str) -> list[FeatureTrace]:
     """Validate the traces for learning ``feature``; raises InvalidTrace / ValueError naming the problem."""
     if not isinstance(feature, str) or not feature:
         raise ValueError(f"feature: expected a non-empty name, got {feature!r}")
-    traces = _check_traces(traces)
+    traces = as_trace_list(traces)
     for i, t in enumerate(traces):
         if t.feature and t.feature != feature:
             raise InvalidTrace(f"traces[{i}] ({t.name!r}) teaches feature {t.feature!r}, not {feature!r}")
     return traces
-
-
-def new_run(space: str, states: np.ndarray, config: TrainConfig, init_seed: int, shuffle_seed: int) -> _Run:
-    """A freshly initialised network on ``space`` and its training state for ``states`` (u, 97)."""
-    return _new_run_on(input_space(space)(states), config, init_seed, shuffle_seed)
-
-
-def _new_run_on(inputs: np.ndarray, config: TrainConfig, init_seed: int, shuffle_seed: int) -> _Run:
-    X = np.asarray(inputs, dtype=np.float64)
-    net = make_net(X.shape[1], config.hidden, init_seed, standardise=config.standardise_inputs)
-    if config.standardise_inputs:
-        mean, std = X.mean(0), X.std(0)
-        net.set_standardisation(torch.from_numpy(mean).float(), torch.from_numpy(std).float())
-        X = (X - mean) / net.input_std.double().numpy()
-    return _Run(net, X, config, np.random.default_rng(shuffle_seed))
 
 
 @dataclass(frozen=True)
@@ -521,33 +87,10 @@ def fit_inputs(inputs: np.ndarray, data: TupleDataset, config: TrainConfig = Tra
     if X.ndim != 2 or len(X) != len(data.states) or not np.all(np.isfinite(X)):
         raise ValueError(f"inputs: expected finite (u={len(data.states)}, d), got shape {X.shape}")
     with flush_denormals(), one_torch_thread():
-        run = _new_run_on(X, config, derive_seed(seed, _INIT), derive_seed(seed, _SHUFFLE))
+        run = new_run_on(X, config, derive_seed(seed, Learning.INIT), derive_seed(seed, Learning.SHUFFLE))
         run.train(data, config.epochs, "train", label, progress)
         lo, hi = run.normaliser()
     return Fit(run.sync(), (lo, hi), list(run.history))
-
-
-@contextlib.contextmanager
-def flush_denormals():
-    """Flush float32 subnormals to zero while training (Adam's second moments underflow into them
-    and make every step several times slower). Restores the default (off) afterwards."""
-    on = torch.set_flush_denormal(True)
-    try:
-        yield
-    finally:
-        if on:
-            torch.set_flush_denormal(False)
-
-
-@contextlib.contextmanager
-def one_torch_thread():
-    """One torch thread for these tiny networks (two are many times slower); restores the setting."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig = TrainConfig(), seed: int = 0,
@@ -572,14 +115,12 @@ def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig 
     heuristic = None
     with flush_denormals(), one_torch_thread():
         if space == "auto":
-            from ferl.features.subspace import select_subspace
-
             result, run = select_subspace(traces, config, seed, progress=progress, data=data)
             heuristic = result.to_dict()
             chosen = result.chosen
         else:
             chosen = space
-            run = new_run(space, data.states, config, derive_seed(seed, _INIT), derive_seed(seed, _SHUFFLE))
+            run = new_run(space, data.states, config, derive_seed(seed, Learning.INIT), derive_seed(seed, Learning.SHUFFLE))
         run.train(data, config.epochs, "train", chosen, progress)
         lo, hi = run.normaliser()
     net = run.sync()
