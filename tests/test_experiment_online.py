@@ -92,3 +92,38 @@ def test_bad_configs_name_the_field():
         OnlineExperimentConfig(trace_pool=5)
     with pytest.raises(ValueError, match="HumanConfig.force"):
         online.HumanConfig(force=(20.0, 10.0))
+
+
+def test_expert_traces_cached_by_another_teacher_version_are_not_reused(tmp_path):
+    """The trace cache is keyed by the simulated expert's TEACHER_VERSION: traces stored under the key
+    without it (as before a teacher change) are not returned; the current teacher's are."""
+    import hashlib
+
+    from ferl.io.format import save_trace
+    from ferl.seeding import Online, seed32
+    from ferl.teach.expert import expert_traces
+
+    config = dataclasses.replace(OnlineExperimentConfig.quick_config(), teacher="expert", n_values=(1,), n_full=1,
+                                 trace_pool=1)
+    seed = seed32(config.seed_base, Online.TRACE_POOL, 1)  # the laptop pool's seed
+    stale = online.oracle_traces("laptop", 1, seed=0, pool_size=500)
+    key = hashlib.sha1(json.dumps(["expert", "laptop", seed, 1]).encode()).hexdigest()[:10]
+    save_trace(tmp_path / f"expert_laptop_{key}" / "000.npz", stale[0])
+    pool = online.trace_pool("laptop", config, lambda line: None, tmp_path)
+    fresh = expert_traces("laptop", 1, seed=seed)
+    assert len(pool) == 1 and pool[0].provenance.get("teacher") != "oracle"
+    np.testing.assert_array_equal(pool[0].states, fresh[0].states)
+
+
+def test_the_oracle_pools_of_the_offline_and_online_experiments_do_not_share_a_cache(tmp_path):
+    """The two experiments' oracle teachers differ (salt, candidate states): with the same seed and
+    pool size in one cache, each experiment still gets its own teacher's traces."""
+    from ferl.experiments import offline
+
+    off = dataclasses.replace(offline.OfflineConfig.quick_config(), trace_pool=4)
+    on = OnlineExperimentConfig.quick_config()
+    assert (off.seed_base, off.trace_pool, off.teacher) == (on.seed_base, on.trace_pool, on.teacher)
+    a = offline.trace_pool("laptop", off, lambda line: None, tmp_path)
+    b = online.trace_pool("laptop", on, lambda line: None, tmp_path)
+    assert not np.array_equal(a[0].states, b[0].states)
+    np.testing.assert_array_equal(b[0].states, online.oracle_traces("laptop", 1, seed=b[0].provenance["seed"])[0].states)

@@ -31,22 +31,40 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
-import math
+import multiprocessing as mp
 import os
 import platform
-import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
+import torch
 
+from ferl.experiments import common
+from ferl.experiments import plotting as P
+from ferl.features.evaluation import mse_norm, normalise01, normalise_truth, random_predictions, spearman
 from ferl.features.ground_truth import NORMALISERS, canonical_name, ground_truth
+from ferl.features.learned import LearnedFeature
+from ferl.features.network import make_net
+from ferl.features.pairs import NoTuples
+from ferl.features.spaces import input_space, space_names
+from ferl.features.subspace import informative_split
 from ferl.features.traces import FeatureTrace
-from ferl.features.training import TrainConfig
+from ferl.features.training import TrainConfig, learn_feature
+from ferl.fileio import write_atomic
+from ferl.io.dataset import read_dataset_traces
+from ferl.jsonable import jsonable
+from ferl.progress import Progress, progress_printer
+from ferl.seeding import Learning, derive_seed, seed31
+from ferl.seeding import Features as Seed
+from ferl.teach import HELD_OUT_LAPTOP
+from ferl.teach.expert import TEACHER_VERSION, expert_traces
+from ferl.teach.motion import monotone_fraction
+from ferl.world.sampling import test_states
 from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE, LAPTOP_MOVING, Scene
 
 FEATURES = ("table", "coffee", "laptop", "proxemics", "between_objects", "test_laptop_location")
@@ -67,12 +85,7 @@ CV_CANDIDATES = ("9d", "27d", "rel-objects", "ee-rel")
 UNSEEN_LAPTOPS = (2, 8, 13, 16, 19, 27)
 """Indices into LAPTOP_MOVING never used for training in the unseen-position study (plus the held-out
 L26 of :data:`ferl.teach.HELD_OUT_LAPTOP`): spread over the table area."""
-Progress = Callable[[str], None]
-_T0 = time.perf_counter()
-
-
-def stderr_progress(line: str) -> None:
-    print(f"[features {time.perf_counter() - _T0:7.1f} s] {line}", file=sys.stderr, flush=True)
+stderr_progress = progress_printer("features")
 
 
 @dataclass(frozen=True)
@@ -107,8 +120,6 @@ class FeatureExperimentConfig:
     quick: bool = False
 
     def __post_init__(self) -> None:
-        from ferl.features.spaces import space_names
-
         for f in self.features:
             if f not in ORDER:
                 raise ValueError(f"features: unknown feature {f!r}; known: {list(ORDER)}")
@@ -145,26 +156,7 @@ class FeatureExperimentConfig:
         return cls(**base)
 
     def to_dict(self) -> dict[str, Any]:
-        return _jsonable(dataclasses.asdict(self))
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    return x
-
-
-def derived_seed(seed: int, *key: int) -> int:
-    """An independent 31-bit seed for (``seed``, key...)."""
-    return int(np.random.SeedSequence([int(seed), *map(int, key)]).generate_state(1)[0] >> 1)
+        return jsonable(dataclasses.asdict(self))
 
 
 _FEATURE_ID = {f: i for i, f in enumerate(FEATURES + ("human",))}
@@ -191,37 +183,14 @@ def pool_size(feature: str, config: FeatureExperimentConfig) -> int:
 
 def sim_pool(feature: str, config: FeatureExperimentConfig, cache: Path | None, progress: Progress) -> list[FeatureTrace]:
     """The simulated expert's pool of traces for ``feature`` (from the cache when it has them)."""
-    from ferl.io.format import load_traces, save_trace
-    from ferl.teach.expert import TEACHER_VERSION, expert_traces
-
     n = pool_size(feature, config)
-    seed = derived_seed(config.seed, 1, _FEATURE_ID[feature])
-    key = hashlib.sha1(json.dumps(["features", TEACHER_VERSION, feature, seed, n]).encode()).hexdigest()[:10]
-    folder = None if cache is None else cache / f"features_sim_{feature}_{key}"
-    if folder is not None and folder.is_dir():
-        traces = sorted(load_traces(folder), key=lambda t: t.name)
-        if len(traces) == n:
-            progress(f"traces: {n} simulated {feature} traces from the cache {folder}")
-            return traces
-    t0 = time.perf_counter()
-    traces = expert_traces(feature, n, seed=seed)
-    progress(f"traces: {n} simulated {feature} traces generated in {time.perf_counter() - t0:.1f} s")
-    if folder is not None:
-        tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
-        tmp.mkdir(parents=True, exist_ok=True)
-        for i, t in enumerate(traces):
-            save_trace(tmp / f"{i:03d}.npz", t)
-        try:
-            tmp.rename(folder)
-        except OSError:  # another run filled the cache meanwhile
-            pass
-    return traces
+    seed = seed31(config.seed, Seed.SIM_POOL, _FEATURE_ID[feature])
+    folder = common.cache_folder(cache, f"features_sim_{feature}", ["features", TEACHER_VERSION, feature, seed, n])
+    return common.cached_traces(folder, n, lambda: expert_traces(feature, n, seed=seed), f"simulated {feature}", progress)
 
 
 def real_pool(feature: str, dataset: Path) -> list[FeatureTrace]:
     """The published traces of ``feature`` (reversed to high -> low by the importer)."""
-    from ferl.io.dataset import read_dataset_traces
-
     path = Path(dataset) / f"traces_{feature}.p"
     if not path.exists():
         raise FileNotFoundError(f"published traces not found: {path} (set --dataset or FERL_DATASET)")
@@ -230,8 +199,6 @@ def real_pool(feature: str, dataset: Path) -> list[FeatureTrace]:
 
 def test_scene(feature: str, laptop: tuple[float, float, float] | None = None) -> Scene:
     """The scene of a feature's test states (test laptop location: the held-out laptop L26)."""
-    from ferl.teach import HELD_OUT_LAPTOP
-
     if feature == "between_objects":
         return BETWEEN_OBJECTS_SCENE
     if feature == "test_laptop_location":
@@ -254,30 +221,22 @@ class TestSet:
     def random(self, space: str) -> np.ndarray:
         """(n_random, n) outputs of untrained networks on ``space`` (cached)."""
         if space not in self._random:
-            from ferl.features.evaluation import random_predictions
-
             self._random[space] = random_predictions(space, self.states, self.hidden, self.n_random)
         return self._random[space]
 
     def mse_norm(self, predicted: np.ndarray, space: str) -> float:
-        from ferl.features.evaluation import mse_norm
-
         return mse_norm(predicted, self.truth, self.random(space))
 
     def random_mse_norms(self, space: str = "36d") -> list[float]:
         """MSE_norm of each untrained network (the grey baseline; mean 1 by construction)."""
-        from ferl.features.evaluation import normalise01, normalise_truth
-
         t = normalise_truth(self.truth)
         mses = np.array([np.mean((normalise01(r) - t) ** 2) for r in self.random(space)])
         return (mses / mses.mean()).tolist()
 
 
 def make_test_set(feature: str, config: FeatureExperimentConfig, laptop=None) -> TestSet:
-    from ferl.world.sampling import test_states
-
     scene = test_scene(feature, laptop)
-    states = test_states(config.n_test, seed=derived_seed(config.seed, 2), scene=scene, kind=config.test_kind)
+    states = test_states(config.n_test, seed=seed31(config.seed, Seed.TEST_STATES), scene=scene, kind=config.test_kind)
     return TestSet(feature, states, ground_truth(feature, states), config.n_random, tuple(config.train.hidden))
 
 
@@ -332,15 +291,11 @@ def cv_select(traces: Sequence[FeatureTrace], feature: str, candidates: Sequence
               seed: int) -> tuple[str, dict[str, float]]:
     """Cross-validated input space: each candidate trains ``config.heuristic_epochs`` epochs on half the
     traces (N = 1: the even states) and is scored by ranking accuracy on the rest; best wins."""
-    from ferl.features.training import learn_feature
-
     traces = list(traces)
     if len(traces) == 1:
         train, test = map(lambda x: [x], _interleaved(traces[0]))
     else:
-        from ferl.features.subspace import informative_split
-
-        rng = np.random.default_rng(derived_seed(seed, 7))
+        rng = np.random.default_rng(seed31(seed, Seed.CV_SPLIT))
         held = set(informative_split(traces, rng.choice(len(traces), size=len(traces) // 2, replace=False).tolist()))
         train = [t for i, t in enumerate(traces) if i not in held]
         test = [t for i, t in enumerate(traces) if i in held]
@@ -360,8 +315,6 @@ def learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureE
     Traces that imply no tuple (one level trace of *between objects*, N = 1) teach nothing: the
     result is the untrained network (chance level), recorded as ``untrained``.
     """
-    from ferl.features.pairs import NoTuples
-
     try:
         return _learn(traces, feature, space, config, seed)
     except NoTuples as exc:
@@ -372,11 +325,6 @@ def learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureE
 def untrained_feature(traces: Sequence[FeatureTrace], feature: str, space: str, config: TrainConfig,
                       seed: int) -> Any:
     """The network ``learn_feature`` would start from, normalised on the traces' states."""
-    from ferl.features.learned import LearnedFeature
-    from ferl.features.network import make_net
-    from ferl.features.spaces import input_space
-    from ferl.seeding import Learning, derive_seed
-
     sp = input_space(space)
     net = make_net(sp.dim, tuple(config.hidden), derive_seed(seed, Learning.INIT))
     states = np.concatenate([t.states for t in traces])
@@ -388,8 +336,6 @@ def untrained_feature(traces: Sequence[FeatureTrace], feature: str, space: str, 
 
 def _learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureExperimentConfig,
            seed: int) -> tuple[Any, str, dict[str, Any]]:
-    from ferl.features.training import learn_feature
-
     name = traces[0].feature or feature
     record: dict[str, Any] = {}
     if space == "oracle":
@@ -429,8 +375,6 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(config: FeatureExperimentConfig, pools: dict[tuple[str, str], list[FeatureTrace]]) -> None:
-    import torch
-
     torch.set_num_threads(1)
     _WORKER.clear()
     _WORKER.update(config=config, pools=pools, tests={})
@@ -453,8 +397,6 @@ def _run_job(job: Job) -> dict[str, Any]:
     t_train = time.perf_counter() - t0
     out: dict[str, Any] = {**dataclasses.asdict(job), "space_used": used, "train_s": t_train, **record}
     if job.kind == "unseen":
-        from ferl.teach import HELD_OUT_LAPTOP
-
         seen = sorted({tuple(t.states[0, 94:97]) for t in traces})
         unseen = [LAPTOP_MOVING[i] for i in UNSEEN_LAPTOPS + (HELD_OUT_LAPTOP,)]
         for label, positions in (("seen", seen), ("unseen", unseen)):
@@ -480,8 +422,8 @@ def _run_job(job: Job) -> dict[str, Any]:
 
 
 def _subsets(config: FeatureExperimentConfig, source: str, feature: str, n: int, count: int, pool: int,
-             tag: int, allowed: Sequence[int] | None = None) -> list[tuple[int, ...]]:
-    rng = np.random.default_rng(derived_seed(config.seed, tag, _SOURCE_ID[source], _FEATURE_ID[feature], n))
+             purpose: Seed, allowed: Sequence[int] | None = None) -> list[tuple[int, ...]]:
+    rng = np.random.default_rng(seed31(config.seed, purpose, _SOURCE_ID[source], _FEATURE_ID[feature], n))
     idx = np.arange(pool) if allowed is None else np.asarray(allowed)
     return [tuple(sorted(rng.choice(idx, size=n, replace=False).tolist())) for _ in range(count)]
 
@@ -492,24 +434,25 @@ def make_jobs(config: FeatureExperimentConfig, pools: dict[tuple[str, str], list
     for (source, feature), pool in pools.items():
         if config.study in ("mse", "all"):
             for n in config.n_values:
-                for k, subset in enumerate(_subsets(config, source, feature, n, config.subsets, len(pool), 3)):
+                for k, subset in enumerate(_subsets(config, source, feature, n, config.subsets, len(pool), Seed.MSE_SUBSETS)):
                     for variant in config.variants:
-                        seed = derived_seed(config.seed, 4, _SOURCE_ID[source], _FEATURE_ID[feature], n, k)
+                        seed = seed31(config.seed, Seed.MSE_TRAINING, _SOURCE_ID[source], _FEATURE_ID[feature], n, k)
                         jobs.append(Job("mse", source, feature, variant, n, k, subset, seed))
         if config.study in ("generalisation", "all"):
             n = config.study_n
-            for k, subset in enumerate(_subsets(config, source, feature, n, config.study_subsets, len(pool), 5)):
+            for k, subset in enumerate(_subsets(config, source, feature, n, config.study_subsets, len(pool),
+                                                  Seed.GENERALISATION_SUBSETS)):
                 for space in config.study_spaces:
-                    seed = derived_seed(config.seed, 6, _SOURCE_ID[source], _FEATURE_ID[feature], k)
+                    seed = seed31(config.seed, Seed.GENERALISATION_TRAINING, _SOURCE_ID[source], _FEATURE_ID[feature], k)
                     jobs.append(Job("gen", source, feature, space, n, k, subset, seed))
             if feature == "test_laptop_location" and source == "sim":
                 banned = {LAPTOP_MOVING[i] for i in UNSEEN_LAPTOPS}
                 allowed = [i for i, t in enumerate(pool) if tuple(t.states[0, 94:97]) not in banned]
                 if len(allowed) >= n:
                     for k, subset in enumerate(_subsets(config, source, feature, n, config.study_subsets,
-                                                        len(pool), 8, allowed)):
+                                                        len(pool), Seed.UNSEEN_SUBSETS, allowed)):
                         for space in config.study_spaces:
-                            seed = derived_seed(config.seed, 9, k)
+                            seed = seed31(config.seed, Seed.UNSEEN_TRAINING, k)
                             jobs.append(Job("unseen", source, feature, space, n, k, subset, seed))
     return jobs
 
@@ -533,9 +476,6 @@ def run_jobs(jobs: list[Job], config: FeatureExperimentConfig, pools, progress: 
         for i, job in enumerate(jobs):
             report(i, _run_job(job), i + 1)
     else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(config.workers, mp_context=ctx, initializer=_init_worker,
                                  initargs=(config, pools)) as ex:
@@ -556,8 +496,6 @@ def run_jobs(jobs: list[Job], config: FeatureExperimentConfig, pools, progress: 
 
 def pool_stats(traces: Sequence[FeatureTrace], feature: str) -> dict[str, Any]:
     """Lengths, ground-truth monotonicity and start / end values of a pool."""
-    from ferl.teach.motion import monotone_fraction
-
     key = canonical_name(feature)
     g = [ground_truth(key, t.states) / NORMALISERS[key] for t in traces]
     mono = [monotone_fraction(v) for v, t in zip(g, traces) if t.v0 > t.vn]
@@ -569,10 +507,8 @@ def pool_stats(traces: Sequence[FeatureTrace], feature: str) -> dict[str, Any]:
 
 def summarise(runs: list[dict[str, Any]], config: FeatureExperimentConfig) -> dict[str, Any]:
     """Means and standard errors per (study, source, feature, space, N)."""
-    from ferl.experiments.plotting import mean_se
-
     def entry(vals: list[float]) -> dict[str, Any]:
-        m, se = mean_se(vals)
+        m, se = P.mean_se(vals)
         return {"mean": m, "se": se, "values": vals}
 
     out: dict[str, Any] = {"mse": {}, "generalisation": {}, "unseen": {}}
@@ -610,8 +546,6 @@ def run(config: FeatureExperimentConfig = FeatureExperimentConfig(), out: str | 
         cache: str | Path | None = "results/cache/traces", dataset: str | Path | None = None,
         progress: Progress = stderr_progress) -> dict[str, Any]:
     """Run the experiment; writes ``results.json``, ``results.md`` and figures to ``out``; returns the results."""
-    import torch
-
     torch.set_num_threads(1)
     t_start = time.perf_counter()
     out = Path(out) if out is not None else Path("results/features") / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
@@ -661,13 +595,10 @@ def run(config: FeatureExperimentConfig = FeatureExperimentConfig(), out: str | 
         "timing": {"data_s": t_data, "runs_s": t_runs, "total_s": time.perf_counter() - t_start,
                    "train_s_sum": float(sum(r["train_s"] for r in runs)), "jobs": len(runs)},
     }
-    results = _jsonable(results)
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    figures = make_figures(results, out)
-    results["figures"] = figures
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    (out / "results.md").write_text(format_tables(results))
-    progress(f"done in {time.perf_counter() - t_start:.0f} s: {out / 'results.json'}, {len(figures)} figures")
+    results = jsonable(results)
+    common.write_results(out, results, lambda r: make_figures(r, out))
+    write_atomic(out / "results.md", format_tables(results).encode())
+    progress(f"done in {time.perf_counter() - t_start:.0f} s: {out / 'results.json'}, {len(results['figures'])} figures")
     return results
 
 
@@ -678,8 +609,6 @@ def run(config: FeatureExperimentConfig = FeatureExperimentConfig(), out: str | 
 
 def make_figures(results: dict[str, Any], out: Path) -> list[str]:
     """PNG figures in the paper's style; returns their file names."""
-    from ferl.experiments import plotting as P
-
     files: list[str] = []
     summary, random = results["summary"], results["random_baseline"]
     for source, variants in summary["mse"].items():
@@ -724,8 +653,6 @@ RIGHT_SPACE = {"coffee": "9d"}
 
 
 def _spearman(x: Sequence[float], y: Sequence[float]) -> float:
-    from ferl.features.evaluation import spearman
-
     return spearman(np.asarray(x, float), np.asarray(y, float))
 
 
@@ -827,7 +754,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--study", choices=STUDIES, help="mse (Fig. 7/B.3, default), generalisation or all")
     p.add_argument("--features", help=f"comma-separated subset of {','.join(FEATURES)}")
     p.add_argument("--workers", type=int, help="worker processes (default 2; quick: 1)")
-    p.add_argument("--cache", default="results/cache/traces", help="simulated trace cache ('none' to disable)")
+    common.add_cache_option(p)
     p.add_argument("--dataset", help="folder of the published traces_*.p (default: $FERL_DATASET or ../shared)")
     p.add_argument("--render", metavar="DIR", help="only redraw the figures and tables of an earlier run's results.json")
     p.set_defaults(func=_cli)
@@ -841,8 +768,8 @@ def render(out: str | Path) -> dict[str, Any]:
         raise FileNotFoundError(f"--render: no results.json in {out}")
     results = json.loads(path.read_text())
     results["figures"] = make_figures(results, out)
-    path.write_text(json.dumps(results, indent=1))
-    (out / "results.md").write_text(format_tables(results))
+    common.write_json(path, results)
+    write_atomic(out / "results.md", format_tables(results).encode())
     return results
 
 
@@ -856,11 +783,10 @@ def _cli(args: argparse.Namespace) -> int:
     if args.study:
         changes["study"] = args.study
     if args.features:
-        changes["features"] = tuple(f.strip() for f in args.features.split(",") if f.strip())
+        changes["features"] = common.comma_names(args.features)
     if args.workers is not None:
         changes["workers"] = args.workers
     config = FeatureExperimentConfig.quick_config(**changes) if args.quick else FeatureExperimentConfig(**changes)
-    cache = None if args.cache in (None, "", "none") else args.cache
-    results = run(config, args.out, cache=cache, dataset=args.dataset)
+    results = run(config, args.out, cache=common.cache_option(args.cache), dataset=args.dataset)
     print(format_tables(results))
     return 0

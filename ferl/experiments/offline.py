@@ -34,9 +34,9 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import math
-import sys
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -44,18 +44,25 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
+from ferl.experiments import common
+from ferl.experiments.common import TEACHERS
+from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, save_tagged_reward
+from ferl.experiments.plotting import BLUE, GREY, ORANGE, YELLOW, panel_grid, plot_bars, plot_curve, save_figure, style_panel
 from ferl.features.traces import FeatureTrace
-from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, mean_se, save_tagged_reward
-from ferl.features.training import TrainConfig, learn_feature
+from ferl.features.training import SPACES, TrainConfig, learn_feature
+from ferl.jsonable import jsonable
 from ferl.metrics import reward_accuracy, sample_trajectories
 from ferl.planning import PlannerConfig, plan
+from ferl.progress import Progress, progress_printer
 from ferl.reward.deep_maxent import DeepMaxEntConfig, DeepMaxEntProblem, deep_maxent_many
-from ferl.reward.demos import expert_demos, sample_start_goal
+from ferl.reward.demos import sample_start_goal
+from ferl.reward.io import load_reward
 from ferl.reward.linear import GroundTruthFeature, LinearReward
 from ferl.reward.maxent import MaxEntConfig, MaxEntProblem, offline_ferl_many
 from ferl.reward.shallow import shallow_problem
-from ferl.state import make_states
-from ferl.world.sampling import sample_realistic_configs, test_states
+from ferl.seeding import Offline as Seed
+from ferl.seeding import seed32
+from ferl.world.sampling import test_states
 from ferl.world.scene import DEFAULT_SCENE
 
 TASKS: dict[str, tuple[str, ...]] = {
@@ -65,15 +72,7 @@ TASKS: dict[str, tuple[str, ...]] = {
 }
 TITLES = {"one": "One Feature", "two": "Two Features", "three": "Three Features"}
 FEATURE_ORDER = ("table", "laptop", "proxemics")
-TEACHERS = ("expert", "oracle")
-Progress = Callable[[str], None]
-
-
-_T0 = time.perf_counter()
-
-
-def stderr_progress(line: str) -> None:
-    print(f"[offline {time.perf_counter() - _T0:7.1f} s] {line}", file=sys.stderr, flush=True)
+stderr_progress = progress_printer("offline")
 
 
 @dataclass(frozen=True)
@@ -144,8 +143,6 @@ class OfflineConfig:
         for name in ("n_test_states", "n_test_pairs", "n_test_samples"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"OfflineConfig.{name}: expected a positive integer, got {getattr(self, name)!r}")
-        from ferl.features.training import SPACES
-
         object.__setattr__(self, "feature_spaces", tuple((str(f), str(s)) for f, s in self.feature_spaces))
         for f, s in self.feature_spaces:
             if f not in FEATURE_ORDER or s not in SPACES:
@@ -165,27 +162,11 @@ class OfflineConfig:
                    shallow_k=(1, 2), shallow_seeds=(0,), shallow_n_values=(2,), quick=True)
 
     def to_dict(self) -> dict[str, Any]:
-        return _jsonable(asdict(self))
+        return jsonable(asdict(self))
 
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    return x
-
-
-def derived_seed(config: OfflineConfig | int, *key: int) -> int:
-    """A seed for one purpose and run, from ``seed_base`` (a config or the int) and integer keys."""
-    base = config if isinstance(config, int) else config.seed_base
-    return int(np.random.SeedSequence([base, *[int(k) for k in key]]).generate_state(1)[0])
+    def seed(self, purpose: Seed, *key: int) -> int:
+        """The seed of ``purpose`` for one run (keys: task, seed, N, ...), from ``seed_base``."""
+        return seed32(self.seed_base, purpose, *key)
 
 
 def gt_reward(task: str, config: OfflineConfig) -> LinearReward:
@@ -203,76 +184,21 @@ def make_demos(task: str, config: OfflineConfig, progress: Progress) -> dict[tup
     gt = gt_reward(task, config)
     k = len(TASKS[task])
     t_idx = list(TASKS).index(task)
-    keys, starts, goals = [], [], []
-    for s in config.seeds:
-        for n in sorted(set(config.n_values) | set(config.shallow_n_values)):
-            rng = np.random.default_rng(derived_seed(config, 1, t_idx, s, n))
-            a, b = sample_start_goal(n * k, rng, DEFAULT_SCENE, focus=gt.features)
-            keys.append((s, n))
-            starts.append(a)
-            goals.append(b)
-    t0 = time.perf_counter()
-    demos = expert_demos(gt, np.concatenate(starts), np.concatenate(goals), config.planner, config.demo_noise,
-                         derived_seed(config, 2, t_idx))
-    progress(f"{TITLES[task]}: {len(demos)} demonstrations in {time.perf_counter() - t0:.1f} s")
-    out, i = {}, 0
-    for key, a in zip(keys, starts):
-        out[key] = demos.states[i:i + len(a)]
-        i += len(a)
-    return out
+    requests = [((s, n), n * k, config.seed(Seed.DEMO_PAIRS, t_idx, s, n)) for s in config.seeds
+                for n in sorted(set(config.n_values) | set(config.shallow_n_values))]
+    return common.make_demos(gt, requests, gt.features, config.planner, TITLES[task], progress, config.demo_noise,
+                             config.seed(Seed.DEMO_NOISE, t_idx))
 
 
-def oracle_traces(feature: str, n: int, seed: int, scene=DEFAULT_SCENE, states_per_trace: tuple[int, int] = (20, 30),
-                  pool_size: int = 4000) -> list[FeatureTrace]:
-    """An idealised teacher for smoke runs and tests: ``n`` traces of random realistic states in exactly
-    decreasing order of the true feature, each from the top 2 % down to the bottom 10 % (no motion)."""
-    from ferl.features.ground_truth import ground_truth
-
-    rng = np.random.default_rng([int(seed), 29])
-    states = make_states(sample_realistic_configs(pool_size, rng, scene), scene.objects)
-    v = ground_truth(feature, states, normalised=True)
-    order = np.argsort(-v, kind="stable")
-    top, bottom = order[: max(1, len(v) // 50)], order[-max(1, len(v) // 10):]
-    out = []
-    for i in range(int(n)):
-        m = int(rng.integers(states_per_trace[0], states_per_trace[1] + 1))
-        hi, lo = int(rng.choice(top)), int(rng.choice(bottom))
-        between = np.flatnonzero((v < v[hi]) & (v > v[lo]))
-        idx = np.r_[hi, rng.choice(between, size=min(m - 2, len(between)), replace=False), lo]
-        idx = idx[np.argsort(-v[idx], kind="stable")]
-        out.append(FeatureTrace(states[idx], feature=feature, name=f"oracle_{feature}_s{seed}_{i:03d}",
-                                provenance={"teacher": "oracle", "seed": int(seed), "index": i}))
-    return out
+ORACLE = common.OracleTeacher(salt=29, pool_size=4000)
+"""This experiment's oracle teacher (its historic salt and pool of candidate states)."""
+oracle_traces = ORACLE.traces
 
 
 def trace_pool(feature: str, config: OfflineConfig, progress: Progress, cache: Path | None) -> list[FeatureTrace]:
     """The ``trace_pool`` traces of ``feature`` the runs draw from (read from ``cache`` when it has them)."""
-    from ferl.io.format import load_traces, save_trace
-
-    from ferl.teach.expert import TEACHER_VERSION
-
-    seed = derived_seed(config, 3, FEATURE_ORDER.index(feature))
-    version = [TEACHER_VERSION] if config.teacher == "expert" else []  # a changed teacher invalidates its cache
-    key = hashlib.sha1(json.dumps([config.teacher, *version, feature, seed, config.trace_pool]).encode()).hexdigest()[:10]
-    folder = None if cache is None else Path(cache) / f"{config.teacher}_{feature}_{key}"
-    if folder is not None and folder.is_dir():
-        traces = sorted(load_traces(folder), key=lambda t: t.name)
-        if len(traces) == config.trace_pool:
-            progress(f"traces: {len(traces)} {feature} traces from the cache {folder}")
-            return traces
-    t0 = time.perf_counter()
-    if config.teacher == "expert":
-        from ferl.teach.expert import expert_traces
-
-        traces = expert_traces(feature, config.trace_pool, seed=seed, scene=DEFAULT_SCENE)
-    else:
-        traces = oracle_traces(feature, config.trace_pool, seed, DEFAULT_SCENE)
-    progress(f"traces: {len(traces)} {config.teacher} {feature} traces in {time.perf_counter() - t0:.1f} s")
-    if folder is not None:
-        folder.mkdir(parents=True, exist_ok=True)
-        for i, t in enumerate(traces):
-            save_trace(folder / f"{i:03d}.npz", t)
-    return traces
+    seed = config.seed(Seed.TRACE_POOL, FEATURE_ORDER.index(feature))
+    return common.trace_pool(feature, config.teacher, seed, config.trace_pool, ORACLE, cache, progress)
 
 
 def make_features(config: OfflineConfig, progress: Progress, out: Path | None, cache: Path | None = None,
@@ -286,11 +212,11 @@ def make_features(config: OfflineConfig, progress: Progress, out: Path | None, c
         f_idx = FEATURE_ORDER.index(name)
         pool = trace_pool(name, config, progress, cache)
         for s in config.seeds:
-            order = np.random.default_rng(derived_seed(config, 11, f_idx, s)).permutation(len(pool))
+            order = np.random.default_rng(config.seed(Seed.TRACE_ORDER, f_idx, s)).permutation(len(pool))
             t0 = time.perf_counter()
             for n in config.n_values:
                 traces = [pool[i] for i in order[:n]]
-                lf = learn_feature(traces, name, config.features, seed=derived_seed(config, 4, f_idx, s, n),
+                lf = learn_feature(traces, name, config.features, seed=config.seed(Seed.FEATURE_TRAINING, f_idx, s, n),
                                    space=spaces.get(name))
                 learned[(name, s, n)] = lf
                 if out is not None and n == config.n_full:
@@ -301,9 +227,9 @@ def make_features(config: OfflineConfig, progress: Progress, out: Path | None, c
 
 def make_test_states_and_pairs(config: OfflineConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """S_test and the evaluation start/goal pairs (focused in turn on table, laptop, proxemics)."""
-    states = test_states(config.n_test_states, seed=derived_seed(config, 5) % 2**31, scene=DEFAULT_SCENE)
+    states = test_states(config.n_test_states, seed=config.seed(Seed.TEST_STATES) % 2**31, scene=DEFAULT_SCENE)
     focus = [GroundTruthFeature(f) for f in FEATURE_ORDER]
-    starts, goals = sample_start_goal(config.n_test_pairs, np.random.default_rng(derived_seed(config, 6)),
+    starts, goals = sample_start_goal(config.n_test_pairs, np.random.default_rng(config.seed(Seed.TEST_PAIRS)),
                                       DEFAULT_SCENE, focus=focus)
     return states, starts, goals
 
@@ -313,7 +239,7 @@ def make_samples(config: OfflineConfig, objectives: Sequence[int], seed: int, pr
     _, starts, goals = make_test_states_and_pairs(config)
     t0 = time.perf_counter()
     parts = [sample_trajectories(starts, goals, DEFAULT_SCENE.objects, 1, config.planner,
-                                 seed=derived_seed(seed, 12, int(j))) for j in objectives]
+                                 seed=seed32(seed, Seed.SAMPLE_OBJECTIVE, int(j))) for j in objectives]
     progress(f"test set: {len(parts)} sampled trajectories for each of {len(starts)} pairs "
              f"({time.perf_counter() - t0:.1f} s)")
     return np.concatenate(parts, axis=1).astype(np.float32)
@@ -353,10 +279,9 @@ def load_part(out: Path | None, task: str, part: str, config: OfflineConfig) -> 
 
 
 def _save_part(out: Path | None, task: str, part: str, config: OfflineConfig, content: dict[str, Any]) -> dict[str, Any]:
-    content = _jsonable({"task": task, "part": part, "fingerprint": fingerprint(config, part, task), **content})
+    content = jsonable({"task": task, "part": part, "fingerprint": fingerprint(config, part, task), **content})
     if out is not None:
-        part_file(out, task, part).parent.mkdir(parents=True, exist_ok=True)
-        part_file(out, task, part).write_text(json.dumps(content) + "\n")
+        common.write_json(part_file(out, task, part), content, indent=None)
     return content
 
 
@@ -416,21 +341,21 @@ def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tup
     if parts["ferl"] is None:  # FERL: learned features + k demonstrations, all (seed, N) in lockstep
         t0 = time.perf_counter()
         problems = [MaxEntProblem(tuple(features[(f, s, n)] for f in TASKS[task]), demos[(s, n)][:k],
-                                  derived_seed(config, 8, t_idx, s, n), f"ferl {task} s{s} N{n}") for s, n in keys]
+                                  config.seed(Seed.FERL, t_idx, s, n), f"ferl {task} s{s} N{n}") for s, n in keys]
         ferl = offline_ferl_many(problems, config.maxent, progress, label=f"{TITLES[task]} FERL")
         rows = evaluate("ferl", ferl, lambda n: k)
         parts["ferl"] = _save_part(out, task, "ferl", config, {"runs": rows, "seconds": time.perf_counter() - t0})
     if parts["ferl_gt"] is None:  # FERL's reward learning on the ground-truth features (perfect features)
         t0 = time.perf_counter()
         feats = tuple(GroundTruthFeature(f) for f in TASKS[task])
-        problems = [MaxEntProblem(feats, demos[(s, n)][:k], derived_seed(config, 8, t_idx, s, n), f"ferl_gt {task} s{s} N{n}")
+        problems = [MaxEntProblem(feats, demos[(s, n)][:k], config.seed(Seed.FERL, t_idx, s, n), f"ferl_gt {task} s{s} N{n}")
                     for s, n in keys]
         ferl_gt = offline_ferl_many(problems, config.maxent, progress, label=f"{TITLES[task]} FERL (GT features)")
         rows = evaluate("ferl_gt", ferl_gt, lambda n: k)
         parts["ferl_gt"] = _save_part(out, task, "ferl_gt", config, {"runs": rows, "seconds": time.perf_counter() - t0})
     if parts["meirl"] is None:  # deep ME-IRL: N k demonstrations
         t0 = time.perf_counter()
-        dproblems = [DeepMaxEntProblem(demos[(s, n)], derived_seed(config, 9, t_idx, s, n), name=f"meirl {task} s{s} N{n}")
+        dproblems = [DeepMaxEntProblem(demos[(s, n)], config.seed(Seed.MEIRL, t_idx, s, n), name=f"meirl {task} s{s} N{n}")
                      for s, n in keys]
         meirl = deep_maxent_many(dproblems, config.deep, progress, label=f"{TITLES[task]} ME-IRL")
         rows = evaluate("meirl", meirl, lambda n: n * k)
@@ -440,7 +365,7 @@ def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tup
         skeys = [(s, n) for s in config.shallow_seeds for n in config.shallow_n_values]
         rows = []
         for kk in config.shallow_k:
-            sproblems = [shallow_problem(demos[(s, n)], kk, derived_seed(config, 10, t_idx, s, n, kk),
+            sproblems = [shallow_problem(demos[(s, n)], kk, config.seed(Seed.SHALLOW, t_idx, s, n, kk),
                                          f"shallow{kk} s{s} N{n}") for s, n in skeys]
             shallow = offline_ferl_many(sproblems, config.maxent, progress, label=f"{TITLES[task]} shallow K={kk}")
             for (s, n), res in zip(skeys, shallow):
@@ -471,7 +396,7 @@ def _worker(kind: str, payload: tuple) -> Any:
     torch.set_flush_denormal(True)
     if kind == "samples":
         config, objectives = payload
-        test_seed = derived_seed(config, 7)
+        test_seed = config.seed(Seed.TEST_SAMPLES)
         return make_samples(config, objectives, test_seed, stderr_progress)
     if kind == "features":
         config, names, out, cache = payload
@@ -518,9 +443,6 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
     done: dict[str, dict[str, Any]] = {}
     pool = None
     if jobs > 1 and todo:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
     try:
         t0 = time.perf_counter()
@@ -535,7 +457,7 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
         features: dict[tuple[str, int, int], Any] = {}
         if pool is None:
             if todo and not have_samples:
-                test.samples = make_samples(config, range(config.n_test_samples), derived_seed(config, 7), progress)
+                test.samples = make_samples(config, range(config.n_test_samples), config.seed(Seed.TEST_SAMPLES), progress)
             features = make_features(config, progress, out, cache, names) if names else {}
         else:
             chunks = [list(c) for c in np.array_split(np.arange(config.n_test_samples), jobs) if len(c)]
@@ -585,13 +507,10 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
         "summary": summarise(runs, config),
         "timings_s": {**timings, "per_task": {t: done[t]["timings_s"] for t in config.tasks}},
     }
-    results = _jsonable(results)
+    results = jsonable(results)
     if out is not None:
-        (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-        figures = make_figures(results, out, test)
-        results["figures"] = figures
-        (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-        progress(f"wrote {out / 'results.json'} and {len(figures)} figures ({timings['total']:.0f} s in all)")
+        common.write_results(out, results, lambda r: make_figures(r, out, test))
+        progress(f"wrote {out / 'results.json'} and {len(results['figures'])} figures ({timings['total']:.0f} s in all)")
     return results
 
 
@@ -599,20 +518,9 @@ def summarise(runs: list[dict[str, Any]], config: OfflineConfig) -> dict[str, An
     """task -> method -> metric -> N -> {mean, se, n} over seeds."""
     out: dict[str, Any] = {}
     for task in config.tasks:
-        out[task] = {}
-        methods = sorted({r["method"] for r in runs if r["task"] == task})
-        for m in methods:
-            mine = [r for r in runs if r["task"] == task and r["method"] == m]
-            entry: dict[str, Any] = {}
-            for metric in ("reward_accuracy", "behavior_accuracy", "test_probability", "test_log_probability"):
-                by_n = {}
-                for n in sorted({r["N"] for r in mine}):
-                    vals = [r[metric] for r in mine if r["N"] == n and metric in r]
-                    if vals:
-                        by_n[str(n)] = mean_se(vals)
-                if by_n:
-                    entry[metric] = by_n
-            out[task][m] = entry
+        mine = [r for r in runs if r["task"] == task]
+        out[task] = {m: common.metric_summary([r for r in mine if r["method"] == m])
+                     for m in sorted({r["method"] for r in mine})}
     return out
 
 
@@ -626,18 +534,6 @@ def _values(runs: list[dict[str, Any]], task: str, method: str, metric: str, n: 
 
 
 def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None) -> list[str]:
-    from ferl.experiments.plotting import (
-        BLUE,
-        GREY,
-        ORANGE,
-        YELLOW,
-        panel_grid,
-        plot_bars,
-        plot_curve,
-        save_figure,
-        style_panel,
-    )
-
     tasks, runs, cfg = results["config"]["tasks"], results["runs"], results["config"]
     files: list[str] = []
     main = [(m, label, color) for m, label, color in
@@ -676,7 +572,7 @@ def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None
     # Shallow vs deep ME-IRL (App. D.2, Fig. random_vs_MEIRL_MSE)
     ks = cfg["shallow_k"]
     if ks:
-        from matplotlib import cm
+        from matplotlib import cm  # matplotlib (an optional dependency) only when drawing
 
         shades = [cm.Greys(v) for v in np.linspace(0.35, 0.9, len(ks))]
         fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(3.4, 2.8), title="Shallow (random features) vs deep ME-IRL")
@@ -704,9 +600,8 @@ def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None
 
     # Qualitative comparison (Fig. OfflineVisualComparison): rewards of GT, FERL, ME-IRL at test states
     if test is not None and (out / "rewards").exists():
+        from matplotlib.backends.backend_agg import FigureCanvasAgg  # optional dependency: only when drawing
         from matplotlib.figure import Figure
-
-        from ferl.reward.io import load_reward
 
         seed0 = cfg["seeds"][0]
         pts = test.states[test.states[:, 90] > -0.1016][:3000]  # states above the table
@@ -727,8 +622,6 @@ def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None
                 ax.tick_params(labelsize=6)
         if sc is not None:
             fig.colorbar(sc, ax=fig.axes, shrink=0.5, label="normalised reward")
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-
         FigureCanvasAgg(fig)
         fig.savefig(out / "reward_visual.png", dpi=110)
         files.append("reward_visual.png")
@@ -748,8 +641,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tasks", help="comma-separated subset of one,two,three")
     p.add_argument("--n-values", help="comma-separated N of the sweep (default 2,3,...,10; must contain 10)")
     p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
-    p.add_argument("--cache", default="results/cache/traces",
-                   help="trace cache directory (default: results/cache/traces; 'none' to disable)")
+    common.add_cache_option(p)
     p.add_argument("--feature-spaces", metavar="F=SPACE,...",
                    help="per-feature input spaces of FERL's features, e.g. laptop=rel-objects,proxemics=rel-objects "
                         "(default: the 27-D subspace for all)")
@@ -767,11 +659,11 @@ def replot(out: str | Path) -> list[str]:
         raise FileNotFoundError(f"--replot: no results.json in {out}")
     results = json.loads(path.read_text())
     cfg = results["config"]
-    states = test_states(cfg["n_test_states"], seed=derived_seed(int(cfg["seed_base"]), 5) % 2**31, scene=DEFAULT_SCENE)
+    states = test_states(cfg["n_test_states"], seed=seed32(int(cfg["seed_base"]), Seed.TEST_STATES) % 2**31, scene=DEFAULT_SCENE)
     empty = np.zeros((0, 7))
     files = make_figures(results, out, TestSet(states, empty, empty, np.zeros((0, 0, 2, 97))))
     results["figures"] = files
-    path.write_text(json.dumps(results, indent=1) + "\n")
+    common.write_json(path, results)
     return files
 
 
@@ -781,18 +673,14 @@ def _cli(args: argparse.Namespace) -> int:
         return 0
     config = OfflineConfig.quick_config() if args.quick else OfflineConfig()
     changes: dict[str, Any] = {}
-    if args.seeds is not None:
-        if args.seeds < 1:
-            raise ValueError(f"--seeds: expected a positive integer, got {args.seeds}")
-        changes["seeds"] = tuple(range(args.seeds))
+    seeds = common.seed_count(args)
+    if seeds is not None:
+        changes["seeds"] = seeds
         changes["shallow_seeds"] = tuple(s for s in config.shallow_seeds if s < args.seeds) or (0,)
     if args.tasks:
-        changes["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+        changes["tasks"] = common.comma_names(args.tasks)
     if args.n_values:
-        try:
-            changes["n_values"] = tuple(int(n) for n in args.n_values.split(",") if n.strip())
-        except ValueError:
-            raise ValueError(f"--n-values: expected comma-separated integers, got {args.n_values!r}") from None
+        changes["n_values"] = common.comma_ints(args.n_values, "--n-values")
     if args.teacher:
         changes["teacher"] = args.teacher
     if args.feature_spaces:
@@ -802,22 +690,11 @@ def _cli(args: argparse.Namespace) -> int:
         changes["feature_spaces"] = tuple((f.strip(), s.strip()) for f, s in pairs)
     if changes:
         config = dataclasses.replace(config, **changes)
-    results = run(config, args.out, cache=None if args.cache == "none" else args.cache, jobs=args.jobs,
-                  resume=args.resume)
+    results = run(config, args.out, cache=common.cache_option(args.cache), jobs=args.jobs, resume=args.resume)
     print(format_table(results))
     return 0
 
 
 def format_table(results: dict[str, Any]) -> str:
     """A plain-text table of the summary (means over seeds)."""
-    n_full = str(results["config"]["n_full"])
-    lines = [f"{'task':<16}{'method':<11}{'RA (MSE) by N':<44}{'BA ratio':>10}{'TestProb':>10}"]
-    for task, methods in results["summary"].items():
-        for m, entry in methods.items():
-            ra = entry.get("reward_accuracy", {})
-            ra_txt = " ".join(f"{n}:{v['mean']:.3f}" for n, v in ra.items())
-            ba = entry.get("behavior_accuracy", {}).get(n_full, {}).get("mean")
-            tp = entry.get("test_probability", {}).get(n_full, {}).get("mean")
-            lines.append(f"{TITLES[task]:<16}{m:<11}{ra_txt:<44}"
-                         f"{'' if ba is None else f'{ba:.3f}':>10}{'' if tp is None else f'{tp:.3f}':>10}")
-    return "\n".join(lines)
+    return common.summary_table(results, TITLES, (16, 11, 44))

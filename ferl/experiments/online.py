@@ -38,8 +38,6 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import hashlib
-import json
 import math
 import sys
 import time
@@ -50,18 +48,25 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ferl.experiments import common
+from ferl.experiments.common import TEACHERS
 from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, mean_se, save_tagged_reward
+from ferl.experiments.plotting import BLUE, GREY, ORANGE, YELLOW, panel_grid, plot_bars, plot_curve, save_figure, style_panel
 from ferl.features.traces import FeatureTrace
 from ferl.features.training import TrainConfig, learn_feature
+from ferl.jsonable import jsonable
 from ferl.metrics import reward_accuracy, sample_trajectories
 from ferl.planning import PlannerConfig, plan, trajectory_cost
+from ferl.progress import Progress, progress_printer
 from ferl.reward.deep_maxent import DeepMaxEntConfig, DeepMaxEntProblem, deep_maxent_many
-from ferl.reward.demos import expert_demos, sample_start_goal
+from ferl.reward.demos import sample_start_goal
 from ferl.reward.linear import GroundTruthFeature, LinearReward
-from ferl.reward.online import OnlineConfig, OnlineFERL, ee_push, jsonable
+from ferl.reward.online import Decision, OnlineConfig, OnlineFERL, ee_push
+from ferl.seeding import seed32
+from ferl.seeding import Online as Seed
 from ferl.state import EE_POSITION, make_states
-from ferl.world.sampling import sample_realistic_configs, test_states
-from ferl.world.scene import DEFAULT_SCENE, Scene
+from ferl.world.sampling import test_states
+from ferl.world.scene import DEFAULT_SCENE
 
 TASKS: dict[str, tuple[str, str]] = {
     "laptop": ("table", "laptop"),
@@ -71,12 +76,7 @@ TASKS: dict[str, tuple[str, str]] = {
 """task -> (known feature, unknown feature)."""
 TITLES = {"laptop": "Laptop Missing", "table": "Table Missing", "proxemics": "Proxemics Missing"}
 METHODS = ("ferl", "meirl")
-TEACHERS = ("expert", "oracle")
-Progress = Callable[[str], None]
-
-
-def stderr_progress(line: str) -> None:
-    print(f"[online] {line}", file=sys.stderr, flush=True)
+stderr_progress = progress_printer("online")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -189,10 +189,9 @@ class OnlineExperimentConfig:
     def to_dict(self) -> dict[str, Any]:
         return jsonable(asdict(self))
 
-
-def derived_seed(config: OnlineExperimentConfig, *key: int) -> int:
-    """A seed for one purpose and run, from ``seed_base`` and integer keys."""
-    return int(np.random.SeedSequence([config.seed_base, *[int(k) for k in key]]).generate_state(1)[0])
+    def seed(self, purpose: Seed, *key: int) -> int:
+        """The seed of ``purpose`` for one run (keys: task, seed, N, ...), from ``seed_base``."""
+        return seed32(self.seed_base, purpose, *key)
 
 
 def task_features(task: str) -> tuple[str, str, str]:
@@ -209,59 +208,16 @@ def true_reward(task: str, config: OnlineExperimentConfig) -> LinearReward:
 # Teachers: trace pools
 
 
-def oracle_traces(feature: str, n: int, seed: int, scene: Scene = DEFAULT_SCENE,
-                  states_per_trace: tuple[int, int] = (20, 30), pool_size: int = 6000) -> list[FeatureTrace]:
-    """``n`` traces of perfectly ordered states: random realistic configurations sorted by the true
-    (normalised) feature, each from one of the highest 2 % down to one of the lowest 10 %.
-
-    An idealised teacher (exact ordering, no kinesthetic motion) for tests and smoke runs.
-    """
-    from ferl.features.ground_truth import ground_truth
-
-    rng = np.random.default_rng([int(seed), 17])
-    states = make_states(sample_realistic_configs(pool_size, rng, scene), scene.objects)
-    v = ground_truth(feature, states, normalised=True)
-    order = np.argsort(-v, kind="stable")
-    top, bottom = order[: max(1, len(v) // 50)], order[-max(1, len(v) // 10):]
-    out = []
-    for i in range(int(n)):
-        m = int(rng.integers(states_per_trace[0], states_per_trace[1] + 1))
-        hi, lo = int(rng.choice(top)), int(rng.choice(bottom))
-        between = np.flatnonzero((v < v[hi]) & (v > v[lo]))
-        mid = rng.choice(between, size=min(m - 2, len(between)), replace=False)
-        idx = np.r_[hi, mid, lo]
-        idx = idx[np.argsort(-v[idx], kind="stable")]
-        out.append(FeatureTrace(states[idx], feature=feature, name=f"oracle_{feature}_s{seed}_{i:03d}",
-                                provenance={"teacher": "oracle", "seed": int(seed), "index": i}))
-    return out
+ORACLE = common.OracleTeacher(salt=17, pool_size=6000)
+"""This experiment's oracle teacher (its historic salt and pool of candidate states)."""
+oracle_traces = ORACLE.traces
 
 
 def trace_pool(feature: str, config: OnlineExperimentConfig, progress: Progress,
                cache: Path | None) -> list[FeatureTrace]:
     """The pool of traces of ``feature`` (from the cache when it holds them)."""
-    from ferl.io.format import load_traces, save_trace
-
-    seed = derived_seed(config, 3, ["table", "laptop", "proxemics"].index(feature))
-    key = hashlib.sha1(json.dumps([config.teacher, feature, seed, config.trace_pool]).encode()).hexdigest()[:10]
-    folder = None if cache is None else cache / f"{config.teacher}_{feature}_{key}"
-    if folder is not None and folder.is_dir():
-        traces = load_traces(folder)
-        if len(traces) == config.trace_pool:
-            progress(f"traces: {len(traces)} {feature} traces from the cache {folder}")
-            return sorted(traces, key=lambda t: t.name)
-    t0 = time.perf_counter()
-    if config.teacher == "expert":
-        from ferl.teach.expert import expert_traces
-
-        traces = expert_traces(feature, config.trace_pool, seed=seed, scene=DEFAULT_SCENE)
-    else:
-        traces = oracle_traces(feature, config.trace_pool, seed, DEFAULT_SCENE)
-    progress(f"traces: {len(traces)} {config.teacher} {feature} traces in {time.perf_counter() - t0:.1f} s")
-    if folder is not None:
-        folder.mkdir(parents=True, exist_ok=True)
-        for i, t in enumerate(traces):
-            save_trace(folder / f"{i:03d}.npz", t)
-    return traces
+    seed = config.seed(Seed.TRACE_POOL, ["table", "laptop", "proxemics"].index(feature))
+    return common.trace_pool(feature, config.teacher, seed, config.trace_pool, ORACLE, cache, progress)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -396,7 +352,7 @@ def make_online_tasks(task: str, config: OnlineExperimentConfig) -> dict[int, On
     t_idx = list(TASKS).index(task)
     starts, goals = [], []
     for s in config.seeds:
-        rng = np.random.default_rng(derived_seed(config, 1, t_idx, s))
+        rng = np.random.default_rng(config.seed(Seed.PAIR_CANDIDATES, t_idx, s))
         a, b = sample_start_goal(config.pair_candidates, rng, DEFAULT_SCENE, focus=[truth.features[2]])
         starts.append(a)
         goals.append(b)
@@ -415,7 +371,7 @@ def make_online_tasks(task: str, config: OnlineExperimentConfig) -> dict[int, On
 
 
 def correct_once(driver: OnlineFERL, human: SimulatedHuman, q: np.ndarray, push: Push,
-                 first: tuple[np.ndarray, np.ndarray, float], decision: Any, learn: Callable[[], Any],
+                 first: tuple[np.ndarray, np.ndarray, float], decision: Decision, learn: Callable[[], Any],
                  dt: float) -> tuple[np.ndarray, dict[str, Any]]:
     """Finish one push whose first chunk ``first`` was observed with ``decision``: learn a feature
     if it is missing, then per chunk update the weights and replan (later chunks are recorded
@@ -451,11 +407,11 @@ def run_online(task: str, seed: int, online_task: OnlineTask, pool: list[Feature
                       truth.objects, online_task.start, online_task.goal, config.online, config.planner)
     q0 = base.plan()
     human0 = SimulatedHuman(truth, truth.features[2], online_task.optimum_q, online_task.optimum_cost, truth.objects,
-                            config.planner, config.human, np.random.default_rng(derived_seed(config, 11, t_idx, seed)))
+                            config.planner, config.human, np.random.default_rng(config.seed(Seed.HUMAN, t_idx, seed)))
     push0 = None if human0.satisfied(q0) else human0.begin(q0)
     chunk0 = None if push0 is None else human0.samples(q0, push0, 0.0, dt)
     decision0 = None if chunk0 is None else base.observe_correction(q0, chunk0[0], chunk0[1])
-    order = np.random.default_rng(derived_seed(config, 4, t_idx, seed)).permutation(len(pool))
+    order = np.random.default_rng(config.seed(Seed.TRACE_ORDER, t_idx, seed)).permutation(len(pool))
     out: dict[int, dict[str, Any]] = {}
     for n in config.n_values:
         driver, human = copy.deepcopy(base), copy.deepcopy(human0)
@@ -465,7 +421,7 @@ def run_online(task: str, seed: int, online_task: OnlineTask, pool: list[Feature
             if taught:
                 return None  # the person teaches the missing feature once
             traces = [pool[i] for i in order[:n]]
-            lf = learn_feature(traces, unknown, config.features, seed=derived_seed(config, 5, t_idx, seed, n))
+            lf = learn_feature(traces, unknown, config.features, seed=config.seed(Seed.FEATURE_TRAINING, t_idx, seed, n))
             taught.append(lf)
             return (f"{unknown} (learned)", lf)
 
@@ -503,13 +459,13 @@ def run_online(task: str, seed: int, online_task: OnlineTask, pool: list[Feature
 
 def make_test_set(config: OnlineExperimentConfig, progress: Progress) -> TestSet:
     """S_test, the evaluation start/goal pairs (focused in turn on table, laptop, proxemics) and samples."""
-    states = test_states(config.n_test_states, seed=derived_seed(config, 6) % 2**31, scene=DEFAULT_SCENE)
+    states = test_states(config.n_test_states, seed=config.seed(Seed.TEST_STATES) % 2**31, scene=DEFAULT_SCENE)
     focus = [GroundTruthFeature(f) for f in ("table", "laptop", "proxemics")]
-    starts, goals = sample_start_goal(config.n_test_pairs, np.random.default_rng(derived_seed(config, 7)),
+    starts, goals = sample_start_goal(config.n_test_pairs, np.random.default_rng(config.seed(Seed.TEST_PAIRS)),
                                       DEFAULT_SCENE, focus=focus)
     t0 = time.perf_counter()
     samples = sample_trajectories(starts, goals, DEFAULT_SCENE.objects, config.n_test_samples, config.planner,
-                                  seed=derived_seed(config, 8), progress=progress)
+                                  seed=config.seed(Seed.TEST_SAMPLES), progress=progress)
     progress(f"test set: {len(states)} states, {len(starts)} pairs x {config.n_test_samples} samples "
              f"({time.perf_counter() - t0:.1f} s)")
     return TestSet(states, starts, goals, samples)
@@ -520,23 +476,8 @@ def make_demos(task: str, config: OnlineExperimentConfig, progress: Progress) ->
     features in turn); one planner call for all."""
     truth = true_reward(task, config)
     t_idx = list(TASKS).index(task)
-    keys, starts, goals = [], [], []
-    for s in config.seeds:
-        for n in config.n_values:
-            a, b = sample_start_goal(n, np.random.default_rng(derived_seed(config, 9, t_idx, s, n)), DEFAULT_SCENE,
-                                     focus=truth.features[::-1])
-            keys.append((s, n))
-            starts.append(a)
-            goals.append(b)
-    t0 = time.perf_counter()
-    demos = expert_demos(truth, np.concatenate(starts), np.concatenate(goals), config.planner)
-    progress(f"{TITLES[task]}: {len(demos)} demonstrations in {time.perf_counter() - t0:.1f} s")
-    out, i = {}, 0
-    for key, a in zip(keys, starts):
-        out[key] = demos.states[i:i + len(a)]
-        i += len(a)
-    return out
-
+    requests = [((s, n), n, config.seed(Seed.DEMO_PAIRS, t_idx, s, n)) for s in config.seeds for n in config.n_values]
+    return common.make_demos(truth, requests, truth.features[::-1], config.planner, TITLES[task], progress)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -591,7 +532,7 @@ def run(config: OnlineExperimentConfig = OnlineExperimentConfig(), out: str | Pa
         t0 = time.perf_counter()
         demos = make_demos(task, config, progress)
         keys = [(s, n) for s in config.seeds for n in config.n_values]
-        problems = [DeepMaxEntProblem(demos[k], derived_seed(config, 10, t_idx, *k), truth.features[:2],
+        problems = [DeepMaxEntProblem(demos[k], config.seed(Seed.MEIRL, t_idx, *k), truth.features[:2],
                                       f"meirl {task} s{k[0]} N{k[1]}") for k in keys]
         meirl = dict(zip(keys, deep_maxent_many(problems, config.deep, progress, label=f"{TITLES[task]} ME-IRL")))
         timed("meirl", t0)
@@ -626,23 +567,10 @@ def run(config: OnlineExperimentConfig = OnlineExperimentConfig(), out: str | Pa
         "summary": summarise(runs, config),
         "timings_s": timings,
     })
-    results = _finite(results)
     if out is not None:
-        (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-        results["figures"] = make_figures(results, out)
-        (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+        common.write_results(out, results, lambda r: make_figures(r, out))
         progress(f"wrote {out / 'results.json'} and {len(results['figures'])} figures")
     return results
-
-
-def _finite(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def summarise(runs: list[dict[str, Any]], config: OnlineExperimentConfig) -> dict[str, Any]:
@@ -652,12 +580,7 @@ def summarise(runs: list[dict[str, Any]], config: OnlineExperimentConfig) -> dic
         out[task] = {}
         for m in METHODS:
             mine = [r for r in runs if r["task"] == task and r["method"] == m]
-            entry: dict[str, Any] = {}
-            for metric in ("reward_accuracy", "behavior_accuracy", "test_probability", "test_log_probability"):
-                by_n = {str(n): mean_se([r[metric] for r in mine if r["N"] == n and metric in r])
-                        for n in config.n_values if any(r["N"] == n and metric in r for r in mine)}
-                if by_n:
-                    entry[metric] = by_n
+            entry = common.metric_summary(mine, config.n_values)
             if m == "ferl":
                 full = [r for r in mine if r["N"] == config.n_full]
                 first = [r["pushes"][0] for r in full if r["pushes"]]
@@ -685,8 +608,6 @@ def _values(runs: list[dict[str, Any]], task: str, method: str, metric: str, n: 
 
 
 def make_figures(results: dict[str, Any], out: Path) -> list[str]:
-    from ferl.experiments.plotting import BLUE, GREY, ORANGE, YELLOW, panel_grid, plot_bars, plot_curve, save_figure, style_panel
-
     config = results["config"]
     tasks, runs, n_full = config["tasks"], results["runs"], config["n_full"]
     main = (("ferl", "online FERL", ORANGE), ("meirl", "ME-IRL", GREY))
@@ -750,23 +671,16 @@ def make_figures(results: dict[str, Any], out: Path) -> list[str]:
 
 
 def format_table(results: dict[str, Any]) -> str:
-    """A plain-text table of the summary (means over seeds)."""
-    n_full = str(results["config"]["n_full"])
-    lines = [f"{'task':<19}{'method':<8}{'RA (MSE) by N':<60}{'BA ratio':>10}{'TestProb':>10}"]
-    for task, methods in results["summary"].items():
-        for m, entry in methods.items():
-            ra = entry.get("reward_accuracy", {})
-            ra_txt = " ".join(f"{n}:{v['mean']:.3f}" for n, v in ra.items() if v["mean"] is not None)
-            ba = entry.get("behavior_accuracy", {}).get(n_full, {}).get("mean")
-            tp = entry.get("test_probability", {}).get(n_full, {}).get("mean")
-            lines.append(f"{TITLES[task]:<19}{m:<8}{ra_txt:<60}"
-                         f"{'' if ba is None else f'{ba:.3f}':>10}{'' if tp is None else f'{tp:.3f}':>10}")
+    """A plain-text table of the summary (means over seeds), with the online-FERL statistics."""
+    def online_line(methods: dict[str, Any]) -> list[str]:
         o = methods.get("ferl", {}).get("online")
-        if o:
-            lines.append(f"{'':<19}online: first push detected {o['detected_first_push']:.0%}, feature learned "
-                         f"{o['learned_feature']:.0%}, pushes {o['pushes']['mean']:.1f}, satisfied {o['satisfied']:.0%}, "
-                         f"excess {o['initial_excess']['mean']:.3f} -> {o['final_excess']['mean']:.3f}")
-    return "\n".join(lines)
+        if not o:
+            return []
+        return [f"{'':<19}online: first push detected {o['detected_first_push']:.0%}, feature learned "
+                f"{o['learned_feature']:.0%}, pushes {o['pushes']['mean']:.1f}, satisfied {o['satisfied']:.0%}, "
+                f"excess {o['initial_excess']['mean']:.3f} -> {o['final_excess']['mean']:.3f}"]
+
+    return common.summary_table(results, TITLES, (19, 8, 60), online_line)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -778,8 +692,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
                        description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny smoke settings (under a minute; not for conclusions)")
     p.add_argument("--out", default="results/online", help="output directory (default: results/online)")
-    p.add_argument("--cache", default="results/cache/traces",
-                   help="trace cache directory (default: results/cache/traces; 'none' to disable)")
+    common.add_cache_option(p)
     p.add_argument("--seeds", type=int, help="number of seeds (default: 10, quick: 2)")
     p.add_argument("--tasks", help="comma-separated subset of laptop,table,proxemics")
     p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
@@ -790,24 +703,19 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
 def _cli(args: argparse.Namespace) -> int:
     config = OnlineExperimentConfig.quick_config() if args.quick else OnlineExperimentConfig()
     changes: dict[str, Any] = {}
-    if args.seeds is not None:
-        if args.seeds < 1:
-            raise ValueError(f"--seeds: expected a positive integer, got {args.seeds}")
-        changes["seeds"] = tuple(range(args.seeds))
+    seeds = common.seed_count(args)
+    if seeds is not None:
+        changes["seeds"] = seeds
     if args.tasks:
-        changes["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+        changes["tasks"] = common.comma_names(args.tasks)
     if args.teacher:
         changes["teacher"] = args.teacher
     if args.n_values:
-        try:
-            ns = tuple(sorted({int(v) for v in args.n_values.split(",") if v.strip()}))
-        except ValueError:
-            raise ValueError(f"--n-values: expected comma-separated integers, got {args.n_values!r}") from None
+        ns = tuple(sorted(set(common.comma_ints(args.n_values, "--n-values"))))
         changes["n_values"], changes["n_full"] = ns, ns[-1]
     if changes:
         config = dataclasses.replace(config, **changes)
-    cache = None if args.cache in (None, "", "none") else args.cache
-    results = run(config, args.out, cache=cache)
+    results = run(config, args.out, cache=common.cache_option(args.cache))
     print(format_table(results))
     return 0
 
