@@ -18,8 +18,8 @@ Measured in one run, side by side:
   and, after a small change of the reward weights, replanning cold vs warm-started from the
   previous plan (``init=``, 1 initialisation, half the iterations);
 * baselines on the 100 problems: straight line, random shooting (256 samples), projected Adam;
-* ``states``: states + backward of 120 x 41 configurations, ferl.planning.make_states (analytic
-  Jacobian) vs ferl.state.make_states_torch (autograd through fk_torch).
+* ``states``: states + backward of 120 x 41 configurations, ferl.state_torch.make_states_torch (analytic
+  Jacobian) vs the same states with autograd through the FK chain (``analytic_backward=False``).
 
 Wall and CPU (process) time are reported, with the load average (the machine may be shared).
 Writes ``results/bench_planner.json`` with its config.
@@ -45,10 +45,10 @@ import torch  # noqa: E402
 
 from ferl.features.ground_truth import NORMALISERS, ground_truth, table  # noqa: E402
 from ferl.planning import (  # noqa: E402
-    PlannerConfig, make_states, plan, random_shooting, straight_line, trajectory_cost, upsample,
+    PlannerConfig, plan, random_shooting, straight_line, trajectory_cost, upsample,
 )
 from ferl.robot.fk import fk  # noqa: E402
-from ferl.state import make_states_torch  # noqa: E402
+from ferl.state_torch import make_states_torch  # noqa: E402
 from ferl.world.sampling import sample_realistic_configs  # noqa: E402
 from ferl.world.scene import DEFAULT_SCENE  # noqa: E402
 
@@ -133,12 +133,11 @@ def states_microbench(n_configs: int, repeat: int) -> dict:
     res = {}
     for dtype in (torch.float64, torch.float32):
         qd, od, wd = q.detach().to(dtype).requires_grad_(True), obj.to(dtype), w.to(dtype)
-        for name, fn in (("ferl.planning.make_states", make_states),
-                         ("ferl.state.make_states_torch", make_states_torch)):
+        for name, analytic in (("analytic backward", True), ("autograd backward", False)):
             times = []
             for _ in range(repeat):
                 t = time.perf_counter()
-                (fn(qd, od) * wd).sum().backward()
+                (make_states_torch(qd, od, analytic) * wd).sum().backward()
                 times.append(time.perf_counter() - t)
             res[f"{name} {str(dtype).split('.')[-1]}"] = round(1e3 * min(times), 3)
     return {"configs": n_configs, "forward_backward_ms_min": res}

@@ -6,6 +6,9 @@
 | 7:70 | row-major rotations of links 1..7 (link k at 7 + 9(k-1)) |
 | 70:91 | origins of links 1..7 (link k at 70 + 3(k-1)); EE = link 7 = 88:91 |
 | 91:94, 94:97 | object centres (human, laptop) or (object 1, object 2) |
+
+:func:`assemble_states` is the layout; :func:`make_states` builds states by the numpy FK,
+:func:`ferl.state_torch.make_states_torch` by the torch FK (differentiable, for the planner).
 """
 
 from __future__ import annotations
@@ -73,17 +76,22 @@ def subspace(name: str) -> Subspace:
         raise KeyError(f"unknown subspace {name!r}; known: {sorted(SUBSPACES)}") from None
 
 
+def assemble_states(q: np.ndarray, rot: np.ndarray, pos: np.ndarray, objects: np.ndarray) -> np.ndarray:
+    """Raw states (..., 97) from joint angles (..., 7), link rotations (..., 7, 3, 3), link origins
+    (..., 7, 3) and object centres (6,) or (..., 6) (e.g. the poses MuJoCo reports)."""
+    q = np.asarray(q, dtype=np.float64)
+    batch = q.shape[:-1]
+    objects = np.broadcast_to(np.asarray(objects, dtype=np.float64), batch + (6,))
+    return np.concatenate([q, np.reshape(rot, batch + (63,)), np.reshape(pos, batch + (21,)), objects], axis=-1)
+
+
 def make_states(q: np.ndarray, objects: np.ndarray) -> np.ndarray:
     """Raw states (..., 97) from joint angles (..., 7) and object centres (6,) or (..., 6), by FK."""
     q = np.asarray(q, dtype=np.float64)
     if q.shape[-1] != N_JOINTS:
         raise ValueError(f"q: expected last dimension 7, got shape {q.shape}")
-    objects = np.broadcast_to(np.asarray(objects, dtype=np.float64), q.shape[:-1] + (6,))
     rot, pos = fk(q)
-    batch = q.shape[:-1]
-    return np.concatenate(
-        [q, rot.reshape(batch + (63,)), pos.reshape(batch + (21,)), objects], axis=-1
-    )
+    return assemble_states(q, rot, pos, objects)
 
 
 def check_states(states: np.ndarray, what: str = "states") -> np.ndarray:
@@ -146,14 +154,3 @@ class RawState:
         """(n, 2, 3) object centres (slot a, slot b)."""
         return self.vector[:, OBJECTS].reshape(-1, 2, 3)
 
-
-def make_states_torch(q: "torch.Tensor", objects: "torch.Tensor") -> "torch.Tensor":
-    """Differentiable twin of ``make_states``: q (..., 7), objects (6,) or (..., 6) -> (..., 97)."""
-    import torch
-
-    from ferl.robot.fk import fk_torch
-
-    rot, pos = fk_torch(q)
-    batch = q.shape[:-1]
-    objects = torch.as_tensor(objects, dtype=q.dtype, device=q.device).expand(batch + (6,))
-    return torch.cat([q, rot.reshape(batch + (63,)), pos.reshape(batch + (21,)), objects], dim=-1)

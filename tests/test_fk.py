@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from ferl.io.safe_pickle import load_restricted
-from ferl.robot.fk import fk, fk_torch
+from ferl.robot.fk import fk
+from ferl.robot.fk_torch import fk_torch
 from ferl.robot.jaco import LOWER, UPPER, within_limits
 
 

@@ -14,7 +14,7 @@ from ferl.features.ground_truth import ground_truth
 from ferl.features.learned import SCHEMA, SCHEMA_VERSION, BadModel, LearnedFeature
 from ferl.features.traces import FeatureTrace
 from ferl.features.training import TrainConfig, learn_feature
-from ferl.robot.fk import fk_torch
+from ferl.robot.fk_torch import fk_torch
 from ferl.state import make_states
 from ferl.world.sampling import sample_within_limits
 from ferl.world.scene import DEFAULT_SCENE

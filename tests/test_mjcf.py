@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from ferl.robot.fk import fk, fk_torch
+from ferl.robot.fk import fk
+from ferl.robot.fk_torch import fk_torch
 from ferl.robot.jaco import FINGER_LIMITS, JOINTS, LIMITED, LOWER, TOOL_OFFSET, UPPER
-from ferl.robot.mjcf import (
+from ferl.world.mjcf import (
     FINGER_NAMES,
     JOINT_NAMES,
     LINK_NAMES,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -71,8 +72,18 @@ def test_deform_rejects_bad_pushes(bad):
         deform(np.zeros((10, 7)), 2, bad)
 
 
-def _joint_feature(j: int):
-    return lambda s: s[..., j]
+@dataclass(frozen=True)
+class _Coordinate:
+    """phi(s) = s[j]: one raw-state coordinate as a feature."""
+
+    j: int
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        return states[..., self.j]
+
+
+def _joint_feature(j: int) -> _Coordinate:
+    return _Coordinate(j)
 
 
 def test_confidence_is_high_for_an_explained_push_and_low_otherwise():
@@ -89,7 +100,7 @@ def test_confidence_is_high_for_an_explained_push_and_low_otherwise():
 
 def test_trajectory_features_sum_over_waypoints():
     q = torch.zeros(2, 10, 7)
-    phi = trajectory_features(q.double(), [_joint_feature(0), lambda s: s[..., 94]], OBJECTS)
+    phi = trajectory_features(q.double(), [_joint_feature(0), _Coordinate(94)], OBJECTS)
     assert phi.shape == (2, 2) and torch.allclose(phi[:, 1], torch.full((2,), -8.0, dtype=torch.float64))
 
 

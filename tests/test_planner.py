@@ -19,7 +19,6 @@ from ferl.planning import (
     GroundTruthCost,
     PlannerConfig,
     PlannerInputError,
-    make_states,
     parse_gt_spec,
     plan,
     random_shooting,
@@ -31,6 +30,7 @@ from ferl.planning.trajopt import cost_terms, efficiency_cost
 from ferl.robot.fk import fk
 from ferl.robot.jaco import LIMITED, LOWER, UPPER, within_limits
 from ferl.state import make_states as make_states_np
+from ferl.state_torch import make_states_torch as make_states
 from ferl.world.sampling import sample_within_limits
 from ferl.world.scene import DEFAULT_SCENE, TABLE_Z
 

@@ -7,7 +7,7 @@ import pytest
 
 from ferl.robot.fk import fk
 from ferl.robot.jaco import LIMITED, LOWER, UPPER, within_limits
-from ferl.robot.mjcf import JacoModel
+from ferl.world.mjcf import JacoModel
 from ferl.state import STATE_DIM, make_states
 from ferl.world import sampling
 from ferl.world.scene import (

@@ -53,7 +53,7 @@ def test_torch_states_equal_numpy_states():
 
     q = np.random.default_rng(3).uniform(-7, 7, size=(4, 6, 7))
     objects = np.array([-0.2, -0.5, 0.6, -0.8, 0.0, 0.0])
-    from ferl.state import make_states_torch
+    from ferl.state_torch import make_states_torch
 
     st = make_states_torch(torch.tensor(q), torch.tensor(objects))
     assert st.shape == (4, 6, 97)

@@ -1,7 +1,6 @@
 """Trajectory optimisation (the project's TrajOpt): ``plan`` start/goal pairs under a state cost."""
 
 from ferl.planning.costs import GroundTruthCost, parse_gt_spec
-from ferl.planning.states import make_states
 from ferl.planning.trajopt import (
     Plan,
     PlannerConfig,
@@ -15,6 +14,6 @@ from ferl.planning.trajopt import (
 )
 
 __all__ = [
-    "GroundTruthCost", "Plan", "PlannerConfig", "PlannerInputError", "StateCost", "make_states",
+    "GroundTruthCost", "Plan", "PlannerConfig", "PlannerInputError", "StateCost",
     "parse_gt_spec", "plan", "random_shooting", "straight_line", "trajectory_cost", "upsample",
 ]

@@ -7,7 +7,7 @@ iterations from a straight-line seed, and the result upsampled to 41 waypoints (
 
 Here the same problem is solved by projected L-BFGS (or Adam) on the free waypoints, for many
 start/goal pairs and several initialisations at once (one batch of ``B * n_inits`` independent
-problems), with gradients through the torch forward kinematics (:mod:`ferl.planning.states`).
+problems), with gradients through the torch forward kinematics (:mod:`ferl.state_torch`).
 The objective of a trajectory ``q_0 .. q_{T-1}`` is
 
     J(q) = w_e (T-1)/(K-1) sum_t ||q_{t+1} - q_t||^2                      (efficiency)
@@ -36,9 +36,9 @@ import numpy as np
 import torch
 
 from ferl.planning.optim import adam, lbfgs
-from ferl.planning.states import link_heights, make_states
 from ferl.robot.jaco import LIMITED, LOWER, N_JOINTS, UPPER
-from ferl.state import EE_POSITION, make_states as make_states_np
+from ferl.state import EE_POSITION, make_states
+from ferl.state_torch import link_heights, make_states_torch
 from ferl.world.scene import TABLE_Z
 
 StateCost = Callable[[torch.Tensor], torch.Tensor]
@@ -318,7 +318,7 @@ def trajectory_cost(q: torch.Tensor, state_cost: StateCost, objects, config: Pla
         raise PlannerInputError(f"q: expected shape (B, T >= 2, 7), got {tuple(q.shape)}")
     b = q.shape[0]
     obj = _as_batch(objects, b, 6, "objects", q.dtype)[:, None, :]
-    states = make_states(q, obj)
+    states = make_states_torch(q, obj)
     gx = None if goal_xyz is None else _as_batch(goal_xyz, b, 3, "goal_xyz", q.dtype)
     return sum(cost_terms(q, states, state_cost, config, gx).values())
 
@@ -441,7 +441,7 @@ class _Evaluator:
 
     def __call__(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         q = torch.matmul(self.m, self.waypoints(x, idx))  # (n, T, 7)
-        states = make_states(q, self.objects[idx])
+        states = make_states_torch(q, self.objects[idx])
         gx = None if self.goal_xyz is None else self.goal_xyz[idx]
         return sum(cost_terms(q, states, self.state_cost, self.config, gx).values())
 
@@ -450,7 +450,7 @@ def _finish(problem: _Problem, waypoints: np.ndarray, history: np.ndarray, initi
             state_cost: StateCost, config: PlannerConfig) -> Plan:
     """Plan of the chosen (B, K, 7) waypoints, with states and cost in float64."""
     q = upsample(waypoints, config.n_upsampled)
-    states = make_states_np(q, problem.objects[:, None, :])
+    states = make_states(q, problem.objects[:, None, :])
     c64 = replace(config, dtype="float64")
     with torch.no_grad():
         qt, st = torch.as_tensor(q), torch.as_tensor(states)

@@ -21,9 +21,9 @@ Conventions: trajectories are (T, 7) joint angles equally spaced in time (the pl
 waypoints, dt = 0.5 s); a push ``u_h`` is joint torques (7,) - e.g. J(q)^T F for a force F at the
 end effector (:func:`ee_push`) - or a sequence (m, 7) recorded at 100 Hz with the waypoint index
 of each sample. Weights are *cost* weights (the planner minimises theta . phi plus its efficiency
-term; see :mod:`ferl.reward.linear`). A feature is any object with ``forward(states (..., 97))
--> (...)`` (differentiable torch): a :class:`~ferl.reward.linear.GroundTruthFeature` or a
-:class:`~ferl.features.learned.LearnedFeature`.
+term; see :mod:`ferl.reward.linear`). A feature is a :class:`~ferl.reward.linear.Feature`, any
+object with ``forward(states (..., 97)) -> (...)`` (differentiable torch): a
+:class:`~ferl.reward.linear.GroundTruthFeature` or a :class:`~ferl.features.learned.LearnedFeature`.
 
 The method:
 
@@ -60,13 +60,11 @@ import torch
 
 from ferl.jsonable import jsonable
 from ferl.planning import Plan, PlannerConfig, plan
-from ferl.planning.states import fk_fast, make_states
-from ferl.reward.linear import LinearReward
+from ferl.reward.linear import Feature, LinearReward
+from ferl.robot.fk_torch import fk_torch
+from ferl.state_torch import make_states_torch
 
-TorchFeature = Callable[[torch.Tensor], torch.Tensor]
-"""A state feature on raw states (..., 97) -> (...), differentiable (or an object with ``forward``)."""
-
-LearnMissing = Callable[[], "tuple[str, Any] | None"]
+LearnMissing = Callable[[], "tuple[str, Feature] | None"]
 """Hook called when a feature is missing: returns (name, feature) of a newly learned feature, or
 None when the person does not teach one (the push then updates the known features only)."""
 
@@ -168,22 +166,21 @@ def deform(q: np.ndarray | torch.Tensor, index: int, u_h: np.ndarray | torch.Ten
 # Feature counts and the push of a force at the end effector
 
 
-def _call(feature: Any, states: torch.Tensor) -> torch.Tensor:
-    f = getattr(feature, "forward", feature)
-    return f(states).to(states.dtype)
+def _call(feature: Feature, states: torch.Tensor) -> torch.Tensor:
+    return feature.forward(states).to(states.dtype)
 
 
-def trajectory_features(q: torch.Tensor, features: Sequence[Any], objects: np.ndarray) -> torch.Tensor:
+def trajectory_features(q: torch.Tensor, features: Sequence[Feature], objects: np.ndarray) -> torch.Tensor:
     """Phi(tau): each state feature summed over the waypoints of (..., T, 7) trajectories -> (..., F)."""
     q = torch.as_tensor(q, dtype=torch.float64) if not isinstance(q, torch.Tensor) else q
-    states = make_states(q, torch.as_tensor(np.asarray(objects, dtype=np.float64), dtype=q.dtype))
+    states = make_states_torch(q, torch.as_tensor(np.asarray(objects, dtype=np.float64), dtype=q.dtype))
     return torch.stack([_call(f, states).sum(-1) for f in features], dim=-1)
 
 
 def ee_jacobian(q: np.ndarray) -> np.ndarray:
     """(3, 7) Jacobian of the end-effector position (link 7 origin) at one configuration (7,)."""
     qt = torch.as_tensor(np.asarray(q, dtype=np.float64))
-    return torch.autograd.functional.jacobian(lambda x: fk_fast(x)[1][-1], qt).numpy()
+    return torch.autograd.functional.jacobian(lambda x: fk_torch(x)[1][-1], qt).numpy()
 
 
 def ee_push(q: np.ndarray, force: np.ndarray) -> np.ndarray:
@@ -198,7 +195,7 @@ def ee_push(q: np.ndarray, force: np.ndarray) -> np.ndarray:
 # Eq. 12: confidence
 
 
-def input_objective(u: torch.Tensor, q: torch.Tensor, index: int, target: float, feature: Any,
+def input_objective(u: torch.Tensor, q: torch.Tensor, index: int, target: float, feature: Feature,
                     objects: np.ndarray, config: OnlineConfig) -> torch.Tensor:
     """||u||^2 + penalty (Phi_i(deform(tau, u)) - target)^2 (the problem whose minimiser is u*_i).
 
@@ -211,7 +208,7 @@ def input_objective(u: torch.Tensor, q: torch.Tensor, index: int, target: float,
     return (u**2).sum() + config.penalty * (phi - target) ** 2
 
 
-def optimal_inputs(q: np.ndarray, index: int, targets: np.ndarray, features: Sequence[Any], objects: np.ndarray,
+def optimal_inputs(q: np.ndarray, index: int, targets: np.ndarray, features: Sequence[Feature], objects: np.ndarray,
                    config: OnlineConfig, init: np.ndarray) -> np.ndarray:
     """u*_i = argmin ||u||^2 + penalty (Phi_i(deform(u)) - Phi_i(tau_H))^2 for every feature i at once.
 
@@ -235,7 +232,7 @@ def optimal_inputs(q: np.ndarray, index: int, targets: np.ndarray, features: Seq
     def fun(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         u = x * scale  # (k, 7)
         qh = base[None] + config.mu * h[None, :, None] * u[:, None, :]  # (k, window, 7)  Eq. 10
-        states = make_states(qh, obj)
+        states = make_states_torch(qh, obj)
         out = []
         for row, i in enumerate(idx.tolist()):
             phi = _call(features[i], states[row]).sum()
@@ -249,13 +246,13 @@ def optimal_inputs(q: np.ndarray, index: int, targets: np.ndarray, features: Seq
     return res.x.numpy() * scale
 
 
-def optimal_input(q: np.ndarray, index: int, target: float, feature: Any, objects: np.ndarray,
+def optimal_input(q: np.ndarray, index: int, target: float, feature: Feature, objects: np.ndarray,
                   config: OnlineConfig, init: np.ndarray) -> np.ndarray:
     """u*_i for one feature (see :func:`optimal_inputs`): (7,)."""
     return optimal_inputs(q, index, np.array([target]), [feature], objects, config, init)[0]
 
 
-def confidence(q: np.ndarray, index: int, u_h: np.ndarray, features: Sequence[Any], objects: np.ndarray,
+def confidence(q: np.ndarray, index: int, u_h: np.ndarray, features: Sequence[Feature], objects: np.ndarray,
                config: OnlineConfig = OnlineConfig()) -> np.ndarray:
     """beta_i = ||u*_i||^2 / | ||u_H||^2 - ||u*_i||^2 | per feature.  # Eq. 12
 
@@ -383,7 +380,7 @@ class OnlineFERL:
     module docstring for the call sequence. ``learn_missing`` is only used by :meth:`correct`.
     """
 
-    features: list[tuple[str, Any]]
+    features: list[tuple[str, Feature]]
     """Initial (name, feature) pairs; becomes the list of features (see :attr:`names`)."""
     weights: np.ndarray
     """(F,) cost weights theta."""
@@ -470,7 +467,7 @@ class OnlineFERL:
         self._log("correction", index=c.indices.copy(), u_h=c.u_h.copy(), q=c.q.copy(), continued=False, **d.to_dict())
         return d
 
-    def add_feature(self, name: str, feature: Any) -> None:
+    def add_feature(self, name: str, feature: Feature) -> None:
         """Append a (learned) feature with weight 0."""
         if not isinstance(name, str) or not name:
             raise InvalidCorrection(f"name: expected a non-empty string, got {name!r}")

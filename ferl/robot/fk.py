@@ -1,7 +1,7 @@
-"""Forward kinematics of the JACO2 chain: vectorised numpy and batched, differentiable torch.
+"""Forward kinematics of the JACO2 chain, vectorised numpy (the torch backend: :mod:`ferl.robot.fk_torch`).
 
 Both return, per configuration, the rotations (7, 3, 3) and origins (7, 3) of links 1..7 in the
-robot base frame. The MuJoCo model (``ferl.robot.mjcf``) is a third, independent implementation.
+robot base frame. The MuJoCo model (``ferl.world.mjcf``) is a third, independent implementation.
 """
 
 from __future__ import annotations
@@ -37,26 +37,23 @@ def fk(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rot, pos
 
 
-def fk_torch(q: "torch.Tensor") -> tuple["torch.Tensor", "torch.Tensor"]:
-    """Differentiable batched FK: ``q`` (..., 7) -> rotations (..., 7, 3, 3), origins (..., 7, 3)."""
-    import torch
+def fk_single(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joint axes (7, 3), link origins (7, 3) and EE rotation (3, 3) of one configuration (7,).
 
-    if q.shape[-1] != N_JOINTS:
-        raise ValueError(f"q: expected last dimension {N_JOINTS}, got shape {tuple(q.shape)}")
-    rot0 = torch.as_tensor(_ROT, dtype=q.dtype, device=q.device)
-    trans0 = torch.as_tensor(_TRANS, dtype=q.dtype, device=q.device)
-    batch = q.shape[:-1]
-    c, s = torch.cos(q), torch.sin(q)
-    r = torch.eye(3, dtype=q.dtype, device=q.device).expand(batch + (3, 3))
-    p = torch.zeros(batch + (3,), dtype=q.dtype, device=q.device)
-    rots, poss = [], []
+    The chain of :func:`fk` for one configuration, for the IK loops of :mod:`ferl.teach.ik`: about 9
+    times faster than :func:`fk` on a single configuration (no batch broadcasting). Its rounding differs
+    from :func:`fk`'s (matrix products instead of column mixing, ~1e-16), and the expert's traces
+    (``TEACHER_VERSION``) depend on it bit for bit, so the two are kept as they are.
+    """
+    c, s = np.cos(q), np.sin(q)
+    r = np.eye(3)
+    p = np.zeros(3)
+    axes = np.empty((N_JOINTS, 3))
+    pos = np.empty((N_JOINTS, 3))
     for k in range(N_JOINTS):
-        p = p + r @ trans0[k]
-        r = r @ rot0[k]
-        ck, sk = c[..., k, None], s[..., k, None]
-        col0 = r[..., :, 0] * ck + r[..., :, 1] * sk
-        col1 = -r[..., :, 0] * sk + r[..., :, 1] * ck
-        r = torch.stack([col0, col1, r[..., :, 2]], dim=-1)
-        rots.append(r)
-        poss.append(p)
-    return torch.stack(rots, dim=-3), torch.stack(poss, dim=-2)
+        p = p + r @ _TRANS[k]
+        r = r @ _ROT[k]
+        axes[k] = r[:, 2]
+        pos[k] = p
+        r = r @ np.array([[c[k], -s[k], 0.0], [s[k], c[k], 0.0], [0.0, 0.0, 1.0]])
+    return axes, pos, r

@@ -1,6 +1,6 @@
 """The MuJoCo JACO2 scene stepping at 500 Hz under position servos, driven by :mod:`ferl.sim.commands`.
 
-Control model: every arm joint has a position servo (``ferl.robot.mjcf``); commands move the
+Control model: every arm joint has a position servo (``ferl.world.mjcf``); commands move the
 servo *targets*. Velocity teleoperation integrates the targets (EE velocity through the damped
 pseudo-inverse of ``mj_jacBody`` at the targets), a trajectory interpolates them, a push applies a
 force at the EE (``mj_applyFT`` into ``qfrc_applied``). Velocity commands ramp under an acceleration
@@ -20,7 +20,6 @@ import mujoco
 import numpy as np
 
 from ferl.robot.jaco import LIMITED, LOWER, N_JOINTS, UPPER
-from ferl.robot.mjcf import ARM_BODIES, JacoModel
 from ferl.sim.commands import (
     Command,
     CommandError,
@@ -34,6 +33,8 @@ from ferl.sim.commands import (
     Stop,
 )
 from ferl.sim.interaction import Tracking
+from ferl.state import assemble_states
+from ferl.world.mjcf import ARM_BODIES, JacoModel
 from ferl.world.scene import DEFAULT_SCENE, Scene
 
 HOME = (2.89, 1.77, 4.27, 2.43, 3.31, 3.47, 2.15)
@@ -117,7 +118,7 @@ class SimState:
 
     def vector(self) -> np.ndarray:
         """The (97,) raw state (angles, row-major rotations, origins, objects)."""
-        return np.concatenate([self.q, self.rot.reshape(-1), self.pos.reshape(-1), self.objects])
+        return assemble_states(self.q, self.rot, self.pos, self.objects)
 
 
 @dataclass

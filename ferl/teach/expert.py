@@ -91,7 +91,7 @@ _FEATURE_IDS = {k: i for i, k in enumerate(FEATURES)}
 
 @lru_cache(maxsize=1)
 def _jaco():
-    from ferl.robot.mjcf import JacoModel
+    from ferl.world.mjcf import JacoModel  # imports mujoco: only when the expert teaches
 
     return JacoModel.create()
 

@@ -13,9 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ferl.robot.jaco import LIMITED, LOWER, N_JOINTS, UPPER, joint_origins
-
-_ROT, _TRANS = joint_origins()
+from ferl.robot.fk import fk_single
+from ferl.robot.jaco import LIMITED, LOWER, N_JOINTS, UPPER
 
 
 @dataclass(frozen=True)
@@ -72,28 +71,9 @@ def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
 
 
-def _fk_single(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Joint axes (7, 3), link origins (7, 3) and EE rotation (3, 3) of one configuration.
-
-    The same chain as :func:`ferl.robot.fk.fk`, unbatched for speed inside IK loops.
-    """
-    c, s = np.cos(q), np.sin(q)
-    r = np.eye(3)
-    p = np.zeros(3)
-    axes = np.empty((N_JOINTS, 3))
-    pos = np.empty((N_JOINTS, 3))
-    for k in range(N_JOINTS):
-        p = p + r @ _TRANS[k]
-        r = r @ _ROT[k]
-        axes[k] = r[:, 2]
-        pos[k] = p
-        r = r @ np.array([[c[k], -s[k], 0.0], [s[k], c[k], 0.0], [0.0, 0.0, 1.0]])
-    return axes, pos, r
-
-
 def jacobian(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """EE position (3,), EE rotation (3, 3) and geometric Jacobian (6, 7) [linear; angular] at ``q`` (7,)."""
-    axes, pos, r_ee = _fk_single(np.asarray(q, dtype=np.float64))
+    axes, pos, r_ee = fk_single(np.asarray(q, dtype=np.float64))
     p_ee = pos[-1]
     d = p_ee - pos  # (7, 3) lever arms
     j = np.empty((6, N_JOINTS))

@@ -262,7 +262,7 @@ class JacoModel:
         jids = [name(mujoco.mjtObj.mjOBJ_JOINT, j) for j in JOINT_NAMES]
         fids = [name(mujoco.mjtObj.mjOBJ_JOINT, f"{f}_joint") for f in FINGER_NAMES]
         if min(jids + fids) < 0:
-            raise ValueError("model: missing arm or finger joints (not built by ferl.robot.mjcf?)")
+            raise ValueError("model: missing arm or finger joints (not built by ferl.world.mjcf?)")
         arm_body = np.zeros(m.nbody, dtype=bool)
         for b in ARM_BODIES:
             arm_body[name(mujoco.mjtObj.mjOBJ_BODY, b)] = True

@@ -2,7 +2,7 @@
 
 * ``paper``: each joint i.i.d. uniform in [0, 2pi), no filtering (the paper's test set, REFERENCE_NOTES §3).
 * ``realistic``: inside the hardware limits, link origins clear of the table, mount and floor, the EE
-  outside the cabinet, and free of self-collision in the MuJoCo model (:mod:`ferl.robot.mjcf`).
+  outside the cabinet, and free of self-collision in the MuJoCo model (:mod:`ferl.world.mjcf`).
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def clear_of_furniture(q: np.ndarray, margin: float = 0.0) -> np.ndarray:
 @lru_cache(maxsize=1)
 def _jaco():
     """The MuJoCo model used for self-collision (objects are markers, so one model serves every scene)."""
-    from ferl.robot.mjcf import JacoModel
+    from ferl.world.mjcf import JacoModel  # imports mujoco: only when realistic configurations are sampled
 
     return JacoModel.create()
 

@@ -11,6 +11,7 @@ from ferl.capture.segmentation import Sample
 from ferl.features.traces import FeatureTrace
 from ferl.sim.commands import Command, command_from_parts
 from ferl.sim.simulator import SimState
+from ferl.state import assemble_states
 from .codec import Message, encode
 
 if TYPE_CHECKING:
@@ -42,7 +43,7 @@ def sim_state(msg: Message) -> SimState:
 def state_vector(msg: Message) -> np.ndarray:
     """The (97,) raw state of a ``state`` message."""
     a = msg.arrays
-    return np.concatenate([a["q"], a["rot"].reshape(-1), a["pos"].reshape(-1), a["objects"]])
+    return assemble_states(a["q"], a["rot"], a["pos"], a["objects"])
 
 
 def sample(msg: Message) -> Sample:

@@ -35,7 +35,7 @@ from typing import Mapping
 import numpy as np
 
 from ferl.robot.jaco import JOINTS, N_JOINTS
-from ferl.robot.mjcf import HAND_LENGTH, LINK_RADII, OBJECT_SHIFT
+from ferl.world.mjcf import HAND_LENGTH, LINK_RADII, OBJECT_SHIFT
 from ferl.state import EE_POSITION, STATE_DIM
 from ferl.world import scene as sc
 from ferl.world.scene import Scene
