@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from ferl.jsonable import jsonable
 from ferl.planning import PlannerConfig, PlannerInputError, parse_gt_spec, plan
 from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE
 
@@ -86,8 +86,7 @@ def _plan(args: argparse.Namespace) -> int:
         "ee_xyz": result.states[0, :, 88:91].tolist(),
         "reward": args.reward,
         "objects": np.asarray(objects).tolist(),
-        "config": {k: (v if not isinstance(v, float) or math.isfinite(v) else str(v))
-                   for k, v in dataclasses.asdict(config).items()},
+        "config": jsonable(dataclasses.asdict(config)),
     }
     text = json.dumps(out, indent=1)
     if args.out:

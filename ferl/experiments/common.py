@@ -1,4 +1,4 @@
-"""What the experiments (features, offline, online) share: progress lines, trace pools and their
+"""What the experiments (features, offline, online) share: trace pools and their
 cache, the oracle teacher, demonstrations, summaries over seeds, the summary table, writing the
 results and the command-line parsing that repeats.
 
@@ -34,7 +34,7 @@ from ferl.world.sampling import sample_realistic_configs
 from ferl.world.scene import DEFAULT_SCENE, Scene
 
 TEACHERS = ("expert", "oracle")
-"""Trace teachers of the reward experiments: the simulated expert, or the idealised :func:`oracle_traces`."""
+"""Trace teachers of the reward experiments: the simulated expert, or the idealised :class:`OracleTeacher`."""
 METRICS = ("reward_accuracy", "behavior_accuracy", "test_probability", "test_log_probability")
 """The per-run metrics of the reward experiments (Sec. 6.1.1) that are summarised over seeds."""
 

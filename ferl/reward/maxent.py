@@ -31,24 +31,23 @@ per-run loop, :class:`SegmentedCost`, when the features differ in structure).
 
 from __future__ import annotations
 
-import sys
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
 import torch
 
+from ferl.features.learned import LearnedFeature
+from ferl.features.network import LEAKY_SLOPE, FeatureNet
 from ferl.planning import PlannerConfig, plan
 from ferl.planning.trajopt import feature_cost
-from ferl.reward.linear import InvalidReward, LinearReward, feature_values
+from ferl.progress import Progress, progress_printer
+from ferl.reward.linear import GroundTruthFeature, InvalidReward, LinearReward, feature_counts, feature_values
 from ferl.state import STATE_DIM
 
-Progress = Callable[[str], None]
 COUNTS = ("path", "states")
-
-
-def stderr_progress(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
+stderr_progress = progress_printer()
+"""Progress lines as they are, on stderr (``ferl reward``)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -85,6 +84,8 @@ def trajectory_counts(features: Sequence[Any], states: torch.Tensor | np.ndarray
     if s.ndim != 3 or s.shape[-1] != STATE_DIM or s.shape[1] < 2:
         raise InvalidReward(f"trajectories: expected shape (n, T >= 2, {STATE_DIM}), got {tuple(s.shape)}")
     with torch.no_grad():
+        if counts == "states":  # the linear reward's Phi(tau) itself
+            return feature_counts(features, s).numpy()
         phi = feature_values(features, s)  # (n, T, F)
         return torch.stack([trajectory_integral(s, phi[..., i], counts) for i in range(phi.shape[-1])], -1).numpy()
 
@@ -298,9 +299,6 @@ class StackedMLP:
 def stack_learned_features(features: Sequence[Any]) -> tuple[StackedMLP, np.ndarray] | None:
     """A StackedMLP of learned features of one architecture and subspace, and their (R, 2) normalisers;
     None when the features are not all such (callers fall back to one call per run)."""
-    from ferl.features.learned import LearnedFeature
-    from ferl.features.network import LEAKY_SLOPE, FeatureNet
-
     if not all(isinstance(f, LearnedFeature) and type(f.net) is FeatureNet for f in features):
         return None
     first = features[0]
@@ -338,8 +336,6 @@ class StackedLinearCost:
     @classmethod
     def build(cls, rewards: Sequence[LinearReward], starts: Sequence[np.ndarray],
               goals: Sequence[np.ndarray]) -> "StackedLinearCost | None":
-        from ferl.reward.linear import GroundTruthFeature
-
         n_features = {len(r.features) for r in rewards}
         if len(n_features) != 1:
             return None

@@ -38,6 +38,7 @@ from ferl.teach.protocols import (
     default_scene,
     feature_key,
 )
+from ferl.world.sampling import clear_of_furniture
 from ferl.world.scene import Scene
 
 TEACHER_VERSION = "1"
@@ -154,8 +155,6 @@ def _targets(plan: Plan, durations: np.ndarray, noise_seed: int, style: HumanSty
 
 
 def _check(q: np.ndarray, config: ExpertConfig) -> None:
-    from ferl.world.sampling import clear_of_furniture
-
     if not np.all(within_limits(q)):
         raise UnreachablePlan("joint path leaves the joint limits")
     if not np.all(clear_of_furniture(q, margin=0.02)):
