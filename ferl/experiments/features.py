@@ -186,7 +186,8 @@ def sim_pool(feature: str, config: FeatureExperimentConfig, cache: Path | None, 
     n = pool_size(feature, config)
     seed = seed31(config.seed, Seed.SIM_POOL, _FEATURE_ID[feature])
     folder = common.cache_folder(cache, f"features_sim_{feature}", ["features", TEACHER_VERSION, feature, seed, n])
-    return common.cached_traces(folder, n, lambda: expert_traces(feature, n, seed=seed), f"simulated {feature}", progress)
+    return common.cached_traces(folder, n, lambda: expert_traces(feature, n, seed=seed), f"simulated {feature}",
+                                progress)
 
 
 def real_pool(feature: str, dataset: Path) -> list[FeatureTrace]:
@@ -434,7 +435,8 @@ def make_jobs(config: FeatureExperimentConfig, pools: dict[tuple[str, str], list
     for (source, feature), pool in pools.items():
         if config.study in ("mse", "all"):
             for n in config.n_values:
-                for k, subset in enumerate(_subsets(config, source, feature, n, config.subsets, len(pool), Seed.MSE_SUBSETS)):
+                subsets = _subsets(config, source, feature, n, config.subsets, len(pool), Seed.MSE_SUBSETS)
+                for k, subset in enumerate(subsets):
                     for variant in config.variants:
                         seed = seed31(config.seed, Seed.MSE_TRAINING, _SOURCE_ID[source], _FEATURE_ID[feature], n, k)
                         jobs.append(Job("mse", source, feature, variant, n, k, subset, seed))

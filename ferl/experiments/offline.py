@@ -47,7 +47,9 @@ import torch
 from ferl.experiments import common
 from ferl.experiments.common import TEACHERS
 from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, save_tagged_reward
-from ferl.experiments.plotting import BLUE, GREY, ORANGE, YELLOW, panel_grid, plot_bars, plot_curve, save_figure, style_panel
+from ferl.experiments.plotting import (
+    BLUE, GREY, ORANGE, YELLOW, panel_grid, plot_bars, plot_curve, save_figure, style_panel,
+)
 from ferl.features.traces import FeatureTrace
 from ferl.features.training import SPACES, TrainConfig, learn_feature
 from ferl.jsonable import jsonable
@@ -348,15 +350,15 @@ def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tup
     if parts["ferl_gt"] is None:  # FERL's reward learning on the ground-truth features (perfect features)
         t0 = time.perf_counter()
         feats = tuple(GroundTruthFeature(f) for f in TASKS[task])
-        problems = [MaxEntProblem(feats, demos[(s, n)][:k], config.seed(Seed.FERL, t_idx, s, n), f"ferl_gt {task} s{s} N{n}")
-                    for s, n in keys]
+        problems = [MaxEntProblem(feats, demos[(s, n)][:k], config.seed(Seed.FERL, t_idx, s, n),
+                                  f"ferl_gt {task} s{s} N{n}") for s, n in keys]
         ferl_gt = offline_ferl_many(problems, config.maxent, progress, label=f"{TITLES[task]} FERL (GT features)")
         rows = evaluate("ferl_gt", ferl_gt, lambda n: k)
         parts["ferl_gt"] = _save_part(out, task, "ferl_gt", config, {"runs": rows, "seconds": time.perf_counter() - t0})
     if parts["meirl"] is None:  # deep ME-IRL: N k demonstrations
         t0 = time.perf_counter()
-        dproblems = [DeepMaxEntProblem(demos[(s, n)], config.seed(Seed.MEIRL, t_idx, s, n), name=f"meirl {task} s{s} N{n}")
-                     for s, n in keys]
+        dproblems = [DeepMaxEntProblem(demos[(s, n)], config.seed(Seed.MEIRL, t_idx, s, n),
+                                       name=f"meirl {task} s{s} N{n}") for s, n in keys]
         meirl = deep_maxent_many(dproblems, config.deep, progress, label=f"{TITLES[task]} ME-IRL")
         rows = evaluate("meirl", meirl, lambda n: n * k)
         parts["meirl"] = _save_part(out, task, "meirl", config, {"runs": rows, "seconds": time.perf_counter() - t0})
@@ -457,7 +459,8 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
         features: dict[tuple[str, int, int], Any] = {}
         if pool is None:
             if todo and not have_samples:
-                test.samples = make_samples(config, range(config.n_test_samples), config.seed(Seed.TEST_SAMPLES), progress)
+                test.samples = make_samples(config, range(config.n_test_samples), config.seed(Seed.TEST_SAMPLES),
+                                            progress)
             features = make_features(config, progress, out, cache, names) if names else {}
         else:
             chunks = [list(c) for c in np.array_split(np.arange(config.n_test_samples), jobs) if len(c)]
@@ -659,7 +662,8 @@ def replot(out: str | Path) -> list[str]:
         raise FileNotFoundError(f"--replot: no results.json in {out}")
     results = json.loads(path.read_text())
     cfg = results["config"]
-    states = test_states(cfg["n_test_states"], seed=seed32(int(cfg["seed_base"]), Seed.TEST_STATES) % 2**31, scene=DEFAULT_SCENE)
+    seed = seed32(int(cfg["seed_base"]), Seed.TEST_STATES) % 2**31
+    states = test_states(cfg["n_test_states"], seed=seed, scene=DEFAULT_SCENE)
     empty = np.zeros((0, 7))
     files = make_figures(results, out, TestSet(states, empty, empty, np.zeros((0, 0, 2, 97))))
     results["figures"] = files

@@ -51,7 +51,9 @@ import torch
 from ferl.experiments import common
 from ferl.experiments.common import TEACHERS
 from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, mean_se, save_tagged_reward
-from ferl.experiments.plotting import BLUE, GREY, ORANGE, YELLOW, panel_grid, plot_bars, plot_curve, save_figure, style_panel
+from ferl.experiments.plotting import (
+    BLUE, GREY, ORANGE, YELLOW, panel_grid, plot_bars, plot_curve, save_figure, style_panel,
+)
 from ferl.features.traces import FeatureTrace
 from ferl.features.training import TrainConfig, learn_feature
 from ferl.jsonable import jsonable

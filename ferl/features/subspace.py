@@ -133,7 +133,8 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
 
     losses, train_losses, ord_losses, eq_losses, runs = {}, {}, {}, {}, {}
     for ci, cand in enumerate(candidates):
-        run = new_run(cand, data.states, config, derive_seed(seed, Learning.INIT, 1 + ci), derive_seed(seed, Learning.SHUFFLE, 1 + ci))
+        run = new_run(cand, data.states, config, derive_seed(seed, Learning.INIT, 1 + ci),
+                      derive_seed(seed, Learning.SHUFFLE, 1 + ci))
         run.train(train_data, config.heuristic_epochs, "heuristic", cand, progress, state_rows=rows)
         values = torch.from_numpy(run.values())
         value_range = float(values.max() - values.min())

@@ -120,7 +120,8 @@ def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig 
             chosen = result.chosen
         else:
             chosen = space
-            run = new_run(space, data.states, config, derive_seed(seed, Learning.INIT), derive_seed(seed, Learning.SHUFFLE))
+            run = new_run(space, data.states, config, derive_seed(seed, Learning.INIT),
+                          derive_seed(seed, Learning.SHUFFLE))
         run.train(data, config.epochs, "train", chosen, progress)
         lo, hi = run.normaliser()
     net = run.sync()
