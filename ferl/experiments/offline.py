@@ -48,7 +48,8 @@ from ferl.experiments import common
 from ferl.experiments.common import TEACHERS
 from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, save_tagged_reward
 from ferl.experiments.plotting import (
-    BLUE, GREY, ORANGE, YELLOW, panel_grid, plot_bars, plot_curve, save_figure, style_panel,
+    BLUE, GREY, ORANGE, YELLOW, method_bars_figure, panel_grid, plot_bars, plot_curve, reward_accuracy_figure,
+    save_figure, style_panel,
 )
 from ferl.features.traces import FeatureTrace
 from ferl.features.training import SPACES, TrainConfig, learn_feature
@@ -543,34 +544,22 @@ def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None
             (("ferl", "FERL", ORANGE), ("ferl_gt", "FERL, GT features", YELLOW), ("meirl", "ME-IRL", GREY))
             if any(r["method"] == m for r in runs)]
 
+    def values(task: str, method: str, metric: str, n: int) -> list[float]:
+        return _values(runs, task, method, metric, n)
+
     # Reward Accuracy vs N (Fig. offline_FERL_Cost_MSE)
-    fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(3.4, 2.8), title="Reward Accuracy: MSE to the GT reward")
-    for ax, task in zip(axes, tasks):
-        for m, label, color in main:
-            ns = sorted({r["N"] for r in runs if r["task"] == task and r["method"] == m})
-            plot_curve(ax, ns, [_values(runs, task, m, "reward_accuracy", n) for n in ns], label=label, color=color)
-        style_panel(ax, TITLES[task], xlabel="N (traces per feature / demos per feature)", ylabel="MSE")
-    axes[0].legend(fontsize=7)
-    save_figure(fig, out / "reward_accuracy.png")
+    reward_accuracy_figure(out / "reward_accuracy.png", tasks, TITLES, main, values,
+                           lambda task, m: sorted({r["N"] for r in runs if r["task"] == task and r["method"] == m}),
+                           "N (traces per feature / demos per feature)")
     files.append("reward_accuracy.png")
 
     # Behavior Accuracy and Test Probability at N = n_full (Figs. offline_InducedTrajectories, offlineFERL_Probabilities)
     n_full = cfg["n_full"]
-    for metric, title, ylabel, name in (
-            ("behavior_accuracy", "Behavior Accuracy", "reward ratio to GT (1 = GT)", "behavior_accuracy.png"),
-            ("test_probability", "Test Probability", "P(GT-optimal trajectory)", "test_probability.png")):
-        fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(2.4, 2.6), title=title)
-        for ax, task in zip(axes, tasks):
-            plot_bars(ax, [label for _, label, _ in main], [_values(runs, task, m, metric, n_full) for m, _, _ in main],
-                      colors=[c for _, _, c in main])
-            if metric == "behavior_accuracy":
-                ax.axhline(1.0, color="k", linewidth=0.8, linestyle="--")
-                vals = [v for m, _, _ in main for v in _values(runs, task, m, metric, n_full)]
-                if vals:
-                    ax.set_ylim(min(0.95, min(vals) - 0.02), max(vals) + 0.05)
-            style_panel(ax, TITLES[task], ylabel=ylabel, integer_x=False)
-        save_figure(fig, out / name)
-        files.append(name)
+    method_bars_figure(out / "behavior_accuracy.png", tasks, TITLES, main, values, "behavior_accuracy", n_full,
+                       "Behavior Accuracy", "reward ratio to GT (1 = GT)", reference=1.0, fit_ylim=True)
+    method_bars_figure(out / "test_probability.png", tasks, TITLES, main, values, "test_probability", n_full,
+                       "Test Probability", "P(GT-optimal trajectory)")
+    files += ["behavior_accuracy.png", "test_probability.png"]
 
     # Shallow vs deep ME-IRL (App. D.2, Fig. random_vs_MEIRL_MSE)
     ks = cfg["shallow_k"]

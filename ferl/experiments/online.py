@@ -52,7 +52,7 @@ from ferl.experiments import common
 from ferl.experiments.common import TEACHERS
 from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, mean_se, save_tagged_reward
 from ferl.experiments.plotting import (
-    BLUE, GREY, ORANGE, YELLOW, panel_grid, plot_bars, plot_curve, save_figure, style_panel,
+    BLUE, GREY, ORANGE, YELLOW, method_bars_figure, panel_grid, reward_accuracy_figure, save_figure, style_panel,
 )
 from ferl.features.traces import FeatureTrace
 from ferl.features.training import TrainConfig, learn_feature
@@ -615,27 +615,16 @@ def make_figures(results: dict[str, Any], out: Path) -> list[str]:
     main = (("ferl", "online FERL", ORANGE), ("meirl", "ME-IRL", GREY))
     files: list[str] = []
 
-    fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(3.4, 2.8), title="Reward Accuracy: MSE to the GT reward")
-    for ax, task in zip(axes, tasks):
-        ns = config["n_values"]
-        for m, label, color in main:
-            plot_curve(ax, ns, [_values(runs, task, m, "reward_accuracy", n) for n in ns], label=label, color=color)
-        style_panel(ax, TITLES[task], xlabel="N (traces / demonstrations)", ylabel="MSE")
-    axes[0].legend(fontsize=7)
-    save_figure(fig, out / "reward_accuracy.png")
-    files.append("reward_accuracy.png")
+    def values(task: str, method: str, metric: str, n: int) -> list[float]:
+        return _values(runs, task, method, metric, n)
 
-    for metric, title, name in (("behavior_accuracy", f"Behavior Accuracy (N = {n_full}): reward ratio to GT", "behavior_accuracy.png"),
-                                ("test_probability", f"Test Probability (N = {n_full})", "test_probability.png")):
-        fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(2.4, 2.6), title=title)
-        for ax, task in zip(axes, tasks):
-            plot_bars(ax, [label for _, label, _ in main], [_values(runs, task, m, metric, n_full) for m, _, _ in main],
-                      colors=[c for _, _, c in main])
-            if metric == "behavior_accuracy":
-                ax.axhline(1.0, color="k", lw=0.8, ls="--")
-            style_panel(ax, TITLES[task], integer_x=False)
-        save_figure(fig, out / name)
-        files.append(name)
+    reward_accuracy_figure(out / "reward_accuracy.png", tasks, TITLES, main, values, lambda task, m: config["n_values"],
+                           "N (traces / demonstrations)")
+    method_bars_figure(out / "behavior_accuracy.png", tasks, TITLES, main, values, "behavior_accuracy", n_full,
+                       f"Behavior Accuracy (N = {n_full}): reward ratio to GT", reference=1.0)
+    method_bars_figure(out / "test_probability.png", tasks, TITLES, main, values, "test_probability", n_full,
+                       f"Test Probability (N = {n_full})")
+    files += ["reward_accuracy.png", "behavior_accuracy.png", "test_probability.png"]
 
     # the confidence of each feature for the first push of every seed, against epsilon
     eps = config["online"]["epsilon"]

@@ -18,7 +18,7 @@ Typical use::
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -122,3 +122,40 @@ def save_figure(fig, path: str | Path, dpi: int = 150) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
     return path
+
+
+Method = tuple[str, str, str]
+"""(method key, label, colour) of one curve or bar of the reward experiments' figures."""
+Values = Callable[[str, str, str, int], Sequence[float]]
+"""``values(task, method, metric, N)`` -> the metric's values over seeds."""
+
+
+def reward_accuracy_figure(path: str | Path, tasks: Sequence[str], titles: dict[str, str], methods: Sequence[Method],
+                           values: Values, n_values: Callable[[str, str], Sequence[int]], xlabel: str) -> Path:
+    """Reward Accuracy (MSE to the GT reward) vs N, one panel per task (``n_values(task, method)``: its Ns)."""
+    fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(3.4, 2.8), title="Reward Accuracy: MSE to the GT reward")
+    for ax, task in zip(axes, tasks):
+        for m, label, color in methods:
+            ns = n_values(task, m)
+            plot_curve(ax, ns, [values(task, m, "reward_accuracy", n) for n in ns], label=label, color=color)
+        style_panel(ax, titles[task], xlabel=xlabel, ylabel="MSE")
+    axes[0].legend(fontsize=7)
+    return save_figure(fig, path)
+
+
+def method_bars_figure(path: str | Path, tasks: Sequence[str], titles: dict[str, str], methods: Sequence[Method],
+                       values: Values, metric: str, n: int, title: str, ylabel: str | None = None,
+                       reference: float | None = None, fit_ylim: bool = False) -> Path:
+    """One bar per method of ``metric`` at N = ``n``, one panel per task; ``reference``: a dashed line
+    (e.g. 1 = the ground truth's Behavior Accuracy), ``fit_ylim``: the y range fitted around it."""
+    fig, axes = panel_grid(len(tasks), ncols=3, panel_size=(2.4, 2.6), title=title)
+    for ax, task in zip(axes, tasks):
+        samples = [values(task, m, metric, n) for m, _, _ in methods]
+        plot_bars(ax, [label for _, label, _ in methods], samples, colors=[c for _, _, c in methods])
+        if reference is not None:
+            ax.axhline(reference, color="k", linewidth=0.8, linestyle="--")
+            flat = [v for s in samples for v in s]
+            if fit_ylim and flat:
+                ax.set_ylim(min(0.95, min(flat) - 0.02), max(flat) + 0.05)
+        style_panel(ax, titles[task], ylabel=ylabel, integer_x=False)
+    return save_figure(fig, path)
