@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ferl.experiments import plotting
 from ferl.metrics import behavior_ratios, normalised_trajectory_rewards, test_probability
 from ferl.planning import PlannerConfig, plan, trajectory_cost
 from ferl.reward.io import save_reward
@@ -64,10 +65,7 @@ def save_tagged_reward(path: Path, model: Any, **info: Any) -> None:
     save_reward(path, model)
 
 
-def mean_se(values: list[float]) -> dict[str, float]:
-    """Mean, standard error and count of the finite values."""
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
-    if len(v) == 0:
-        return {"mean": float("nan"), "se": float("nan"), "n": 0}
-    se = float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
-    return {"mean": float(v.mean()), "se": se, "n": int(len(v))}
+def mean_se(values: list[float | None]) -> dict[str, float]:
+    """Mean, standard error and count of the finite values (None counts as missing)."""
+    mean, se = plotting.mean_se(values)
+    return {"mean": mean, "se": se, "n": int(np.isfinite(np.asarray(values, dtype=float)).sum())}
