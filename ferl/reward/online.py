@@ -61,7 +61,7 @@ import torch
 from ferl.jsonable import jsonable
 from ferl.planning import Plan, PlannerConfig, plan
 from ferl.planning.optim import lbfgs
-from ferl.reward.linear import Feature, LinearReward
+from ferl.reward.linear import Feature, LinearReward, feature_counts
 from ferl.robot.fk_torch import fk_torch
 from ferl.state_torch import make_states_torch
 
@@ -175,10 +175,7 @@ def trajectory_features(q: torch.Tensor, features: Sequence[Feature], objects: n
     """Phi(tau): each state feature summed over the waypoints of (..., T, 7) trajectories -> (..., F)."""
     q = torch.as_tensor(q, dtype=torch.float64) if not isinstance(q, torch.Tensor) else q
     states = make_states_torch(q, torch.as_tensor(np.asarray(objects, dtype=np.float64), dtype=q.dtype))
-    # Phi(tau) of ferl.reward.linear.feature_counts, summed per feature: feature_counts sums the stacked
-    # (..., T, F) values, which rounds differently in the last bit and was measured to change the
-    # online experiment's weights (~1e-13), so this keeps the historic order of the sum.
-    return torch.stack([_call(f, states).sum(-1) for f in features], dim=-1)
+    return feature_counts(features, states)
 
 
 def ee_jacobian(q: np.ndarray) -> np.ndarray:
