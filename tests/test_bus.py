@@ -81,7 +81,7 @@ def test_a_handler_error_is_logged_and_counted_not_raised(pair):
     pub.put(_progress(0))
     pub.put(_progress(1))
     assert _wait(lambda: seen == [0, 1])
-    assert a.counters.get("errors.handler") == 1
+    assert (a.counters.get("errors"), a.counters.get("errors.training-progress")) == (1, 1)
 
 
 def test_wait_for_uses_liveliness_tokens(pair):

@@ -237,7 +237,7 @@ def test_bad_state_messages_are_rejected_and_counted_while_capture_keeps_working
     hub.start_capture("--feature", "table")
     states = simulated_states(ONE_TRACE)
     good = messages.encode_state(states[0], 0, "x")
-    inject = {60: b"FERL\x01\x00\x00\x00garbage", 70: good.replace(b'"version":"1.0"', b'"version":"3.1"'),
+    inject = {60: b"FERL\x01\x00\x00\x00garbage", 70: good.replace(b'"version":"1.1"', b'"version":"3.1"'),
               75: codec.encode("trace-ack", {"event": "stored", "id": "x", "by": "me"})}
     publish(hub, states, inject=inject)
     assert traces.wait(1, timeout=20)

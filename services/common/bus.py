@@ -2,8 +2,13 @@
 
 * :class:`BusConfig` — peer (default: embedded, no router; one process ``--listen``s, the others
   ``--connect``) or client (through a router). Multicast scouting is off unless asked for.
-* :class:`Bus` — one zenoh session of one service instance. Publishers use
-  ``CongestionControl.BLOCK`` and reliable transport (a plain ``put`` may drop under load);
+  ``--zenoh-config FILE`` starts from Zenoh's own json5 configuration (TLS, user/password
+  authentication, ACLs); the command-line options override the keys they name. A session that
+  listens on a non-loopback address without TLS or authentication logs a loud warning.
+* :class:`Bus` — one zenoh session of one service instance. Publishers are reliable and, by
+  default, ``CongestionControl.BLOCK`` (traces, commands, acks: nothing may be lost); the
+  high-rate state stream is ``DROP`` (``congestion="drop"``): a stalled subscriber loses states
+  (receivers see the gap in ``seq``) instead of stalling the sim's real-time loop;
   subscriptions decode with :mod:`services.common.codec` and count + log every rejected message
   (``rejected.<reason>``) instead of raising; :meth:`Bus.announce` declares the instance's
   liveliness token and :meth:`Bus.wait_for` waits for another service's token (no sleeps).
@@ -11,13 +16,16 @@
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import socket
+import sys
 import threading
 import time
 import traceback
 import uuid
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
 import zenoh
@@ -31,6 +39,9 @@ MODES = ("peer", "client")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where a peer with no --listen/--connect listens (the hub of a one-machine session)."""
 _PROTOCOLS = ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws", "unixpipe")
+_SECURE = ("tls", "quic")
+_LOCAL = ("unixsock-stream", "unixpipe")
+CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
 
 
 class BusError(ValueError):
@@ -47,6 +58,12 @@ def free_port(host: str = "127.0.0.1") -> int:
 def loopback_endpoint(port: int | None = None) -> str:
     """``tcp/127.0.0.1:<port>`` (a free port when none is given)."""
     return f"tcp/127.0.0.1:{free_port() if port is None else int(port)}"
+
+
+def host_name() -> str:
+    """This machine's name, cut to 40 characters of a valid name (instance ids are ``<host>-<...>``)."""
+    host = "".join(c if c.isalnum() or c in "_.-" else "-" for c in socket.gethostname())[:40].lstrip("_.-")
+    return host or "host"
 
 
 def _check_endpoint(what: str, ep: str) -> str:
@@ -69,13 +86,20 @@ class BusConfig:
     """UDP multicast discovery; off so that tests and CI never find strangers' sessions."""
     connect_timeout: float = 10.0
     """Client mode: how long to retry reaching the router before failing (s)."""
+    config_file: Path | None = None
+    """Zenoh's own json5 configuration to start from (``--zenoh-config``); the other fields override
+    the keys they set (mode, listen/connect endpoints when given, multicast scouting)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise BusError(f"mode: expected one of {MODES}, got {self.mode!r}")
         object.__setattr__(self, "listen", tuple(_check_endpoint("listen", e) for e in self.listen))
         object.__setattr__(self, "connect", tuple(_check_endpoint("connect", e) for e in self.connect))
-        if self.mode == "client" and not self.connect:
+        file_connect: list[str] = []
+        if self.config_file is not None:
+            object.__setattr__(self, "config_file", Path(self.config_file))
+            file_connect = _endpoints(_read_config_file(self.config_file), "connect", self.mode)
+        if self.mode == "client" and not self.connect and not file_connect:
             raise BusError("mode client: give the router's endpoint with --connect (e.g. tcp/router:7447)")
         if self.mode == "client" and self.listen:
             raise BusError("mode client: a client cannot --listen; use --mode peer or drop --listen")
@@ -83,10 +107,10 @@ class BusConfig:
             raise BusError(f"connect_timeout: expected a positive number of seconds, got {self.connect_timeout!r}")
 
     def zenoh_config(self) -> zenoh.Config:
-        c = zenoh.Config()
+        c = _read_config_file(self.config_file) if self.config_file is not None else zenoh.Config()
         c.insert_json5("mode", json.dumps(self.mode))
         c.insert_json5("scouting/multicast/enabled", json.dumps(bool(self.multicast_scouting)))
-        if self.mode == "peer":
+        if self.mode == "peer" and (self.listen or self.config_file is None):
             listen = list(self.listen) or (["tcp/127.0.0.1:0"] if self.connect else [DEFAULT_ENDPOINT])
             c.insert_json5("listen/endpoints", json.dumps(listen))
         if self.connect:
@@ -94,6 +118,48 @@ class BusConfig:
         if self.mode == "client":
             c.insert_json5("connect/timeout_ms", json.dumps(int(self.connect_timeout * 1000)))
         return c
+
+
+def _read_config_file(path: Path) -> zenoh.Config:
+    try:
+        return zenoh.Config.from_file(str(path))
+    except Exception as exc:  # zenoh.ZError, or a json5 error
+        raise BusError(f"--zenoh-config: cannot read {path}: {exc}") from None
+
+
+def _endpoints(c: zenoh.Config, what: str, mode: str) -> list[str]:
+    """The ``listen`` or ``connect`` endpoints a zenoh config gives a session of ``mode``."""
+    try:
+        eps = json.loads(c.get_json(f"{what}/endpoints"))
+    except Exception:
+        return []
+    if isinstance(eps, dict):  # per-mode form {"router": [...], "peer": [...], "client": [...]}
+        eps = eps.get(mode, [])
+    return [str(e) for e in eps or []]
+
+
+def _is_local(endpoint: str) -> bool:
+    proto, _, addr = endpoint.partition("/")
+    if proto in _LOCAL:
+        return True
+    host = addr.split("#", 1)[0].split("?", 1)[0].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: assume it is reachable from elsewhere
+        return False
+
+
+def insecure_listeners(c: zenoh.Config, mode: str) -> list[str]:
+    """Endpoints ``c`` listens on beyond this machine with neither TLS nor authentication."""
+    try:
+        auth = json.loads(c.get_json("transport/auth/usrpwd"))
+    except Exception:
+        auth = None
+    authenticated = isinstance(auth, dict) and bool(auth.get("dictionary_file") or auth.get("user"))
+    return [e for e in _endpoints(c, "listen", mode)
+            if not _is_local(e) and e.partition("/")[0] not in _SECURE and not authenticated]
 
 
 class Counters:
@@ -121,13 +187,16 @@ class Counters:
 
 
 class Publisher:
-    """Publishes messages of one schema on one key, reliably (BLOCK: waits instead of dropping)."""
+    """Publishes messages of one schema on one key, reliably; under congestion it waits (``block``,
+    the default) or drops for the congested receivers only (``drop``: the state stream)."""
 
     def __init__(self, bus: "Bus", key: str, schema: str, *, express: bool = False,
-                 priority: zenoh.Priority | None = None):
+                 priority: zenoh.Priority | None = None, congestion: str = "block"):
         codec.schema(schema)
-        self.bus, self.key, self.schema = bus, key, schema
-        kw: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK,
+        if congestion not in CONGESTION:
+            raise BusError(f"congestion: expected one of {sorted(CONGESTION)}, got {congestion!r}")
+        self.bus, self.key, self.schema, self.congestion = bus, key, schema, congestion
+        kw: dict[str, Any] = {"congestion_control": CONGESTION[congestion],
                               "reliability": zenoh.Reliability.RELIABLE, "express": express}
         if priority is not None:
             kw["priority"] = priority
@@ -169,14 +238,25 @@ class Bus:
         self.config = config
         self.keys = Keys(session)
         self.service = check_name("service", service)
-        self.instance = check_name("instance", instance or f"{socket.gethostname()}-{uuid.uuid4().hex[:8]}")
+        self.instance = check_name("instance", instance or f"{host_name()}-{uuid.uuid4().hex[:8]}")
         self.log = log or Logger(service, session, self.instance)
         self.counters = counters or Counters()
         self._reject_logged: dict[str, int] = {}
         self._token: Any = None
         self._entities: list[Any] = []
+        zconfig = config.zenoh_config()
+        exposed = insecure_listeners(zconfig, config.mode)
+        if exposed:
+            self.counters.set("insecure_listeners", len(exposed))
+            self.log.warning("insecure-listener", endpoints=exposed,
+                             error="listening beyond loopback without TLS or authentication: anyone who "
+                                   "reaches these endpoints can read and write every session; use "
+                                   "--zenoh-config with tls/ endpoints or transport/auth/usrpwd and ACLs")
+            print(f"WARNING: {service}: listening on {', '.join(exposed)} without TLS or authentication: anyone "
+                  "who can reach it can read and command every ferl session (see README, 'Limits and trust')",
+                  file=sys.stderr, flush=True)
         try:
-            self.zenoh = zenoh.open(config.zenoh_config())
+            self.zenoh = zenoh.open(zconfig)
         except zenoh.ZError as exc:
             raise BusError(f"cannot open the zenoh session ({config.mode}, listen={list(config.listen)}, "
                            f"connect={list(config.connect)}): {exc}") from None
@@ -209,10 +289,19 @@ class Bus:
         if n <= 20 or n % 1000 == 0:
             self.log.warning("rejected", key=str(key), reason=reason, error=str(error), count=n)
 
-    def subscribe(self, key: str, schema: str | Iterable[str], callback: Callable[[Message, str], None]) -> Any:
-        """Call ``callback(message, key)`` for each valid message on ``key``; reject the rest (counted)."""
+    def error(self, handler: str, exc: BaseException, **context: Any) -> None:
+        """Count (``errors.<handler>``) and log an exception a message handler raised, then carry on."""
+        self.counters.inc("errors")
+        self.counters.inc(f"errors.{handler}")
+        self.log.error("handler-error", handler=handler, error=f"{type(exc).__name__}: {str(exc)[:500]}",
+                       traceback=traceback.format_exc(limit=5), **context)
+
+    def subscribe(self, key: str, schema: str | Iterable[str], callback: Callable[[Message, str], None],
+                  handler: str | None = None) -> Any:
+        """Call ``callback(message, key)`` for each valid message on ``key``; reject the rest (counted).
+        An exception in ``callback`` is counted as ``errors.<handler>`` (default: the schema) and logged."""
         expect = schema if isinstance(schema, str) else tuple(schema)
-        label = expect if isinstance(expect, str) else "|".join(expect)
+        label = handler or (expect if isinstance(expect, str) else "|".join(expect))
 
         def on_sample(sample: zenoh.Sample) -> None:
             k = str(sample.key_expr)
@@ -225,9 +314,7 @@ class Bus:
             try:
                 callback(msg, k)
             except Exception as exc:  # a bad message must never kill the zenoh thread
-                self.counters.inc("errors.handler")
-                self.log.error("handler-error", key=k, schema=label, error=f"{type(exc).__name__}: {exc}",
-                               traceback=traceback.format_exc(limit=5))
+                self.error(label, exc, key=k)
 
         sub = self.zenoh.declare_subscriber(key, on_sample)
         self._entities.append(sub)

@@ -10,8 +10,15 @@ The header is ``{"schema": NAME, "version": "MAJOR.MINOR", "fields": {...}, "arr
 little-endian, never JSON lists of floats. ``schemas/<NAME>.json`` is a JSON Schema of the header
 (validated here with a small built-in validator: no extra dependency). A receiver accepts any minor
 version of the major it knows and rejects everything else with a :class:`CodecError` whose
-``reason`` (``malformed``, ``unknown-schema``, ``wrong-schema``, ``version``, ``schema``) is what
-services count.
+``reason`` (``malformed``, ``too-large``, ``unknown-schema``, ``wrong-schema``, ``version``, ``schema``)
+is what services count. Any exception while decoding is a malformed message, never the caller's.
+
+Limits, checked before anything is allocated for the message: a frame of at most the schema's
+``x-ferl.limits.max_bytes`` (and :data:`MAX_MESSAGE` before the schema is known), a header of at most
+:data:`MAX_HEADER` bytes nested at most ``x-ferl.limits.max_depth`` deep, no NaN/Infinity and no
+integer of more than :data:`MAX_INT_DIGITS` digits in the header, array dimensions within the
+schema's ``maximum``, and no bytes after the last array but its padding. String ``pattern``s match
+the whole string (``re.fullmatch``: ``$`` does not accept a final newline).
 """
 
 from __future__ import annotations
@@ -31,6 +38,11 @@ MAGIC = b"FERL"
 FRAMING_VERSION = 1
 _PREFIX = struct.Struct("<4sB3xI")
 MAX_HEADER = 1 << 20
+MAX_MESSAGE = 32 << 20
+"""No frame is larger than this, whatever its schema (``x-ferl.limits.max_bytes`` is the real limit)."""
+MAX_DEPTH = 32
+"""Default nesting limit of a header (objects and lists), when a schema declares none."""
+MAX_INT_DIGITS = 30
 DTYPES = ("<f8", "<f4", "<i8", "<i4", "|u1", "|b1")
 """Array dtypes allowed on the wire."""
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
@@ -49,6 +61,10 @@ class CodecError(ValueError):
 
 class MalformedMessage(CodecError):
     reason = "malformed"
+
+
+class TooLarge(CodecError):
+    reason = "too-large"
 
 
 class UnknownSchema(CodecError):
@@ -168,10 +184,10 @@ def compile_schema(node: Mapping[str, Any], root: Mapping[str, Any] | None = Non
         def c_str(v: Any, path: str) -> str | None:
             if not isinstance(v, str):
                 return None
-            if rx is not None and not rx.search(v):
-                return f"{path}: {v!r} does not match {rx.pattern!r}"
             if maxlen is not None and len(v) > maxlen:
-                return f"{path}: longer than {maxlen} characters"
+                return f"{path}: longer than {maxlen} characters ({len(v)})"
+            if rx is not None and not rx.fullmatch(v):
+                return f"{path}: {v!r} does not match {rx.pattern!r}"
             return None
 
         checks.append(c_str)
@@ -284,6 +300,15 @@ class Schema:
     def major(self) -> int:
         return int(self.version.split(".")[0])
 
+    @property
+    def max_bytes(self) -> int:
+        """Largest frame of this schema (``x-ferl.limits.max_bytes``)."""
+        return int(self.document.get("x-ferl", {}).get("limits", {}).get("max_bytes", MAX_HEADER + 64))
+
+    @property
+    def max_depth(self) -> int:
+        return int(self.document.get("x-ferl", {}).get("limits", {}).get("max_depth", MAX_DEPTH))
+
     def validate(self, header: Mapping[str, Any], key: str | None = None) -> None:
         """Raise SchemaViolation unless ``header`` matches. Array descriptor sets that passed once
         (same names, dtypes, shapes, offsets: every state message) are not checked again;
@@ -381,7 +406,10 @@ def encode(schema_name: str, fields: Mapping[str, Any] | None = None,
     for a in wire.values():
         parts.append(a.tobytes())
         parts.append(bytes(_pad(a.nbytes)))
-    return b"".join(parts)
+    out = b"".join(parts)
+    if len(out) > sch.max_bytes:
+        raise TooLarge(f"{schema_name}: message of {len(out)} bytes exceeds the schema's limit of {sch.max_bytes}")
+    return out
 
 
 def _to_bytes(payload: Any) -> bytes:
@@ -394,7 +422,56 @@ def _to_bytes(payload: Any) -> bytes:
 
 
 def decode(payload: Any, expect: str | Iterable[str] | None = None) -> Message:
-    """Decode and validate a message; ``expect`` restricts the accepted schema name(s)."""
+    """Decode and validate a message; ``expect`` restricts the accepted schema name(s).
+
+    Raises only :class:`CodecError`: whatever else goes wrong on a hostile frame (recursion, huge
+    numbers, memory) is reported as a malformed message."""
+    try:
+        return _decode(payload, expect)
+    except CodecError:
+        raise
+    except Exception as exc:
+        raise MalformedMessage(f"undecodable message ({type(exc).__name__}: {str(exc)[:200]})") from None
+
+
+def _no_constant(name: str) -> Any:
+    raise MalformedMessage(f"header contains {name} (not JSON)")
+
+
+def _bounded_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_INT_DIGITS:
+        raise MalformedMessage(f"header contains an integer of {len(text)} digits (at most {MAX_INT_DIGITS})")
+    return int(text)
+
+
+def _finite_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):
+        raise MalformedMessage(f"header contains the number {text[:40]} (not a finite float)")
+    return v
+
+
+def _depth_ok(header: Any, limit: int) -> bool:
+    """Whether ``header`` nests at most ``limit`` objects/lists deep (iterative: no recursion)."""
+    stack = [(header, 1)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, dict):
+            items = v.values()
+        elif isinstance(v, list):
+            items = v
+        else:
+            continue
+        if d > limit:
+            return False
+        stack.extend((x, d + 1) for x in items if isinstance(x, (dict, list)))
+    return True
+
+
+def _decode(payload: Any, expect: str | Iterable[str] | None) -> Message:
+    size = len(payload) if hasattr(payload, "__len__") else None
+    if size is not None and size > MAX_MESSAGE:
+        raise TooLarge(f"message of {size} bytes exceeds {MAX_MESSAGE}")
     data = _to_bytes(payload)
     if len(data) < _PREFIX.size:
         raise MalformedMessage(f"message of {len(data)} bytes is shorter than the {_PREFIX.size}-byte prefix")
@@ -406,9 +483,12 @@ def decode(payload: Any, expect: str | Iterable[str] | None = None) -> Message:
     if hlen > MAX_HEADER or _PREFIX.size + hlen > len(data):
         raise MalformedMessage(f"header length {hlen} exceeds the message ({len(data)} bytes)")
     try:
-        header = json.loads(data[_PREFIX.size:_PREFIX.size + hlen].decode())
+        header = json.loads(data[_PREFIX.size:_PREFIX.size + hlen].decode(), parse_constant=_no_constant,
+                            parse_int=_bounded_int, parse_float=_finite_float)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise MalformedMessage(f"header is not valid JSON ({exc})") from None
+    except RecursionError:
+        raise MalformedMessage("header nests too deep") from None
     if not isinstance(header, dict) or not isinstance(header.get("schema"), str) \
             or not isinstance(header.get("version"), str):
         raise MalformedMessage("header must be an object with string 'schema' and 'version'")
@@ -421,14 +501,21 @@ def decode(payload: Any, expect: str | Iterable[str] | None = None) -> Message:
     major = version.split(".")[0]
     if not re.fullmatch(r"\d+\.\d+", version) or int(major) != sch.major:
         raise UnsupportedVersion(f"{name} version {version!r} is not supported (this reader: {sch.version})")
+    if len(data) > sch.max_bytes:
+        raise TooLarge(f"{name} message of {len(data)} bytes exceeds the schema's limit of {sch.max_bytes}")
+    if not _depth_ok(header, sch.max_depth):
+        raise MalformedMessage(f"{name} header nests deeper than {sch.max_depth}")
     descr = header.get("arrays")
     key = repr(descr) if isinstance(descr, dict) else None
     sch.validate(header, key)
     start = _PREFIX.size + hlen + _pad(_PREFIX.size + hlen)
-    body = bytearray(data[start:])  # one private copy that every array views
     layout = _layout(name, key, descr)
-    if layout.end > len(body):
-        raise MalformedMessage(f"{name}: arrays run past the end of the message (need {layout.end} bytes, have {len(body)})")
+    have = len(data) - start
+    if layout.end > have:
+        raise MalformedMessage(f"{name}: arrays run past the end of the message (need {layout.end} bytes, have {have})")
+    if have > layout.end + _pad(layout.end) or (not layout.items and have > 0):
+        raise MalformedMessage(f"{name}: {have - layout.end} bytes after the last array (at most its padding)")
+    body = bytearray(data[start:start + layout.end])  # one private copy that every array views
     if layout.all_f8:  # one finiteness check over the whole body (padding is zeros)
         if not np.isfinite(np.frombuffer(body, "<f8", count=layout.end // 8)).all():
             bad = [k for k, dt, shape, off, n in layout.items

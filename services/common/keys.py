@@ -1,8 +1,10 @@
 """The key space of a ferl session: every key expression a service publishes, subscribes or queries.
 
-Everything lives under ``ferl/<session>/``; names (session, service, feature, trace id) are single
-key chunks of letters, digits, ``_``, ``.`` and ``-``. :data:`KEY_TABLE` is the table of
-``schemas/README.md`` (a test keeps them equal).
+Everything lives under ``ferl/<session>/``; names (session, service, feature, instance) are single
+key chunks of 1-:data:`MAX_NAME` letters, digits, ``_``, ``.`` and ``-`` (trace ids, ``<n>-<feature>``,
+up to :data:`MAX_TRACE_ID`), matched against the whole string (``fullmatch``: no final newline slips
+through as it would with ``^...$``). :data:`KEY_TABLE` is the table of ``schemas/README.md`` (a test
+keeps them equal).
 """
 
 from __future__ import annotations
@@ -11,17 +13,26 @@ import re
 from dataclasses import dataclass
 
 ROOT = "ferl"
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+NAME_PATTERN = "^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+"""The name pattern of every schema (the codec applies schema patterns with ``re.fullmatch``)."""
+_NAME = re.compile(NAME_PATTERN)
+MAX_NAME = 64
+"""Longest session, service, feature or instance name (``maxLength`` in the schemas)."""
+MAX_TRACE_ID = 100
+"""Longest trace id: a counter, ``-`` and a feature name."""
 
 
 class BadName(ValueError):
     """A session, service, feature or trace name cannot be one key chunk."""
 
 
-def check_name(what: str, value: str) -> str:
+def check_name(what: str, value: str, max_length: int = MAX_NAME) -> str:
     """``value`` if it is a valid single key chunk (letters, digits, ``_.-``, not starting with a symbol)."""
-    if not isinstance(value, str) or not _NAME.match(value) or len(value) > 100:
-        raise BadName(f"{what}: expected 1-100 letters, digits, '_', '.', '-' (not starting with a symbol), got {value!r}")
+    if not isinstance(value, str) or len(value) > max_length or not _NAME.fullmatch(value):
+        shown = value if not isinstance(value, str) or len(value) <= 80 else value[:40] + "..." + value[-10:]
+        n = f" ({len(value)} characters)" if isinstance(value, str) and len(value) > max_length else ""
+        raise BadName(f"{what}: expected 1-{max_length} letters, digits, '_', '.', '-' (not starting with a "
+                      f"symbol), got {shown!r}{n}")
     return value
 
 
@@ -87,7 +98,7 @@ class Keys:
         return f"{self.prefix}/capture/ack"
 
     def trace(self, trace_id: str) -> str:
-        return f"{self.prefix}/capture/trace/{check_name('trace id', trace_id)}"
+        return f"{self.prefix}/capture/trace/{check_name('trace id', trace_id, MAX_TRACE_ID)}"
 
     @property
     def traces_pattern(self) -> str:

@@ -23,7 +23,6 @@ import fcntl
 import json
 import os
 import signal
-import socket
 import sys
 import tempfile
 import threading
@@ -34,7 +33,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from . import codec
-from .bus import Bus, BusConfig, BusError, Counters
+from .bus import Bus, BusConfig, BusError, Counters, host_name
 from .keys import BadName, check_name
 from .log import LEVELS, Logger
 
@@ -71,12 +70,16 @@ class ServiceOptions:
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("common service options")
     g.add_argument("--session", default="default", help="session name: key prefix ferl/<session>/ and recordings/<session>/")
-    g.add_argument("--mode", default="peer", choices=("peer", "client"), help="zenoh mode (peer: embedded, no router)")
+    g.add_argument("--mode", default=None, choices=("peer", "client"),
+                   help="zenoh mode (peer: embedded, no router; default peer, or the --zenoh-config file's)")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to connect to: the listening peer or the router (repeatable)")
     g.add_argument("--multicast-scouting", action="store_true", help="enable UDP multicast discovery (off by default)")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="Zenoh's own json5 configuration (TLS, user/password authentication, ACLs); "
+                        "--mode/--listen/--connect override the keys they name")
     g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="client mode: how long to keep trying to reach the router")
     g.add_argument("--rerun", default="save", choices=RERUN_MODES,
@@ -91,18 +94,31 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--log-level", default="info", choices=LEVELS)
 
 
+def file_mode(path: Path) -> str:
+    """The ``mode`` of a zenoh json5 configuration file (``peer`` when it sets none or ``router``)."""
+    import zenoh
+
+    try:
+        mode = json.loads(zenoh.Config.from_file(str(path)).get_json("mode"))
+    except Exception as exc:
+        raise BusError(f"--zenoh-config: cannot read {path}: {exc}") from None
+    return mode if mode in ("peer", "client") else "peer"
+
+
 def options_from_args(service: str, args: argparse.Namespace) -> ServiceOptions:
     """Validated :class:`ServiceOptions`; raises ConfigError naming the bad option."""
     try:
         check_name("--session", args.session)
-        instance = check_name("--instance", args.instance or f"{socket.gethostname()}-{os.getpid()}")
+        instance = check_name("--instance", args.instance or f"{host_name()}-{os.getpid()}")
         for s in args.wait_for:
             check_name("--wait-for", s)
     except BadName as exc:
         raise ConfigError(str(exc)) from None
     try:
-        bus = BusConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect),
-                        multicast_scouting=args.multicast_scouting, connect_timeout=args.connect_timeout)
+        mode = args.mode or (file_mode(Path(args.zenoh_config)) if args.zenoh_config else "peer")
+        bus = BusConfig(mode=mode, listen=tuple(args.listen), connect=tuple(args.connect),
+                        multicast_scouting=args.multicast_scouting, connect_timeout=args.connect_timeout,
+                        config_file=Path(args.zenoh_config) if args.zenoh_config else None)
     except BusError as exc:
         raise ConfigError(str(exc)) from None
     if not args.status_period > 0:
