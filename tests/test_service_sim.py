@@ -84,7 +84,7 @@ def test_bad_commands_are_rejected_and_counted_while_the_sim_keeps_working(hub):
     k = bus.keys.sim_cmd
     good = messages.encode_command(EEVelocity(v=(0.05, 0, 0), duration=0.5), 3)
     bus.zenoh.put(k, b"\x00garbage")
-    bus.zenoh.put(k, good.replace(b'"version":"1.1"', b'"version":"2.0"'))
+    bus.zenoh.put(k, good.replace(b'"version":"1.0"', b'"version":"2.0"'))
     bus.zenoh.put(k, codec.encode("trace-ack", {"event": "stored", "id": "x", "by": "me"}))
     backwards = ExecuteTrajectory(np.tile(HOME, (2, 1)), times=(1.0, 2.0)).parts()
     backwards[1]["times"] = np.array([2.0, 1.0])  # schema-valid, but not a valid trajectory

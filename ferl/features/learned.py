@@ -32,6 +32,10 @@ from ferl.state import STATE_DIM
 
 SCHEMA = "ferl.learned_feature"
 SCHEMA_VERSION = "1.1"
+MAX_LAYERS = 16
+"""Most hidden layers a model file may declare."""
+MAX_LAYER_SIZE = 4096
+"""Most units per hidden layer a model file may declare (checked before anything is allocated)."""
 
 
 class BadModel(ValueError):
@@ -163,7 +167,7 @@ class LearnedFeature:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "LearnedFeature":
+    def load(cls, path: str | Path) -> "LearnedFeature":  # noqa: C901 - one check after another
         """Read a file written by :meth:`save`; raises :class:`BadModel` naming the file and problem."""
         from safetensors.torch import load
 
@@ -192,8 +196,12 @@ class LearnedFeature:
             raise BadModel(f"{path}: schema_version {version!r} is not supported (this reader: {SCHEMA_VERSION})")
         try:
             m = json.loads(meta["model"])
-            net = FeatureNet(int(m["input_dim"]), tuple(int(h) for h in m["hidden"]), bool(m.get("standardise", False)))
-        except (KeyError, TypeError, ValueError) as exc:
+            input_dim, hidden = int(m["input_dim"]), tuple(int(h) for h in m["hidden"])
+            _check_size(path, input_dim, hidden, len(data))
+            net = FeatureNet(input_dim, hidden, bool(m.get("standardise", False)))
+        except (KeyError, TypeError, ValueError, RecursionError) as exc:
+            if isinstance(exc, BadModel):
+                raise
             raise BadModel(f"{path}: model metadata is malformed ({type(exc).__name__}: {exc})") from None
         try:
             tensors = load(data)
@@ -221,3 +229,15 @@ class LearnedFeature:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise BadModel(f"{path}: model metadata is malformed ({type(exc).__name__}: {exc})") from None
+
+
+def _check_size(path: Path, input_dim: int, hidden: tuple[int, ...], file_bytes: int) -> None:
+    """The declared network is within the limits and its float32 weights fit in the file."""
+    if not 1 <= input_dim <= STATE_DIM or not 1 <= len(hidden) <= MAX_LAYERS \
+            or any(not 1 <= h <= MAX_LAYER_SIZE for h in hidden):
+        raise BadModel(f"{path}: declares input {input_dim} and hidden layers {list(hidden)[:MAX_LAYERS + 1]} "
+                       f"(at most {STATE_DIM} inputs, {MAX_LAYERS} layers of {MAX_LAYER_SIZE} units)")
+    dims = (input_dim, *hidden, 1)
+    weights = sum(a * b + b for a, b in zip(dims[:-1], dims[1:]))
+    if 4 * weights > file_bytes:
+        raise BadModel(f"{path}: declares {weights} weights ({4 * weights} bytes) in a file of {file_bytes} bytes")

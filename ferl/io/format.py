@@ -5,6 +5,11 @@ A file is a NumPy ``.npz`` (a zip) holding ``states`` (n, 97) float64, optional 
 ``schema_version`` ("MAJOR.MINOR"), feature name, relative values, object labels, units, order and
 provenance. Readers accept any minor version of the same major. Writes are durable: temporary
 file, fsync, atomic rename, fsync of the directory.
+
+Reading trusts nothing in the file: every array header is checked against the size of its zip
+member (and :data:`MAX_ARRAY_BYTES`) before anything is allocated, ``meta`` must be a JSON object
+of at most :data:`MAX_META_BYTES`, and every problem (also a wrongly typed field) is a
+:class:`BadFile` naming the file.
 """
 
 from __future__ import annotations
@@ -25,6 +30,9 @@ SCHEMA_VERSION = "1.0"
 TRACE_FORMAT = "ferl.trace"
 TRAJECTORY_FORMAT = "ferl.trajectory"
 UNITS = {"angles": "rad", "positions": "m", "timestamps": "s"}
+MAX_ARRAY_BYTES = 1 << 30
+"""Largest array a trace or trajectory file may hold."""
+MAX_META_BYTES = 1 << 20
 
 
 class BadFile(ValueError):
@@ -93,20 +101,43 @@ def save_trajectory(path: str | Path, traj: Trajectory, object_labels: tuple[str
     return path
 
 
+def _check_members(path: Path) -> None:
+    """Every ``.npy`` member's declared shape fits in the member and in MAX_ARRAY_BYTES."""
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            with zf.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) \
+                    else np.lib.format.read_array_header_2_0
+                shape, _, dtype = read_header(fh, max_header_size=10_000)
+            need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            if need > min(info.file_size, MAX_ARRAY_BYTES):
+                raise BadFile(f"{path}: member {info.filename!r} declares {shape} {dtype} ({need} bytes) "
+                              f"but holds {info.file_size} bytes")
+
+
 def _read(path: Path, expected: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     try:
+        _check_members(path)
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise BadFile(f"{path}: no such file") from None
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
+    except BadFile:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, TypeError, MemoryError) as exc:
         raise BadFile(f"{path}: truncated or not a ferl file ({type(exc).__name__}: {exc})") from None
     if "meta" not in arrays or "states" not in arrays:
         raise BadFile(f"{path}: missing 'meta' or 'states' (not a ferl file)")
+    raw = arrays.pop("meta")
+    if raw.nbytes > MAX_META_BYTES:
+        raise BadFile(f"{path}: meta of {raw.nbytes} bytes (at most {MAX_META_BYTES})")
     try:
-        meta = json.loads(arrays.pop("meta").tobytes().decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BadFile(f"{path}: meta is not valid JSON ({exc})") from None
+        meta = json.loads(raw.tobytes().decode())
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise BadFile(f"{path}: meta is not valid JSON ({type(exc).__name__}: {str(exc)[:200]})") from None
+    if not isinstance(meta, dict):
+        raise BadFile(f"{path}: meta must be a JSON object, got {type(meta).__name__}")
     if meta.get("format") != expected:
         raise BadFile(f"{path}: format is {meta.get('format')!r}, expected {expected!r}")
     version = str(meta.get("schema_version", ""))
@@ -120,11 +151,21 @@ def _read(path: Path, expected: str) -> tuple[dict[str, Any], dict[str, np.ndarr
     return meta, arrays
 
 
+def _object(path: Path, meta: dict[str, Any], name: str) -> dict[str, Any]:
+    value = meta.get(name, {})
+    if not isinstance(value, dict):
+        raise BadFile(f"{path}: meta.{name} must be an object, got {type(value).__name__}")
+    return value
+
+
 def load_trace(path: str | Path) -> FeatureTrace:
     path = Path(path)
     meta, arrays = _read(path, TRACE_FORMAT)
     if meta.get("order") != "high_to_low":
         raise BadFile(f"{path}: order {meta.get('order')!r} is not 'high_to_low'")
+    for name in ("feature", "name"):
+        if not isinstance(meta.get(name, ""), str):
+            raise BadFile(f"{path}: meta.{name} must be a string, got {type(meta[name]).__name__}")
     try:
         return FeatureTrace(
             states=arrays["states"],
@@ -133,9 +174,9 @@ def load_trace(path: str | Path) -> FeatureTrace:
             feature=meta.get("feature", ""),
             name=meta.get("name", path.stem),
             timestamps=arrays.get("timestamps"),
-            provenance=dict(meta.get("provenance", {}), file=str(path)),
+            provenance=dict(_object(path, meta, "provenance"), file=str(path)),
         )
-    except InvalidTrace as exc:
+    except (InvalidTrace, TypeError, ValueError) as exc:
         raise BadFile(f"{path}: {exc}") from None
 
 
@@ -147,9 +188,9 @@ def load_trajectory(path: str | Path) -> Trajectory:
             states=arrays["states"],
             timestamps=arrays.get("timestamps"),
             name=meta.get("name", path.stem),
-            provenance=dict(meta.get("provenance", {}), file=str(path)),
+            provenance=dict(_object(path, meta, "provenance"), file=str(path)),
         )
-    except ValueError as exc:
+    except (TypeError, ValueError) as exc:
         raise BadFile(f"{path}: {exc}") from None
 
 

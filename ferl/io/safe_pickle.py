@@ -40,18 +40,32 @@ class _Restricted(pickle.Unpickler):
         )
 
 
-def _check(obj: Any, source: str, depth: int = 0) -> None:
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind not in "fiub":
-            raise UnsafePickle(f"{source}: array of dtype {obj.dtype} refused (numbers only)")
-        return
-    if isinstance(obj, (list, tuple)) and depth < 4:
-        for item in obj:
-            _check(item, source, depth + 1)
-        return
-    if isinstance(obj, (float, int)) and not isinstance(obj, bool):
-        return
-    raise UnsafePickle(f"{source}: refused object of type {type(obj).__name__}")
+MAX_ITEMS = 1_000_000
+"""Most objects (containers, numbers, arrays) a pickle may hold in all; shared references count
+each time they are reached, so a few KB of nested references ("billion laughs") are refused."""
+
+
+def _check(obj: Any, source: str, max_items: int = MAX_ITEMS) -> None:
+    """Walk ``obj`` (iteratively, at most 4 levels of lists/tuples, at most ``max_items`` objects)."""
+    stack = [(obj, 0)]
+    seen = 0
+    while stack:
+        item, depth = stack.pop()
+        seen += 1
+        if seen > max_items:
+            raise UnsafePickle(f"{source}: more than {max_items} objects (nested references?); refused")
+        if isinstance(item, np.ndarray):
+            if item.dtype.kind not in "fiub":
+                raise UnsafePickle(f"{source}: array of dtype {item.dtype} refused (numbers only)")
+            continue
+        if isinstance(item, (list, tuple)) and depth < 4:
+            if seen + len(stack) + len(item) > max_items:
+                raise UnsafePickle(f"{source}: more than {max_items} objects (nested references?); refused")
+            stack.extend((x, depth + 1) for x in item)
+            continue
+        if isinstance(item, (float, int)) and not isinstance(item, bool):
+            continue
+        raise UnsafePickle(f"{source}: refused object of type {type(item).__name__}")
 
 
 def load_restricted(path: str | Path) -> Any:

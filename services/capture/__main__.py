@@ -8,12 +8,19 @@ and stop, or automatically from rest to rest (``--no-auto`` turns that off), tri
 ``ferl/<session>/capture/trace/<id>`` and acknowledged on ``.../capture/ack``. The queryable
 ``ferl/<session>/capture/traces`` replies with every stored trace (``?feature=NAME``, ``?id=ID``)
 or a ``trace-index`` (``?index``), so late joiners catch up, also across restarts. Sequence-number
-gaps are counted, logged durably to ``logs/capture.jsonl`` and kept in each trace's provenance.
+gaps are counted, logged durably to ``logs/capture.jsonl`` and kept in each trace's provenance;
+one sim stream is followed at a time (:mod:`.stream`).
+
+Nothing a sender or a file does stops it: every command and state is handled on its own (an
+exception is counted as ``errors.<kind>``, logged and survived; a trace that cannot be stored is
+acknowledged ``rejected``), names are checked before any file is written, and at start-up a stored
+file that cannot be served is moved to ``<session>/quarantine/traces/`` (counted as ``quarantined``).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import queue
 import re
 import sys
@@ -26,13 +33,14 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from ferl.capture import CaptureConfig, CaptureError, GapDetector, Segment, Segmenter, make_trace
+from ferl.capture import CaptureConfig, CaptureError, Segment, Segmenter, make_trace
 from ferl.features.traces import FeatureTrace
 from ferl.io.format import BadFile, load_trace, save_trace
 from ..common import codec, messages
 from ..common.codec import Message
-from ..common.keys import BadName, check_name
+from ..common.keys import MAX_NAME, MAX_TRACE_ID, BadName, check_name
 from ..common.service import ConfigError, ServiceContext, run_service
+from .stream import ACCEPT, OTHER, StreamTracker
 
 _ID = re.compile(r"^(\d{4,})-")
 
@@ -57,6 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def configure(args: argparse.Namespace) -> CaptureServiceConfig:
+    if not 2 <= args.n_states <= messages.MAX_TRACE_STATES:
+        raise ConfigError(f"--n-states: expected 2-{messages.MAX_TRACE_STATES}, got {args.n_states}")
     try:
         if args.feature:
             check_name("--feature", args.feature)
@@ -74,23 +84,47 @@ class TraceStore:
         self.session_dir = session_dir
         self.dir = session_dir / "traces"
         self.dir.mkdir(parents=True, exist_ok=True)
+        self.quarantine = session_dir / "quarantine" / "traces"
         self.log = log
         self._lock = threading.Lock()
         self._messages: dict[str, bytes] = {}
         self._index: dict[str, dict[str, Any]] = {}
         self._next = 1
         self.bad_files = 0
-        for p in sorted(self.dir.glob("*.npz")):
+        self.removed_tmp = 0
+        for p in sorted(self.dir.glob(".*.tmp")):  # a write interrupted by SIGKILL
+            p.unlink(missing_ok=True)
+            self.removed_tmp += 1
+        for p in sorted(self.dir.iterdir()):
+            if p.name.startswith(".") or p.is_dir():
+                continue
             m = _ID.match(p.stem)
-            if m:
+            if m and p.suffix == ".npz":
                 self._next = max(self._next, int(m.group(1)) + 1)
             try:
+                if p.suffix != ".npz":
+                    raise BadFile(f"{p}: not a trace file (*.npz)")
+                check_name("trace id", p.stem, MAX_TRACE_ID)
                 tr = load_trace(p)
-            except BadFile as exc:
-                self.bad_files += 1
-                log.warning("bad-trace-file", path=str(p), error=str(exc))
-                continue
-            self._add(p.stem, tr, tr.provenance.get("stored_at"))
+                self._add(p.stem, tr, tr.provenance.get("stored_at"))
+            except Exception as exc:  # whatever is wrong with one file, the others are served
+                self._quarantine(p, exc)
+
+    def _quarantine(self, path: Path, exc: Exception) -> None:
+        self.bad_files += 1
+        self.quarantine.mkdir(parents=True, exist_ok=True)
+        dest = self.quarantine / path.name
+        n = 1
+        while dest.exists():
+            dest = self.quarantine / f"{path.name}.{n}"
+            n += 1
+        try:
+            os.replace(path, dest)
+        except OSError as move_error:
+            dest = path
+            self.log.warning("quarantine-failed", path=str(path), error=str(move_error))
+        self.log.event("quarantined", "warning", durable=True, path=str(path), moved_to=str(dest),
+                       error=f"{type(exc).__name__}: {str(exc)[:300]}")
 
     def _add(self, trace_id: str, trace: FeatureTrace, stored_at: float | None) -> bytes:
         rel = f"traces/{trace_id}.npz"
@@ -161,10 +195,10 @@ def body(ctx: ServiceContext) -> int:
     cfg: CaptureServiceConfig = ctx.config
     bus, keys, log = ctx.bus, ctx.bus.keys, ctx.log
     store = TraceStore(ctx.session_dir, log)
-    if store.bad_files:
-        ctx.counters.inc("bad_files", store.bad_files)
+    ctx.counters.set("quarantined", store.bad_files)
+    ctx.counters.set("removed_tmp", store.removed_tmp)
     seg = Segmenter(cfg.capture, auto=cfg.auto, feature=cfg.feature)
-    gaps = GapDetector()
+    gaps = StreamTracker()
     latency = Latency()
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     ack_pub = bus.publisher(keys.capture_ack, "trace-ack")
@@ -180,16 +214,20 @@ def body(ctx: ServiceContext) -> int:
     def finish(segment: Segment, cmd_id: int = -1) -> None:
         trace_id = store.new_id(segment.feature)
         try:
-            trace = make_trace(segment, cfg.capture, trace_id, {"session": ctx.options.session, "sim": gaps.source})
-        except CaptureError as exc:
+            key = keys.trace(trace_id)  # a valid name before anything is written
+            trace = make_trace(segment, cfg.capture, trace_id, {"session": ctx.options.session, "sim": gaps.source,
+                                                                "boot": gaps.boot})
+            payload, path = store.store(trace_id, trace)  # durable first ...
+        except (CaptureError, BadName, codec.CodecError, OSError) as exc:
             ctx.counters.inc("traces.rejected")
-            log.warning("trace-rejected", source=segment.source, samples=len(segment), reason=str(exc))
-            ack("rejected", "", cmd_id, reason=str(exc), feature=segment.feature)
+            log.warning("trace-rejected", source=segment.source, samples=len(segment),
+                        reason=f"{type(exc).__name__}: {exc}")
+            ack("rejected", "", cmd_id, reason=f"{type(exc).__name__}: {str(exc)[:300]}",
+                feature=segment.feature if len(segment.feature) <= MAX_NAME else None)
             return
-        payload, path = store.store(trace_id, trace)  # durable first ...
         log.event("trace-stored", durable=True, id=trace_id, feature=trace.feature, source=segment.source,
                   n=len(trace), path=str(path), gaps=len(segment.gaps))
-        bus.put_encoded(keys.trace(trace_id), "trace", payload)  # ... then announced
+        bus.put_encoded(key, "trace", payload)  # ... then announced
         ctx.counters.inc("traces.stored")
         ack("stored", trace_id, cmd_id, feature=trace.feature, path=f"traces/{trace_id}.npz")
         if ctx.viz is not None:
@@ -200,6 +238,8 @@ def body(ctx: ServiceContext) -> int:
         f = msg.fields
         action, cmd_id = f["action"], int(f.get("id", -1))
         try:
+            if f.get("feature") is not None:
+                check_name("feature", f["feature"])
             if action == "record":
                 seg.record(f.get("feature"), f.get("v0"), f.get("vn"))
                 ack("recording", "", cmd_id, feature=seg.recording_feature)
@@ -215,23 +255,25 @@ def body(ctx: ServiceContext) -> int:
                     seg.auto = bool(f["auto"])
                 ack("configured", "", cmd_id, feature=seg.feature)
             log.info("capture-command", action=action, id=cmd_id)
-        except CaptureError as exc:
+        except (CaptureError, BadName) as exc:
             bus.reject(keys.capture_cmd, exc, reason="invalid-command")
             ack("rejected", "", cmd_id, reason=str(exc))
 
     def on_state_msg(msg: Message) -> None:
         f = msg.fields
-        ok, gap = gaps.push(int(f["seq"]), str(f["instance"]), float(f["sim_time"]))
+        verdict, gap = gaps.push(int(f["seq"]), str(f["instance"]), str(f.get("boot", "")), float(f["sim_time"]),
+                                 time.monotonic())
+        if verdict != ACCEPT or gap is not None:
+            for name, n in gaps.counts.items():
+                if n:
+                    ctx.counters.set(name, n)
         if gap is not None:
-            if gap.kind == "restart":
-                ctx.counters.inc("restarts")
-            else:
-                ctx.counters.inc("gaps")
-                ctx.counters.inc("lost", gap.missing)
-            log.event("gap", "warning", durable=True, **gap.to_dict(), sim=f["instance"])
+            log.event("gap", "warning", durable=True, **gap.to_dict(), sim=f["instance"], boot=f.get("boot"))
             seg.note_gap(gap)
-        if not ok:
-            ctx.counters.inc("out_of_order")
+        if verdict == OTHER and gaps.counts["other_sim"] <= 1:
+            log.event("other-sim", "warning", durable=True, sim=f["instance"], boot=f.get("boot"),
+                      following=gaps.source, error="a second sim publishes in this session; its states are ignored")
+        if verdict != ACCEPT:
             return
         for segment in seg.push(messages.sample(msg)):
             finish(segment)
@@ -245,10 +287,13 @@ def body(ctx: ServiceContext) -> int:
 
     def step(item: tuple[str, Message]) -> None:
         kind, msg = item
-        if kind == "state":
-            on_state_msg(msg)
-        else:
-            on_command(msg)
+        try:
+            if kind == "state":
+                on_state_msg(msg)
+            else:
+                on_command(msg)
+        except Exception as exc:  # one message must never stop capture (a full disk included)
+            bus.error(kind, exc)
 
     last_info = 0.0
     while not ctx.stop.is_set():
@@ -262,6 +307,7 @@ def body(ctx: ServiceContext) -> int:
         if now - last_info > 0.5:
             ctx.info.update({"traces": len(store), "recording": seg.recording, "tracking": seg.tracking,
                              "auto": seg.auto, "feature": seg.feature, "last_seq": gaps.last_seq,
+                             "stream": {"sim": gaps.source, "boot": gaps.boot},
                              "latency": latency.summary(), "ignored": seg.ignored})
             last_info = now
     while True:  # drain what arrived before the stop

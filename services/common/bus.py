@@ -290,11 +290,15 @@ class Bus:
             self.log.warning("rejected", key=str(key), reason=reason, error=str(error), count=n)
 
     def error(self, handler: str, exc: BaseException, **context: Any) -> None:
-        """Count (``errors.<handler>``) and log an exception a message handler raised, then carry on."""
+        """Count (``errors.<handler>``) and log (the first 20, then every 1000th) an exception a message
+        handler raised, then carry on."""
         self.counters.inc("errors")
         self.counters.inc(f"errors.{handler}")
-        self.log.error("handler-error", handler=handler, error=f"{type(exc).__name__}: {str(exc)[:500]}",
-                       traceback=traceback.format_exc(limit=5), **context)
+        n = self._reject_logged.get(f"error:{handler}", 0) + 1
+        self._reject_logged[f"error:{handler}"] = n
+        if n <= 20 or n % 1000 == 0:
+            self.log.error("handler-error", handler=handler, error=f"{type(exc).__name__}: {str(exc)[:500]}",
+                           traceback=traceback.format_exc(limit=5), count=n, **context)
 
     def subscribe(self, key: str, schema: str | Iterable[str], callback: Callable[[Message, str], None],
                   handler: str | None = None) -> Any:

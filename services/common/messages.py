@@ -16,12 +16,16 @@ from .codec import Message, encode
 if TYPE_CHECKING:
     from .bus import Bus
 
+MAX_TRACE_STATES = 10_000
+"""Most states in one trace (``schemas/trace.json``: the ``maximum`` of the states' first dimension)."""
+
 
 # --- state ---------------------------------------------------------------------------------------
 def encode_state(s: SimState, seq: int, instance: str, *, rate: float | None = None,
-                 physics_rate: float | None = None, wall_time: float | None = None) -> bytes:
-    """A ``state`` message of ``s`` with publish counter ``seq`` (wall time stamped now by default)."""
-    fields = {"seq": int(seq), "step": int(s.step), "sim_time": float(s.time),
+                 physics_rate: float | None = None, wall_time: float | None = None, boot: str | None = None) -> bytes:
+    """A ``state`` message of ``s`` with publish counter ``seq`` of the stream ``(instance, boot)``
+    (wall time stamped now by default)."""
+    fields = {"seq": int(seq), "boot": boot, "step": int(s.step), "sim_time": float(s.time),
               "wall_time": time.time() if wall_time is None else float(wall_time), "instance": instance,
               "object_labels": list(s.object_labels), "cmd_id": int(s.cmd_id), "cmd_kind": s.cmd_kind,
               "cmd_active": bool(s.cmd_active), "rate": rate, "physics_rate": physics_rate}

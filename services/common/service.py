@@ -21,6 +21,7 @@ import argparse
 import faulthandler
 import fcntl
 import json
+import math
 import os
 import signal
 import sys
@@ -141,6 +142,8 @@ def _jsonable(value: Any) -> Any:
         return [_jsonable(v) for v in value]
     if isinstance(value, Path):
         return str(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # status messages are strict JSON
     if isinstance(value, (str, int, float, bool)) or value is None:
         return value
     tolist = getattr(value, "tolist", None)

@@ -10,11 +10,18 @@ automatically when ``--n-traces`` new traces of a feature have arrived, stores t
 ``.../feature/<name>/model``; each epoch's loss goes to ``.../feature/<name>/progress`` and to
 Rerun, with the learned feature field (about 10,000 reachable EE positions coloured by the learned
 value) beside the ground truth when the feature has one, and MSE_norm on the paper's test set.
+
+At start-up it removes the temporary files of a write that a SIGKILL interrupted, moves a model
+file it cannot read to ``<session>/quarantine/features/`` (counted as ``quarantined``) and goes on
+from the stored models' versions, so a version number never names two models. Every input is
+handled on its own: an exception is counted (``errors.<kind>``), logged and survived. While it
+trains, its status ``info.busy`` says what and since when. Limits: :mod:`.learner`.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import queue
 import sys
 import time
@@ -23,6 +30,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from ferl.features.learned import BadModel, LearnedFeature
 from ..common.codec import Message
 from ..common.keys import BadName, check_name
 from ..common.messages import trace as trace_of
@@ -74,6 +82,37 @@ class Learner:
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.features_dir = ctx.session_dir / "features"
         self._pubs: dict[tuple[str, str], Any] = {}
+        self.recover()
+
+    def recover(self) -> None:
+        """Clean up after a crash and resume the stored models' versions (see the module docstring)."""
+        d = self.features_dir
+        if not d.is_dir():
+            return
+        removed = quarantined = 0
+        for p in sorted(d.glob(".*.tmp")):
+            p.unlink(missing_ok=True)
+            removed += 1
+        for p in sorted(d.glob("*.safetensors")):
+            try:
+                check_name("feature", p.stem)
+                model = LearnedFeature.load(p)
+            except (BadName, BadModel, ValueError, OSError) as exc:
+                quarantined += 1
+                q = self.ctx.session_dir / "quarantine" / "features"
+                q.mkdir(parents=True, exist_ok=True)
+                os.replace(p, q / f"{p.name}.{int(time.time() * 1000)}")
+                self.log.event("quarantined", "warning", durable=True, path=str(p), error=str(exc)[:300])
+                continue
+            version = model.provenance.get("version")
+            b = self.book.book(p.stem) if self.book.wants(p.stem) else None
+            if b is not None:
+                b.version = int(version) if isinstance(version, int) and version > 0 else 1
+                b.path = p
+        self.ctx.counters.set("removed_tmp", removed)
+        self.ctx.counters.set("quarantined", quarantined)
+        if removed or quarantined:
+            self.log.warning("recovered", removed_tmp=removed, quarantined=quarantined)
 
     # --- publishing ------------------------------------------------------------------------------
     def _pub(self, feature: str, what: str):
@@ -106,7 +145,12 @@ class Learner:
             except BadName as exc:
                 self.bus.reject(self.keys.traces_pattern, exc, reason="invalid-trace")
                 return
-        if not self.book.add(trace_id, tr):
+        try:
+            added = self.book.add(trace_id, tr)
+        except ValueError as exc:
+            self.bus.reject(self.keys.traces_pattern, exc, reason="feature-full")
+            return
+        if not added:
             self.ctx.counters.inc("traces.ignored")
             return
         self.ctx.counters.inc("traces.collected")
@@ -165,6 +209,13 @@ class Learner:
         t0 = time.perf_counter()
         epochs = self.config.epochs
         viz = self.ctx.viz
+        self.ctx.info["busy"] = {"training": feature, "epochs": epochs, "since": time.time()}
+        try:
+            self._train(feature, b, t0, epochs, viz)
+        finally:
+            self.ctx.info.pop("busy", None)
+
+    def _train(self, feature: str, b: Any, t0: float, epochs: int, viz: Any) -> None:
         self.progress(feature, "training", epoch=0, epochs=epochs, elapsed=0.0)
         self.log.info("training", feature=feature, traces=len(b.traces), epochs=epochs, space=self.config.space)
 
@@ -175,6 +226,7 @@ class Learner:
                 return
             loss = info.get("loss")
             b.train_iter += 1
+            self.ctx.info["busy"] = dict(self.ctx.info.get("busy", {}), epoch=int(info["epoch"]))
             self.progress(feature, "training", epoch=int(info["epoch"]), epochs=epochs,
                           loss=None if loss is None else float(loss), elapsed=time.perf_counter() - t0)
             if viz is not None and loss is not None:
@@ -186,10 +238,11 @@ class Learner:
             self.progress(feature, "failed", message="stopped while training")
             self.log.warning("training-cancelled", feature=feature)
             return
-        except (ValueError, RuntimeError) as exc:
+        except Exception as exc:  # bad traces, a full disk, ...: reported; retried once new traces arrive
+            b.trained_on = len(b.traces)
             self.ctx.counters.inc("trainings.failed")
-            self.progress(feature, "failed", message=str(exc))
-            self.log.error("training-failed", feature=feature, error=str(exc))
+            self.progress(feature, "failed", message=f"{type(exc).__name__}: {str(exc)[:300]}")
+            self.log.error("training-failed", feature=feature, error=f"{type(exc).__name__}: {exc}")
             return
         b.version, b.trained_on, b.mse_norm, b.path = result.version, len(result.trace_ids), result.mse_norm, result.path
         rel = result.path.relative_to(self.ctx.session_dir).as_posix()
@@ -234,8 +287,7 @@ class Learner:
             elif kind == "catch-up":
                 self.catch_up()
         except Exception as exc:  # one bad input must not stop the learner
-            self.ctx.counters.inc("errors.handler")
-            self.log.error("handler-error", kind=kind, error=f"{type(exc).__name__}: {exc}")
+            self.bus.error(kind, exc)
 
     def run(self) -> int:
         k = self.keys

@@ -5,6 +5,13 @@ and decides when to train automatically; :func:`train` runs Alg. 1 (:func:`ferl.
 on a feature's traces, stores the model, and computes what is shown and reported: MSE_norm
 against the ground truth on the paper's test set (when the feature has one) and the feature field
 on about 10,000 reachable EE positions.
+
+Limits (no message can make a training exhaust memory or time): at most :data:`MAX_TRACES` traces
+and :data:`MAX_STATES` states per feature (further traces are refused, counted), at most
+:data:`MAX_EPOCHS` epochs and layers of at most ``ferl.features.learned.MAX_LAYER_SIZE`` units. A
+training uses at most :data:`MAX_TUPLES` ordered tuples (a trace of n states gives n (n - 1) / 2):
+beyond that, the longest traces are subsampled evenly in index to a common length (first and last
+state kept, ``subsampled_from`` in the trace's provenance), the largest length that fits.
 """
 
 from __future__ import annotations
@@ -17,9 +24,20 @@ from typing import Callable
 
 import numpy as np
 
+from ferl.features.learned import MAX_LAYER_SIZE, MAX_LAYERS
 from ferl.features.traces import FeatureTrace
 from ferl.state import EE_POSITION, make_states
 from ferl.world.scene import Scene
+
+
+MAX_TRACES = 500
+"""Traces kept per feature."""
+MAX_STATES = 500_000
+"""States kept per feature (all its traces together)."""
+MAX_TUPLES = 1_000_000
+"""Ordered tuples of one training (beyond: traces subsampled, see the module docstring)."""
+MAX_EPOCHS = 10_000
+"""= ``maximum`` of ``options.epochs`` in ``schemas/feature-command.json``."""
 
 
 class TrainingCancelled(Exception):
@@ -53,12 +71,13 @@ class LearnerConfig:
         spaces = space_names() + ("auto",)
         if not isinstance(self.n_traces, int) or self.n_traces < 0:
             raise ValueError(f"--n-traces: expected an integer >= 0, got {self.n_traces!r}")
-        if not isinstance(self.epochs, int) or self.epochs < 1:
-            raise ValueError(f"--epochs: expected a positive integer, got {self.epochs!r}")
+        if not isinstance(self.epochs, int) or not 1 <= self.epochs <= MAX_EPOCHS:
+            raise ValueError(f"--epochs: expected an integer in 1-{MAX_EPOCHS}, got {self.epochs!r}")
         if self.space not in spaces:
             raise ValueError(f"--space: expected one of {spaces}, got {self.space!r}")
-        if not self.hidden or any((not isinstance(h, int)) or h < 1 for h in self.hidden):
-            raise ValueError(f"--hidden: expected positive layer sizes, got {self.hidden!r}")
+        if not self.hidden or len(self.hidden) > MAX_LAYERS or \
+                any((not isinstance(h, int)) or not 1 <= h <= MAX_LAYER_SIZE for h in self.hidden):
+            raise ValueError(f"--hidden: expected 1-{MAX_LAYERS} layer sizes in 1-{MAX_LAYER_SIZE}, got {self.hidden!r}")
         for name in ("field_points", "test_states", "seed", "field_seed"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
@@ -104,12 +123,17 @@ class TraceBook:
         return self.books[feature]
 
     def add(self, trace_id: str, trace: FeatureTrace) -> bool:
-        """Keep ``trace`` (True) unless it is of another feature or already known (False)."""
+        """Keep ``trace`` (True) unless it is of another feature or already known (False); raises
+        ValueError when the feature already holds MAX_TRACES traces or MAX_STATES states."""
         if not self.wants(trace.feature):
             return False
         b = self.book(trace.feature)
         if trace_id in b.traces:
             return False
+        states = sum(len(t) for t in b.traces.values())
+        if len(b.traces) >= MAX_TRACES or states + len(trace) > MAX_STATES:
+            raise ValueError(f"feature {trace.feature!r}: full ({len(b.traces)} traces, {states} states; at most "
+                             f"{MAX_TRACES} and {MAX_STATES}); trace {trace_id!r} refused (reset the feature)")
         b.traces[trace_id] = trace
         return True
 
@@ -120,6 +144,35 @@ class TraceBook:
 
     def reset(self, feature: str) -> None:
         self.books[feature] = FeatureBook(feature)
+
+
+def ordered_tuples(lengths: list[int]) -> int:
+    return sum(n * (n - 1) // 2 for n in lengths)
+
+
+def fit_tuples(traces: list[FeatureTrace], max_tuples: int = MAX_TUPLES) -> list[FeatureTrace]:
+    """``traces`` with at most ``max_tuples`` ordered tuples in all: traces longer than the largest
+    common length that fits are subsampled evenly in index, first and last state kept."""
+    lengths = [len(t) for t in traces]
+    if ordered_tuples(lengths) <= max_tuples:
+        return list(traces)
+    lo, hi = 2, max(lengths)
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if ordered_tuples([min(n, mid) for n in lengths]) <= max_tuples:
+            lo = mid
+        else:
+            hi = mid - 1
+    out = []
+    for t in traces:
+        if len(t) <= lo:
+            out.append(t)
+            continue
+        idx = np.unique(np.round(np.linspace(0, len(t) - 1, lo)).astype(int))
+        out.append(FeatureTrace(states=t.states[idx], v0=t.v0, vn=t.vn, feature=t.feature, name=t.name,
+                                timestamps=None if t.timestamps is None else t.timestamps[idx],
+                                provenance=dict(t.provenance, subsampled_from=len(t))))
+    return out
 
 
 @lru_cache(maxsize=4)
@@ -179,7 +232,7 @@ def train(book: FeatureBook, config: LearnerConfig, features_dir: Path,
     from ferl.features.training import TrainConfig, learn_feature
 
     ids = list(book.traces)
-    traces = [book.traces[i] for i in ids]
+    traces = fit_tuples([book.traces[i] for i in ids])
     if not traces:
         raise ValueError(f"feature {book.name!r}: no traces to train on")
     cfg = TrainConfig(hidden=tuple(config.hidden), epochs=config.epochs, space=config.space)
@@ -194,6 +247,7 @@ def train(book: FeatureBook, config: LearnerConfig, features_dir: Path,
     t0 = time.perf_counter()
     model = learn_feature(traces, book.name, cfg, seed=config.seed, progress=on_epoch)
     seconds = time.perf_counter() - t0
+    model.provenance["version"] = book.version + 1
     path = model.save(Path(features_dir) / f"{book.name}.safetensors")
     scene = scene_of(traces)
     truth_name = known_feature(book.name)

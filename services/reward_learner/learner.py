@@ -548,9 +548,10 @@ class RewardLearner:
             elif kind == "model":
                 self.on_model(msg)
         except (RewardLearnerError, InvalidCorrection, ValueError) as exc:
-            self.ctx.counters.inc("errors.handler")
-            self.log.error("handler-error", kind=kind, error=f"{type(exc).__name__}: {exc}")
+            self.bus.error(kind, exc)
             self.set_phase("failed", f"{kind}: {exc}")
+        except Exception as exc:  # any other failure of one message: counted, logged, survived
+            self.bus.error(kind, exc)
 
     def run(self) -> int:
         torch.set_num_threads(1)
@@ -578,5 +579,7 @@ class RewardLearner:
             except (RewardLearnerError, ValueError) as exc:
                 self.log.error("tick-error", error=f"{type(exc).__name__}: {exc}")
                 self.set_phase("failed", str(exc))
+            except Exception as exc:
+                self.bus.error("tick", exc)
         self.states.record(False)
         return 0

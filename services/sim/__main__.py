@@ -15,6 +15,12 @@ until the torques have stayed below the thresholds for ``--interaction-release``
 holds the torques, the configuration, the tracked trajectory's reference configuration and
 waypoint, the EE position and force. Published on ``ferl/<session>/sim/interaction``
 (``phase: start`` at once, ``phase: end`` with the whole record).
+
+Stream identity: every start draws a fresh ``boot`` id; ``(instance, boot)`` names the stream and
+its ``seq`` starts at 0, so a restart with the same ``--instance`` is a new stream. A sim refuses to
+start (exit 2) while another sim is alive in the session. States are published with
+``CongestionControl.DROP``: a stalled subscriber loses states (and sees the gap in ``seq``); the
+real-time loop never waits for it. Commands are reliable (BLOCK on the sender's side).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import os
 import queue
 import sys
 import time
+import uuid
 from collections import deque
 from dataclasses import dataclass
 
@@ -144,15 +151,20 @@ def _open_viewer(cfg: SimServiceConfig, sim: Simulator, ctx: ServiceContext):
 
 def body(ctx: ServiceContext) -> int:
     cfg: SimServiceConfig = ctx.config
-    sim = Simulator(SimConfig(scene=SCENES[cfg.scene], physics_rate=cfg.physics_rate))
     bus, keys = ctx.bus, ctx.bus.keys
-    state_pub = bus.publisher(keys.sim_state, "state")
+    others = [i for s, i in bus.alive("sim", timeout=1.0) if i != bus.instance]
+    if others:
+        raise ConfigError(f"--session: sim {others[0]!r} is already running in session {ctx.options.session!r}; "
+                          "one sim per session (stop it, or use another --session)")
+    sim = Simulator(SimConfig(scene=SCENES[cfg.scene], physics_rate=cfg.physics_rate))
+    boot = uuid.uuid4().hex[:16]
+    state_pub = bus.publisher(keys.sim_state, "state", congestion="drop")
     inbox: queue.SimpleQueue = queue.SimpleQueue()
 
     def on_command(msg, key: str) -> None:
         try:
             inbox.put(messages.command(msg))
-        except CommandError as exc:
+        except (CommandError, ValueError, TypeError, KeyError) as exc:
             bus.reject(key, exc, reason="invalid-command")
 
     bus.subscribe(keys.sim_cmd, "command", on_command)
@@ -196,7 +208,7 @@ def body(ctx: ServiceContext) -> int:
     rerun_every = max(1, int(round(cfg.rate / cfg.rerun_rate)))
     ee_path: deque = deque(maxlen=cfg.ee_path)
     path_changed, path_logged = False, -np.inf
-    ctx.info.update({"rate": cfg.rate, "physics_rate": cfg.physics_rate, "realtime": cfg.realtime})
+    ctx.info.update({"rate": cfg.rate, "physics_rate": cfg.physics_rate, "realtime": cfg.realtime, "boot": boot})
     if ctx.options.wait_for and not state_pub.wait_matching(ctx.options.wait_timeout):
         ctx.log.warning("no-subscriber", key=keys.sim_state, timeout=ctx.options.wait_timeout)
     ctx.ready()
@@ -220,6 +232,9 @@ def body(ctx: ServiceContext) -> int:
             except CommandError as exc:
                 bus.reject(keys.sim_cmd, exc, reason="invalid-command")
                 continue
+            except Exception as exc:  # one command must never stop the sim
+                bus.error("command", exc, kind=cmd.kind, id=cmd_id)
+                continue
             ctx.counters.inc(f"commands.{cmd.kind}")
             level = "debug" if cmd.kind in ("joint_velocity", "ee_velocity") else "info"
             ctx.log.event("command", level, kind=cmd.kind, id=cmd_id, sim_time=round(sim.time, 4))
@@ -229,7 +244,8 @@ def body(ctx: ServiceContext) -> int:
         else:
             advance()
         st = sim.state()
-        state_pub.put_bytes(messages.encode_state(st, seq, bus.instance, rate=cfg.rate, physics_rate=cfg.physics_rate))
+        state_pub.put_bytes(messages.encode_state(st, seq, bus.instance, rate=cfg.rate, physics_rate=cfg.physics_rate,
+                                                   boot=boot))
         if viz is not None and seq % rerun_every == 0:
             viz.log_arm(st.rot, st.pos, sim_time=st.time, step=seq)
             if not ee_path or np.linalg.norm(st.ee - ee_path[-1]) >= cfg.ee_path_step:
