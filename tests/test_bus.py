@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import json
+import shutil
+import subprocess
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
 
 from services.common import codec
-from services.common.bus import Bus, BusConfig, BusError, loopback_endpoint
+from services.common.bus import Bus, BusConfig, BusError, free_port, insecure_listeners, loopback_endpoint
+from services.common.testing import RouterProcess, ServiceGroup, wait_until
 
 
 @pytest.fixture
@@ -165,3 +170,100 @@ def test_client_mode_through_a_router():
 def test_a_client_keeps_trying_to_reach_the_router_then_fails_clearly():
     with pytest.raises(BusError, match="cannot open the zenoh session"):
         Bus(BusConfig(mode="client", connect=(loopback_endpoint(),), connect_timeout=0.5), "bus-test", "c")
+
+
+# --- access control: --zenoh-config, TLS, user/password, per-session ACLs --------------------------
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+
+
+@pytest.fixture(scope="module")
+def secure_router(tmp_path_factory):
+    """deploy/router.json5 in a real router process on loopback, with certificates, users and client
+    configurations from deploy/make_demo_certs.sh (paths moved into a temporary folder)."""
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is needed to make the demo certificates")
+    certs = tmp_path_factory.mktemp("certs")
+    subprocess.run(["sh", str(DEPLOY / "make_demo_certs.sh"), str(certs)], check=True, capture_output=True)
+    port = free_port()
+    overrides = {"listen/endpoints": [f"tls/127.0.0.1:{port}"],
+                 "transport/link/tls/listen_private_key": str(certs / "router.key"),
+                 "transport/link/tls/listen_certificate": str(certs / "router.pem"),
+                 "transport/auth/usrpwd/dictionary_file": str(certs / "users.txt")}
+    for f in certs.glob("client-*.json5"):  # the container paths of the generated files, made local
+        f.write_text(f.read_text().replace("/config/certs", str(certs)))
+    with RouterProcess(DEPLOY / "router.json5", overrides):
+        yield certs, f"tls/localhost:{port}"
+
+
+def _client(certs, endpoint: str, session: str, user: str | None = None, service: str = "tester") -> Bus:
+    return Bus(BusConfig(mode="client", connect=(endpoint,), connect_timeout=3.0,
+                         config_file=certs / f"client-{user or session}.json5"), session, service)
+
+
+def test_a_client_needs_the_ca_and_a_valid_user_to_reach_the_secure_router(secure_router, tmp_path):
+    certs, ep = secure_router
+    with pytest.raises(BusError, match="cannot open"):  # TLS without trusting the CA
+        Bus(BusConfig(mode="client", connect=(ep,), connect_timeout=2.0), "demo", "stranger")
+    wrong = tmp_path / "wrong.json5"
+    wrong.write_text((certs / "client-demo.json5").read_text().replace('password: "', 'password: "x'))
+    with pytest.raises(BusError, match="cannot open"):
+        Bus(BusConfig(mode="client", connect=(ep,), connect_timeout=2.0, config_file=wrong), "demo", "stranger")
+    _client(certs, ep, "demo").close()
+
+
+def test_acls_isolate_sessions_a_client_of_lab2_cannot_read_or_command_demo(secure_router, tmp_path):
+    """A real capture service of session demo behind the router; lab2's credentials reach nothing of demo."""
+    certs, ep = secure_router
+    demo = _client(certs, ep, "demo")
+    intruder = _client(certs, ep, "demo", user="lab2", service="intruder")  # keys of demo, user lab2
+    group = ServiceGroup()
+    try:
+        p = group.start("capture", "--session", "demo", "--mode", "client", "--connect", ep, "--zenoh-config",
+                        str(certs / "client-demo.json5"), "--rerun", "off", "--recordings", str(tmp_path),
+                        "--status-period", "0.2")
+        assert demo.wait_for("capture", 30), p.stderr()
+        assert "WARNING" not in p.stderr()
+        k = demo.keys
+        assert demo.query(k.status("capture"), "service-status", timeout=5.0)
+        assert intruder.wait_for("capture", 2.0) == []  # liveliness of demo is invisible
+        assert intruder.query(k.status("capture"), "service-status", timeout=2.0) == []
+        assert intruder.query(k.capture_traces + "?index", "trace-index", timeout=2.0) == []
+        seen = []
+        intruder.subscribe(k.status_pattern, "service-status", lambda m, key: seen.append(key))
+        for i in range(3):
+            intruder.put(k.capture_cmd, "capture-command", {"action": "discard", "id": i})
+        demo.put(k.capture_cmd, "capture-command", {"action": "discard", "id": 9})
+
+        def commands() -> float:
+            replies = demo.query(k.status("capture"), "service-status", timeout=5.0)
+            return replies[0].fields["counters"].get("received.capture-command", 0) if replies else -1
+
+        assert wait_until(lambda: commands() == 1, 10)  # only demo's own command arrived
+        time.sleep(0.6)  # three status periods: none reached the intruder
+        assert commands() == 1 and seen == []
+    finally:
+        group.close()
+        intruder.close()
+        demo.close()
+
+
+def test_zenoh_config_file_is_read_and_the_options_override_it(tmp_path):
+    f = tmp_path / "peer.json5"
+    f.write_text('// comment: json5\n{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:0"] }, }\n')
+    c = BusConfig(listen=(loopback_endpoint(),), config_file=f).zenoh_config()
+    assert json.loads(c.get_json("mode")) == "peer" and json.loads(c.get_json("scouting/multicast/enabled")) is False
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(BusError, match="--zenoh-config: cannot read"):
+        BusConfig(config_file=bad)
+
+
+def test_listening_beyond_loopback_without_tls_or_auth_warns_loudly(tmp_path):
+    with ServiceGroup() as group:
+        p = group.start("capture", "--session", "warn", "--listen", f"tcp/0.0.0.0:{free_port()}", "--rerun", "off",
+                        "--recordings", str(tmp_path))
+        assert wait_until(lambda: "WARNING" in p.stderr(), 20), p.stderr()
+        assert "without TLS or authentication" in p.stderr() and p.running
+    assert insecure_listeners(BusConfig(listen=("tcp/127.0.0.1:7447",)).zenoh_config(), "peer") == []
+    assert insecure_listeners(BusConfig(listen=("tls/0.0.0.0:7447",)).zenoh_config(), "peer") == []
+    assert insecure_listeners(BusConfig(listen=("tcp/[::]:7447",)).zenoh_config(), "peer") == ["tcp/[::]:7447"]

@@ -163,3 +163,48 @@ class Collector:
 
     def wait(self, n: int = 1, timeout: float = 20.0) -> bool:
         return wait_until(lambda: len(self) >= n, timeout)
+
+
+_ROUTER_CODE = """
+import json, signal, sys, threading, zenoh
+c = zenoh.Config.from_file(sys.argv[1])
+for key, value in json.loads(sys.argv[2]).items():
+    c.insert_json5(key, json.dumps(value))
+session = zenoh.open(c)
+print("ready", flush=True)
+done = threading.Event()
+signal.signal(signal.SIGTERM, lambda *a: done.set())
+done.wait()
+session.close()
+"""
+
+
+class RouterProcess:
+    """A Zenoh router in its own Python process (``zenoh.open`` with ``mode: "router"``), started from
+    a json5 configuration file with some keys replaced (``{"listen/endpoints": [...], ...}``)."""
+
+    def __init__(self, config_file: str | Path, overrides: dict | None = None, timeout: float = 20.0):
+        import json
+
+        self.popen = subprocess.Popen([sys.executable, "-c", _ROUTER_CODE, str(config_file), json.dumps(overrides or {})],
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        line = self.popen.stdout.readline() if self.popen.stdout else ""
+        if line.strip() != "ready":
+            self.popen.kill()
+            err = self.popen.stderr.read() if self.popen.stderr else ""
+            raise RuntimeError(f"the router did not start: {err[-2000:]}")
+
+    def close(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.terminate()
+            try:
+                self.popen.wait(10)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(5)
+
+    def __enter__(self) -> "RouterProcess":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
