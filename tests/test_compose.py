@@ -148,3 +148,27 @@ def test_the_dockerfile_installs_the_pinned_project_and_runs_ferl():
     assert "pyproject.toml" in text and "pip install" in text
     assert re.search(r'^ENTRYPOINT \["ferl"\]$', text, re.M)
     assert re.search(r"^VOLUME \[\"/recordings\"\]$", text, re.M)
+
+
+def test_the_secure_variant_runs_the_router_with_tls_and_acls_and_each_service_with_its_session_config():
+    secure = parse_yaml_subset((ROOT / "compose.secure.yaml").read_text())
+    services = secure["services"]
+    assert set(services) == {"router", *FERL_SERVICES}
+    router = services["router"]
+    assert router["command"] == ["-c", "/config/router.json5"]
+    assert "./deploy/router.json5:/config/router.json5:ro" in router["volumes"]
+    import zenoh
+
+    config = zenoh.Config.from_file(str(ROOT / "deploy" / "router.json5"))
+    acl = json.loads(config.get_json("access_control"))
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert json.loads(config.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
+    assert json.loads(config.get_json("transport/auth/usrpwd/dictionary_file")) == "/config/certs/users.txt"
+    for name in FERL_SERVICES:
+        cmd = [interpolate(a) for a in services[name]["command"]]
+        opt = {cmd[i]: cmd[i + 1] for i in range(2, len(cmd) - 1) if cmd[i].startswith("--")}
+        assert opt["--connect"] == "tls/router:7447" and opt["--mode"] == "client"
+        assert opt["--zenoh-config"] == f"/config/certs/client-{opt['--session']}.json5"
+        assert "./deploy/certs:/config/certs:ro" in services[name]["volumes"]
+        rule = {r["id"]: r for r in acl["rules"]}[f"session-{opt['--session']}"]
+        assert rule["key_exprs"] == [f"ferl/{opt['--session']}/**"]
