@@ -82,6 +82,14 @@ def test_bad_options_are_a_clean_error():
     assert r.returncode == 1 and "--scenario" in r.stderr and "default" in r.stderr
 
 
+def test_an_unreadable_zenoh_config_is_a_clean_error(tmp_path):
+    bad = tmp_path / "zenoh.json5"
+    bad.write_text("{ mode: ")
+    r = subprocess.run([sys.executable, "-m", "ferl.cli.main", "up", "--zenoh-config", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "--zenoh-config: cannot read" in r.stderr
+
+
 def test_teleoperation_follows_the_path_and_corrects_the_error():
     t = np.linspace(0.0, 2.0, 201)
     q = np.outer(t, np.linspace(0.1, 0.7, 7))  # constant joint velocities

@@ -26,6 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--feature", action="append", default=[], help="teach this feature instead (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="seed of the teacher's motions and of training")
     p.add_argument("--quick", action="store_true", help="a short run: 3 traces per feature, 30 epochs")
+    p.add_argument("--zenoh-config", default=None, type=Path, metavar="FILE",
+                   help="Zenoh's json5 configuration for every process (TLS, authentication, ACLs)")
     p.set_defaults(func=_up)
 
 
@@ -40,5 +42,6 @@ def _up(args: argparse.Namespace) -> int:
         scenario=args.scenario, session=args.session, rerun=args.rerun, rerun_url=args.rerun_url,
         recordings=Path(args.recordings), traces=args.traces or (3 if args.quick else 10),
         epochs=args.epochs or (30 if args.quick else 100), seed=args.seed, features=tuple(args.feature),
+        zenoh_config=args.zenoh_config,
     )
     return run_up(config)

@@ -82,6 +82,8 @@ class OnlineScenarioConfig:
     rerun: str = "save"
     rerun_url: str | None = None
     recordings: Path = Path("recordings")
+    zenoh_config: Path | None = None
+    """Zenoh's json5 configuration for this process and every service (``--zenoh-config``)."""
     traces: int = 10
     """Traces the robot asks for (and the person teaches)."""
     epochs: int = 100
@@ -397,10 +399,12 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
     endpoint = loopback_endpoint()
     log(f"session {session}: the robot knows coffee and table; the person cares about the {config.person.feature}; "
         f"zenoh on {endpoint}")
-    bus = Bus(BusConfig(listen=(endpoint,)), session, "person")
+    bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "person")
     viz = V.init_rerun("person", session, config.rerun, recordings,
                        **({"url": config.rerun_url} if config.rerun_url else {}), features=(config.person.feature,))
     common = ["--session", session, "--connect", endpoint, "--recordings", str(recordings), "--rerun", config.rerun]
+    if config.zenoh_config is not None:
+        common += ["--zenoh-config", str(config.zenoh_config)]
     if config.rerun_url:
         common += ["--rerun-url", config.rerun_url]
     group = ServiceGroup()
@@ -473,7 +477,8 @@ def config_from_up_args(args: Any) -> OnlineScenarioConfig:
     --recordings --traces --epochs --seed --quick``; ``--feature`` is the person's feature)."""
     kw: dict[str, Any] = {"session": getattr(args, "session", "") or "", "rerun": getattr(args, "rerun", "save"),
                           "rerun_url": getattr(args, "rerun_url", None),
-                          "recordings": Path(getattr(args, "recordings", "recordings")), "seed": int(getattr(args, "seed", 0))}
+                          "recordings": Path(getattr(args, "recordings", "recordings")), "seed": int(getattr(args, "seed", 0)),
+                          "zenoh_config": getattr(args, "zenoh_config", None)}
     if getattr(args, "traces", None):
         kw["traces"] = int(args.traces)
     if getattr(args, "epochs", None):

@@ -62,6 +62,9 @@ class UpConfig:
     train_timeout: float = 300.0
     features: tuple[str, ...] = field(default=())
     """Override the scenario's features."""
+    zenoh_config: Path | None = None
+    """Zenoh's json5 configuration for this process and every service (``--zenoh-config``: TLS,
+    authentication, ACLs); the session still listens on a free loopback port."""
 
     def __post_init__(self) -> None:
         from ..common.keys import check_name, check_run_options
@@ -71,6 +74,8 @@ class UpConfig:
         check_run_options(self.session, self.rerun, traces=self.traces, epochs=self.epochs)
         for f in self.features:
             check_name("--feature", f)
+        if self.zenoh_config is not None:
+            BusConfig(config_file=self.zenoh_config)  # a file zenoh cannot read fails here, naming the option
 
     @property
     def feature_list(self) -> tuple[str, ...]:
@@ -96,12 +101,14 @@ def run_up(config: UpConfig) -> int:
     logs.mkdir(parents=True, exist_ok=True)
     endpoint = loopback_endpoint()
     _say(f"session {session}: {scenario.description}; zenoh on {endpoint} (this process listens, services connect)")
-    bus = Bus(BusConfig(listen=(endpoint,)), session, "up")
+    bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "up")
     viz = V.init_rerun("teacher", session, config.rerun, recordings,
                        **({"url": config.rerun_url} if config.rerun_url else {}), features=features)
     common = ["--session", session, "--connect", endpoint, "--recordings", str(recordings), "--rerun", config.rerun]
     if config.rerun_url:
         common += ["--rerun-url", config.rerun_url]
+    if config.zenoh_config is not None:
+        common += ["--zenoh-config", str(config.zenoh_config)]
     group = ServiceGroup()
     teacher = Teacher(bus, TeleopConfig(pace=config.pace), viz=viz)
     queued = {f: teacher.motions(f, config.traces, config.seed) for f in features}  # computed meanwhile
