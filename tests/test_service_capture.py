@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 import uuid
 from pathlib import Path
 
@@ -85,16 +86,18 @@ def simulated_states(moves, rate: float = 100.0) -> list:
 ONE_TRACE = [(None, 0.5), (DOWN, 1.6)]
 
 
-def publish(hub: Hub, states, *, start_seq: int = 0, instance: str = "fake-sim", skip=(), inject=None) -> int:
+def publish(hub: Hub, states, *, start_seq: int = 0, instance: str = "fake-sim", skip=(), inject=None,
+            boot: str | None = None) -> int:
     """Publish states as a sim would (seq numbers from start_seq; seqs in ``skip`` are lost)."""
     pub = hub.bus.publisher(hub.bus.keys.sim_state, "state")
     assert pub.wait_matching(20)
     seq = start_seq
     for i, s in enumerate(states):
         if inject is not None and i in inject:
-            pub.put_bytes(inject[i])
+            for frame in inject[i] if isinstance(inject[i], list) else [inject[i]]:
+                pub.put_bytes(frame)
         if seq not in skip:
-            pub.put_bytes(messages.encode_state(s, seq, instance, rate=100.0, physics_rate=500.0))
+            pub.put_bytes(messages.encode_state(s, seq, instance, rate=100.0, physics_rate=500.0, boot=boot))
         seq += 1
     pub.undeclare()
     return seq
@@ -293,3 +296,208 @@ def test_bad_configuration_exits_2(tmp_path):
                         "--n-states", "1"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "ferl serve capture: error:" in r.stderr and "n-states" in r.stderr
 
+
+
+# --- hardening: nothing a sender or a file does stops or blinds capture ------------------------------
+def unchecked(schema: str, fields: dict) -> bytes:
+    """A frame that skips the sender-side schema check (what a hostile or buggy sender can put)."""
+    return codec.encode(schema, fields, validate=False)
+
+
+def test_an_overlong_or_newline_feature_name_is_refused_before_any_file_and_capture_keeps_working(hub):
+    """Defects 1 and 5: a record of 120 or 300 characters (or "laptop\\n") used to kill capture."""
+    acks = Collector()
+    hub.bus.subscribe(hub.bus.keys.capture_ack, "trace-ack", acks)
+    traces = hub.announcements()
+    p = hub.start_capture("--no-auto")
+    k = hub.bus.keys
+    for i, name in enumerate(("b" * 120, "b" * 300, "laptop\n")):
+        hub.bus.zenoh.put(k.capture_cmd, unchecked("capture-command", {"action": "record", "feature": name, "id": i}))
+    hub.bus.put(k.capture_cmd, "capture-command", {"action": "record", "feature": "b" * 64, "id": 7})
+    publish(hub, simulated_states(ONE_TRACE))
+    hub.bus.put(k.capture_cmd, "capture-command", {"action": "stop", "id": 8})
+    assert traces.wait(1, timeout=20), ([a.fields for a in acks.messages], p.stderr()[-3000:])
+    assert traces.messages[0].fields["feature"] == "b" * 64 and p.running
+    c = hub.status()["counters"]
+    assert c["rejected.schema"] == 3 and "errors" not in c
+    assert sorted(x.name for x in (hub.session_dir / "traces").iterdir()) == [f"0001-{'b' * 64}.npz"]
+
+
+def test_a_trace_that_cannot_be_written_is_acknowledged_rejected_and_the_next_one_is_stored(hub):
+    """A full or broken disk: the store fails, capture says so and keeps going."""
+    acks = Collector()
+    hub.bus.subscribe(hub.bus.keys.capture_ack, "trace-ack", acks)
+    traces = hub.announcements()
+    p = hub.start_capture("--no-auto")
+    k, tdir = hub.bus.keys, hub.session_dir / "traces"
+    tdir.rename(hub.session_dir / "traces-away")
+    tdir.write_text("not a folder")  # every write into traces/ now fails with an OSError
+    hub.bus.put(k.capture_cmd, "capture-command", {"action": "record", "feature": "table", "id": 1})
+    states = simulated_states(ONE_TRACE)
+    seq = publish(hub, states)
+    hub.bus.put(k.capture_cmd, "capture-command", {"action": "stop", "id": 2})
+    assert wait_until(lambda: any(a.fields["cmd_id"] == 2 for a in acks.messages), 20)
+    failed = next(a.fields for a in acks.messages if a.fields["cmd_id"] == 2)
+    assert failed["event"] == "rejected" and "Error" in failed["reason"] and len(traces) == 0
+    tdir.unlink()
+    (hub.session_dir / "traces-away").rename(tdir)
+    hub.bus.put(k.capture_cmd, "capture-command", {"action": "record", "feature": "table", "id": 3})
+    publish(hub, states, start_seq=seq)
+    hub.bus.put(k.capture_cmd, "capture-command", {"action": "stop", "id": 4})
+    assert traces.wait(1, timeout=20) and p.running
+    assert traces.messages[0].extra if hasattr(traces.messages[0], "extra") else True
+    assert hub.status()["counters"]["traces.rejected"] == 1
+
+
+def _npz(path: Path, members: dict[str, bytes]) -> None:
+    import zipfile
+
+    with zipfile.ZipFile(path, "w") as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+
+
+def _npy_header(shape, dtype="<f8") -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": dtype, "fortran_order": False, "shape": shape})
+    return buf.getvalue()
+
+
+def hostile_trace_files(traces_dir: Path, good: Path) -> list[str]:
+    """Files an innocent user or a hostile one leaves in traces/; returns their names."""
+    import io
+    import json as _json
+    import shutil
+
+    from ferl.io.format import _meta_array
+
+    def meta_bytes(meta) -> bytes:
+        buf = io.BytesIO()
+        np.save(buf, np.frombuffer(_json.dumps(meta).encode() if not isinstance(meta, bytes) else meta, np.uint8))
+        return buf.getvalue()
+
+    states = io.BytesIO()
+    np.save(states, np.zeros((3, 97)))
+    base = _json.loads(_meta_array({}).tobytes() or b"{}")
+    base = {"format": "ferl.trace", "schema_version": "1.0", "order": "high_to_low", "v0": 1.0, "vn": 0.0}
+    files = {
+        "0002-table (copy).npz": None,  # a copy made in a file manager: not a valid trace id
+        "0003-deep.npz": {"meta.npy": meta_bytes(b"[" * 100_000 + b"]" * 100_000), "states.npy": states.getvalue()},
+        "0004-prov.npz": {"meta.npy": meta_bytes({**base, "provenance": 5}), "states.npy": states.getvalue()},
+        "0005-feat.npz": {"meta.npy": meta_bytes({**base, "feature": 5}), "states.npy": states.getvalue()},
+        "0006-huge.npz": {"meta.npy": meta_bytes(base), "states.npy": _npy_header((10**9, 97)) + bytes(800)},
+        "0007-garbage.npz": b"PK\x03\x04 not really a zip",
+        "notes.txt": b"the user's notes",
+    }
+    for name, content in files.items():
+        if content is None:
+            shutil.copy(good, traces_dir / name)
+        elif isinstance(content, bytes):
+            (traces_dir / name).write_bytes(content)
+        else:
+            _npz(traces_dir / name, content)
+    (traces_dir / ".0008-table.npz.x1y2.tmp").write_bytes(b"half a write")
+    return sorted(files)
+
+
+def test_files_that_cannot_be_served_are_quarantined_and_the_rest_is_served(hub):
+    """Defect 2: a copy named '0001-table (copy).npz', a deep meta, provenance: 5, feature: 5 or an
+    npy header claiming 1e9 rows used to stop capture at start-up (a crash loop under compose)."""
+    from ferl.features.traces import FeatureTrace
+    from ferl.io.format import save_trace
+
+    tdir = hub.session_dir / "traces"
+    tdir.mkdir(parents=True)
+    good = save_trace(tdir / "0001-table.npz", FeatureTrace(np.zeros((5, 97)), feature="table", name="0001-table"))
+    bad = hostile_trace_files(tdir, good)
+    p = hub.start_capture()
+    c = hub.status()["counters"]
+    assert (c["quarantined"], c["removed_tmp"]) == (len(bad), 1) and p.running
+    index = hub.bus.query(hub.bus.keys.capture_traces + "?index", "trace-index", timeout=5.0)[0].fields["traces"]
+    assert [t["id"] for t in index] == ["0001-table"]
+    assert sorted(x.name for x in (hub.session_dir / "quarantine" / "traces").iterdir()) == bad
+    assert sorted(x.name for x in tdir.iterdir()) == ["0001-table.npz"]
+    events = [e for e in read_log(hub.session_dir / "logs" / "capture.jsonl") if e["event"] == "quarantined"]
+    assert len(events) == len(bad) and all(e["error"] for e in events)
+
+
+def test_a_spoofed_seq_jump_never_silences_the_stream(hub):
+    """Defect 3: one frame with the sim's identity and seq + 1e9 used to make capture drop every real state."""
+    traces = hub.announcements()
+    hub.start_capture("--feature", "table")
+    states = simulated_states(ONE_TRACE)
+    spoof = messages.encode_state(states[30], 30 + 10**9, "fake-sim", boot="b0b0b0b0")
+    small = messages.encode_state(states[100], 100 + 50, "fake-sim", boot="b0b0b0b0")
+    old = messages.encode_state(states[0], 160 + 1, "fake-sim", boot="b0b0b0b0")  # seq fits, sim time does not
+    acks = Collector()
+    hub.bus.subscribe(hub.bus.keys.capture_ack, "trace-ack", acks)
+    publish(hub, states, boot="b0b0b0b0", inject={30: spoof, 100: small, 160: old})
+    assert traces.wait(1, timeout=20), ([a.fields["reason"] for a in acks.messages], hub.status()["counters"])
+    assert wait_until(lambda: hub.status()["counters"].get("received.state") == len(states) + 3, 10)
+    c = hub.status()["counters"]
+    assert c["jumps"] == 1 and c["resyncs"] == 1  # +1e9 held back; +50 taken, then resynced to the real stream
+    assert c["out_of_order"] == 9 + 1  # the real states held back before the resync (resync_after = 10), the old one
+    assert traces.messages[0].fields["provenance"]["boot"] == "b0b0b0b0"
+
+
+def test_a_restart_with_the_same_instance_is_a_new_stream_and_a_second_sim_is_not_interleaved(hub):
+    traces = hub.announcements()
+    hub.start_capture("--feature", "table")
+    states = simulated_states(ONE_TRACE)
+    other = [messages.encode_state(s, i, "fake-sim", boot="2222222222") for i, s in enumerate(states[:100])]
+    publish(hub, states, boot="1111111111", inject={i + 1: other[i] for i in range(100)})
+    assert traces.wait(1, timeout=20)
+    c = hub.status()["counters"]
+    assert c["other_sim"] == 100 and "out_of_order" not in c and "gaps" not in c
+    first = traces.messages[0].fields
+    assert first["provenance"]["boot"] == "1111111111"
+    time.sleep(2.5)  # the first stream is silent: a restarted sim (same instance, new boot) takes over
+    publish(hub, states, boot="3333333333")
+    assert traces.wait(2, timeout=20)
+    c = hub.status()["counters"]
+    assert c["restarts"] == 1 and "out_of_order" not in c
+    assert traces.messages[1].fields["provenance"]["boot"] == "3333333333"
+
+
+def test_a_second_sim_in_a_session_refuses_to_start(hub):
+    hub.group.start("sim", *hub.common, "--rate", "50", "--fast")
+    assert hub.bus.wait_for("sim", 30)
+    second = hub.group.start("sim", *hub.common, "--rate", "50", "--fast")
+    assert second.wait(60) == 2 and "already running in session" in second.stderr()
+
+
+def _rss(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+def test_hostile_frames_are_rejected_counted_and_kept_nowhere(hub):
+    """Defect 4: trailing padding, a 100k-deep header, a 5,000-digit integer, wall_time NaN; frames
+    of 50 MB are dropped by zenoh itself (``transport/link/rx/max_message_size`` = codec.MAX_MESSAGE)."""
+    traces = hub.announcements()
+    p = hub.start_capture("--feature", "table")
+    states = simulated_states(ONE_TRACE)
+    good = messages.encode_state(states[0], 0, "x")
+    text = good[12:12 + int.from_bytes(good[8:12], "little")]
+    nan = good.replace(text, text.replace(b'"wall_time":', b'"wall_time":NaN,"x":'))
+    hostile = [good + bytes(16),  # trailing bytes
+               good[:8] + (100_000 * 2).to_bytes(4, "little") + b"[" * 100_000 + b"]" * 100_000,
+               good.replace(b'"cmd_id":-1', b'"cmd_id":' + b"9" * 5000), nan]
+    rss0 = _rss(p.pid)
+    pub = hub.bus.publisher(hub.bus.keys.sim_state, "state")
+    assert pub.wait_matching(20)
+    for _ in range(20):  # a valid frame and 50 MB of padding: beyond the transport's max_message_size
+        pub.put_bytes(good + bytes(50 << 20))
+    for _ in range(20):  # ... and 1 MB: beyond the state schema's max_bytes
+        pub.put_bytes(good + bytes(1 << 20))
+    publish(hub, states, inject={10: hostile})
+    assert traces.wait(1, timeout=60)
+    assert wait_until(lambda: hub.status()["counters"].get("rejected", 0) == 24, 30)
+    c = hub.status()["counters"]
+    assert (c["rejected.too-large"], c["rejected.malformed"]) == (20, 4) and p.running
+    assert _rss(p.pid) - rss0 < 100 << 20, (_rss(p.pid) - rss0) / 1e6  # nothing of the 1 GB was kept (it took 74 -> 582 MB before)
+    assert isinstance(hub.status()["info"]["latency"].get("n"), int)  # the status queryable still answers

@@ -6,7 +6,7 @@ from 0, so a restarted sim is a new stream even with the same ``--instance``. :c
 * locks onto the first stream it sees; states of another stream are refused (``other-sim``) while the
   current one is live, and take over once it has been silent for ``stale_after`` s (a restart);
 * accepts ``seq = last + 1``, reports a gap for ``last + 1 < seq <= last + max_jump`` (lost states),
-  and holds back a message that jumps further or goes backwards;
+  and holds back a message that jumps further, goes backwards in ``seq`` or in sim time;
 * resyncs when ``resync_after`` consecutive held-back messages agree among themselves (``seq``,
   ``seq + 1``, ...): a single spoofed or corrupt ``seq`` costs at most that many states and can never
   silence the stream.
@@ -39,6 +39,7 @@ class StreamTracker:
         self.config = config
         self.stream: tuple[str, str] | None = None
         self.last_seq: int | None = None
+        self.last_time = 0.0
         self._last_seen = 0.0
         self._run_next: int | None = None
         self._run = 0
@@ -59,6 +60,7 @@ class StreamTracker:
         stream = (instance, boot)
         if self.stream is None:
             self._adopt(stream, seq, now)
+            self.last_time = sim_time
             return ACCEPT, None
         if stream != self.stream:
             if now - self._last_seen < self.config.stale_after:
@@ -67,20 +69,22 @@ class StreamTracker:
             gap = Gap(self.last_seq if self.last_seq is not None else -1, 0, "restart", sim_time)
             self.counts["restarts"] += 1
             self._adopt(stream, seq, now)
+            self.last_time = sim_time
             return ACCEPT, gap
         assert self.last_seq is not None
         self._last_seen = now
-        if seq == self.last_seq + 1:
+        forward = sim_time >= self.last_time
+        if seq == self.last_seq + 1 and forward:
             self._run = 0
-            self.last_seq = seq
+            self.last_seq, self.last_time = seq, sim_time
             return ACCEPT, None
-        if self.last_seq + 1 < seq <= self.last_seq + self.config.max_jump:
+        if self.last_seq + 1 < seq <= self.last_seq + self.config.max_jump and forward:
             missing = seq - self.last_seq - 1
             gap = Gap(self.last_seq, missing, "gap", sim_time)
             self.counts["gaps"] += 1
             self.counts["lost"] += missing
             self._run = 0
-            self.last_seq = seq
+            self.last_seq, self.last_time = seq, sim_time
             return ACCEPT, gap
         self._run = self._run + 1 if seq == self._run_next else 1
         self._run_next = seq + 1
@@ -88,10 +92,11 @@ class StreamTracker:
             gap = Gap(self.last_seq, 0, "resync", sim_time)
             self.counts["resyncs"] += 1
             self._run = 0
-            self.last_seq = seq
+            self.last_seq, self.last_time = seq, sim_time
             return ACCEPT, gap
-        self.counts["jumps" if seq > self.last_seq else "out_of_order"] += 1
+        self.counts["jumps" if seq > self.last_seq + self.config.max_jump else "out_of_order"] += 1
         return HELD, None
 
     def _adopt(self, stream: tuple[str, str], seq: int, now: float) -> None:
         self.stream, self.last_seq, self._last_seen, self._run, self._run_next = stream, seq, now, 0, None
+        self.last_time = -float("inf")

@@ -117,6 +117,8 @@ class BusConfig:
             c.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         if self.mode == "client":
             c.insert_json5("connect/timeout_ms", json.dumps(int(self.connect_timeout * 1000)))
+        if self.config_file is None:  # zenoh reassembles messages up to 1 GiB by default
+            c.insert_json5("transport/link/rx/max_message_size", json.dumps(codec.MAX_MESSAGE))
         return c
 
 
