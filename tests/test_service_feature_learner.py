@@ -166,3 +166,64 @@ def test_bad_configuration_exits_2_naming_the_option(tmp_path):
     r = subprocess.run([sys.executable, "-m", "services.feature_learner", "--space", "7d", "--recordings", str(tmp_path)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--space" in r.stderr
+
+
+# --- hardening -------------------------------------------------------------------------------------
+def test_an_absurd_epoch_count_is_refused_and_the_learner_stays_responsive(hub):
+    """Defect 4: configure epochs=1e9 used to be accepted and block the learner."""
+    from services.common import codec
+
+    progress = hub.collect(hub.keys.feature_progress("table"), "training-progress")
+    p = hub.start("feature-learner", "--feature", "table", "--n-traces", "0", "--epochs", "3", "--field-points", "0",
+                  "--test-states", "0", "--rerun", "off")
+    cmd = hub.keys.feature_cmd("table")
+    hub.bus.zenoh.put(cmd, codec.encode("feature-command", {"action": "configure", "options": {"epochs": 10**9}},
+                                        validate=False))
+    hub.bus.put(cmd, "feature-command", {"action": "configure", "options": {"epochs": 2}})
+    for t in ordered_traces("table", 2, seed=5):
+        hub.announce(t)
+    assert wait_until(lambda: hub.status()["counters"].get("traces.collected") == 2, 20)
+    hub.bus.put(cmd, "feature-command", {"action": "train", "id": 1})
+    assert wait_until(lambda: any(m.fields["phase"] == "done" for m in progress.messages), 60)
+    done = [m.fields for m in progress.messages if m.fields["phase"] == "done"][0]
+    assert done["epochs"] == 2 and p.running
+    assert hub.status()["counters"]["rejected.schema"] == 1
+
+
+def test_training_uses_at_most_max_tuples_subsampling_long_traces_evenly():
+    from services.feature_learner.learner import MAX_TUPLES, fit_tuples, ordered_tuples
+
+    long = FeatureTrace(np.repeat(POOL[:1], 67_000, axis=0) + np.arange(67_000)[:, None] * 1e-6, feature="table")
+    short = ordered_traces("table", 3, seed=1)
+    fitted = fit_tuples([long, *short])
+    assert ordered_tuples([len(t) for t in fitted]) <= MAX_TUPLES < ordered_tuples([67_000, 25, 25, 25])
+    assert fitted[1:] == short  # short traces untouched
+    f = fitted[0]
+    assert np.array_equal(f.states[[0, -1]], long.states[[0, -1]]) and f.provenance["subsampled_from"] == 67_000
+    assert np.all(np.diff(f.states[:, 0]) > 0)  # order kept
+    bigger = fit_tuples([long, *short], MAX_TUPLES + 10_000)
+    assert len(bigger[0]) >= len(f)  # the largest length that fits
+
+
+def test_after_a_sigkill_temp_files_are_removed_and_versions_go_on(hub):
+    """Defect 7: .<name>.safetensors.*.tmp files were never cleaned up and version restarted at 1."""
+    models = hub.collect(hub.keys.feature_model("table"), "learned-feature")
+    args = ("--feature", "table", "--n-traces", "2", "--epochs", "2", "--field-points", "0", "--test-states", "0",
+            "--rerun", "off")
+    p = hub.start("feature-learner", *args)
+    for t in ordered_traces("table", 2, seed=3):
+        hub.announce(t)
+    assert models.wait(1, 60) and models.messages[0].fields["version"] == 1
+    p.kill()
+    features = hub.session_dir / "features"
+    (features / ".table.safetensors.abc123.tmp").write_bytes(b"half a model")
+    (features / "laptop.safetensors").write_bytes(b"not a model")
+    hub.start("feature-learner", *args)
+    c = hub.status()["counters"]
+    assert (c["removed_tmp"], c["quarantined"]) == (1, 1)
+    assert not list(features.glob(".*.tmp")) and list((hub.session_dir / "quarantine" / "features").iterdir())
+    for t in ordered_traces("table", 2, seed=4):
+        hub.announce(t)
+    assert models.wait(2, 60)
+    assert models.messages[1].fields["version"] == 2  # not 1 again
+    assert LearnedFeature.load(features / "table.safetensors").provenance["version"] == 2
