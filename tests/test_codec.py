@@ -33,11 +33,11 @@ def _header(payload: bytes) -> dict:
     return json.loads(payload[12:12 + hlen])
 
 
-def _reframe(payload: bytes, header: dict) -> bytes:
-    """The same array data behind a modified header (padding recomputed)."""
+def _reframe(payload: bytes, header: dict | None, raw: bytes | None = None) -> bytes:
+    """The same array data behind a modified header (or ``raw`` header bytes; padding recomputed)."""
     (hlen,) = struct.unpack_from("<I", payload, 8)
     start = 12 + hlen + (-(12 + hlen)) % 8
-    text = json.dumps(header).encode()
+    text = raw if raw is not None else json.dumps(header).encode()
     return payload[:8] + struct.pack("<I", len(text)) + text + bytes((-(12 + len(text))) % 8) + payload[start:]
 
 
@@ -203,3 +203,54 @@ def test_keys_follow_the_documented_space():
     for bad in ("", "a/b", "*", "x y", "-x"):
         with pytest.raises(BadName):
             Keys(bad)
+
+
+# --- limits: nothing in a frame raises anything but a CodecError, nothing is allocated for it --------
+def test_names_are_matched_whole_with_a_maximum_length():
+    """Defect 5: ``^...$`` let "laptop\\n" through (``$`` matches before a final newline)."""
+    for bad in ("laptop\n", "a" * 65, "", "-a", "a b"):
+        with pytest.raises(BadName):
+            Keys("s").feature_cmd(bad)
+        with pytest.raises(SchemaViolation):
+            encode("capture-command", {"action": "record", "feature": bad})
+    assert Keys("s").feature_cmd("a" * 64).endswith("a" * 64 + "/cmd")
+
+
+def test_trailing_bytes_oversized_frames_deep_headers_huge_integers_and_nan_are_malformed(state_payload):
+    h = _header(state_payload)
+    with pytest.raises(MalformedMessage, match="bytes after the last array"):
+        decode(state_payload + bytes(16))
+    with pytest.raises(codec.TooLarge):
+        decode(state_payload + bytes(1 << 20))
+    deep = b"[" * 100_000 + b"]" * 100_000
+    with pytest.raises(MalformedMessage):
+        decode(state_payload[:8] + struct.pack("<I", len(deep)) + deep)
+    with pytest.raises(MalformedMessage, match="nests deeper"):
+        decode(_reframe(state_payload, dict(h, fields=dict(h["fields"], cmd_kind="hold", x=[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[1]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]))))
+    text = json.dumps(h).encode()
+    for bad in (text.replace(b'"cmd_id": -1', b'"cmd_id": ' + b"9" * 5000),
+                text.replace(b'"wall_time": ', b'"wall_time": NaN, "w": '),
+                text.replace(b'"wall_time": ', b'"wall_time": 1e999, "w": ')):
+        assert bad != text
+        with pytest.raises(MalformedMessage):
+            decode(_reframe(state_payload, None, raw=bad))
+
+
+def test_random_corruptions_never_raise_anything_but_a_codec_error(state_payload):
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        b = bytearray(state_payload)
+        for i in rng.integers(0, len(b), rng.integers(1, 8)):
+            b[i] = rng.integers(0, 256)
+        cut = int(rng.integers(0, len(b) + 1)) if rng.random() < 0.2 else len(b)
+        try:
+            decode(bytes(b[:cut]))
+        except CodecError:
+            pass
+
+
+def test_array_dimensions_are_bounded_by_the_schema():
+    states = np.zeros((messages.MAX_TRACE_STATES + 1, 97))
+    with pytest.raises(SchemaViolation, match="maximum"):
+        encode("trace", {"id": "0001-x", "feature": "x", "name": "n", "v0": 1.0, "vn": 0.0, "source": "file",
+                         "n": len(states), "path": "traces/0001-x.npz"}, {"states": states})

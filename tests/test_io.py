@@ -123,3 +123,46 @@ def test_cli_lists_subcommands(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     assert "dataset" in capsys.readouterr().out
+
+
+def test_a_billion_laughs_pickle_is_refused_quickly_by_the_item_budget(tmp_path):
+    """Defect 4: 12 KB of nested shared references used to make the checker walk 8e9 items."""
+    level = [1.0] * 300
+    for _ in range(3):
+        level = [level] * 300
+    p = tmp_path / "traces_laptop.p"
+    p.write_bytes(pickle.dumps(level))
+    assert p.stat().st_size < 20_000
+    with pytest.raises(UnsafePickle, match="more than 1000000 objects"):
+        load_restricted(p)
+    assert main(["dataset", "import", str(p), "--feature", "laptop", "--out", str(tmp_path / "out")]) == 1
+
+
+def _npz_with(path, meta, states_npy: bytes | None = None):
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, np.frombuffer(meta if isinstance(meta, bytes) else json.dumps(meta).encode(), np.uint8))
+    st = io.BytesIO()
+    np.save(st, np.zeros((3, 97)))
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("meta.npy", buf.getvalue())
+        z.writestr("states.npy", states_npy if states_npy is not None else st.getvalue())
+    return path
+
+
+def test_hostile_trace_files_are_bad_files_never_other_errors(tmp_path):
+    """Defect 2: a deep meta, provenance: 5, feature: 5, an npy header claiming 1e9 rows."""
+    import io
+
+    base = {"format": "ferl.trace", "schema_version": "1.0", "order": "high_to_low"}
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (10**9, 97)})
+    cases = {"deep": (b"[" * 100_000 + b"]" * 100_000, None, "meta is not valid JSON"),
+             "list": ([1, 2], None, "must be a JSON object"),
+             "prov": ({**base, "provenance": 5}, None, "provenance must be an object"),
+             "feat": ({**base, "feature": 5}, None, "feature must be a string"),
+             "huge": (base, header.getvalue() + bytes(800), "declares")}
+    for name, (meta, states, match) in cases.items():
+        with pytest.raises(BadFile, match=match):
+            load_trace(_npz_with(tmp_path / f"{name}.npz", meta, states))

@@ -138,3 +138,13 @@ def test_weights_that_do_not_match_the_description_are_rejected(model, tmp_path)
     meta = model._model_meta() | {"hidden": [8, 8]}
     with pytest.raises(BadModel, match="do not match"):
         LearnedFeature.load(_rewrite(model, tmp_path / "mismatch.safetensors", model=json.dumps(meta)))
+
+
+def test_a_small_file_declaring_huge_layers_is_refused_before_allocation(model, tmp_path):
+    """Defect 4: a 25 KB file declaring 20000 x 20000 layers used to allocate 1.8 GB before failing."""
+    m = model._model_meta()
+    for hidden, why in (([20000, 20000], "at most"), ([4096, 4096], "weights")):
+        p = _rewrite(model, tmp_path / f"big{hidden[0]}.safetensors", model=json.dumps(dict(m, hidden=hidden)))
+        assert p.stat().st_size < 100_000
+        with pytest.raises(BadModel, match=why):
+            LearnedFeature.load(p)
