@@ -73,6 +73,9 @@ class SimServiceConfig:
     ``ee_path`` points), so at the arm's 30 Hz the path was 90 % of sim.rrd (15 MB per 150 s)."""
     interactions: InteractionConfig | None = InteractionConfig()
     """Push detection (None: off)."""
+    state_congestion: str = "drop"
+    """``drop`` (states lost for a stalled subscriber, the real-time loop goes on) or ``block``
+    (the naive policy, only for the back-pressure benchmark: a stalled subscriber stalls the sim)."""
 
     @property
     def steps_per_state(self) -> int:
@@ -95,6 +98,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--interaction-release", type=float, default=d.release,
                    help="seconds below every threshold that end an interaction")
     p.add_argument("--no-interactions", action="store_true", help="do not detect or publish interactions")
+    p.add_argument("--state-congestion", default="drop", choices=("drop", "block"),
+                   help="state stream under congestion: drop for the slow subscriber (default) or block (naive)")
 
 
 def configure(args: argparse.Namespace) -> SimServiceConfig:
@@ -129,7 +134,7 @@ def configure(args: argparse.Namespace) -> SimServiceConfig:
             raise ConfigError(f"--interaction-rate: at most the physics rate {physics:g} Hz, got {interactions.rate:g}")
     return SimServiceConfig(rate=args.rate, physics_rate=physics, realtime=not args.fast, viewer=args.viewer,
                             scene=args.scene, rerun_rate=args.rerun_rate, max_time=args.max_time,
-                            interactions=interactions)
+                            interactions=interactions, state_congestion=args.state_congestion)
 
 
 def _open_viewer(cfg: SimServiceConfig, sim: Simulator, ctx: ServiceContext):
@@ -158,7 +163,7 @@ def body(ctx: ServiceContext) -> int:
                           "one sim per session (stop it, or use another --session)")
     sim = Simulator(SimConfig(scene=SCENES[cfg.scene], physics_rate=cfg.physics_rate))
     boot = uuid.uuid4().hex[:16]
-    state_pub = bus.publisher(keys.sim_state, "state", congestion="drop")
+    state_pub = bus.publisher(keys.sim_state, "state", congestion=cfg.state_congestion)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
 
     def on_command(msg, key: str) -> None:
