@@ -41,6 +41,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
 
 from ferl.features.learned import LearnedFeature  # noqa: E402
 from ferl.sim import EEVelocity  # noqa: E402
@@ -93,8 +94,8 @@ def hostile_commands() -> dict[str, list[bytes]]:
     }
 
 
-def hostile_files(session_dir: Path) -> int:
-    """Junk in traces/ and features/; returns how many files should be quarantined."""
+def hostile_files(session_dir: Path) -> tuple[int, int]:
+    """Junk in traces/ and features/; returns (files to be quarantined, temp files to be removed)."""
     tdir, fdir = session_dir / "traces", session_dir / "features"
     tdir.mkdir(parents=True, exist_ok=True)
     fdir.mkdir(parents=True, exist_ok=True)
@@ -123,7 +124,7 @@ def hostile_files(session_dir: Path) -> int:
     (tdir / ".9006-x.npz.abcd.tmp").write_bytes(b"half")
     (fdir / "laptop.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{}")
     (fdir / f".{FEATURE}.safetensors.abcd.tmp").write_bytes(b"half")
-    return n + 5 + 1
+    return n + 5 + 1, 2
 
 
 class System:
@@ -220,7 +221,7 @@ def phase_hostile(sys_: System, per_key: int, rng: random.Random) -> dict:
                                     if trace is not None else good["trace-ack"])
         frames = hostile_frames(base, rng) + bad_commands.get(schema, [])
         for j in range(per_key):
-            sys_.bus.zenoh.put(key, frames[j % len(frames)])
+            sys_.bus.zenoh.put(key, frames[j % len(frames)], congestion_control=zenoh.CongestionControl.BLOCK)
             sent += 1
     time.sleep(3.0)
     exits = sum(1 for p in sys_.procs.values() if not p.running)
@@ -233,22 +234,25 @@ def phase_hostile(sys_: System, per_key: int, rng: random.Random) -> dict:
 def phase_files(sys_: System) -> dict:
     for name in ("capture", "feature-learner"):
         sys_.procs[name].stop()
-    expected = hostile_files(sys_.session_dir)
+    bad, tmp = hostile_files(sys_.session_dir)
     before = sys_.failed_starts
     for name in ("capture", "feature-learner"):
         sys_.start(name)
-    q = {n: sys_.status(n).get("counters", {}).get("quarantined", 0) for n in ("capture", "feature-learner")}
-    return {"hostile_files": expected + 1, "failed_starts": sys_.failed_starts - before,
-            "quarantined": int(sum(q.values()))}
+    c = [sys_.status(n).get("counters", {}) for n in ("capture", "feature-learner")]
+    return {"hostile_files": bad, "temp_files": tmp, "failed_starts": sys_.failed_starts - before,
+            "quarantined": int(sum(x.get("quarantined", 0) for x in c)),
+            "temp_removed": int(sum(x.get("removed_tmp", 0) for x in c))}
 
 
 def phase_backpressure(root: Path, congestion: str, seconds: float = 5.0) -> dict:
     sys_ = System(root, ("--rate", "1000", "--physics-rate", "1000", "--state-congestion", congestion))
     try:
         states = Collector()
-        sys_.bus.subscribe(sys_.bus.keys.sim_state, "state", lambda m, key: states(m.fields["seq"], key))
+        sys_.bus.subscribe(sys_.bus.keys.sim_state, "state", lambda m, key: states(time.monotonic(), key))
         sys_.start("capture")
         sys_.start("sim")
+        time.sleep(1.0)
+        nb, tb = len(states), time.monotonic()
         time.sleep(2.0)
         cap = sys_.procs["capture"]
         n0, t0 = len(states), time.monotonic()
@@ -258,8 +262,12 @@ def phase_backpressure(root: Path, congestion: str, seconds: float = 5.0) -> dic
         cap.signal(signal.SIGCONT)
         time.sleep(2.0)
         c = sys_.status("capture").get("counters", {})
+        arrivals = np.array([t for t, _, _ in states.items if t0 <= t <= t1])
+        pause = float(np.diff(arrivals).max()) if len(arrivals) > 1 else seconds
         return {"congestion": congestion, "stop_s": seconds, "sim_rate_hz": 1000,
+                "published_hz_before": round((n0 - nb) / (t0 - tb), 1),
                 "published_hz_while_stopped": round((n1 - n0) / (t1 - t0), 1),
+                "longest_pause_ms": round(pause * 1e3, 1),
                 "capture_lost_recorded": int(c.get("lost", 0)), "capture_gaps": int(c.get("gaps", 0))}
     finally:
         sys_.close()
@@ -271,10 +279,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hostile", type=int, default=20, help="hostile messages per key")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/bench_faults.json")
+    p.add_argument("--backpressure-only", action="store_true", help="only phase 4")
     args = p.parse_args(argv)
     rng = random.Random(args.seed)
     root = Path(tempfile.mkdtemp(prefix="ferl-faults-"))
     out: dict = {"config": vars(args)}
+    if args.backpressure_only:
+        for b in (phase_backpressure(root, c) for c in ("drop", "block")):
+            print(json.dumps(b))
+        return 0
     sys_ = System(root)
     try:
         for name in ("capture", "feature-learner", "sim"):
@@ -297,13 +310,14 @@ def main(argv: list[str] | None = None) -> int:
           f"{k['traces_lost']} lost; {k['models_announced']} models, {k['models_corrupt']} corrupt |\n"
           f"| hostile messages | {h['hostile_sent']} on {h['hostile_keys']} keys | {h['exits']} exits, "
           f"{h['rejected']} rejected |\n"
-          f"| hostile files at start-up | {f['hostile_files']} | {f['failed_starts']} failed starts, "
-          f"{f['quarantined']} quarantined |\n"
+          f"| hostile files at start-up | {f['hostile_files']} bad + {f['temp_files']} temp files | "
+          f"{f['failed_starts']} failed starts, {f['quarantined']} quarantined, {f['temp_removed']} temp removed |\n"
           f"| memory (RSS MB) | before -> after hostile | "
           + ", ".join(f"{n} {h['rss_mb_before'][n]} -> {h['rss_mb_after'][n]}" for n in h["rss_mb_before"]) + " |")
     for b in out["backpressure"]:
         print(f"| capture SIGSTOPped {b['stop_s']:.0f} s, state stream {b['congestion']} | sim at "
-              f"{b['sim_rate_hz']} Hz | {b['published_hz_while_stopped']} states/s published meanwhile; capture "
+              f"{b['sim_rate_hz']} Hz | {b['published_hz_before']} states/s before, "
+              f"{b['published_hz_while_stopped']} while stopped (longest pause {b['longest_pause_ms']:.0f} ms); capture "
               f"recorded {b['capture_lost_recorded']} lost in {b['capture_gaps']} gaps |")
     return 0
 

@@ -312,7 +312,8 @@ def test_an_overlong_or_newline_feature_name_is_refused_before_any_file_and_capt
     p = hub.start_capture("--no-auto")
     k = hub.bus.keys
     for i, name in enumerate(("b" * 120, "b" * 300, "laptop\n")):
-        hub.bus.zenoh.put(k.capture_cmd, unchecked("capture-command", {"action": "record", "feature": name, "id": i}))
+        hub.bus.put_encoded(k.capture_cmd, "capture-command",
+                            unchecked("capture-command", {"action": "record", "feature": name, "id": i}))
     hub.bus.put(k.capture_cmd, "capture-command", {"action": "record", "feature": "b" * 64, "id": 7})
     publish(hub, simulated_states(ONE_TRACE))
     hub.bus.put(k.capture_cmd, "capture-command", {"action": "stop", "id": 8})
@@ -345,7 +346,7 @@ def test_a_trace_that_cannot_be_written_is_acknowledged_rejected_and_the_next_on
     publish(hub, states, start_seq=seq)
     hub.bus.put(k.capture_cmd, "capture-command", {"action": "stop", "id": 4})
     assert traces.wait(1, timeout=20) and p.running
-    assert traces.messages[0].extra if hasattr(traces.messages[0], "extra") else True
+    assert traces.items[0][2]  # stored completely before it was announced
     assert hub.status()["counters"]["traces.rejected"] == 1
 
 

@@ -177,8 +177,8 @@ def test_an_absurd_epoch_count_is_refused_and_the_learner_stays_responsive(hub):
     p = hub.start("feature-learner", "--feature", "table", "--n-traces", "0", "--epochs", "3", "--field-points", "0",
                   "--test-states", "0", "--rerun", "off")
     cmd = hub.keys.feature_cmd("table")
-    hub.bus.zenoh.put(cmd, codec.encode("feature-command", {"action": "configure", "options": {"epochs": 10**9}},
-                                        validate=False))
+    absurd = codec.encode("feature-command", {"action": "configure", "options": {"epochs": 10**9}}, validate=False)
+    hub.bus.put_encoded(cmd, "feature-command", absurd)
     hub.bus.put(cmd, "feature-command", {"action": "configure", "options": {"epochs": 2}})
     for t in ordered_traces("table", 2, seed=5):
         hub.announce(t)
