@@ -267,3 +267,14 @@ def test_listening_beyond_loopback_without_tls_or_auth_warns_loudly(tmp_path):
     assert insecure_listeners(BusConfig(listen=("tcp/127.0.0.1:7447",)).zenoh_config(), "peer") == []
     assert insecure_listeners(BusConfig(listen=("tls/0.0.0.0:7447",)).zenoh_config(), "peer") == []
     assert insecure_listeners(BusConfig(listen=("tcp/[::]:7447",)).zenoh_config(), "peer") == ["tcp/[::]:7447"]
+
+
+def test_a_peer_config_file_without_endpoints_still_listens_on_loopback_only(tmp_path):
+    f = tmp_path / "plain.json5"
+    f.write_text("{ transport: { link: { tx: { lease: 10000 } } } }\n")
+    c = BusConfig(connect=(loopback_endpoint(),), config_file=f).zenoh_config()
+    assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert insecure_listeners(c, "peer") == []
+    exposed = tmp_path / "exposed.json5"
+    exposed.write_text('{ listen: { endpoints: ["tcp/0.0.0.0:7447"] } }\n')
+    assert insecure_listeners(BusConfig(config_file=exposed).zenoh_config(), "peer") == ["tcp/0.0.0.0:7447"]

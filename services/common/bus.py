@@ -42,6 +42,7 @@ _PROTOCOLS = ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws", "unixpipe")
 _SECURE = ("tls", "quic")
 _LOCAL = ("unixsock-stream", "unixpipe")
 CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
+_ZENOH_DEFAULT_LISTEN = zenoh.Config().get_json("listen/endpoints")
 
 
 class BusError(ValueError):
@@ -110,7 +111,9 @@ class BusConfig:
         c = _read_config_file(self.config_file) if self.config_file is not None else zenoh.Config()
         c.insert_json5("mode", json.dumps(self.mode))
         c.insert_json5("scouting/multicast/enabled", json.dumps(bool(self.multicast_scouting)))
-        if self.mode == "peer" and (self.listen or self.config_file is None):
+        # zenoh's own default listens on every interface: ours (loopback) unless the file names endpoints
+        file_listens = self.config_file is not None and c.get_json("listen/endpoints") != _ZENOH_DEFAULT_LISTEN
+        if self.mode == "peer" and (self.listen or not file_listens):
             listen = list(self.listen) or (["tcp/127.0.0.1:0"] if self.connect else [DEFAULT_ENDPOINT])
             c.insert_json5("listen/endpoints", json.dumps(listen))
         if self.connect:
@@ -154,12 +157,13 @@ def _is_local(endpoint: str) -> bool:
 
 
 def insecure_listeners(c: zenoh.Config, mode: str) -> list[str]:
-    """Endpoints ``c`` listens on beyond this machine with neither TLS nor authentication."""
+    """Endpoints ``c`` listens on beyond this machine with neither TLS nor authentication of the
+    connecting side (a ``transport/auth/usrpwd/dictionary_file``)."""
     try:
         auth = json.loads(c.get_json("transport/auth/usrpwd"))
     except Exception:
         auth = None
-    authenticated = isinstance(auth, dict) and bool(auth.get("dictionary_file") or auth.get("user"))
+    authenticated = isinstance(auth, dict) and bool(auth.get("dictionary_file"))
     return [e for e in _endpoints(c, "listen", mode)
             if not _is_local(e) and e.partition("/")[0] not in _SECURE and not authenticated]
 
