@@ -413,6 +413,7 @@ def test_files_that_cannot_be_served_are_quarantined_and_the_rest_is_served(hub)
     tdir.mkdir(parents=True)
     good = save_trace(tdir / "0001-table.npz", FeatureTrace(np.zeros((5, 97)), feature="table", name="0001-table"))
     bad = hostile_trace_files(tdir, good)
+    (hub.session_dir / "config.json").write_text("[1, 2]")  # valid JSON, not a session configuration
     p = hub.start_capture()
     c = hub.status()["counters"]
     assert (c["quarantined"], c["removed_tmp"]) == (len(bad), 1) and p.running
@@ -420,6 +421,8 @@ def test_files_that_cannot_be_served_are_quarantined_and_the_rest_is_served(hub)
     assert [t["id"] for t in index] == ["0001-table"]
     assert sorted(x.name for x in (hub.session_dir / "quarantine" / "traces").iterdir()) == bad
     assert sorted(x.name for x in tdir.iterdir()) == ["0001-table.npz"]
+    assert "capture" in json.loads((hub.session_dir / "config.json").read_text())["services"]
+    assert len(list((hub.session_dir / "quarantine").glob("config.json.*"))) == 1
     events = [e for e in read_log(hub.session_dir / "logs" / "capture.jsonl") if e["event"] == "quarantined"]
     assert len(events) == len(bad) and all(e["error"] for e in events)
 

@@ -151,7 +151,8 @@ def _jsonable(value: Any) -> Any:
 
 
 def write_session_config(session_dir: Path, service: str, config: dict[str, Any]) -> Path:
-    """Merge ``service``'s entry into ``<session_dir>/config.json`` (locked, atomic, durable)."""
+    """Merge ``service``'s entry into ``<session_dir>/config.json`` (locked, atomic, durable); a
+    config.json that is not such a file is moved to ``quarantine/`` and a new one started."""
     session_dir.mkdir(parents=True, exist_ok=True)
     path = session_dir / "config.json"
     with open(session_dir / ".config.lock", "w") as lock:
@@ -160,7 +161,11 @@ def write_session_config(session_dir: Path, service: str, config: dict[str, Any]
         if path.exists():
             try:
                 data = json.loads(path.read_text())
-            except json.JSONDecodeError:
+                if not isinstance(data, dict) or not isinstance(data.get("services", {}), dict):
+                    raise ValueError("not an object with a 'services' object")
+            except (ValueError, RecursionError, UnicodeDecodeError, OSError):
+                (session_dir / "quarantine").mkdir(exist_ok=True)
+                os.replace(path, session_dir / "quarantine" / f"config.json.{time.time_ns()}")
                 data = {}
         data.setdefault("session", session_dir.name)
         data.setdefault("created", time.time())
