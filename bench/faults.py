@@ -248,7 +248,7 @@ def phase_backpressure(root: Path, congestion: str, seconds: float = 5.0) -> dic
     sys_ = System(root, ("--rate", "1000", "--physics-rate", "1000", "--state-congestion", congestion))
     try:
         states = Collector()
-        sys_.bus.subscribe(sys_.bus.keys.sim_state, "state", lambda m, key: states(time.monotonic(), key))
+        sys_.bus.subscribe(sys_.bus.keys.sim_state, "state", lambda m, key: states(time.monotonic(), m.fields["seq"]))
         sys_.start("capture")
         sys_.start("sim")
         time.sleep(1.0)
@@ -260,7 +260,13 @@ def phase_backpressure(root: Path, congestion: str, seconds: float = 5.0) -> dic
         time.sleep(seconds)
         n1, t1 = len(states), time.monotonic()
         cap.signal(signal.SIGCONT)
-        time.sleep(2.0)
+        resumed_at = states.items[-1][1]  # capture has caught up once it has handled this seq
+
+        def caught_up() -> bool:
+            info = sys_.status("capture").get("info", {})
+            return (info.get("last_seq") or -1) >= resumed_at
+
+        wait_until(caught_up, 30, interval=0.5)
         c = sys_.status("capture").get("counters", {})
         arrivals = np.array([t for t, _, _ in states.items if t0 <= t <= t1])
         pause = float(np.diff(arrivals).max()) if len(arrivals) > 1 else seconds
@@ -280,12 +286,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/bench_faults.json")
     p.add_argument("--backpressure-only", action="store_true", help="only phase 4")
+    p.add_argument("--stop-seconds", type=float, nargs="+", default=[5.0], help="how long capture is SIGSTOPped")
     args = p.parse_args(argv)
     rng = random.Random(args.seed)
     root = Path(tempfile.mkdtemp(prefix="ferl-faults-"))
     out: dict = {"config": vars(args)}
     if args.backpressure_only:
-        for b in (phase_backpressure(root, c) for c in ("drop", "block")):
+        for b in (phase_backpressure(root, c, t) for t in args.stop_seconds for c in ("drop", "block")):
             print(json.dumps(b))
         return 0
     sys_ = System(root)
@@ -300,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         out["seconds"] = round(time.perf_counter() - t0, 1)
     finally:
         sys_.close()
-    out["backpressure"] = [phase_backpressure(root, c) for c in ("drop", "block")]
+    out["backpressure"] = [phase_backpressure(root, c, t) for t in args.stop_seconds for c in ("drop", "block")]
     shutil.rmtree(root, ignore_errors=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
