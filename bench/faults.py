@@ -15,11 +15,14 @@ a driver moving the arm down and up so that traces keep coming:
    features/ (a copy "(copy).npz", deep meta, wrong types, an npy header claiming 1e9 rows, a
    truncated model, temp files of interrupted writes), both restarted. Reported: failed starts
    (goal 0) and files quarantined;
-4. back-pressure: capture SIGSTOPped for 5 s while the sim publishes 1 kHz states; the states per
-   second the sim published meanwhile (seen by this process) and the gap capture recorded, with the
-   sim's state stream ``drop`` (ours) and, side by side, ``block`` (the naive policy).
+4. back-pressure: capture SIGSTOPped for ``--stop-seconds`` (5 s) while the sim publishes 1 kHz
+   states; the states per second the sim published meanwhile and the longest pause between them
+   (seen by this process), and the loss capture recorded once it caught up, with the sim's state
+   stream ``drop`` (ours) and, side by side, ``block`` (the naive policy).
 
-    python bench/faults.py [--kills 3] [--hostile 20]
+Writes ``results/bench_faults.json`` and prints the table of the README.
+
+    python bench/faults.py [--kills 3] [--hostile 20] [--stop-seconds 5 20]
 """
 
 from __future__ import annotations
