@@ -218,7 +218,7 @@ def test_acls_isolate_sessions_a_client_of_lab2_cannot_read_or_command_demo(secu
     intruder = _client(certs, ep, "demo", user="lab2", service="intruder")  # keys of demo, user lab2
     group = ServiceGroup()
     try:
-        p = group.start("capture", "--session", "demo", "--mode", "client", "--connect", ep, "--zenoh-config",
+        p = group.start("capture", "--session", "demo", "--connect", ep, "--zenoh-config",  # mode from the file
                         str(certs / "client-demo.json5"), "--rerun", "off", "--recordings", str(tmp_path),
                         "--status-period", "0.2")
         assert demo.wait_for("capture", 30), p.stderr()

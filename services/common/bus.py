@@ -132,6 +132,12 @@ def _read_config_file(path: Path) -> zenoh.Config:
         raise BusError(f"--zenoh-config: cannot read {path}: {exc}") from None
 
 
+def file_mode(path: Path) -> str:
+    """The ``mode`` of a zenoh json5 configuration file (``peer`` when it sets ``router``)."""
+    mode = json.loads(_read_config_file(path).get_json("mode"))
+    return mode if mode in MODES else "peer"
+
+
 def _endpoints(c: zenoh.Config, what: str, mode: str) -> list[str]:
     """The ``listen`` or ``connect`` endpoints a zenoh config gives a session of ``mode``."""
     try:

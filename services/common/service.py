@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from . import codec
-from .bus import Bus, BusConfig, BusError, Counters, host_name
+from .bus import Bus, BusConfig, BusError, Counters, file_mode, host_name
 from .keys import BadName, check_name
 from .log import LEVELS, Logger
 
@@ -93,17 +93,6 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="wait until SERVICE is alive before starting (repeatable)")
     g.add_argument("--wait-timeout", type=float, default=30.0, metavar="S", help="how long --wait-for waits")
     g.add_argument("--log-level", default="info", choices=LEVELS)
-
-
-def file_mode(path: Path) -> str:
-    """The ``mode`` of a zenoh json5 configuration file (``peer`` when it sets none or ``router``)."""
-    import zenoh
-
-    try:
-        mode = json.loads(zenoh.Config.from_file(str(path)).get_json("mode"))
-    except Exception as exc:
-        raise BusError(f"--zenoh-config: cannot read {path}: {exc}") from None
-    return mode if mode in ("peer", "client") else "peer"
 
 
 def options_from_args(service: str, args: argparse.Namespace) -> ServiceOptions:
