@@ -434,6 +434,18 @@ def decode(payload: Any, expect: str | Iterable[str] | None = None) -> Message:
         raise MalformedMessage(f"undecodable message ({type(exc).__name__}: {str(exc)[:200]})") from None
 
 
+_NUMBER_CLASSES = bytes(48 if chr(c).isdigit() and c < 128 else 101 if c in b"eE" else 115 if c in b"+-" else 32
+                        for c in range(256))
+"""Digits -> ``0``, ``eE`` -> ``e``, ``+-`` -> ``s``, the rest -> space (for :func:`_suspect_numbers`)."""
+
+
+def _suspect_numbers(raw: bytes) -> bool:
+    """Whether ``raw`` has a run of more than MAX_INT_DIGITS digits or a 3-digit exponent: only then can
+    a number be out of range, and only then is the header parsed with the (slow) number hooks."""
+    t = raw.translate(_NUMBER_CLASSES)
+    return b"0" * (MAX_INT_DIGITS + 1) in t or b"e000" in t or b"es000" in t
+
+
 def _no_constant(name: str) -> Any:
     raise MalformedMessage(f"header contains {name} (not JSON)")
 
@@ -482,9 +494,10 @@ def _decode(payload: Any, expect: str | Iterable[str] | None) -> Message:
         raise UnsupportedVersion(f"framing version {framing} is not supported (this reader: {FRAMING_VERSION})")
     if hlen > MAX_HEADER or _PREFIX.size + hlen > len(data):
         raise MalformedMessage(f"header length {hlen} exceeds the message ({len(data)} bytes)")
-    try:
-        header = json.loads(data[_PREFIX.size:_PREFIX.size + hlen].decode(), parse_constant=_no_constant,
-                            parse_int=_bounded_int, parse_float=_finite_float)
+    raw = data[_PREFIX.size:_PREFIX.size + hlen]
+    numbers = {"parse_int": _bounded_int, "parse_float": _finite_float} if _suspect_numbers(raw) else {}
+    try:  # (the number hooks cost a Python call per number: only when a number could be out of range)
+        header = json.loads(raw.decode(), parse_constant=_no_constant, **numbers)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise MalformedMessage(f"header is not valid JSON ({exc})") from None
     except RecursionError:
@@ -503,7 +516,7 @@ def _decode(payload: Any, expect: str | Iterable[str] | None) -> Message:
         raise UnsupportedVersion(f"{name} version {version!r} is not supported (this reader: {sch.version})")
     if len(data) > sch.max_bytes:
         raise TooLarge(f"{name} message of {len(data)} bytes exceeds the schema's limit of {sch.max_bytes}")
-    if not _depth_ok(header, sch.max_depth):
+    if raw.count(b"[") + raw.count(b"{") > sch.max_depth and not _depth_ok(header, sch.max_depth):
         raise MalformedMessage(f"{name} header nests deeper than {sch.max_depth}")
     descr = header.get("arrays")
     key = repr(descr) if isinstance(descr, dict) else None
