@@ -21,9 +21,9 @@ import argparse
 import faulthandler
 import fcntl
 import json
+import math
 import os
 import signal
-import socket
 import sys
 import threading
 import time
@@ -35,7 +35,7 @@ from typing import Any, Callable
 from ferl.fileio import write_atomic
 
 from . import codec
-from .bus import Bus, BusConfig, BusError, Counters
+from .bus import Bus, BusConfig, BusError, Counters, file_mode, host_name
 from .keys import BadName, check_name
 from .log import LEVELS, Logger
 
@@ -72,12 +72,16 @@ class ServiceOptions:
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("common service options")
     g.add_argument("--session", default="default", help="session name: key prefix ferl/<session>/ and recordings/<session>/")
-    g.add_argument("--mode", default="peer", choices=("peer", "client"), help="zenoh mode (peer: embedded, no router)")
+    g.add_argument("--mode", default=None, choices=("peer", "client"),
+                   help="zenoh mode (peer: embedded, no router; default peer, or the --zenoh-config file's)")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to connect to: the listening peer or the router (repeatable)")
     g.add_argument("--multicast-scouting", action="store_true", help="enable UDP multicast discovery (off by default)")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="Zenoh's own json5 configuration (TLS, user/password authentication, ACLs); "
+                        "--mode/--listen/--connect override the keys they name")
     g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="client mode: how long to keep trying to reach the router")
     g.add_argument("--rerun", default="save", choices=RERUN_MODES,
@@ -96,14 +100,16 @@ def options_from_args(service: str, args: argparse.Namespace) -> ServiceOptions:
     """Validated :class:`ServiceOptions`; raises ConfigError naming the bad option."""
     try:
         check_name("--session", args.session)
-        instance = check_name("--instance", args.instance or f"{socket.gethostname()}-{os.getpid()}")
+        instance = check_name("--instance", args.instance or f"{host_name()}-{os.getpid()}")
         for s in args.wait_for:
             check_name("--wait-for", s)
     except BadName as exc:
         raise ConfigError(str(exc)) from None
     try:
-        bus = BusConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect),
-                        multicast_scouting=args.multicast_scouting, connect_timeout=args.connect_timeout)
+        mode = args.mode or (file_mode(Path(args.zenoh_config)) if args.zenoh_config else "peer")
+        bus = BusConfig(mode=mode, listen=tuple(args.listen), connect=tuple(args.connect),
+                        multicast_scouting=args.multicast_scouting, connect_timeout=args.connect_timeout,
+                        config_file=Path(args.zenoh_config) if args.zenoh_config else None)
     except BusError as exc:
         raise ConfigError(str(exc)) from None
     if not args.status_period > 0:
@@ -126,6 +132,8 @@ def _jsonable(value: Any) -> Any:
         return [_jsonable(v) for v in value]
     if isinstance(value, Path):
         return str(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # status messages are strict JSON
     if isinstance(value, (str, int, float, bool)) or value is None:
         return value
     tolist = getattr(value, "tolist", None)
@@ -133,7 +141,8 @@ def _jsonable(value: Any) -> Any:
 
 
 def write_session_config(session_dir: Path, service: str, config: dict[str, Any]) -> Path:
-    """Merge ``service``'s entry into ``<session_dir>/config.json`` (locked, atomic, durable)."""
+    """Merge ``service``'s entry into ``<session_dir>/config.json`` (locked, atomic, durable); a
+    config.json that is not such a file is moved to ``quarantine/`` and a new one started."""
     session_dir.mkdir(parents=True, exist_ok=True)
     path = session_dir / "config.json"
     with open(session_dir / ".config.lock", "w") as lock:
@@ -142,7 +151,11 @@ def write_session_config(session_dir: Path, service: str, config: dict[str, Any]
         if path.exists():
             try:
                 data = json.loads(path.read_text())
-            except json.JSONDecodeError:
+                if not isinstance(data, dict) or not isinstance(data.get("services", {}), dict):
+                    raise ValueError("not an object with a 'services' object")
+            except (ValueError, RecursionError, UnicodeDecodeError, OSError):
+                (session_dir / "quarantine").mkdir(exist_ok=True)
+                os.replace(path, session_dir / "quarantine" / f"config.json.{time.time_ns()}")
                 data = {}
         data.setdefault("session", session_dir.name)
         data.setdefault("created", time.time())
