@@ -86,6 +86,8 @@ class BusConfig:
         c = zenoh.Config()
         c.insert_json5("mode", json.dumps(self.mode))
         c.insert_json5("scouting/multicast/enabled", json.dumps(bool(self.multicast_scouting)))
+        # every sample carries its publisher's time (HLC): the recorder's publish time, the order of a replay
+        c.insert_json5("timestamping/enabled", "true")
         if self.mode == "peer":
             listen = list(self.listen) or (["tcp/127.0.0.1:0"] if self.connect else [DEFAULT_ENDPOINT])
             c.insert_json5("listen/endpoints", json.dumps(listen))

@@ -43,6 +43,8 @@ class Logger:
         self._lock = threading.Lock()
         self._file: IO[str] | None = None
         self.path: Path | None = None
+        self.file_errors = 0
+        """Lines that could not be written to the file (disk full); they went to the stream."""
         if path is not None:
             self.open_file(path)
 
@@ -75,10 +77,13 @@ class Logger:
                 except (ValueError, OSError):
                     pass
             if self._file is not None:
-                self._file.write(text + "\n")
-                self._file.flush()
-                if durable:
-                    os.fsync(self._file.fileno())
+                try:
+                    self._file.write(text + "\n")
+                    self._file.flush()
+                    if durable:
+                        os.fsync(self._file.fileno())
+                except OSError:  # a full disk: the line still went to stderr
+                    self.file_errors += 1
 
     def info(self, event: str, **fields: Any) -> None:
         self.event(event, "info", **fields)
@@ -92,8 +97,11 @@ class Logger:
     def close(self) -> None:
         with self._lock:
             if self._file is not None:
-                self._file.flush()
-                os.fsync(self._file.fileno())
+                try:
+                    self._file.flush()
+                    os.fsync(self._file.fileno())
+                except OSError:
+                    self.file_errors += 1
                 self._file.close()
                 self._file = None
 

@@ -14,8 +14,9 @@ their shortest round-trip form, float32 because every float32 is a float64; ``|u
 files) become base64 strings. :func:`frame` rebuilds the original frame from such a record; the
 recorder checks that it equals the received bytes and, when it does not (a frame that our encoder
 would not have written), also stores ``"frame_base64"``, which :func:`frame` then returns.
-Log time = receive time at the recorder; publish time = the message's ``wall_time`` when it has one,
-else the zenoh timestamp, else the log time (nanoseconds since the epoch).
+Log time = receive time at the recorder; publish time = the zenoh timestamp (the publisher's clock
+at the put; every ferl bus session timestamps), else the message's ``wall_time``, else the log time
+(nanoseconds since the epoch).
 """
 
 from __future__ import annotations
@@ -172,7 +173,9 @@ def local_topic(session: str, suffix: str) -> str:
 
 def publish_time_ns(fields: Mapping[str, Any], zenoh_time_ns: int | None, log_time_ns: int) -> int:
     """The publish time of a message (see the module docstring)."""
+    if zenoh_time_ns:
+        return zenoh_time_ns
     wall = fields.get("wall_time")
     if isinstance(wall, (int, float)) and not isinstance(wall, bool) and wall > 0:
         return int(round(wall * 1e9))
-    return zenoh_time_ns if zenoh_time_ns else log_time_ns
+    return log_time_ns

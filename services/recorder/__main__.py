@@ -69,11 +69,8 @@ def configure(args: argparse.Namespace) -> RecorderConfig:
 
 
 def _zenoh_ns(ts: Any) -> int | None:
-    """A zenoh timestamp (NTP64 since the UNIX epoch) in ns, or None."""
-    if ts is None:
-        return None
-    ntp = int(ts.get_time_as_ntp64())
-    return (ntp >> 32) * 1_000_000_000 + ((ntp & 0xFFFFFFFF) * 1_000_000_000 >> 32)
+    """A zenoh timestamp (the publisher's HLC time, NTP64 since the UNIX epoch) in ns, or None."""
+    return None if ts is None else int(ts.get_time_as_ntp64().as_nanos())
 
 
 def copy_schemas(session_dir: Path) -> Path:
@@ -99,6 +96,8 @@ class WriterThread(threading.Thread):
         self.writer: SessionWriter | None = None
         self.error: str | None = None
         self._failures = 0
+        self._unflushed: list = []
+        """Messages of a chunk whose write failed (kept for the next file)."""
         self.queue_high = 0
         """Most frames seen waiting for the writer."""
 
@@ -110,6 +109,11 @@ class WriterThread(threading.Thread):
             self._failed("open", exc)
             return False
         self.ctx.counters.inc("carried_over", carried)
+        carried_until = self.writer.last_log_time
+        for e in self._unflushed:  # the chunk whose write failed, again (unless it made it whole)
+            if e.log_time > carried_until:
+                self.writer.write_entry(e)
+        self._unflushed = []
         self._config_seen = None
         self.error = None
         self.ctx.info.update(writing="ok", error=None)
@@ -119,8 +123,7 @@ class WriterThread(threading.Thread):
 
     def _failed(self, what: str, exc: OSError) -> None:
         if self.writer is not None:
-            lost = self.writer.abandon()
-            self.ctx.counters.inc("lost_on_error", lost)
+            self._unflushed += self.writer.abandon()
             self.writer = None
         msg = f"cannot {what} {self.path}: {exc.strerror or exc} (errno {exc.errno})"
         if msg != self.error:

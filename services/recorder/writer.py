@@ -25,6 +25,18 @@ from ..common import recording as R
 
 
 @dataclass(frozen=True)
+class PendingEntry:
+    """A message written to a chunk that was not yet flushed (the fields of a reader's Entry)."""
+
+    topic: str
+    schema: str
+    version: str
+    log_time: int
+    publish_time: int
+    data: bytes
+
+
+@dataclass(frozen=True)
 class WriterConfig:
     """How the recorder writes."""
 
@@ -59,6 +71,10 @@ class SessionWriter:
         self.mcap.start(profile=R.PROFILE, library=f"ferl-recorder {R.FORMAT_VERSION}")
         self._schemas: dict[tuple[str, str], int] = {}
         self._channels: dict[tuple[str, str, str], int] = {}
+        self._channel_key: dict[int, tuple[str, str, str]] = {}
+        self.pending: list[PendingEntry] = []
+        self.last_log_time = 0
+        """The messages of the chunk in progress (written again by the next file after a write error)."""
         self.chunk_started: float | None = None
         self.chunk_bytes = 0
         self.chunk_messages = 0
@@ -95,12 +111,15 @@ class SessionWriter:
             cid = self.mcap.register_channel(topic, "json", self._schema_id(schema, version),
                                              {"ferl.schema": schema, "ferl.version": version})
             self._channels[(topic, schema, version)] = cid
+            self._channel_key[cid] = (topic, schema, version)
         return cid
 
     # --- messages ------------------------------------------------------------------------------
     def _add(self, cid: int, data: bytes, log_ns: int, pub_ns: int, now: float) -> None:
         if self.chunk_started is None:
             self.chunk_started = now
+        self.pending.append(PendingEntry(*self._channel_key[cid], log_ns, pub_ns, data))
+        self.last_log_time = max(self.last_log_time, log_ns)
         self.mcap.add_message(cid, log_time=log_ns, data=data, publish_time=pub_ns)
         self.chunk_bytes += len(data)
         self.chunk_messages += 1
@@ -158,6 +177,7 @@ class SessionWriter:
         if n:
             self.chunks += 1
         self.chunk_started, self.chunk_bytes, self.chunk_messages = None, 0, 0
+        self.pending = []
         return n
 
     def close(self) -> None:
@@ -170,16 +190,15 @@ class SessionWriter:
         os.fsync(self._fh.fileno())
         self._fh.close()
 
-    def abandon(self) -> int:
-        """Close the file handle without finishing (after a write error); returns the messages lost
-        with the chunk in progress."""
+    def abandon(self) -> list["PendingEntry"]:
+        """Close the file handle without finishing (after a write error); returns the messages of the
+        chunk in progress, for the next file."""
         self.closed = True
-        lost = self.chunk_messages
         try:
             self._fh.close()
         except OSError:
             pass
-        return lost
+        return self.pending
 
 
 def open_session_file(path: Path, session: str, config: WriterConfig, log: Any = None) -> tuple[SessionWriter, int]:

@@ -68,7 +68,8 @@ def _play(args: argparse.Namespace) -> int:
     from .play import DEFAULT_KEYS, PlayConfig, play, recorded_session, selected
 
     try:
-        config = PlayConfig(keys=tuple(args.keys or DEFAULT_KEYS), rate=args.rate, switch_gap=args.switch_gap)
+        config = PlayConfig(keys=tuple(args.keys or DEFAULT_KEYS), rate=args.rate, switch_gap=args.switch_gap,
+                            window=args.window)
         new = check_name("--as", args.as_ or f"{args.name}-replay-{time.strftime('%H%M%S')}")
         bus_config = BusConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect))
     except (ValueError, BadName, BusError) as exc:
@@ -90,7 +91,7 @@ def _play(args: argparse.Namespace) -> int:
                 return 1
         write_session_config(Path(args.recordings) / new, "session-play", {
             "source": args.name, "source_path": str(_path(args)), "keys": list(config.keys), "rate": config.rate,
-            "switch_gap": config.switch_gap, "topics": topics})
+            "switch_gap": config.switch_gap, "window": config.window, "topics": topics})
         print(f"playing {args.name} as {new}: {', '.join(topics)} at rate {config.rate:g}", file=sys.stderr)
         t = time.perf_counter()
         counts = play(rec, bus, config)
@@ -116,6 +117,8 @@ def build(p: argparse.ArgumentParser) -> None:
     q.add_argument("name")
     q.add_argument("--as", dest="as_", default="", metavar="NEW", help="session name to play into (default NAME-replay-HHMMSS)")
     q.add_argument("--rate", type=float, default=1.0, help="speed factor over the recorded timing (0: as fast as possible)")
+    q.add_argument("--window", type=float, default=2.0, metavar="S",
+                   help="seconds of stream held to replay in publish-time order (the largest receive lag undone)")
     q.add_argument("--switch-gap", type=float, default=0.1, metavar="S",
                    help="seconds of quiet before a message on another key than the previous one, so that "
                         "receivers see keys in order (zenoh runs each subscription on its own thread)")

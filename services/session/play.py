@@ -1,22 +1,25 @@
 """``ferl session play``: republish a recording onto a live bus under a new session name, paced in time.
 
 Each recorded frame is rebuilt byte for byte (:func:`services.common.recording.frame`) and put on
-its key with the session chunk replaced (``ferl/<old>/sim/state`` -> ``ferl/<new>/sim/state``), in
-log-time order, at the recorded intervals divided by ``rate`` (0: as fast as the bus takes them),
-reliably (congestion control BLOCK: a replay loses nothing). zenoh-python runs each subscription's
-callbacks on a thread of its own, so a receiver with two subscriptions (capture: states and
-commands) sees messages of different keys in publish order only if they are not too close: play
-leaves ``switch_gap`` seconds of quiet before each message on another key than the one before
-(a command between two runs of states), which also holds at ``rate`` 0. By default only the session's inputs
-are played (:data:`DEFAULT_KEYS`: the sensor stream and what people sent to capture, the learners
-and the robot), so capture and the learners of the new session recompute their outputs from them.
+its key with the session chunk replaced (``ferl/<old>/sim/state`` -> ``ferl/<new>/sim/state``),
+reliably (congestion control BLOCK: a replay loses nothing), at the recorded intervals divided by
+``rate`` (0: as fast as the bus takes them), in publish-time order: the senders' zenoh timestamps
+place a button press among the states as it was sent, not as it happened to reach the recorder,
+whose links may lag differently (``window`` bounds the lag this undoes). zenoh-python runs each
+subscription's callbacks on a thread of its own, so a receiver with several subscriptions may see
+close messages of different keys out of order; play leaves ``switch_gap`` seconds of quiet before
+each message on another key than the one before (capture itself reads its two keys through one
+subscription). By default only the session's inputs are played (:data:`DEFAULT_KEYS`: the sensor
+stream and what people sent to capture, the learners and the robot), so capture and the learners
+of the new session recompute their outputs from them.
 """
 
 from __future__ import annotations
 
+import heapq
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Iterable, Iterator
 
 import zenoh
 
@@ -36,10 +39,14 @@ class PlayConfig:
     keys: tuple[str, ...] = DEFAULT_KEYS
     rate: float = 1.0
     """Speed factor over the recorded timing; 0 = as fast as possible."""
+    window: float = 2.0
+    """Seconds of stream held to put messages in publish-time order (the largest receive lag undone)."""
     switch_gap: float = 0.1
     """Seconds of quiet before a message on another key than the previous one (see the module docstring)."""
 
     def __post_init__(self) -> None:
+        if not self.window >= 0:
+            raise ValueError(f"--window: expected seconds >= 0, got {self.window!r}")
         if not self.switch_gap >= 0:
             raise ValueError(f"--switch-gap: expected seconds >= 0, got {self.switch_gap!r}")
         if not self.rate >= 0:
@@ -66,6 +73,18 @@ def selected(rec: Recording, keys: tuple[str, ...]) -> list[str]:
     return [t for t in topics if any(x.intersects(zenoh.KeyExpr(t)) for x in exprs)]
 
 
+def in_publish_order(entries: Iterable[Entry], window: float) -> Iterator[Entry]:
+    """``entries`` (in log-time order) re-sorted by publish time, holding ``window`` seconds of them."""
+    heap: list[tuple[int, int, Entry]] = []
+    lag = int(window * 1e9)
+    for i, e in enumerate(entries):
+        heapq.heappush(heap, (e.publish_time, i, e))
+        while heap[0][0] < e.log_time - lag:
+            yield heapq.heappop(heap)[2]
+    while heap:
+        yield heapq.heappop(heap)[2]
+
+
 def play(rec: Recording, bus: Bus, config: PlayConfig, on_progress: Callable[[int], None] | None = None) -> dict[str, int]:
     """Replay ``rec`` onto ``bus`` (whose session is the new name); returns frames put per key (new)."""
     old = recorded_session(rec)
@@ -79,7 +98,7 @@ def play(rec: Recording, bus: Bus, config: PlayConfig, on_progress: Callable[[in
     n = 0
     previous = None
     entry: Entry
-    for entry in rec.entries(topics):
+    for entry in in_publish_order(rec.entries(topics), config.window):
         key = new_prefix + entry.topic[len(old_prefix):]
         if previous is not None and key != previous and config.switch_gap > 0:
             time.sleep(config.switch_gap)
@@ -89,9 +108,9 @@ def play(rec: Recording, bus: Bus, config: PlayConfig, on_progress: Callable[[in
             pub = pubs[key] = bus.zenoh.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                                           reliability=zenoh.Reliability.RELIABLE)
         if t0_rec is None:
-            t0_rec = entry.log_time
+            t0_rec = entry.publish_time
         if config.rate > 0:
-            delay = t0 + (entry.log_time - t0_rec) / 1e9 / config.rate - time.perf_counter()
+            delay = t0 + (entry.publish_time - t0_rec) / 1e9 / config.rate - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
         pub.put(entry.frame())
