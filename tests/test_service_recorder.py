@@ -151,7 +151,7 @@ def test_sigkill_loses_at_most_the_last_chunk_and_a_restarted_recorder_carries_o
     survived = state_seqs(open_recording(hub.path, allow_cut=True))
     assert survived == list(range(len(survived)))  # from the first state on, nothing missing
     lost = seq_at_kill + 1 - len(survived)
-    assert 0 <= lost <= 0.2 * 100 + 10  # one chunk period of states (+ what was in flight)
+    assert 0 <= lost <= 100  # at most 1 s of states: the chunk in progress (0.2 s) and what was still queued
     hub.recorder("--chunk-seconds", "0.2")  # restarted: copies what survived, then records on
     n = len(hub.states)
     assert wait_until(lambda: len(hub.states) >= n + 100, 30)

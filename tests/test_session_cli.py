@@ -101,10 +101,12 @@ def test_info_shows_channels_counts_rates_gaps_schemas_and_services(original):
     r = session_cli("info", hub.session, "--recordings", str(hub.recordings))
     assert r.returncode == 0, r.stderr
     rec = open_recording(session_dir / "session.mcap")
-    n_states = sum(1 for _ in rec.entries([f"ferl/{hub.session}/sim/state"]))
+    times = [e.log_time for e in rec.entries([f"ferl/{hub.session}/sim/state"])]
     row = next(x for x in r.stdout.splitlines() if x.startswith(f"ferl/{hub.session}/sim/state "))
     cols = row.split()
-    assert cols[1:4] == ["state", "1.0", str(n_states)] and abs(float(cols[4]) - 100.0) < 15 and cols[6:8] == ["0", "(0)"]
+    assert cols[1:4] == ["state", "1.0", str(len(times))] and cols[6:8] == ["0", "(0)"]  # no sequence gaps
+    assert cols[4] == f"{(len(times) - 1) / ((times[-1] - times[0]) / 1e9):.1f}"  # messages per second of log time
+    assert cols[5] == f"{max(b - a for a, b in zip(times, times[1:])) / 1e9:.3f}"  # the longest interval
     for text in ("complete", "capture/trace/0001-table", "capture/trace/0002-laptop", "recorder/quarantine",
                  "schema versions: ", "state 1.0", "services:", "capture ", "--feature table"):
         assert text in r.stdout, text
