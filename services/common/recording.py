@@ -92,6 +92,32 @@ def record_bytes(msg: codec.Message, payload: bytes) -> bytes:
                    "arrays": header["arrays"], "values": orjson.loads(_values(msg))})
 
 
+_VALUES = b',"values":{'
+
+
+def frame_of(data: bytes) -> bytes:
+    """:func:`frame` of a record's bytes as the recorder wrote them: the header is the record's own
+    leading text (not re-serialised), only the values are parsed. Any other JSON goes through :func:`frame`."""
+    cut = data.rfind(_VALUES)
+    if cut < 0 or b'"frame_base64"' in data[cut:] or not data.endswith(b"}}"):
+        return frame(parse(data))
+    text = data[:cut] + b"}"
+    values = orjson.loads(data[cut + len(_VALUES) - 1:-1])
+    arrays = orjson.loads(text).get("arrays", {})
+    parts = [_PREFIX.pack(codec.MAGIC, codec.FRAMING_VERSION, len(text)), text, bytes(_pad(_PREFIX.size + len(text)))]
+    pos = 0
+    try:
+        for name, d in sorted(arrays.items(), key=lambda kv: kv[1]["offset"]):
+            v = values[name]
+            raw = base64.b64decode(v) if d["dtype"] == "|u1" else np.asarray(v, dtype=np.dtype(d["dtype"])).tobytes()
+            parts += [bytes(d["offset"] - pos), raw]
+            pos = d["offset"] + len(raw)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FrameMismatch(f"record does not rebuild a frame: {type(exc).__name__}: {exc}") from None
+    parts.append(bytes(_pad(pos)))
+    return b"".join(parts)
+
+
 def parse(data: bytes) -> dict[str, Any]:
     """A JSON record back as a dict."""
     return orjson.loads(data)

@@ -136,7 +136,7 @@ class SessionWriter:
             self.quarantined += 1
             return "quarantine"
         data = R.record_bytes(msg, payload)
-        if R.frame(R.parse(data)) != payload:  # the record alone would not replay this frame exactly
+        if R.frame_of(data) != payload:  # the record alone would not replay this frame exactly
             rec = R.parse(data)
             rec["frame_base64"] = base64.b64encode(payload).decode()
             data = R.encode(rec)

@@ -52,7 +52,7 @@ class Entry:
 
     def frame(self) -> bytes:
         """The bus frame, byte for byte (for a bus channel)."""
-        return R.frame(self.record())
+        return R.frame_of(self.data)
 
 
 @dataclass
