@@ -4,8 +4,9 @@
    processes (peer mode, this process listening, ``--rerun off``), the sim in real time for
    ``--seconds`` of simulated time. Reported: states the sim published (its final status) and
    states in the closed ``session.mcap`` (lost = the difference; the sequence numbers in the file
-   are checked for holes), achieved rate, file bytes per second, the recorder's CPU (utime + stime
-   from ``/proc``, fraction of one core), its queue's high-water mark, the sim's overruns.
+   are checked for holes), achieved rate (the sim's own simulated/wall time ratio), file bytes per second, the recorder's CPU (utime + stime
+   from ``/proc``, fraction of one core), its queue's high-water mark, the sim's overruns; beside
+   them the same sim run alone (no recorder), for its achieved rate and overruns.
 2. **Loss on SIGKILL**: one sim at ``--kill-rate`` Hz; ``--kills`` times a recorder is started (its
    own recordings folder), killed with SIGKILL after a random 1-4 s, and its cut file read back
    with :func:`services.session.reader.open_recording` (``allow_cut``). Loss = states this
@@ -59,6 +60,34 @@ def state_seqs(path: Path) -> list[int]:
     return [e.record()["fields"]["seq"] for e in rec.entries() if e.schema == "state"]
 
 
+def sim_alone(rate: float, seconds: float, root: Path) -> dict:
+    """The same sim run without a recorder (the baseline of its achieved rate and overruns)."""
+    ep = loopback_endpoint()
+    session = f"bench-alone-{int(rate)}"
+    bus = Bus(BusConfig(listen=(ep,)), session, "bench")
+    sim_status = Collector()
+    bus.subscribe(bus.keys.status("sim"), "service-status", sim_status)
+    with ServiceGroup() as group:
+        sim = group.start("sim", "--session", session, "--connect", ep, "--rerun", "off", "--recordings", str(root),
+                          "--rate", f"{rate:g}", "--physics-rate", f"{max(500.0, rate):g}", "--max-time", f"{seconds:g}")
+        if not bus.wait_for("sim", 60):
+            raise RuntimeError(f"sim did not start:\n{sim.stderr()}")
+        t0 = time.perf_counter()
+        cpu0 = cpu_seconds(sim.pid)
+        cpu = cpu0
+        while sim.running:
+            cpu = cpu_seconds(sim.pid) or cpu
+            time.sleep(0.2)
+        wall = time.perf_counter() - t0
+        sim.wait(30)
+        wait_until(lambda: sim_status.messages and sim_status.messages[-1].fields["state"] in ("stopped", "failed"), 10)
+        final = sim_status.messages[-1].fields
+    bus.close()
+    published = int(final["counters"].get("published.state", 0))
+    return {"rate_hz": rate, "published": published, "achieved_rate_hz": rate * final["info"]["speed"],
+            "sim_overruns": int(final["counters"].get("overruns", 0)), "cpu_sim": (cpu - cpu0) / wall}
+
+
 def run_rate(rate: float, seconds: float, root: Path, chunk: float) -> dict:
     """Record ``seconds`` of the sim at ``rate`` Hz; returns the figures."""
     ep = loopback_endpoint()
@@ -96,7 +125,7 @@ def run_rate(rate: float, seconds: float, root: Path, chunk: float) -> dict:
     size = path.stat().st_size
     return {"rate_hz": rate, "sim_seconds": seconds, "wall_seconds": wall, "published": published, "recorded": len(seqs),
             "lost": published - len(seqs), "holes": int(seqs != list(range(len(seqs)))), "recorder_exit_code": rc,
-            "achieved_rate_hz": published / wall, "file_bytes": size, "bytes_per_second": size / seconds,
+            "achieved_rate_hz": rate * final["info"]["speed"], "file_bytes": size, "bytes_per_second": size / seconds,
             "bytes_per_state": size / max(len(seqs), 1), "cpu_recorder": cpu,
             "queue_high": st.get("info", {}).get("queue_high"), "dropped": st.get("counters", {}).get("dropped", 0),
             "sim_overruns": int(final["counters"].get("overruns", 0))}
@@ -195,6 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         for rate in args.rates:
             print(f"recording {seconds:g} s at {rate:g} Hz ...", file=sys.stderr, flush=True)
             results["throughput"][f"{rate:g}"] = run_rate(rate, seconds, Path(d) / f"rate-{int(rate)}", args.chunk_seconds)
+            results["throughput"][f"{rate:g}"]["sim_without_recorder"] = sim_alone(rate, seconds, Path(d) / "alone")
         print(f"{kills} random SIGKILLs at {args.kill_rate:g} Hz ...", file=sys.stderr, flush=True)
         results["kills"] = run_kills(args.kill_rate, kills, Path(d) / "kills", args.chunk_seconds, args.seed)
     print("writers side by side ...", file=sys.stderr, flush=True)
@@ -203,12 +233,14 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2) + "\n")
-    print(f"| rate | published | recorded | lost | achieved Hz | file bytes/s | bytes/state | recorder CPU | queue high | sim overruns |")
+    print("| rate | published | recorded | lost | achieved Hz (sim alone) | file bytes/s | bytes/state | recorder CPU "
+          "| queue high | sim overruns (alone) |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in results["throughput"].values():
-        print(f"| {r['rate_hz']:g} Hz | {r['published']} | {r['recorded']} | {r['lost']} | {r['achieved_rate_hz']:.1f} | "
-              f"{r['bytes_per_second'] / 1e3:.0f} kB/s | {r['bytes_per_state']:.0f} | {r['cpu_recorder']:.1%} | "
-              f"{r['queue_high']} | {r['sim_overruns']} |")
+        a = r["sim_without_recorder"]
+        print(f"| {r['rate_hz']:g} Hz | {r['published']} | {r['recorded']} | {r['lost']} | {r['achieved_rate_hz']:.1f} "
+              f"({a['achieved_rate_hz']:.1f}) | {r['bytes_per_second'] / 1e3:.0f} kB/s | {r['bytes_per_state']:.0f} | "
+              f"{r['cpu_recorder']:.1%} | {r['queue_high']} | {r['sim_overruns']} ({a['sim_overruns']}) |")
     k = results["kills"]
     print(f"\nSIGKILL x {k['kills']} at {k['rate_hz']:g} Hz (chunk period {k['chunk_seconds']:g} s): worst loss "
           f"{k['worst_lost_messages']} messages = {k['worst_lost_seconds']:.3f} s of stream, mean "
