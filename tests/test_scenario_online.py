@@ -77,9 +77,21 @@ def test_the_session_holds_the_config_the_history_and_the_rerun_recordings(run):
     assert learner.has("features/laptop/learned")
 
 
+def test_the_session_mcap_holds_the_pushes_queries_and_reward_states(run):
+    from services.session.reader import open_recording
+
+    _, r = run
+    rec = open_recording(r.session_dir / "session.mcap")
+    topics = {rec.channels[c].topic: n for c, n in rec.counts().items()}
+    p = f"ferl/{r.session}"
+    assert rec.complete and topics[f"{p}/sim/interaction"] == 2 * len(r.interactions)  # start + end of each push
+    assert topics[f"{p}/reward/state"] == len(r.states) and topics[f"{p}/reward/query"] == len(r.queries)
+    assert topics[f"{p}/feature/laptop/model"] == len(r.models)
+
+
 def test_every_service_exited_cleanly(run):
     _, r = run
-    assert r.exit_codes == {"sim": 0, "capture": 0, "feature-learner": 0, "reward-learner": 0}
+    assert r.exit_codes == {"sim": 0, "capture": 0, "feature-learner": 0, "reward-learner": 0, "recorder": 0}
     for pid in r.pids.values():
         assert not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split()[2] == "Z"
 
