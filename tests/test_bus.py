@@ -50,6 +50,27 @@ def test_a_burst_of_blocking_puts_arrives_complete_and_in_order(pair):
     assert b.counters.get("published.training-progress") == n
 
 
+def test_one_ordered_subscription_keeps_the_order_across_keys_and_ignores_other_keys(pair):
+    a, b = pair
+    got: list[tuple[str, int]] = []
+    keys = ("ferl/bus-test/x/states", "ferl/bus-test/x/cmd")
+    a.subscribe_in_order("ferl/bus-test/x/*", {k: ("training-progress", lambda m, k: got.append((k, m.fields["epoch"])))
+                                               for k in keys})
+    pubs = [b.publisher(k, "training-progress") for k in (*keys, "ferl/bus-test/x/other")]
+    assert all(p.wait_matching(10) for p in pubs)
+    n = 3000
+    sent = []
+    for i in range(n):
+        j = 1 if i % 50 == 0 else 2 if i % 7 == 0 else 0  # a command now and then, a key nobody routes
+        pubs[j].put(_progress(i), {})
+        if j < 2:
+            sent.append((keys[j], i))
+    assert _wait(lambda: len(got) >= len(sent))
+    time.sleep(0.2)
+    assert got == sent  # the same interleaving: no command overtakes queued states
+    assert a.counters.get("rejected") == 0
+
+
 def test_bad_messages_are_counted_and_the_subscriber_keeps_working(pair):
     a, b = pair
     got: list[int] = []

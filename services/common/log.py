@@ -102,7 +102,10 @@ class Logger:
                     os.fsync(self._file.fileno())
                 except OSError:
                     self.file_errors += 1
-                self._file.close()
+                try:
+                    self._file.close()
+                except OSError:
+                    pass
                 self._file = None
 
 
