@@ -206,6 +206,10 @@ def test_missing_cut_and_foreign_files_exit_2_with_one_line_naming_the_problem(o
             lines = r.stderr.strip().splitlines()
             assert len(lines) == 1 and f": {problem}" in lines[0] and "Traceback" not in r.stderr, r.stderr
     assert "ferl session recover cut" in session_cli("info", "cut", "--recordings", str(tmp_path)).stderr
+    for args, what in ((["--keys", "ferl/x/sim/state"], "--keys"), (["--rate", "-1"], "--rate"),
+                       (["--as", hub.session], "--as"), (["--keys", "nothing/here"], "nothing recorded matches")):
+        r = session_cli("play", hub.session, *args, "--recordings", str(hub.recordings))
+        assert r.returncode == 2 and what in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_recover_keeps_every_message_before_the_cut(original, tmp_path):
