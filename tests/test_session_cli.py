@@ -226,3 +226,17 @@ def test_recover_keeps_every_message_before_the_cut(original, tmp_path):
     assert fixed.complete and [(e.topic, e.log_time, e.data) for e in fixed.entries()] == kept
     assert (tmp_path / "s" / "session.mcap.cut").stat().st_size == int(len(data) * 0.7)
     shutil.rmtree(tmp_path / "s")
+
+
+def test_play_order_is_publish_time_within_the_window():
+    from services.session.play import in_publish_order
+    from services.session.reader import Entry
+
+    def e(name: str, pub: float, log: float) -> Entry:
+        return Entry(f"ferl/s/{name}", "capture-command", "1.0", int(log * 1e9), int(pub * 1e9), b"{}")
+
+    # the press was sent at 1.05 s but reached the recorder after the states of 1.1 and 1.2 s
+    received = [e("s1", 1.0, 1.0), e("s2", 1.1, 1.1), e("s3", 1.2, 1.2), e("press", 1.05, 1.3), e("s4", 1.3, 1.31)]
+    assert [x.topic[7:] for x in in_publish_order(received, 2.0)] == ["s1", "press", "s2", "s3", "s4"]
+    # a window shorter than the lag leaves what was already played in receipt order
+    assert [x.topic[7:] for x in in_publish_order(received, 0.01)] == ["s1", "s2", "s3", "press", "s4"]

@@ -79,7 +79,7 @@ def in_publish_order(entries: Iterable[Entry], window: float) -> Iterator[Entry]
     lag = int(window * 1e9)
     for i, e in enumerate(entries):
         heapq.heappush(heap, (e.publish_time, i, e))
-        while heap[0][0] < e.log_time - lag:
+        while heap and heap[0][0] < e.log_time - lag:
             yield heapq.heappop(heap)[2]
     while heap:
         yield heapq.heappop(heap)[2]
