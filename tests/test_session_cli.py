@@ -238,5 +238,5 @@ def test_play_order_is_publish_time_within_the_window():
     # the press was sent at 1.05 s but reached the recorder after the states of 1.1 and 1.2 s
     received = [e("s1", 1.0, 1.0), e("s2", 1.1, 1.1), e("s3", 1.2, 1.2), e("press", 1.05, 1.3), e("s4", 1.3, 1.31)]
     assert [x.topic[7:] for x in in_publish_order(received, 2.0)] == ["s1", "press", "s2", "s3", "s4"]
-    # a window shorter than the lag leaves what was already played in receipt order
-    assert [x.topic[7:] for x in in_publish_order(received, 0.01)] == ["s1", "s2", "s3", "press", "s4"]
+    # a window shorter than the lag: what was already let through (s2) stays before the press
+    assert [x.topic[7:] for x in in_publish_order(received, 0.01)] == ["s1", "s2", "press", "s3", "s4"]
