@@ -101,10 +101,12 @@ def test_info_shows_channels_counts_rates_gaps_schemas_and_services(original):
     r = session_cli("info", hub.session, "--recordings", str(hub.recordings))
     assert r.returncode == 0, r.stderr
     rec = open_recording(session_dir / "session.mcap")
-    n_states = sum(1 for _ in rec.entries([f"ferl/{hub.session}/sim/state"]))
+    times = [e.log_time for e in rec.entries([f"ferl/{hub.session}/sim/state"])]
     row = next(x for x in r.stdout.splitlines() if x.startswith(f"ferl/{hub.session}/sim/state "))
     cols = row.split()
-    assert cols[1:4] == ["state", "1.0", str(n_states)] and abs(float(cols[4]) - 100.0) < 15 and cols[6:8] == ["0", "(0)"]
+    assert cols[1:4] == ["state", "1.0", str(len(times))] and cols[6:8] == ["0", "(0)"]  # no sequence gaps
+    assert cols[4] == f"{(len(times) - 1) / ((times[-1] - times[0]) / 1e9):.1f}"  # messages per second of log time
+    assert cols[5] == f"{max(b - a for a, b in zip(times, times[1:])) / 1e9:.3f}"  # the longest interval
     for text in ("complete", "capture/trace/0001-table", "capture/trace/0002-laptop", "recorder/quarantine",
                  "schema versions: ", "state 1.0", "services:", "capture ", "--feature table"):
         assert text in r.stdout, text
@@ -204,6 +206,10 @@ def test_missing_cut_and_foreign_files_exit_2_with_one_line_naming_the_problem(o
             lines = r.stderr.strip().splitlines()
             assert len(lines) == 1 and f": {problem}" in lines[0] and "Traceback" not in r.stderr, r.stderr
     assert "ferl session recover cut" in session_cli("info", "cut", "--recordings", str(tmp_path)).stderr
+    for args, what in ((["--keys", "ferl/x/sim/state"], "--keys"), (["--rate", "-1"], "--rate"),
+                       (["--as", hub.session], "--as"), (["--keys", "nothing/here"], "nothing recorded matches")):
+        r = session_cli("play", hub.session, *args, "--recordings", str(hub.recordings))
+        assert r.returncode == 2 and what in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_recover_keeps_every_message_before_the_cut(original, tmp_path):
@@ -220,3 +226,17 @@ def test_recover_keeps_every_message_before_the_cut(original, tmp_path):
     assert fixed.complete and [(e.topic, e.log_time, e.data) for e in fixed.entries()] == kept
     assert (tmp_path / "s" / "session.mcap.cut").stat().st_size == int(len(data) * 0.7)
     shutil.rmtree(tmp_path / "s")
+
+
+def test_play_order_is_publish_time_within_the_window():
+    from services.session.play import in_publish_order
+    from services.session.reader import Entry
+
+    def e(name: str, pub: float, log: float) -> Entry:
+        return Entry(f"ferl/s/{name}", "capture-command", "1.0", int(log * 1e9), int(pub * 1e9), b"{}")
+
+    # the press was sent at 1.05 s but reached the recorder after the states of 1.1 and 1.2 s
+    received = [e("s1", 1.0, 1.0), e("s2", 1.1, 1.1), e("s3", 1.2, 1.2), e("press", 1.05, 1.3), e("s4", 1.3, 1.31)]
+    assert [x.topic[7:] for x in in_publish_order(received, 2.0)] == ["s1", "press", "s2", "s3", "s4"]
+    # a window shorter than the lag: what was already let through (s2) stays before the press
+    assert [x.topic[7:] for x in in_publish_order(received, 0.01)] == ["s1", "s2", "press", "s3", "s4"]

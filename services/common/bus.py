@@ -111,6 +111,8 @@ class BusConfig:
         c = _read_config_file(self.config_file) if self.config_file is not None else zenoh.Config()
         c.insert_json5("mode", json.dumps(self.mode))
         c.insert_json5("scouting/multicast/enabled", json.dumps(bool(self.multicast_scouting)))
+        # every sample carries its publisher's time (HLC): the recorder's publish time, the order of a replay
+        c.insert_json5("timestamping/enabled", "true")
         # zenoh's own default listens on every interface: ours (loopback) unless the file names endpoints
         file_listens = self.config_file is not None and c.get_json("listen/endpoints") != _ZENOH_DEFAULT_LISTEN
         if self.mode == "peer" and (self.listen or not file_listens):

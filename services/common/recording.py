@@ -14,8 +14,9 @@ their shortest round-trip form, float32 because every float32 is a float64; ``|u
 files) become base64 strings. :func:`frame` rebuilds the original frame from such a record; the
 recorder checks that it equals the received bytes and, when it does not (a frame that our encoder
 would not have written), also stores ``"frame_base64"``, which :func:`frame` then returns.
-Log time = receive time at the recorder; publish time = the message's ``wall_time`` when it has one,
-else the zenoh timestamp, else the log time (nanoseconds since the epoch).
+Log time = receive time at the recorder; publish time = the zenoh timestamp (the publisher's clock
+at the put; every ferl bus session timestamps), else the message's ``wall_time``, else the log time
+(nanoseconds since the epoch).
 """
 
 from __future__ import annotations
@@ -89,6 +90,32 @@ def record_bytes(msg: codec.Message, payload: bytes) -> bytes:
     header = json.loads(text)  # a header our encoder would not write: rebuild the record from its parts
     return encode({"schema": header["schema"], "version": header["version"], "fields": header["fields"],
                    "arrays": header["arrays"], "values": orjson.loads(_values(msg))})
+
+
+_VALUES = b',"values":{'
+
+
+def frame_of(data: bytes) -> bytes:
+    """:func:`frame` of a record's bytes as the recorder wrote them: the header is the record's own
+    leading text (not re-serialised), only the values are parsed. Any other JSON goes through :func:`frame`."""
+    cut = data.rfind(_VALUES)
+    if cut < 0 or b'"frame_base64"' in data[cut:] or not data.endswith(b"}}"):
+        return frame(parse(data))
+    text = data[:cut] + b"}"
+    values = orjson.loads(data[cut + len(_VALUES) - 1:-1])
+    arrays = orjson.loads(text).get("arrays", {})
+    parts = [_PREFIX.pack(codec.MAGIC, codec.FRAMING_VERSION, len(text)), text, bytes(_pad(_PREFIX.size + len(text)))]
+    pos = 0
+    try:
+        for name, d in sorted(arrays.items(), key=lambda kv: kv[1]["offset"]):
+            v = values[name]
+            raw = base64.b64decode(v) if d["dtype"] == "|u1" else np.asarray(v, dtype=np.dtype(d["dtype"])).tobytes()
+            parts += [bytes(d["offset"] - pos), raw]
+            pos = d["offset"] + len(raw)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FrameMismatch(f"record does not rebuild a frame: {type(exc).__name__}: {exc}") from None
+    parts.append(bytes(_pad(pos)))
+    return b"".join(parts)
 
 
 def parse(data: bytes) -> dict[str, Any]:
@@ -172,7 +199,9 @@ def local_topic(session: str, suffix: str) -> str:
 
 def publish_time_ns(fields: Mapping[str, Any], zenoh_time_ns: int | None, log_time_ns: int) -> int:
     """The publish time of a message (see the module docstring)."""
+    if zenoh_time_ns:
+        return zenoh_time_ns
     wall = fields.get("wall_time")
     if isinstance(wall, (int, float)) and not isinstance(wall, bool) and wall > 0:
         return int(round(wall * 1e9))
-    return zenoh_time_ns if zenoh_time_ns else log_time_ns
+    return log_time_ns
