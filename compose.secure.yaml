@@ -22,6 +22,18 @@ services:
       - ./deploy/certs:/config/certs:ro
     restart: unless-stopped
 
+  recorder:
+    image: ferl:0.1.0
+    command: ["serve", "recorder", "--session", "${FERL_SESSION:-demo}", "--mode", "client", "--connect", "tls/router:7447", "--zenoh-config", "/config/certs/client-${FERL_SESSION:-demo}.json5", "--recordings", "/recordings", "--rerun", "off", "--scenario", "compose"]
+    volumes:
+      - recordings:/recordings
+      - ./deploy/certs:/config/certs:ro
+    depends_on:
+      - router
+    restart: on-failure
+    stop_signal: SIGINT
+    stop_grace_period: 30s
+
   sim:
     build: .
     image: ferl:0.1.0

@@ -53,7 +53,8 @@ def test_every_kind_of_frame_is_stored_as_json_and_rebuilt_byte_for_byte(tmp_pat
     for name, payload in frames.items():
         assert w.write_frame(f"ferl/s/{name}", payload, time.time_ns()) == name
     text = b'{"schema": "capture-command","version":"1.0","fields":{"action":"stop","id":5},"arrays":{}}'
-    odd = b"FERL\x01\x00\x00\x00" + len(text).to_bytes(4, "little") + text + bytes(-(16 + len(text)) % 8)
+    # valid, but its padding is not zeros: no record rebuilds it, so the raw frame is kept too
+    odd = b"FERL\x01\x00\x00\x00" + len(text).to_bytes(4, "little") + text + b"\x07" * (-(12 + len(text)) % 8)
     assert codec.decode(odd).fields["action"] == "stop"
     w.write_frame("ferl/s/odd", odd, time.time_ns())
     w.close()
@@ -78,7 +79,7 @@ def test_a_standard_mcap_reader_finds_the_joint_angles_and_their_schema_without_
         assert reader.get_header().profile == "ferl"
         ((schema, channel, message),) = list(reader.iter_messages())
         attachments = {a.name for a in reader.iter_attachments()}
-    assert (schema.name, schema.encoding, channel.message_encoding) == ("ferl.state/1.0", "jsonschema", "json")
+    assert (schema.name, schema.encoding, channel.message_encoding) == (f"ferl.state/{codec.schema('state').version}", "jsonschema", "json")
     doc = json.loads(schema.data)
     assert doc["properties"]["values"]["properties"]["q"] == {
         "type": "array", "items": {"type": "number"}, "description": "joint angles (rad, unwrapped)"}
@@ -96,7 +97,7 @@ def test_rerun_mcap_cli_reads_a_recording(tmp_path):
     r = subprocess.run([sys.executable, "-m", "rerun", "mcap", "info", str(tmp_path / "session.mcap")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert "ferl/s/sim/state" in r.stdout and "ferl.state/1.0" in r.stdout and "zstd" in r.stdout
+    assert "ferl/s/sim/state" in r.stdout and f"ferl.state/{codec.schema('state').version}" in r.stdout and "zstd" in r.stdout
 
 
 class Hub:
@@ -193,7 +194,8 @@ def test_a_write_error_is_reported_in_status_and_what_was_written_before_is_kept
                          cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
         assert hub.bus.wait_for("recorder", 30, instance=instance)
-        hub.group.start("sim", *hub.common, "--rate", "500", "--wait-for", "recorder")
+        # BLOCK: this test is about the recorder's write error, not about states a loaded machine drops in transit
+        hub.group.start("sim", *hub.common, "--rate", "500", "--wait-for", "recorder", "--state-congestion", "block")
         assert wait_until(lambda: hub.status().get("info", {}).get("writing") == "error", 60)
         info = hub.status()["info"]
         assert "File too large" in info["error"] and str(hub.path) in info["error"]

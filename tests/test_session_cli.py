@@ -17,7 +17,7 @@ import pytest
 
 from ferl.io.format import load_traces
 from ferl.sim import EEVelocity, JointVelocity
-from services.common import messages
+from services.common import codec, messages
 from services.common.bus import Bus, BusConfig, loopback_endpoint
 from services.common.testing import Collector, ServiceGroup, wait_until
 from services.session.reader import open_recording
@@ -104,11 +104,11 @@ def test_info_shows_channels_counts_rates_gaps_schemas_and_services(original):
     times = [e.log_time for e in rec.entries([f"ferl/{hub.session}/sim/state"])]
     row = next(x for x in r.stdout.splitlines() if x.startswith(f"ferl/{hub.session}/sim/state "))
     cols = row.split()
-    assert cols[1:4] == ["state", "1.0", str(len(times))] and cols[6:8] == ["0", "(0)"]  # no sequence gaps
+    assert cols[1:4] == ["state", codec.schema("state").version, str(len(times))] and cols[6:8] == ["0", "(0)"]  # no sequence gaps
     assert cols[4] == f"{(len(times) - 1) / ((times[-1] - times[0]) / 1e9):.1f}"  # messages per second of log time
     assert cols[5] == f"{max(b - a for a, b in zip(times, times[1:])) / 1e9:.3f}"  # the longest interval
     for text in ("complete", "capture/trace/0001-table", "capture/trace/0002-laptop", "recorder/quarantine",
-                 "schema versions: ", "state 1.0", "services:", "capture ", "--feature table"):
+                 "schema versions: ", f"state {codec.schema('state').version}", "services:", "capture ", "--feature table"):
         assert text in r.stdout, text
 
 
