@@ -45,7 +45,7 @@ Calibration (``OnlineConfig`` defaults): on pushes of 10-40 N at the end effecto
 along plans of the Laptop Missing task, with mu = 0.01 and the reference's penalty 5000 about half
 of the pushes away from the laptop looked explained by table or coffee (beta > 0.1); with 500,
 about 80-90 % are detected as missing while pushes down to the table keep beta_table > 0.1 (see
-``OnlineConfig.penalty`` and tests/test_online.py). In the linear regime beta does not depend on
+``OnlineConfig.penalty`` and tests/reward/test_online.py). In the linear regime beta does not depend on
 the push's magnitude; it depends on penalty * mu^2 (the shrinkage of u*) and on the angle in joint
 space between the push and each feature's gradient.
 """

@@ -23,7 +23,7 @@ from services.common.testing import Collector, ServiceGroup, wait_until
 from services.recorder.writer import SessionWriter, WriterConfig
 from services.session.reader import RecordingError, open_recording
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def frames_of_every_kind() -> dict[str, bytes]:

@@ -19,7 +19,7 @@ from ferl.experiments.features import (
 )
 from ferl.experiments.plotting import mean_se, panel_grid, plot_curve, plot_random, save_figure
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

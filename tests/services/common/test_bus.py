@@ -194,7 +194,7 @@ def test_a_client_keeps_trying_to_reach_the_router_then_fails_clearly():
 
 
 # --- access control: --zenoh-config, TLS, user/password, per-session ACLs --------------------------
-DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+DEPLOY = Path(__file__).resolve().parents[3] / "deploy"
 
 
 @pytest.fixture(scope="module")

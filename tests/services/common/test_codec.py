@@ -25,7 +25,7 @@ from services.common.codec import (
 )
 from services.common.keys import KEY_TABLE, BadName, Keys
 
-SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"
+SCHEMA_DIR = Path(__file__).resolve().parents[3] / "schemas"
 
 
 def _header(payload: bytes) -> dict:

@@ -21,7 +21,7 @@ from ferl.world.scene import DEFAULT_SCENE
 from services.common import viz as V
 from services.common.rrd import read_rrd, read_session, read_values
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 N_STATES = 40
 
 
