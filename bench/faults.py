@@ -50,7 +50,7 @@ from ferl.features.learned import LearnedFeature  # noqa: E402
 from ferl.sim import EEVelocity  # noqa: E402
 from services.common import codec, messages  # noqa: E402
 from services.common.bus import Bus, BusConfig, loopback_endpoint  # noqa: E402
-from services.common.testing import Collector, ServiceGroup, wait_until  # noqa: E402
+from services.common.supervisor import Collector, ServiceGroup, wait_until  # noqa: E402
 
 FEATURE = "table"
 

@@ -42,7 +42,7 @@ from bench.stream import cpu_seconds  # noqa: E402
 from ferl.sim import Simulator  # noqa: E402
 from services.common import messages  # noqa: E402
 from services.common.bus import Bus, BusConfig, loopback_endpoint  # noqa: E402
-from services.common.testing import Collector, ServiceGroup, wait_until  # noqa: E402
+from services.common.supervisor import Collector, ServiceGroup, wait_until  # noqa: E402
 from services.recorder.writer import SessionWriter, WriterConfig  # noqa: E402
 from services.session.reader import open_recording  # noqa: E402
 

@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 from ferl.sim import Simulator  # noqa: E402
 from services.common import codec, messages  # noqa: E402
 from services.common.bus import Bus, BusConfig, loopback_endpoint  # noqa: E402
-from services.common.testing import Collector, ServiceGroup, wait_until  # noqa: E402
+from services.common.supervisor import Collector, ServiceGroup, wait_until  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CLK_TCK = os.sysconf("SC_CLK_TCK")

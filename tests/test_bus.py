@@ -15,7 +15,7 @@ import zenoh
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig, BusError, free_port, insecure_listeners, loopback_endpoint
-from services.common.testing import RouterProcess, ServiceGroup, wait_until
+from services.common.supervisor import RouterProcess, ServiceGroup, wait_until
 
 
 @pytest.fixture

@@ -19,7 +19,7 @@ from ferl.sim.interaction import (
 )
 from services.common.bus import Bus, BusConfig, loopback_endpoint
 from services.common.messages import encode_command
-from services.common.testing import Collector, ServiceGroup, wait_until
+from services.common.supervisor import Collector, ServiceGroup, wait_until
 from services.sim.interaction import interaction, interaction_key
 
 THR = np.array(InteractionConfig().thresholds)

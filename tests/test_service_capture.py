@@ -17,7 +17,7 @@ from ferl.sim import EEVelocity, JointVelocity, Simulator
 from services.common import codec, messages
 from services.common.bus import Bus, BusConfig, loopback_endpoint
 from services.common.log import read_log
-from services.common.testing import Collector, ServiceGroup, wait_until
+from services.common.supervisor import Collector, ServiceGroup, wait_until
 
 DOWN = EEVelocity(v=(0.0, 0.0, -0.1), duration=0.6)
 

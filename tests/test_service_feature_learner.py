@@ -21,7 +21,7 @@ from ferl.world.scene import DEFAULT_SCENE
 from services.common import messages
 from services.common.bus import Bus, BusConfig, loopback_endpoint
 from services.common.rrd import read_rrd
-from services.common.testing import Collector, ServiceGroup, wait_until
+from services.common.supervisor import Collector, ServiceGroup, wait_until
 
 POOL = make_states(sample_realistic_configs(3000, 7), DEFAULT_SCENE.objects)
 

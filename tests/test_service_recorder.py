@@ -20,7 +20,7 @@ from ferl.state import make_states
 from services.common import codec, messages
 from services.common import recording as R
 from services.common.bus import Bus, BusConfig, loopback_endpoint
-from services.common.testing import Collector, ServiceGroup, wait_until
+from services.common.supervisor import Collector, ServiceGroup, wait_until
 from services.recorder.writer import SessionWriter, WriterConfig
 from services.session.reader import RecordingError, open_recording
 

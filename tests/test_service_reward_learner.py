@@ -19,7 +19,7 @@ from services.common import messages
 from services.common.bus import Bus, BusConfig, loopback_endpoint
 from services.common.messages import encode_command
 from services.common.rrd import read_rrd
-from services.common.testing import Collector, ServiceGroup, wait_until
+from services.common.supervisor import Collector, ServiceGroup, wait_until
 from services.reward_learner.keys import OnlineKeys
 
 pytestmark = pytest.mark.slow  # live sim + reward learner, pushes and replans

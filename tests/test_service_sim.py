@@ -16,7 +16,7 @@ from ferl.state import make_states
 from services.common import codec, messages
 from services.common.bus import Bus, BusConfig, loopback_endpoint
 from services.common.log import read_log
-from services.common.testing import Collector, ServiceGroup, wait_until
+from services.common.supervisor import Collector, ServiceGroup, wait_until
 
 
 @pytest.fixture

@@ -19,7 +19,7 @@ from ferl.io.format import load_traces
 from ferl.sim import EEVelocity, JointVelocity
 from services.common import messages
 from services.common.bus import Bus, BusConfig, loopback_endpoint
-from services.common.testing import Collector, ServiceGroup, wait_until
+from services.common.supervisor import Collector, ServiceGroup, wait_until
 from services.session.reader import open_recording
 
 CAPTURE_ARGS = ("--feature", "table")

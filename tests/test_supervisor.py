@@ -1,11 +1,11 @@
-"""services/common/testing.py: the process supervisor used by tests, benchmarks and ``ferl up``."""
+"""services/common/supervisor.py: the process supervisor used by tests, benchmarks and ``ferl up``."""
 
 from __future__ import annotations
 
 import pytest
 
 from services.common.bus import Bus, BusConfig, loopback_endpoint
-from services.common.testing import ServiceFailed, ServiceGroup, wait_up
+from services.common.supervisor import ServiceFailed, ServiceGroup, wait_up
 
 
 @pytest.fixture()

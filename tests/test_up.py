@@ -80,7 +80,7 @@ def test_the_session_recording_holds_arm_traces_fields_and_losses(up_run):
 
 def test_the_session_mcap_holds_every_message_and_a_replay_rebuilds_the_traces_exactly(up_run):
     from services.common.bus import Bus, BusConfig, loopback_endpoint
-    from services.common.testing import ServiceGroup, wait_until
+    from services.common.supervisor import ServiceGroup, wait_until
     from services.session.reader import open_recording
 
     r, session = up_run

@@ -38,7 +38,7 @@ import numpy as np
 from ferl.sim.commands import Push
 from ..common.bus import Bus, BusConfig, loopback_endpoint
 from ..common.codec import Message
-from ..common.testing import Collector, ServiceFailed, ServiceGroup, wait_up
+from ..common.supervisor import Collector, ServiceFailed, ServiceGroup, wait_up
 from ..reward_learner.keys import OnlineKeys
 
 

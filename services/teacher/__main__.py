@@ -14,7 +14,7 @@ import sys
 
 from ..common.keys import BadName, check_name
 from ..common.service import ConfigError, ServiceContext, run_service
-from ..common.testing import Collector
+from ..common.supervisor import Collector
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

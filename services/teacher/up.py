@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from ..common.bus import Bus, BusConfig, loopback_endpoint
-from ..common.testing import Collector, ServiceGroup, wait_up
+from ..common.supervisor import Collector, ServiceGroup, wait_up
 
 
 @dataclass(frozen=True)

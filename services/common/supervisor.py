@@ -1,4 +1,5 @@
-"""Running services as real processes (tests, benchmarks, ``ferl up``): start, wait, stop, kill.
+"""The process supervisor (``ferl up``, scenarios, tests, benchmarks): start services as real
+processes, wait until they are up, stop and kill them; a Zenoh router process; polling helpers.
 
     with ServiceGroup() as group:
         bus = Bus(BusConfig(listen=(ep := loopback_endpoint(),)), "s1", "tester")
@@ -10,11 +11,14 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
 import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 from typing import IO
 
@@ -145,8 +149,6 @@ class ServiceFailed(RuntimeError):
 def wait_up(bus, procs: "dict[str, ServiceProcess]", timeout: float) -> None:
     """Wait until each of ``procs`` (service name -> process) is alive on ``bus``; raise
     :class:`ServiceFailed` at once when one of them exits, with the end of its stderr."""
-    import time
-
     deadline = time.monotonic() + timeout
     pending = dict(procs)
     while pending:
@@ -164,8 +166,6 @@ def wait_up(bus, procs: "dict[str, ServiceProcess]", timeout: float) -> None:
 
 def wait_until(condition, timeout: float = 20.0, interval: float = 0.01) -> bool:
     """Poll ``condition()`` until it is truthy (True) or ``timeout`` seconds pass (False)."""
-    import time
-
     deadline = time.monotonic() + timeout
     while True:
         if condition():
@@ -179,8 +179,6 @@ class Collector:
     """Thread-safe list of what a subscription received: ``bus.subscribe(key, schema, collector)``."""
 
     def __init__(self, check=None) -> None:
-        import threading
-
         self._lock = threading.Lock()
         self.items: list = []
         self.check = check
@@ -223,8 +221,6 @@ class RouterProcess:
     a json5 configuration file with some keys replaced (``{"listen/endpoints": [...], ...}``)."""
 
     def __init__(self, config_file: str | Path, overrides: dict | None = None, timeout: float = 20.0):
-        import json
-
         self.popen = subprocess.Popen([sys.executable, "-c", _ROUTER_CODE, str(config_file), json.dumps(overrides or {})],
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         line = self.popen.stdout.readline() if self.popen.stdout else ""
