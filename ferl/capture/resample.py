@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from ferl.errors import FerlError
 from ferl.state import make_states
 
 SPACES = ("joint", "ee")
 
 
-class CaptureError(ValueError):
+class CaptureError(FerlError, ValueError):
     """A segment cannot become a trace (no motion, too short) or a capture action is invalid now."""
 
 

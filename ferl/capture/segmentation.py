@@ -50,17 +50,18 @@ class CaptureConfig:
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_states, int) or self.n_states < 2:
-            raise ValueError(f"CaptureConfig.n_states: expected an integer >= 2, got {self.n_states!r}")
+            raise CaptureError(f"expected an integer >= 2, got {self.n_states!r}", field="CaptureConfig.n_states")
         if self.space not in SPACES:
-            raise ValueError(f"CaptureConfig.space: expected one of {SPACES}, got {self.space!r}")
+            raise CaptureError(f"expected one of {SPACES}, got {self.space!r}", field="CaptureConfig.space")
         for name in ("rest_speed", "move_speed", "rest_time", "min_path"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"CaptureConfig.{name}: expected a non-negative number, got {v!r}")
+                raise CaptureError(f"expected a non-negative number, got {v!r}", field=f"CaptureConfig.{name}")
         if not self.move_speed > self.rest_speed:
-            raise ValueError(f"CaptureConfig.move_speed ({self.move_speed}) must exceed rest_speed ({self.rest_speed})")
+            raise CaptureError(f"({self.move_speed}) must exceed rest_speed ({self.rest_speed})",
+                               field="CaptureConfig.move_speed")
         if not isinstance(self.max_samples, int) or self.max_samples < 100:
-            raise ValueError(f"CaptureConfig.max_samples: expected an integer >= 100, got {self.max_samples!r}")
+            raise CaptureError(f"expected an integer >= 100, got {self.max_samples!r}", field="CaptureConfig.max_samples")
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,9 @@ Each built-in area is a module ``ferl/cli/<name>.py`` with a ``register(subparse
 ``ferl.commands`` entry points: the live system's ``up`` and ``serve`` come from ``ferl_services``
 (``services/cli.py``), so this library never imports the transport layer. ``ferl CMD ...`` imports
 only the module of CMD, which keeps start-up fast; ``ferl --help`` imports them all.
+
+Exit codes: 0 done, 1 ``ferl CMD: error: ...`` (a :class:`~ferl.errors.FerlError`, bad input or a
+missing file), 2 a usage error (argparse).
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ import importlib
 import sys
 from importlib.metadata import EntryPoint, entry_points
 from typing import Callable
+
+from ferl.errors import FerlError
 
 COMMANDS = {
     "dataset": "ferl.cli.dataset",
@@ -65,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
+    except (FerlError, ValueError, KeyError, FileNotFoundError) as exc:  # usage errors: 2, by argparse
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"ferl {args.command}: error: {msg}", file=sys.stderr)
         return 1

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from safetensors.torch import load, save
 
+from ferl.errors import FerlError
 from ferl.features.network import FeatureNet
 from ferl.fileio import safetensors_metadata, write_atomic
 from ferl.features.spaces import input_space
@@ -38,7 +39,7 @@ MAX_LAYER_SIZE = 4096
 """Most units per hidden layer a model file may declare (checked before anything is allocated)."""
 
 
-class BadModel(ValueError):
+class BadModel(FerlError, ValueError):
     """A learned-feature file is truncated, corrupt, of another schema version, or not a model."""
 
 

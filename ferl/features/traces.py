@@ -13,10 +13,11 @@ from typing import Any
 
 import numpy as np
 
+from ferl.errors import FerlError
 from ferl.state import STATE_DIM
 
 
-class InvalidTrace(ValueError):
+class InvalidTrace(FerlError, ValueError):
     """A feature trace violates its contract; the message names the trace and the field."""
 
 

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ferl.errors import FerlError
 from ferl.features.traces import FeatureTrace, InvalidTrace
 from ferl.fileio import write_atomic
 from ferl.trajectory import Trajectory
@@ -35,7 +36,7 @@ MAX_ARRAY_BYTES = 1 << 30
 MAX_META_BYTES = 1 << 20
 
 
-class BadFile(ValueError):
+class BadFile(FerlError, ValueError):
     """A trace or trajectory file is truncated, of another version, or malformed."""
 
 

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from ferl.errors import FerlError
+
 _ALLOWED = {  # what numpy's ndarray.__reduce__ emits, in numpy 1.x and 2.x spelling
     ("numpy.core.multiarray", "_reconstruct"),
     ("numpy._core.multiarray", "_reconstruct"),
@@ -22,7 +24,7 @@ _ALLOWED = {  # what numpy's ndarray.__reduce__ emits, in numpy 1.x and 2.x spel
 }
 
 
-class UnsafePickle(ValueError):
+class UnsafePickle(FerlError, ValueError):
     """The pickle asks for something other than numpy arrays, lists, tuples and floats."""
 
 

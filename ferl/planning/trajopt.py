@@ -35,6 +35,7 @@ from typing import Callable, Literal
 import numpy as np
 import torch
 
+from ferl.errors import FerlError
 from ferl.planning.optim import adam, lbfgs
 from ferl.robot.jaco import LIMITED, LOWER, N_JOINTS, UPPER
 from ferl.state import EE_POSITION, make_states
@@ -55,7 +56,7 @@ _FINITE = ("horizon_s", "lr", "lr_final", "max_step", "tol", "prune_at", "init_s
 _POSITIVE = ("horizon_s", "lr", "max_step")
 
 
-class PlannerInputError(ValueError):
+class PlannerInputError(FerlError, ValueError):
     """A planning problem or configuration that cannot be planned (names the field and the problem)."""
 
 

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from safetensors.torch import load, save
 
+from ferl.errors import FerlError
 from ferl.features.learned import BadModel, LearnedFeature
 from ferl.fileio import safetensors_metadata, write_atomic
 from ferl.jsonable import jsonable
@@ -37,7 +38,7 @@ FORMAT = "ferl.reward"
 SCHEMA_VERSION = "1.0"
 
 
-class BadReward(ValueError):
+class BadReward(FerlError, ValueError):
     """A reward file is missing, truncated, of another schema version, or malformed."""
 
 

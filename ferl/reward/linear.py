@@ -26,12 +26,13 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 import numpy as np
 import torch
 
+from ferl.errors import FerlError
 from ferl.features.ground_truth import NORMALISERS, canonical_name, ground_truth
 from ferl.state import STATE_DIM
 from ferl.world.scene import DEFAULT_SCENE
 
 
-class InvalidReward(ValueError):
+class InvalidReward(FerlError, ValueError):
     """A reward's features, weights or inputs are malformed; the message names the field."""
 
 

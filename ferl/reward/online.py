@@ -58,6 +58,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
+from ferl.errors import FerlError
 from ferl.jsonable import jsonable
 from ferl.planning import Plan, PlannerConfig, plan
 from ferl.planning.optim import lbfgs
@@ -70,7 +71,7 @@ LearnMissing = Callable[[], "tuple[str, Feature] | None"]
 None when the person does not teach one (the push then updates the known features only)."""
 
 
-class InvalidCorrection(ValueError):
+class InvalidCorrection(FerlError, ValueError):
     """A push, trajectory or driver call that cannot be used (the message names the field)."""
 
 

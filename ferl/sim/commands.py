@@ -12,10 +12,11 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
+from ferl.errors import FerlError
 from ferl.robot.jaco import N_JOINTS
 
 
-class CommandError(ValueError):
+class CommandError(FerlError, ValueError):
     """A command is malformed; the message names the command kind and the field."""
 
 

@@ -26,6 +26,7 @@ from typing import Callable
 
 import numpy as np
 
+from ferl.errors import FerlError
 from ferl.robot.jaco import N_JOINTS
 
 DEFAULT_THRESHOLDS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.25)
@@ -33,7 +34,7 @@ DEFAULT_THRESHOLDS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.25)
 1 N m at the shoulder; the wrist joints see much smaller torques (shorter lever arms)."""
 
 
-class InteractionError(ValueError):
+class InteractionError(FerlError, ValueError):
     """Invalid detector settings or samples (the message names the field)."""
 
 
@@ -53,13 +54,13 @@ class InteractionConfig:
     def __post_init__(self) -> None:
         t = np.asarray(self.thresholds, dtype=float)
         if t.shape != (N_JOINTS,) or not np.all(np.isfinite(t)) or np.any(t <= 0):
-            raise InteractionError(f"InteractionConfig.thresholds: expected {N_JOINTS} positive torques (N m), "
-                                   f"got {self.thresholds!r}")
+            raise InteractionError(f"expected {N_JOINTS} positive torques (N m), got {self.thresholds!r}",
+                                   field="InteractionConfig.thresholds")
         object.__setattr__(self, "thresholds", tuple(float(x) for x in t))
         for name in ("rate", "release", "max_duration"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
-                raise InteractionError(f"InteractionConfig.{name}: expected a positive number, got {v!r}")
+                raise InteractionError(f"expected a positive number, got {v!r}", field=f"InteractionConfig.{name}")
 
 
 @dataclass(frozen=True)

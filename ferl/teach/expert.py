@@ -24,6 +24,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from ferl.errors import FerlError
 from ferl.features.traces import FeatureTrace
 from ferl.robot.jaco import within_limits
 from ferl.state import make_states
@@ -83,7 +84,7 @@ class ExpertMotion(NamedTuple):
     scene: Scene
 
 
-class TeachingFailed(RuntimeError):
+class TeachingFailed(FerlError, RuntimeError):
     """No executable plan was found within ``max_attempts``."""
 
 

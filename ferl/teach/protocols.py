@@ -17,6 +17,7 @@ from typing import Callable
 
 import numpy as np
 
+from ferl.errors import FerlError
 from ferl.features.ground_truth import NORMALISERS, canonical_name, ground_truth
 from ferl.state import make_states
 from ferl.teach.ik import rotation
@@ -36,7 +37,7 @@ TRAIN_LAPTOPS: tuple[tuple[float, float, float], ...] = tuple(
 UP = np.array([0.0, 0.0, 1.0])
 
 
-class UnreachablePlan(ValueError):
+class UnreachablePlan(FerlError, ValueError):
     """A sampled plan cannot be executed (out of reach, off the table); the expert draws another."""
 
 

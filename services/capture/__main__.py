@@ -66,7 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def configure(args: argparse.Namespace) -> CaptureServiceConfig:
     if not 2 <= args.n_states <= messages.MAX_TRACE_STATES:
-        raise ConfigError(f"--n-states: expected 2-{messages.MAX_TRACE_STATES}, got {args.n_states}")
+        raise ConfigError(f"expected 2-{messages.MAX_TRACE_STATES}, got {args.n_states}", field="--n-states")
     try:
         if args.feature:
             check_name("--feature", args.feature)

@@ -30,6 +30,8 @@ from typing import Any, Callable, Iterable, Mapping
 
 import zenoh
 
+from ferl.errors import FerlError
+
 from . import codec
 from .codec import CodecError, Message
 from .keys import Keys, check_name
@@ -45,7 +47,7 @@ CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionCo
 _ZENOH_DEFAULT_LISTEN = zenoh.Config().get_json("listen/endpoints")
 
 
-class BusError(ValueError):
+class BusError(FerlError, ValueError):
     """The bus cannot be configured or opened (bad endpoint, port in use, router unreachable)."""
 
 

@@ -35,6 +35,8 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
+from ferl.errors import FerlError
+
 MAGIC = b"FERL"
 FRAMING_VERSION = 1
 _PREFIX = struct.Struct("<4sB3xI")
@@ -62,7 +64,7 @@ def _schema_dir() -> Path:
 SCHEMA_DIR = _schema_dir()
 
 
-class CodecError(ValueError):
+class CodecError(FerlError, ValueError):
     """A message could not be encoded or decoded; ``reason`` is a short counter name."""
 
     reason = "malformed"

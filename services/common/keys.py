@@ -12,6 +12,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from ferl.errors import FerlError
+
 ROOT = "ferl"
 NAME_PATTERN = "^[A-Za-z0-9][A-Za-z0-9_.-]*$"
 """The name pattern of every schema (the codec applies schema patterns with ``re.fullmatch``)."""
@@ -22,7 +24,7 @@ MAX_TRACE_ID = 100
 """Longest trace id: a counter, ``-`` and a feature name."""
 
 
-class BadName(ValueError):
+class BadName(FerlError, ValueError):
     """A session, service, feature or trace name cannot be one key chunk."""
 
 
@@ -31,8 +33,8 @@ def check_name(what: str, value: str, max_length: int = MAX_NAME) -> str:
     if not isinstance(value, str) or len(value) > max_length or not _NAME.fullmatch(value):
         shown = value if not isinstance(value, str) or len(value) <= 80 else value[:40] + "..." + value[-10:]
         n = f" ({len(value)} characters)" if isinstance(value, str) and len(value) > max_length else ""
-        raise BadName(f"{what}: expected 1-{max_length} letters, digits, '_', '.', '-' (not starting with a "
-                      f"symbol), got {shown!r}{n}")
+        raise BadName(f"expected 1-{max_length} letters, digits, '_', '.', '-' (not starting with a symbol), "
+                      f"got {shown!r}{n}", field=what)
     return value
 
 

@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from ferl.errors import FerlError
 from ferl.fileio import write_atomic
 
 from . import codec
@@ -44,7 +45,7 @@ EXIT_CONFIG = 2
 EXIT_FAILURE = 1
 
 
-class ConfigError(ValueError):
+class ConfigError(FerlError, ValueError):
     """A service option is invalid; the message names the option."""
 
 
@@ -104,7 +105,7 @@ def options_from_args(service: str, args: argparse.Namespace) -> ServiceOptions:
         for s in args.wait_for:
             check_name("--wait-for", s)
     except BadName as exc:
-        raise ConfigError(str(exc)) from None
+        raise ConfigError(exc.problem, field=exc.field) from None
     try:
         mode = args.mode or (file_mode(Path(args.zenoh_config)) if args.zenoh_config else "peer")
         bus = BusConfig(mode=mode, listen=tuple(args.listen), connect=tuple(args.connect),
@@ -113,11 +114,11 @@ def options_from_args(service: str, args: argparse.Namespace) -> ServiceOptions:
     except BusError as exc:
         raise ConfigError(str(exc)) from None
     if not args.status_period > 0:
-        raise ConfigError(f"--status-period: expected a positive number of seconds, got {args.status_period}")
+        raise ConfigError(f"expected a positive number of seconds, got {args.status_period}", field="--status-period")
     if not args.wait_timeout > 0:
-        raise ConfigError(f"--wait-timeout: expected a positive number of seconds, got {args.wait_timeout}")
+        raise ConfigError(f"expected a positive number of seconds, got {args.wait_timeout}", field="--wait-timeout")
     if args.rerun_url is not None and args.rerun != "connect":
-        raise ConfigError("--rerun-url: only used with --rerun connect")
+        raise ConfigError("only used with --rerun connect", field="--rerun-url")
     return ServiceOptions(service=service, session=args.session, bus=bus, rerun=args.rerun, rerun_url=args.rerun_url,
                           recordings=Path(args.recordings), instance=instance, status_period=args.status_period,
                           wait_for=tuple(args.wait_for), wait_timeout=args.wait_timeout, log_level=args.log_level)
@@ -239,7 +240,7 @@ def run_service(service: str, argv: list[str] | None, *, description: str,
     try:
         options = options_from_args(service, args)
         config = configure(args) if configure is not None else None
-    except (ValueError, KeyError, FileNotFoundError) as exc:
+    except (FerlError, ValueError, KeyError, FileNotFoundError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"{prog}: error: {msg}", file=sys.stderr)
         return EXIT_CONFIG
@@ -296,7 +297,7 @@ def run_service(service: str, argv: list[str] | None, *, description: str,
         for other in options.wait_for:
             log.info("waiting-for", target=other, timeout=options.wait_timeout)
             if not bus.wait_for(other, options.wait_timeout) and not stop.is_set():
-                raise ConfigError(f"--wait-for: service {other!r} did not appear within {options.wait_timeout} s")
+                raise ConfigError(f"service {other!r} did not appear within {options.wait_timeout} s", field="--wait-for")
         viz = _open_viz(options, log)
         ctx.viz = viz
 

@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 from typing import IO
 
+from ferl.errors import FerlError
+
 _ROOT = __name__.split(".")[0]
 """Import name of the services package: ``services`` in the source tree, ``ferl_services`` installed."""
 
@@ -142,7 +144,7 @@ class ServiceGroup:
         self.close()
 
 
-class ServiceFailed(RuntimeError):
+class ServiceFailed(FerlError, RuntimeError):
     """A service process exited, or did not come up in time, while it was being started."""
 
 

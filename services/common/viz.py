@@ -34,6 +34,7 @@ from typing import Mapping
 
 import numpy as np
 
+from ferl.errors import FerlError
 from ferl.robot.jaco import JOINTS, N_JOINTS
 from ferl.world.mjcf import HAND_LENGTH, LINK_RADII, OBJECT_SHIFT
 from ferl.state import EE_POSITION, STATE_DIM
@@ -68,7 +69,7 @@ SAVE_FLUSH_TICK_S = 1.0
 """Chunk batching period of saved recordings (s); a viewer connection keeps rerun's default."""
 
 
-class RerunConfigError(ValueError):
+class RerunConfigError(FerlError, ValueError):
     """A Rerun option (mode, session, service, url) is invalid; the message names it."""
 
 

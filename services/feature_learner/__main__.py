@@ -65,7 +65,7 @@ def configure(args: argparse.Namespace) -> LearnerConfig:
     except BadName as exc:
         raise ConfigError(str(exc)) from None
     except ValueError:
-        raise ConfigError(f"--hidden: expected comma-separated integers, got {args.hidden!r}") from None
+        raise ConfigError(f"expected comma-separated integers, got {args.hidden!r}", field="--hidden") from None
     return LearnerConfig(features=features, n_traces=args.n_traces, epochs=args.epochs, space=args.space,
                          hidden=hidden, seed=args.seed, field_points=args.field_points, test_states=args.test_states,
                          catch_up_timeout=args.catch_up_timeout)

@@ -109,26 +109,26 @@ class RewardLearnerConfig:
             if v.shape != (7,) or not np.all(np.isfinite(v)):
                 raise ConfigError(f"--{name}: expected 7 finite joint angles, got {getattr(self, name)!r}")
         if not self.features:
-            raise ConfigError("--feature: expected at least one initial feature")
+            raise ConfigError("expected at least one initial feature", field="--feature")
         names = [f.name for f in self.features]
         if len(set(names)) != len(names):
-            raise ConfigError(f"--feature: names must be distinct, got {names}")
+            raise ConfigError(f"names must be distinct, got {names}", field="--feature")
         w = np.asarray(self.weights, dtype=float)
         if w.shape != (len(self.features),) or not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise ConfigError(f"--weights: expected {len(self.features)} non-negative numbers (one per feature), "
-                              f"got {list(self.weights)}")
+            raise ConfigError(f"expected {len(self.features)} non-negative numbers (one per feature), "
+                              f"got {list(self.weights)}", field="--weights")
         if not self.duration > 0:
-            raise ConfigError(f"--duration: expected a positive number of seconds, got {self.duration}")
+            raise ConfigError(f"expected a positive number of seconds, got {self.duration}", field="--duration")
         if not self.max_joint_speed > 0:
-            raise ConfigError(f"--max-joint-speed: expected a positive speed (rad/s), got {self.max_joint_speed}")
+            raise ConfigError(f"expected a positive speed (rad/s), got {self.max_joint_speed}", field="--max-joint-speed")
         if not 0 < self.min_fraction <= 1:
-            raise ConfigError(f"--min-fraction: expected 0 < fraction <= 1, got {self.min_fraction}")
+            raise ConfigError(f"expected 0 < fraction <= 1, got {self.min_fraction}", field="--min-fraction")
         if not isinstance(self.n_traces, int) or self.n_traces < 1:
-            raise ConfigError(f"--n-traces: expected a positive integer, got {self.n_traces!r}")
+            raise ConfigError(f"expected a positive integer, got {self.n_traces!r}", field="--n-traces")
         if not self.query_timeout > 0:
-            raise ConfigError(f"--query-timeout: expected a positive number of seconds, got {self.query_timeout}")
+            raise ConfigError(f"expected a positive number of seconds, got {self.query_timeout}", field="--query-timeout")
         if not isinstance(self.field_points, int) or self.field_points < 0:
-            raise ConfigError(f"--field-points: expected an integer >= 0, got {self.field_points!r}")
+            raise ConfigError(f"expected an integer >= 0, got {self.field_points!r}", field="--field-points")
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -195,7 +195,7 @@ def configure(args: argparse.Namespace) -> RewardLearnerConfig:
     elif not args.feature:
         weights = RewardLearnerConfig().weights
     else:
-        raise ConfigError("--weights: give one initial weight per --feature")
+        raise ConfigError("give one initial weight per --feature", field="--weights")
     try:
         online = OnlineConfig(n=args.window, mu=args.mu, alpha=args.alpha, epsilon=args.epsilon,
                               solver_iters=args.solver_iters)

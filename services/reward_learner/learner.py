@@ -35,6 +35,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ferl.errors import FerlError
 from ferl.fileio import write_atomic
 from ferl.planning import plan as plan_trajectories
 from ferl.reward.online import InvalidCorrection, OnlineFERL, deform, jsonable
@@ -54,7 +55,7 @@ BETA_CAP = 1e12
 """Confidences are capped here on the wire (JSON has no infinity)."""
 
 
-class RewardLearnerError(RuntimeError):
+class RewardLearnerError(FerlError, RuntimeError):
     """The sim did not answer in time or refused a command."""
 
 

@@ -35,6 +35,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ferl.errors import FerlError
 from ferl.sim.commands import Push
 from ..common.bus import Bus, BusConfig, loopback_endpoint
 from ..common.codec import Message
@@ -42,7 +43,7 @@ from ..common.supervisor import Collector, ServiceFailed, ServiceGroup, wait_up
 from ..reward_learner.keys import OnlineKeys
 
 
-class ScenarioError(RuntimeError):
+class ScenarioError(FerlError, RuntimeError):
     """A step of the scenario did not happen in time (the message says which and where to look)."""
 
 

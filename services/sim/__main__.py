@@ -104,18 +104,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def configure(args: argparse.Namespace) -> SimServiceConfig:
     if not 0 < args.rate <= MAX_RATE:
-        raise ConfigError(f"--rate: expected 0 < rate <= {MAX_RATE:g} Hz, got {args.rate:g}")
+        raise ConfigError(f"expected 0 < rate <= {MAX_RATE:g} Hz, got {args.rate:g}", field="--rate")
     physics = args.physics_rate if args.physics_rate is not None else max(500.0, args.rate)
     if not 50 <= physics <= 10000:
-        raise ConfigError(f"--physics-rate: expected 50-10000 Hz, got {physics:g}")
+        raise ConfigError(f"expected 50-10000 Hz, got {physics:g}", field="--physics-rate")
     k = physics / args.rate
     if abs(k - round(k)) > 1e-9 or round(k) < 1:
-        raise ConfigError(f"--rate: {args.rate:g} Hz must divide the physics rate {physics:g} Hz "
-                          f"(e.g. 50, 100, 250, 500; 1000 with --physics-rate 1000)")
+        raise ConfigError(f"{args.rate:g} Hz must divide the physics rate {physics:g} Hz "
+                          f"(e.g. 50, 100, 250, 500; 1000 with --physics-rate 1000)", field="--rate")
     if not args.rerun_rate > 0:
-        raise ConfigError(f"--rerun-rate: expected a positive rate, got {args.rerun_rate}")
+        raise ConfigError(f"expected a positive rate, got {args.rerun_rate}", field="--rerun-rate")
     if args.max_time < 0:
-        raise ConfigError(f"--max-time: expected seconds >= 0, got {args.max_time}")
+        raise ConfigError(f"expected seconds >= 0, got {args.max_time}", field="--max-time")
     if args.viewer == "on" and not os.environ.get("DISPLAY"):
         raise ConfigError("--viewer on: no display (DISPLAY is not set); use --viewer off or auto")
     interactions = None
@@ -123,15 +123,15 @@ def configure(args: argparse.Namespace) -> SimServiceConfig:
         try:
             thresholds = tuple(float(x) for x in str(args.interaction_thresholds).split(","))
         except ValueError:
-            raise ConfigError(f"--interaction-thresholds: expected 7 comma-separated torques, "
-                              f"got {args.interaction_thresholds!r}") from None
+            raise ConfigError(f"expected 7 comma-separated torques, "
+                              f"got {args.interaction_thresholds!r}", field="--interaction-thresholds") from None
         try:
             interactions = InteractionConfig(thresholds=thresholds, rate=args.interaction_rate,
                                              release=args.interaction_release)
         except InteractionError as exc:
             raise ConfigError(str(exc).replace("InteractionConfig.", "--interaction-").replace("_", "-")) from None
         if interactions.rate > physics:
-            raise ConfigError(f"--interaction-rate: at most the physics rate {physics:g} Hz, got {interactions.rate:g}")
+            raise ConfigError(f"at most the physics rate {physics:g} Hz, got {interactions.rate:g}", field="--interaction-rate")
     return SimServiceConfig(rate=args.rate, physics_rate=physics, realtime=not args.fast, viewer=args.viewer,
                             scene=args.scene, rerun_rate=args.rerun_rate, max_time=args.max_time,
                             interactions=interactions, state_congestion=args.state_congestion)
@@ -159,8 +159,8 @@ def body(ctx: ServiceContext) -> int:
     bus, keys = ctx.bus, ctx.bus.keys
     others = [i for s, i in bus.alive("sim", timeout=1.0) if i != bus.instance]
     if others:
-        raise ConfigError(f"--session: sim {others[0]!r} is already running in session {ctx.options.session!r}; "
-                          "one sim per session (stop it, or use another --session)")
+        raise ConfigError(f"sim {others[0]!r} is already running in session {ctx.options.session!r}; "
+                          "one sim per session (stop it, or use another --session)", field="--session")
     sim = Simulator(SimConfig(scene=SCENES[cfg.scene], physics_rate=cfg.physics_rate))
     boot = uuid.uuid4().hex[:16]
     state_pub = bus.publisher(keys.sim_state, "state", congestion=cfg.state_congestion)

@@ -33,9 +33,9 @@ def configure(args: argparse.Namespace) -> dict:
     except BadName as exc:
         raise ConfigError(str(exc)) from None
     if args.traces < 1:
-        raise ConfigError(f"--traces: expected a positive integer, got {args.traces}")
+        raise ConfigError(f"expected a positive integer, got {args.traces}", field="--traces")
     if not args.pace > 0:
-        raise ConfigError(f"--pace: expected a positive number, got {args.pace}")
+        raise ConfigError(f"expected a positive number, got {args.pace}", field="--pace")
     return {"features": features, "traces": args.traces, "seed": args.seed, "pace": args.pace, "train": args.train,
             "train_timeout": args.train_timeout}
 

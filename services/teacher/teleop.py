@@ -29,13 +29,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ferl.errors import FerlError
 from ferl.robot.jaco import LIMITED
 from ferl.sim.commands import Command, JointVelocity, Reset, SetObjects, Stop
 from ..common.codec import Message
 from ..common.messages import encode_command
 
 
-class TeachingError(RuntimeError):
+class TeachingError(FerlError, RuntimeError):
     """The teacher could not complete a trace (a service did not answer in time)."""
 
 
