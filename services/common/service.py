@@ -39,14 +39,11 @@ from . import codec
 from .bus import Bus, BusConfig, BusError, Counters, file_mode, host_name
 from .keys import BadName, check_name
 from .log import LEVELS, Logger
+from .options import ConfigError
 
 RERUN_MODES = ("save", "connect", "off")
 EXIT_CONFIG = 2
 EXIT_FAILURE = 1
-
-
-class ConfigError(FerlError, ValueError):
-    """A service option is invalid; the message names the option."""
 
 
 @dataclass(frozen=True)
