@@ -266,3 +266,115 @@ def test_array_dimensions_are_bounded_by_the_schema():
     with pytest.raises(SchemaViolation, match="maximum"):
         encode("trace", {"id": "0001-x", "feature": "x", "name": "n", "v0": 1.0, "vn": 0.0, "source": "file",
                          "n": len(states), "path": "traces/0001-x.npz"}, {"states": states})
+
+
+# --- the codec's validator against the standard one (jsonschema, draft 2020-12) ------------------
+def _valid_messages() -> dict[str, bytes]:
+    """One valid message of every schema, made by the code that sends it where there is one."""
+    from ferl.sim.interaction import Interaction, InteractionConfig, InteractionEvent
+    from services.sim.interaction import encode_interaction
+
+    m = 4
+    it = Interaction(3, 7, 20, np.linspace(0, 0.03, m), np.arange(m, dtype=np.int64), np.ones((m, 7)),
+                     np.zeros((m, 7)), np.zeros((m, 7)), np.zeros((m, 3)), np.zeros((m, 3)), 0.04)
+    q = np.linspace(np.zeros(7), np.full(7, 0.5), 30) + 3.0
+    tr = FeatureTrace(make_states(q, np.zeros(6)), v0=0.8, vn=0.1, feature="laptop", name="0001-laptop",
+                      timestamps=np.linspace(0, 2, 30), provenance={"source": "auto", "gaps": []})
+    plan = np.zeros((10, 7))
+    out = {
+        "state": messages.encode_state(Simulator().state(), 3, "sim-1", rate=100.0, physics_rate=500.0,
+                                       boot="0123456789abcdef"),
+        "command": messages.encode_command(ExecuteTrajectory(waypoints=np.zeros((5, 7)), times=np.linspace(0, 1, 5)), 2),
+        "trace": messages.encode_trace(tr, "0001-laptop", "traces/0001-laptop.npz", stored_at=1.0),
+        "interaction": encode_interaction(InteractionEvent("end", it), "sim-1", InteractionConfig()),
+        "capture-command": encode("capture-command", {"action": "record", "feature": "laptop", "v0": 1.0, "id": 1}),
+        "feature-command": encode("feature-command", {"action": "configure", "options": {"epochs": 3}, "id": 2}),
+        "feature-query": encode("feature-query", {"id": 1, "action": "teach", "n_traces": 3, "feature": "laptop",
+                                                  "epsilon": 0.1, "known": ["table"]}),
+        "reward-command": encode("reward-command", {"action": "start", "id": 1}),
+        "reward-state": encode("reward-state", {"seq": 0, "phase": "planning", "features": ["table"], "weights": [1.0], "plan_id": 1,
+                                                "epsilon": 0.1, "sim_time": 0.0, "wall_time": 1.0, "info": {}},
+                               {"plan": plan, "times": np.linspace(0, 1, 10)}),
+        "trace-ack": encode("trace-ack", {"event": "stored", "id": "0001-laptop", "by": "capture", "cmd_id": 1}),
+        "trace-index": encode("trace-index", {"traces": [{"id": "0001-laptop", "feature": "laptop", "source": "auto",
+                                                          "n": 30, "path": "traces/0001-laptop.npz", "v0": 1.0,
+                                                          "vn": 0.0, "stored_at": 1.0}]}),
+        "training-progress": encode("training-progress", {"name": "laptop", "phase": "training", "epoch": 3,
+                                                          "epochs": 100, "loss": 0.2}),
+        "learned-feature": encode("learned-feature", {"name": "laptop", "version": 1, "subspace": "27d", "n_traces": 10,
+                                                      "path": "features/laptop.safetensors", "format": "safetensors"},
+                                  {"model": np.frombuffer(b"\x00\x01\x02", dtype=np.uint8)}),
+        "service-status": encode("service-status", {"service": "sim", "instance": "a", "session": "s", "pid": 1,
+                                                    "state": "ready", "counters": {"rejected.malformed": 2}}),
+    }
+    return out
+
+
+_WRONG = (None, True, 0, -1, 2.5, 1e12, "x", "laptop\n", "a" * 300, [], [1.0] * 7, {}, {"x": 1})
+
+
+def _mutations(h: dict) -> list[tuple[str, dict]]:
+    """Headers next to a valid one: each field removed or replaced, one added, each array descriptor
+    bent, the schema name and version wrong."""
+    import copy
+
+    out = []
+
+    def edit(what: str, fn) -> None:
+        m = copy.deepcopy(h)
+        fn(m)
+        out.append((what, m))
+
+    for k in list(h["fields"]):
+        edit(f"fields.{k} removed", lambda m, k=k: m["fields"].pop(k))
+        for v in _WRONG:
+            edit(f"fields.{k} = {v!r:.20}", lambda m, k=k, v=v: m["fields"].__setitem__(k, v))
+    edit("unexpected field", lambda m: m["fields"].__setitem__("zz_unexpected", 1))
+    for k, d in h["arrays"].items():
+        edit(f"arrays.{k} removed", lambda m, k=k: m["arrays"].pop(k))
+        edit(f"arrays.{k} dtype", lambda m, k=k: m["arrays"][k].__setitem__("dtype", "<i4"))
+        edit(f"arrays.{k} one more dimension", lambda m, k=k: m["arrays"][k]["shape"].append(2))
+        edit(f"arrays.{k} offset", lambda m, k=k: m["arrays"][k].__setitem__("offset", -8))
+        for i in range(len(d["shape"])):
+            for v in (0, 96, 7, 3, 10**6):
+                edit(f"arrays.{k}.shape[{i}] = {v}", lambda m, k=k, i=i, v=v: m["arrays"][k]["shape"].__setitem__(i, v))
+    edit("unexpected array", lambda m: m["arrays"].__setitem__("zz", {"dtype": "<f8", "shape": [1], "offset": 0}))
+    edit("schema name", lambda m: m.__setitem__("schema", "other"))
+    edit("version", lambda m: m.__setitem__("version", "x.1"))
+    return out
+
+
+def _stricter_by_design(header: dict) -> bool:
+    """Whether ``header`` has a value the codec must reject although JSON Schema allows it: a name
+    ending in a newline (``pattern`` searches and ``$`` matches before a final newline; the codec
+    matches names whole) or an integral float where an integer is expected (``1e12`` is an
+    ``integer`` to JSON Schema; to the codec only an integer literal is)."""
+    return any(isinstance(v, str) and v.endswith("\n") or isinstance(v, float) and v.is_integer()
+               for v in header["fields"].values())
+
+
+def test_the_codecs_validator_agrees_with_jsonschema_on_every_schema():
+    """Same verdict as the standard validator on a valid message of every schema and on hundreds of
+    invalid neighbours; the codec is stricter only where it must be (:func:`_stricter_by_design`)."""
+    jsonschema = pytest.importorskip("jsonschema")
+    valid = _valid_messages()
+    assert set(valid) == set(codec.schemas()), "a valid message of every schema"
+    checked = 0
+    for name, payload in valid.items():
+        sch = codec.schema(name)
+        std = jsonschema.Draft202012Validator(sch.document)
+        h = _header(payload)
+        assert decode(payload, name).schema == name and std.is_valid(h), name
+        for what, m in _mutations(h):
+            try:
+                sch.validate(m)
+                ours = True
+            except SchemaViolation:
+                ours = False
+            theirs = std.is_valid(m)
+            if theirs and not ours:
+                assert _stricter_by_design(m), f"{name}, {what}: only the codec rejects it"
+            else:
+                assert ours == theirs, f"{name}, {what}: codec {'accepts' if ours else 'rejects'}, jsonschema does not"
+            checked += 1
+    assert checked > 1000
