@@ -19,7 +19,6 @@ file that cannot be served is moved to ``<session>/quarantine/traces/`` (counted
 
 from __future__ import annotations
 
-import argparse
 import os
 import queue
 import re
@@ -27,54 +26,55 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
-from ferl.capture import CaptureConfig, CaptureError, Segment, Segmenter, make_trace
+from ferl.capture import SPACES, CaptureConfig, CaptureError, Segment, Segmenter, make_trace
 from ferl.features.traces import FeatureTrace
 from ferl.io.format import BadFile, load_trace, save_trace
 from ..common import codec, messages
 from ..common.codec import Message
 from ..common.keys import MAX_NAME, MAX_TRACE_ID, BadName, check_name
-from ..common.service import ConfigError, ServiceContext, run_service
+from ..common.options import ConfigError, add_options, from_args, option
+from ..common.service import ServiceContext, run_service
 from .stream import ACCEPT, OTHER, StreamTracker
 
 _ID = re.compile(r"^(\d{4,})-")
 
 
+CAPTURE_OPTIONS = {"n_states": option(), "space": option(choices=SPACES), "rest_speed": option(),
+                   "move_speed": option(), "rest_time": option(), "min_path": option()}
+"""The fields of :class:`CaptureConfig` that are options (``--n-states``, ``--space``, ...)."""
+
+
 @dataclass(frozen=True)
 class CaptureServiceConfig:
-    capture: CaptureConfig
+    """Options of the capture service (and those of :class:`CaptureConfig` in ``CAPTURE_OPTIONS``)."""
+
+    capture: CaptureConfig = field(default_factory=CaptureConfig, metadata=option(cli=False))
     feature: str = ""
-    auto: bool = True
+    """Feature of automatic traces until a record/configure names one."""
+    auto: bool = field(default=True, metadata=option("only explicit record/stop traces", flag="--no-auto"))
+    """Cut traces automatically from rest to rest (besides explicit record/stop)."""
+
+    def __post_init__(self) -> None:
+        if self.feature:
+            check_name("feature", self.feature)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    d = CaptureConfig()
-    p.add_argument("--feature", default="", help="feature of automatic traces until a record/configure names one")
-    p.add_argument("--no-auto", action="store_true", help="only explicit record/stop traces")
-    p.add_argument("--n-states", type=int, default=d.n_states, help="states per trace after resampling")
-    p.add_argument("--space", default=d.space, choices=("joint", "ee"), help="arc length used for resampling")
-    p.add_argument("--rest-speed", type=float, default=d.rest_speed, help="still below this joint speed (rad/s)")
-    p.add_argument("--move-speed", type=float, default=d.move_speed, help="an automatic trace starts above this (rad/s)")
-    p.add_argument("--rest-time", type=float, default=d.rest_time, help="seconds still that end an automatic trace")
-    p.add_argument("--min-path", type=float, default=d.min_path, help="shortest automatic trace (arc length)")
+def add_arguments(p) -> None:
+    add_options(p, CaptureServiceConfig)
+    add_options(p, CaptureConfig, only=CAPTURE_OPTIONS, meta=CAPTURE_OPTIONS)
 
 
-def configure(args: argparse.Namespace) -> CaptureServiceConfig:
-    if not 2 <= args.n_states <= messages.MAX_TRACE_STATES:
-        raise ConfigError(f"expected 2-{messages.MAX_TRACE_STATES}, got {args.n_states}", field="--n-states")
-    try:
-        if args.feature:
-            check_name("--feature", args.feature)
-        cap = CaptureConfig(n_states=args.n_states, space=args.space, rest_speed=args.rest_speed,
-                            move_speed=args.move_speed, rest_time=args.rest_time, min_path=args.min_path)
-    except (ValueError, BadName) as exc:
-        raise ConfigError(str(exc).replace("CaptureConfig.", "--").replace("_", "-")) from None
-    return CaptureServiceConfig(capture=cap, feature=args.feature, auto=not args.no_auto)
+def configure(args) -> CaptureServiceConfig:
+    cap = from_args(CaptureConfig, args, only=CAPTURE_OPTIONS, meta=CAPTURE_OPTIONS)
+    if not 2 <= cap.n_states <= messages.MAX_TRACE_STATES:
+        raise ConfigError(f"expected 2-{messages.MAX_TRACE_STATES}, got {cap.n_states}", field="--n-states")
+    return from_args(CaptureServiceConfig, args, capture=cap)
 
 
 class TraceStore:
@@ -191,143 +191,167 @@ class Latency:
                 "max_ms": float(v.max() * 1e3)}
 
 
-def body(ctx: ServiceContext) -> int:
-    cfg: CaptureServiceConfig = ctx.config
-    bus, keys, log = ctx.bus, ctx.bus.keys, ctx.log
-    store = TraceStore(ctx.session_dir, log)
-    ctx.counters.set("quarantined", store.bad_files)
-    ctx.counters.set("removed_tmp", store.removed_tmp)
-    seg = Segmenter(cfg.capture, auto=cfg.auto, feature=cfg.feature)
-    gaps = StreamTracker()
-    latency = Latency()
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
-    ack_pub = bus.publisher(keys.capture_ack, "trace-ack")
+class CaptureService:
+    """Capture on the bus, one method per concern: state and command inputs (queued in arrival
+    order), segmentation, storing and announcing a trace, acknowledgements, status (all on the main
+    thread; the subscription callbacks only queue)."""
 
-    def on_state(msg: Message, key: str) -> None:
-        latency.add(time.time() - float(msg.fields["wall_time"]))
-        inbox.put(("state", msg))
+    def __init__(self, ctx: ServiceContext):
+        self.ctx, self.cfg = ctx, ctx.config
+        self.bus, self.keys, self.log = ctx.bus, ctx.bus.keys, ctx.log
+        self.store = TraceStore(ctx.session_dir, self.log)
+        ctx.counters.set("quarantined", self.store.bad_files)
+        ctx.counters.set("removed_tmp", self.store.removed_tmp)
+        self.seg = Segmenter(self.cfg.capture, auto=self.cfg.auto, feature=self.cfg.feature)
+        self.gaps = StreamTracker()
+        self.latency = Latency()
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.ack_pub = self.bus.publisher(self.keys.capture_ack, "trace-ack")
+        self.last_info = 0.0
 
-    def ack(event: str, trace_id: str = "", cmd_id: int = -1, **extra: Any) -> None:
-        ack_pub.put({"event": event, "id": trace_id, "cmd_id": cmd_id, "by": ctx.service, "instance": bus.instance,
-                     **{k: v for k, v in extra.items() if v is not None}})
+    # --- inputs (zenoh threads: queue only) -------------------------------------------------------
+    def on_state(self, msg: Message, key: str) -> None:
+        self.latency.add(time.time() - float(msg.fields["wall_time"]))
+        self.inbox.put(("state", msg))
 
-    def finish(segment: Segment, cmd_id: int = -1) -> None:
-        trace_id = store.new_id(segment.feature)
+    def on_command(self, msg: Message, key: str) -> None:
+        self.inbox.put(("cmd", msg))
+
+    # --- outputs ----------------------------------------------------------------------------------
+    def ack(self, event: str, trace_id: str = "", cmd_id: int = -1, **extra: Any) -> None:
+        self.ack_pub.put({"event": event, "id": trace_id, "cmd_id": cmd_id, "by": self.ctx.service,
+                          "instance": self.bus.instance, **{k: v for k, v in extra.items() if v is not None}})
+
+    def finish(self, segment: Segment, cmd_id: int = -1) -> None:
+        """Make the trace of ``segment``, store it durably, then announce and acknowledge it."""
+        ctx, log = self.ctx, self.log
+        trace_id = self.store.new_id(segment.feature)
         try:
-            key = keys.trace(trace_id)  # a valid name before anything is written
-            trace = make_trace(segment, cfg.capture, trace_id, {"session": ctx.options.session, "sim": gaps.source,
-                                                                "boot": gaps.boot})
-            payload, path = store.store(trace_id, trace)  # durable first ...
+            key = self.keys.trace(trace_id)  # a valid name before anything is written
+            trace = make_trace(segment, self.cfg.capture, trace_id, {"session": ctx.options.session,
+                                                                     "sim": self.gaps.source, "boot": self.gaps.boot})
+            payload, path = self.store.store(trace_id, trace)  # durable first ...
         except (CaptureError, BadName, codec.CodecError, OSError) as exc:
             ctx.counters.inc("traces.rejected")
             log.warning("trace-rejected", source=segment.source, samples=len(segment),
                         reason=f"{type(exc).__name__}: {exc}")
-            ack("rejected", "", cmd_id, reason=f"{type(exc).__name__}: {str(exc)[:300]}",
-                feature=segment.feature if len(segment.feature) <= MAX_NAME else None)
+            self.ack("rejected", "", cmd_id, reason=f"{type(exc).__name__}: {str(exc)[:300]}",
+                     feature=segment.feature if len(segment.feature) <= MAX_NAME else None)
             return
         log.event("trace-stored", durable=True, id=trace_id, feature=trace.feature, source=segment.source,
                   n=len(trace), path=str(path), gaps=len(segment.gaps))
-        bus.put_encoded(key, "trace", payload)  # ... then announced
+        self.bus.put_encoded(key, "trace", payload)  # ... then announced
         ctx.counters.inc("traces.stored")
-        ack("stored", trace_id, cmd_id, feature=trace.feature, path=f"traces/{trace_id}.npz")
+        self.ack("stored", trace_id, cmd_id, feature=trace.feature, path=f"traces/{trace_id}.npz")
         if ctx.viz is not None:
             ctx.viz.log_trace(trace_id, trace.states, feature=trace.feature or "unknown",
                               sim_time=float(trace.timestamps[-1]) if trace.timestamps is not None else None)
 
-    def on_command(msg: Message) -> None:
-        f = msg.fields
+    # --- handling (main thread) -------------------------------------------------------------------
+    def handle_command(self, msg: Message) -> None:
+        f, seg = msg.fields, self.seg
         action, cmd_id = f["action"], int(f.get("id", -1))
         try:
             if f.get("feature") is not None:
                 check_name("feature", f["feature"])
             if action == "record":
                 seg.record(f.get("feature"), f.get("v0"), f.get("vn"))
-                ack("recording", "", cmd_id, feature=seg.recording_feature)
+                self.ack("recording", "", cmd_id, feature=seg.recording_feature)
             elif action == "stop":
-                finish(seg.stop(f.get("v0"), f.get("vn")), cmd_id)
+                self.finish(seg.stop(f.get("v0"), f.get("vn")), cmd_id)
             elif action == "discard":
                 n = seg.discard()
-                ack("discarded", "", cmd_id, reason=f"{n} samples dropped")
+                self.ack("discarded", "", cmd_id, reason=f"{n} samples dropped")
             elif action == "configure":
                 if "feature" in f:
                     seg.feature = f["feature"]
                 if "auto" in f:
                     seg.auto = bool(f["auto"])
-                ack("configured", "", cmd_id, feature=seg.feature)
-            log.info("capture-command", action=action, id=cmd_id)
+                self.ack("configured", "", cmd_id, feature=seg.feature)
+            self.log.info("capture-command", action=action, id=cmd_id)
         except (CaptureError, BadName) as exc:
-            bus.reject(keys.capture_cmd, exc, reason="invalid-command")
-            ack("rejected", "", cmd_id, reason=str(exc))
+            self.bus.reject(self.keys.capture_cmd, exc, reason="invalid-command")
+            self.ack("rejected", "", cmd_id, reason=str(exc))
 
-    def on_state_msg(msg: Message) -> None:
-        f = msg.fields
+    def handle_state(self, msg: Message) -> None:
+        """Follow one sim stream (gaps counted and noted), segment its states."""
+        f, gaps, log = msg.fields, self.gaps, self.log
         verdict, gap = gaps.push(int(f["seq"]), str(f["instance"]), str(f.get("boot", "")), float(f["sim_time"]),
                                  time.monotonic())
         if verdict != ACCEPT or gap is not None:
             for name, n in gaps.counts.items():
                 if n:
-                    ctx.counters.set(name, n)
+                    self.ctx.counters.set(name, n)
         if gap is not None:
             log.event("gap", "warning", durable=True, **gap.to_dict(), sim=f["instance"], boot=f.get("boot"))
-            seg.note_gap(gap)
+            self.seg.note_gap(gap)
         if verdict == OTHER and gaps.counts["other_sim"] <= 1:
             log.event("other-sim", "warning", durable=True, sim=f["instance"], boot=f.get("boot"),
                       following=gaps.source, error="a second sim publishes in this session; its states are ignored")
         if verdict != ACCEPT:
             return
-        for segment in seg.push(messages.sample(msg)):
-            finish(segment)
+        for segment in self.seg.push(messages.sample(msg)):
+            self.finish(segment)
 
-    # one subscription for both, so a button press never overtakes states still queued (and replays
-    # of a recording, which send them faster than real time, give the same traces)
-    bus.subscribe_in_order(f"{keys.prefix}/*/*", {
-        keys.sim_state: ("state", on_state),
-        keys.capture_cmd: ("capture-command", lambda msg, key: inbox.put(("cmd", msg)))})
-    bus.serve(keys.capture_traces, lambda key, params: store.reply(params))
-    ctx.info.update({"traces": len(store), "dir": str(store.dir)})
-    log.info("store", traces=len(store), dir=str(store.dir))
-    ctx.ready()
-
-    def step(item: tuple[str, Message]) -> None:
+    def handle(self, item: tuple[str, Message]) -> None:
         kind, msg = item
         try:
             if kind == "state":
-                on_state_msg(msg)
+                self.handle_state(msg)
             else:
-                on_command(msg)
+                self.handle_command(msg)
         except Exception as exc:  # one message must never stop capture (a full disk included)
-            bus.error(kind, exc)
+            self.bus.error(kind, exc)
 
-    last_info = 0.0
-    while not ctx.stop.is_set():
-        try:
-            item = inbox.get(timeout=0.1)
-        except queue.Empty:
-            item = None
-        if item is not None:
-            step(item)
+    def drain(self) -> None:
+        """Handle what arrived before the stop."""
+        while True:
+            try:
+                self.handle(self.inbox.get_nowait())
+            except queue.Empty:
+                return
+
+    # --- status -----------------------------------------------------------------------------------
+    def update_info(self) -> None:
         now = time.monotonic()
-        if now - last_info > 0.5:
-            ctx.info.update({"traces": len(store), "recording": seg.recording, "tracking": seg.tracking,
-                             "auto": seg.auto, "feature": seg.feature, "last_seq": gaps.last_seq,
-                             "stream": {"sim": gaps.source, "boot": gaps.boot},
-                             "latency": latency.summary(), "ignored": seg.ignored})
-            last_info = now
-    while True:  # drain what arrived before the stop
-        try:
-            step(inbox.get_nowait())
-        except queue.Empty:
-            break
-    if seg.recording:
-        log.warning("recording-abandoned", samples=seg.recording_samples)
-    ctx.info.update({"traces": len(store), "last_seq": gaps.last_seq, "latency": latency.summary(),
-                     "config": asdict(cfg.capture)})
-    return 0
+        if now - self.last_info <= 0.5:
+            return
+        seg, gaps = self.seg, self.gaps
+        self.ctx.info.update({"traces": len(self.store), "recording": seg.recording, "tracking": seg.tracking,
+                              "auto": seg.auto, "feature": seg.feature, "last_seq": gaps.last_seq,
+                              "stream": {"sim": gaps.source, "boot": gaps.boot},
+                              "latency": self.latency.summary(), "ignored": seg.ignored})
+        self.last_info = now
+
+    # --- loop -------------------------------------------------------------------------------------
+    def run(self) -> int:
+        ctx, keys, store = self.ctx, self.keys, self.store
+        # one subscription for both, so a button press never overtakes states still queued (and replays
+        # of a recording, which send them faster than real time, give the same traces)
+        self.bus.subscribe_in_order(f"{keys.prefix}/*/*", {keys.sim_state: ("state", self.on_state),
+                                                             keys.capture_cmd: ("capture-command", self.on_command)})
+        self.bus.serve(keys.capture_traces, lambda key, params: store.reply(params))
+        ctx.info.update({"traces": len(store), "dir": str(store.dir)})
+        self.log.info("store", traces=len(store), dir=str(store.dir))
+        ctx.ready()
+        while not ctx.stop.is_set():
+            try:
+                self.handle(self.inbox.get(timeout=0.1))
+            except queue.Empty:
+                pass
+            self.update_info()
+        self.drain()
+        if self.seg.recording:
+            self.log.warning("recording-abandoned", samples=self.seg.recording_samples)
+        ctx.info.update({"traces": len(store), "last_seq": self.gaps.last_seq, "latency": self.latency.summary(),
+                         "config": asdict(self.cfg.capture)})
+        return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     return run_service("capture", argv, description="segment the state stream into durably stored feature traces",
-                       add_arguments=add_arguments, configure=configure, body=body)
+                       add_arguments=add_arguments, configure=configure,
+                       body=lambda ctx: CaptureService(ctx).run())
 
 
 if __name__ == "__main__":
