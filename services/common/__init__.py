@@ -2,24 +2,33 @@
 
 How to use it in a service (``services/<name>/__main__.py``)::
 
-    from . import keys, messages
-    from .service import ServiceContext, run_service
+    from ..common.options import add_options, from_args
+    from ..common.service import ServiceContext, run_service
 
-    def body(ctx: ServiceContext) -> int:
-        k = ctx.bus.keys                                    # keys.Keys(session): every key expression
-        pub = ctx.bus.publisher(k.feature_progress("laptop"), "training-progress")   # BLOCK, reliable
-        ctx.bus.subscribe(k.traces_pattern, "trace", lambda msg, key: inbox.put(msg))  # bad ones counted
-        ctx.bus.serve(k.status("x"), handler)               # queryable: handler(key, params) -> [bytes]
-        ctx.ready()                                         # liveliness token: others' wait_for returns
-        while ctx.sleep(0.1):                               # False once SIGINT/SIGTERM arrived
-            pub.put({"name": "laptop", "phase": "collecting"})
-            ctx.counters.inc("my.counter"); ctx.info["n"] = 3  # both appear in status messages
-            ctx.log.info("event-name", detail=1)            # JSON line: ts, service, session, event, ...
-            if ctx.viz: ctx.viz.log_event("...")            # Rerun (services.common.viz) unless --rerun off
-        return 0
+    @dataclass(frozen=True)
+    class MyConfig:
+        epochs: int = 100
+        '''Training epochs.'''                              # --epochs, its help and default
+
+    class MyService:                                        # one small method per concern
+        def __init__(self, ctx: ServiceContext):
+            self.ctx, k = ctx, ctx.bus.keys                 # keys.Keys(session): every key expression
+            self.pub = ctx.bus.publisher(k.feature_progress("laptop"), "training-progress")  # BLOCK
+            ctx.bus.subscribe(k.traces_pattern, "trace", self.on_trace)  # bad ones counted, not delivered
+            ctx.bus.serve(k.status("x"), handler)           # queryable: handler(key, params) -> [bytes]
+
+        def run(self) -> int:
+            self.ctx.ready()                                # liveliness token: others' wait_for returns
+            while self.ctx.sleep(0.1):                      # False once SIGINT/SIGTERM arrived
+                self.pub.put({"name": "laptop", "phase": "collecting"})
+                self.ctx.counters.inc("my.counter"); self.ctx.info["n"] = 3  # both in status messages
+                self.ctx.log.info("event-name", detail=1)   # JSON line: ts, service, session, event, ...
+                if self.ctx.viz: self.ctx.viz.log_event("...")  # Rerun unless --rerun off
+            return 0
 
     def main(argv=None) -> int:
-        return run_service("name", argv, description="...", add_arguments=..., configure=..., body=body)
+        return run_service("name", argv, description="...", add_arguments=lambda p: add_options(p, MyConfig),
+                           configure=lambda args: from_args(MyConfig, args), body=lambda ctx: MyService(ctx).run())
 
 * :mod:`codec` — ``encode(schema, fields, arrays) -> bytes`` / ``decode(payload, expect) -> Message``;
   header JSON (schema name + version) + little-endian array buffers; schemas in ``schemas/*.json``;
@@ -34,6 +43,10 @@ How to use it in a service (``services/<name>/__main__.py``)::
   ``Bus`` (``publisher``, ``put``, ``subscribe``, ``serve``, ``query``, ``announce``, ``wait_for``,
   ``alive``, ``close``), ``loopback_endpoint()`` for tests.
 * :mod:`log` — ``Logger(service, session).event(name, **fields)``; ``read_log(path)``.
+* :mod:`options` — ``add_options``/``from_args``: a config dataclass's fields as CLI options
+  (``--kebab-case``, typed, default and help stated once); errors name the flag (``ConfigError``).
+* :mod:`supervisor` — ``ServiceProcess``/``ServiceGroup`` (start, wait for, stop, kill service
+  processes: ``ferl up``, scenarios, tests), ``wait_up``, ``RouterProcess``, ``Collector``, ``wait_until``.
 * :mod:`service` — ``run_service``: common CLI options (``--session --mode --listen --connect
   --rerun save|connect|off --recordings --wait-for ...``), SIGINT/SIGTERM, status heartbeat on
   ``ferl/<session>/status/<service>`` (also queryable), ``config.json`` in the session folder,

@@ -2,16 +2,18 @@
 
 ``run_service(name, argv, description=..., add_arguments=..., configure=..., body=...)``:
 
-1. parses the common options (:func:`add_common_arguments`) plus the service's own; a bad value
-   exits with code 2 and ``<service>: error: <what is wrong>`` (``configure(args)`` may raise
-   ``ValueError`` to report one);
+1. parses the common options (:func:`add_common_arguments`) plus the service's own (generated
+   from its config dataclass, :mod:`.options`); a bad value exits with code 2 and
+   ``<service>: error: <option>: <what is wrong>`` (``configure(args)`` raises a
+   :class:`~ferl.errors.FerlError`, usually a :class:`ConfigError` naming the option, to report one);
 2. opens the log (stderr + ``<recordings>/<session>/logs/<service>.jsonl``), the bus and the
    session folder (``config.json`` with schema versions and each service's configuration);
 3. waits for ``--wait-for`` services (liveliness), opens Rerun through ``services.common.viz``
    unless ``--rerun off``, starts the status heartbeat (``ferl/<session>/status/<service>``,
    also a queryable);
-4. calls ``body(ctx)``, which declares its subscriptions, calls ``ctx.ready()`` (liveliness token)
-   and loops until ``ctx.stop`` is set by SIGINT/SIGTERM;
+4. calls ``body(ctx)`` (``lambda ctx: MyService(ctx).run()``: a class with one method per concern),
+   which declares its subscriptions, calls ``ctx.ready()`` (liveliness token) and loops until
+   ``ctx.stop`` is set by SIGINT/SIGTERM;
 5. publishes the final status, closes Rerun, the bus and the log; returns body's exit code.
 """
 

@@ -21,6 +21,7 @@ trains, its status ``info.busy`` says what and since when. Limits: :mod:`.learne
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import queue
 import sys
@@ -33,45 +34,23 @@ import zenoh
 from ferl.features.learned import BadModel, LearnedFeature
 from ..common.codec import Message
 from ..common.keys import BadName, check_name
+from ..common.options import add_options, from_args
 from ..common.messages import trace as trace_of
-from ..common.service import ConfigError, ServiceContext, run_service
+from ..common.service import ServiceContext, run_service
 from .learner import LearnerConfig, TraceBook, TrainingCancelled, train
 
 SERVICE = "feature-learner"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    d = LearnerConfig()
-    p.add_argument("--feature", action="append", default=[], metavar="NAME",
-                   help="feature to learn (repeatable; default: every feature whose traces arrive)")
-    p.add_argument("--n-traces", type=int, default=d.n_traces,
-                   help="train automatically after this many new traces of a feature (0: only when asked)")
-    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs (paper: 100)")
-    p.add_argument("--space", default=d.space, help="input subspace (36d, 27d, 9d, 6d-laptop, ...) or auto (App. B.3)")
-    p.add_argument("--hidden", default=",".join(map(str, d.hidden)), help="hidden layer sizes, e.g. 64,64")
-    p.add_argument("--seed", type=int, default=d.seed, help="training seed")
-    p.add_argument("--field-points", type=int, default=d.field_points,
-                   help="reachable EE positions of the feature field logged to Rerun (0: none)")
-    p.add_argument("--test-states", type=int, default=d.test_states,
-                   help="states of the paper's test set for MSE_norm (0: no evaluation)")
-    p.add_argument("--catch-up-timeout", type=float, default=d.catch_up_timeout,
-                   help="seconds a query for capture's stored traces waits")
+    add_options(p, LearnerConfig)
 
 
 def configure(args: argparse.Namespace) -> LearnerConfig:
-    try:
-        features = tuple(check_name("--feature", f) for f in args.feature)
-        hidden = tuple(int(h) for h in str(args.hidden).split(",") if h.strip())
-    except BadName as exc:
-        raise ConfigError(str(exc)) from None
-    except ValueError:
-        raise ConfigError(f"expected comma-separated integers, got {args.hidden!r}", field="--hidden") from None
-    return LearnerConfig(features=features, n_traces=args.n_traces, epochs=args.epochs, space=args.space,
-                         hidden=hidden, seed=args.seed, field_points=args.field_points, test_states=args.test_states,
-                         catch_up_timeout=args.catch_up_timeout)
+    return from_args(LearnerConfig, args)
 
 
-class Learner:
+class FeatureLearnerService:
     """The service's state and handlers (all run on the main thread, fed by a queue)."""
 
     def __init__(self, ctx: ServiceContext):
@@ -184,8 +163,6 @@ class Learner:
             self.progress(feature, "collecting", message="reset")
         elif action == "configure":
             try:
-                import dataclasses
-
                 opts = dict(f.get("options", {}))
                 if "n_traces" in f:
                     opts["n_traces"] = f["n_traces"]
@@ -325,13 +302,10 @@ class Learner:
         return 0
 
 
-def body(ctx: ServiceContext) -> int:
-    return Learner(ctx).run()
-
-
 def main(argv: list[str] | None = None) -> int:
     return run_service(SERVICE, argv, description="learn features from captured feature traces (Alg. 1)",
-                       add_arguments=add_arguments, configure=configure, body=body)
+                       add_arguments=add_arguments, configure=configure,
+                       body=lambda ctx: FeatureLearnerService(ctx).run())
 
 
 if __name__ == "__main__":

@@ -25,9 +25,12 @@ from typing import Callable
 import numpy as np
 
 from ferl.features.learned import MAX_LAYER_SIZE, MAX_LAYERS
+from ferl.features.spaces import space_names
 from ferl.features.traces import FeatureTrace
 from ferl.state import EE_POSITION, make_states
 from ferl.world.scene import Scene
+from ..common.keys import check_name
+from ..common.options import ConfigError, option
 
 
 MAX_TRACES = 500
@@ -46,44 +49,54 @@ class TrainingCancelled(Exception):
 
 @dataclass(frozen=True)
 class LearnerConfig:
-    """Options of the feature-learner service."""
+    """Options of the feature-learner service (each field is a ``ferl serve feature-learner`` option
+    unless noted); a bad value raises :class:`ConfigError` naming the field."""
 
-    features: tuple[str, ...] = ()
+    features: tuple[str, ...] = field(default=(), metadata=option(
+        "feature to learn (repeatable; default: every feature whose traces arrive)", flag="--feature",
+        metavar="NAME", repeat=True))
     """Features to learn; empty: every feature whose traces arrive."""
     n_traces: int = 10
     """Train automatically each time this many new traces of a feature have arrived (0: only when asked)."""
     epochs: int = 100
+    """Training epochs (paper: 100)."""
     space: str = "36d"
-    """Input space (``ferl.features.spaces.space_names()``) or ``auto`` (the heuristic of App. B.3)."""
+    """Input space (36d, 27d, 9d, 6d-laptop, ... ``ferl.features.spaces.space_names()``) or ``auto``
+    (the heuristic of App. B.3)."""
     hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes, e.g. 64,64."""
     seed: int = 0
+    """Training seed."""
     field_points: int = 10_000
     """Reachable EE positions of the feature field logged to Rerun (0: no field)."""
-    field_seed: int = 1
+    field_seed: int = field(default=1, metadata=option(cli=False))
+    """Seed of the feature field's EE positions."""
     test_states: int = 10_000
     """States of the paper's test set for MSE_norm (0: no evaluation)."""
     catch_up_timeout: float = 5.0
     """How long a catch-up query to capture's stored traces waits for replies (s)."""
 
     def __post_init__(self) -> None:
-        from ferl.features.spaces import space_names
-
+        for name in self.features:
+            check_name("features", name)
         spaces = space_names() + ("auto",)
         if not isinstance(self.n_traces, int) or self.n_traces < 0:
-            raise ValueError(f"--n-traces: expected an integer >= 0, got {self.n_traces!r}")
+            raise ConfigError(f"expected an integer >= 0, got {self.n_traces!r}", field="n_traces")
         if not isinstance(self.epochs, int) or not 1 <= self.epochs <= MAX_EPOCHS:
-            raise ValueError(f"--epochs: expected an integer in 1-{MAX_EPOCHS}, got {self.epochs!r}")
+            raise ConfigError(f"expected an integer in 1-{MAX_EPOCHS}, got {self.epochs!r}", field="epochs")
         if self.space not in spaces:
-            raise ValueError(f"--space: expected one of {spaces}, got {self.space!r}")
+            raise ConfigError(f"expected one of {spaces}, got {self.space!r}", field="space")
         if not self.hidden or len(self.hidden) > MAX_LAYERS or \
                 any((not isinstance(h, int)) or not 1 <= h <= MAX_LAYER_SIZE for h in self.hidden):
-            raise ValueError(f"--hidden: expected 1-{MAX_LAYERS} layer sizes in 1-{MAX_LAYER_SIZE}, got {self.hidden!r}")
+            raise ConfigError(f"expected 1-{MAX_LAYERS} layer sizes in 1-{MAX_LAYER_SIZE}, got {self.hidden!r}",
+                              field="hidden")
         for name in ("field_points", "test_states", "seed", "field_seed"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
-                raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 0, got {v!r}")
+                raise ConfigError(f"expected an integer >= 0, got {v!r}", field=name)
         if not self.catch_up_timeout > 0:
-            raise ValueError(f"--catch-up-timeout: expected a positive number of seconds, got {self.catch_up_timeout!r}")
+            raise ConfigError(f"expected a positive number of seconds, got {self.catch_up_timeout!r}",
+                              field="catch_up_timeout")
 
 
 @dataclass
