@@ -2,16 +2,18 @@
 
 ``run_service(name, argv, description=..., add_arguments=..., configure=..., body=...)``:
 
-1. parses the common options (:func:`add_common_arguments`) plus the service's own; a bad value
-   exits with code 2 and ``<service>: error: <what is wrong>`` (``configure(args)`` may raise
-   ``ValueError`` to report one);
+1. parses the common options (:func:`add_common_arguments`) plus the service's own (generated
+   from its config dataclass, :mod:`.options`); a bad value exits with code 2 and
+   ``<service>: error: <option>: <what is wrong>`` (``configure(args)`` raises a
+   :class:`~ferl.errors.FerlError`, usually a :class:`ConfigError` naming the option, to report one);
 2. opens the log (stderr + ``<recordings>/<session>/logs/<service>.jsonl``), the bus and the
    session folder (``config.json`` with schema versions and each service's configuration);
 3. waits for ``--wait-for`` services (liveliness), opens Rerun through ``services.common.viz``
    unless ``--rerun off``, starts the status heartbeat (``ferl/<session>/status/<service>``,
    also a queryable);
-4. calls ``body(ctx)``, which declares its subscriptions, calls ``ctx.ready()`` (liveliness token)
-   and loops until ``ctx.stop`` is set by SIGINT/SIGTERM;
+4. calls ``body(ctx)`` (``lambda ctx: MyService(ctx).run()``: a class with one method per concern),
+   which declares its subscriptions, calls ``ctx.ready()`` (liveliness token) and loops until
+   ``ctx.stop`` is set by SIGINT/SIGTERM;
 5. publishes the final status, closes Rerun, the bus and the log; returns body's exit code.
 """
 
@@ -32,20 +34,18 @@ from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from ferl.errors import FerlError
 from ferl.fileio import write_atomic
 
 from . import codec
 from .bus import Bus, BusConfig, BusError, Counters, file_mode, host_name
 from .keys import BadName, check_name
 from .log import LEVELS, Logger
+from .options import ConfigError
 
 RERUN_MODES = ("save", "connect", "off")
 EXIT_CONFIG = 2
 EXIT_FAILURE = 1
-
-
-class ConfigError(ValueError):
-    """A service option is invalid; the message names the option."""
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,7 @@ def options_from_args(service: str, args: argparse.Namespace) -> ServiceOptions:
         for s in args.wait_for:
             check_name("--wait-for", s)
     except BadName as exc:
-        raise ConfigError(str(exc)) from None
+        raise ConfigError(exc.problem, field=exc.field) from None
     try:
         mode = args.mode or (file_mode(Path(args.zenoh_config)) if args.zenoh_config else "peer")
         bus = BusConfig(mode=mode, listen=tuple(args.listen), connect=tuple(args.connect),
@@ -113,11 +113,11 @@ def options_from_args(service: str, args: argparse.Namespace) -> ServiceOptions:
     except BusError as exc:
         raise ConfigError(str(exc)) from None
     if not args.status_period > 0:
-        raise ConfigError(f"--status-period: expected a positive number of seconds, got {args.status_period}")
+        raise ConfigError(f"expected a positive number of seconds, got {args.status_period}", field="--status-period")
     if not args.wait_timeout > 0:
-        raise ConfigError(f"--wait-timeout: expected a positive number of seconds, got {args.wait_timeout}")
+        raise ConfigError(f"expected a positive number of seconds, got {args.wait_timeout}", field="--wait-timeout")
     if args.rerun_url is not None and args.rerun != "connect":
-        raise ConfigError("--rerun-url: only used with --rerun connect")
+        raise ConfigError("only used with --rerun connect", field="--rerun-url")
     return ServiceOptions(service=service, session=args.session, bus=bus, rerun=args.rerun, rerun_url=args.rerun_url,
                           recordings=Path(args.recordings), instance=instance, status_period=args.status_period,
                           wait_for=tuple(args.wait_for), wait_timeout=args.wait_timeout, log_level=args.log_level)
@@ -239,7 +239,7 @@ def run_service(service: str, argv: list[str] | None, *, description: str,
     try:
         options = options_from_args(service, args)
         config = configure(args) if configure is not None else None
-    except (ValueError, KeyError, FileNotFoundError) as exc:
+    except (FerlError, ValueError, KeyError, FileNotFoundError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"{prog}: error: {msg}", file=sys.stderr)
         return EXIT_CONFIG
@@ -296,7 +296,7 @@ def run_service(service: str, argv: list[str] | None, *, description: str,
         for other in options.wait_for:
             log.info("waiting-for", target=other, timeout=options.wait_timeout)
             if not bus.wait_for(other, options.wait_timeout) and not stop.is_set():
-                raise ConfigError(f"--wait-for: service {other!r} did not appear within {options.wait_timeout} s")
+                raise ConfigError(f"service {other!r} did not appear within {options.wait_timeout} s", field="--wait-for")
         viz = _open_viz(options, log)
         ctx.viz = viz
 
