@@ -4,7 +4,8 @@ Collects the traces of each feature (``--feature``, repeatable; none: every feat
 ``ferl/<session>/capture/trace/*`` and acknowledges each on ``.../feature/<name>/ack``. Whenever
 capture becomes alive (also when it was there first) the learner queries capture's stored traces
 (``.../capture/traces?feature=NAME``), so a learner that starts late catches up; traces are
-deduplicated by id. It trains when asked (``.../feature/<name>/cmd`` with ``action: train``) or
+deduplicated by id. It trains when asked (``.../feature/<name>/cmd`` with ``action: train``; when the
+command names ``trace_ids``, once all of them are in, fetching them from capture if needed) or
 automatically when ``--n-traces`` new traces of a feature have arrived, stores the model at
 ``<recordings>/<session>/features/<name>.safetensors`` (durably) and only then publishes it on
 ``.../feature/<name>/model``; each epoch's loss goes to ``.../feature/<name>/progress`` and to
@@ -61,6 +62,9 @@ class FeatureLearnerService:
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.features_dir = ctx.session_dir / "features"
         self._pubs: dict[tuple[str, str], Any] = {}
+        self.waiting: dict[str, set[str]] = {}
+        """feature -> ids of the traces a train command named that have not arrived yet: zenoh runs each
+        subscription on its own thread, so a command can overtake the last trace it is about."""
         self.recover()
 
     def recover(self) -> None:
@@ -157,9 +161,17 @@ class FeatureLearnerService:
             self.bus.reject(self.keys.feature_cmd(feature), ValueError(f"not learning {feature!r}"), reason="invalid-command")
             return
         if action == "train":
-            self.train(feature)
+            missing = set(f.get("trace_ids", [])) - set(self.book.book(feature).traces)
+            if missing:  # wait for them; fetch what capture already stored
+                self.waiting[feature] = missing
+                self.log.info("train-waits", feature=feature, missing=sorted(missing)[:20], n=len(missing))
+                self.catch_up()
+                self.train_when_complete()
+            else:
+                self.train(feature)
         elif action == "reset":
             self.book.reset(feature)
+            self.waiting.pop(feature, None)
             self.progress(feature, "collecting", message="reset")
         elif action == "configure":
             try:
@@ -177,6 +189,14 @@ class FeatureLearnerService:
                 self.progress(feature, "failed", message=f"configure: {exc}")
 
     # --- training --------------------------------------------------------------------------------
+    def train_when_complete(self) -> None:
+        """Run the trainings whose named traces have all arrived."""
+        for feature, missing in list(self.waiting.items()):
+            missing -= set(self.book.book(feature).traces)
+            if not missing:
+                del self.waiting[feature]
+                self.train(feature)
+
     def train(self, feature: str) -> None:
         b = self.book.book(feature)
         if not b.traces:
@@ -293,6 +313,7 @@ class FeatureLearnerService:
                         self.handle(self.inbox.get_nowait())
                     except queue.Empty:
                         break
+                self.train_when_complete()
                 for feature in self.book.due():
                     self.train(feature)
                 self.update_info()

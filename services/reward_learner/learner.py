@@ -437,7 +437,8 @@ class RewardLearner:
         self.set_phase("querying", f"query {q.id}: {len(ids)} of {self.cfg.n_traces} {feature} traces")
         if self.cfg.train_on_query and len(ids) >= self.cfg.n_traces and feature not in q.train_asked:
             q.train_asked.add(feature)
-            self.bus.put(self.keys.feature_cmd(feature), "feature-command", {"action": "train", "id": q.id})
+            self.bus.put(self.keys.feature_cmd(feature), "feature-command",
+                         {"action": "train", "id": q.id, "trace_ids": list(ids)})
             self.log.info("train-asked", query=q.id, feature=feature, traces=len(ids))
             V.log_query(self.viz, f"query {q.id}: {len(ids)} {feature} traces in; asked the feature learner to train",
                         sim_time=self.sim_time, level="INFO")

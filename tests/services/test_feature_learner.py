@@ -152,6 +152,21 @@ def test_trains_when_asked_and_keeps_running_after_bad_messages(hub):
     assert learner.wait(30) == 0
 
 
+def test_a_train_command_that_overtakes_its_last_trace_waits_for_it(hub):
+    """zenoh delivers each key on its own thread: the command naming its traces may arrive first."""
+    models = hub.collect(hub.keys.feature_model("laptop"), "learned-feature")
+    learner = hub.start("feature-learner", "--feature", "laptop", "--n-traces", "0", "--epochs", "3",
+                        "--rerun", "off", "--field-points", "0", "--test-states", "0")
+    first, second = ordered_traces("laptop", 2, seed=4)
+    ids = hub.announce(first), "0002-laptop"
+    assert wait_until(lambda: hub.status()["info"]["features"]["laptop"]["traces"] == 1, 20)
+    hub.bus.put(hub.keys.feature_cmd("laptop"), "feature-command", {"action": "train", "id": 3, "trace_ids": list(ids)})
+    assert not models.wait(1, 2)  # not yet: the second trace is missing
+    hub.announce(second)
+    assert models.wait(1, 60), learner.stderr()
+    assert models.messages[0].fields["n_traces"] == 2 and hub.status()["counters"]["trainings"] == 1
+
+
 @pytest.mark.slow
 def test_a_late_learner_catches_up_with_the_traces_capture_stored(hub):
     traces = ordered_traces("table", 2, seed=3)
