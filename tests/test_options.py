@@ -84,3 +84,22 @@ def test_a_library_config_with_a_prefix_and_a_subset():
     with pytest.raises(ConfigError) as info:
         from_args(CaptureConfig, args, prefix="cap-", only=only)
     assert info.value.field == "--cap-move-speed"
+
+
+def test_items_parsed_by_a_hook_and_defaults_from_a_nested_config():
+    from ferl.planning import PlannerConfig
+
+    @dataclass(frozen=True)
+    class Outer:
+        pairs: tuple[tuple[str, str], ...] = field(default=(("a", "b"),), metadata=option(
+            "NAME=VALUE (repeatable)", flag="--pair", repeat=True, parse=lambda t: tuple(t.split("=", 1))))
+
+    _, args = parse(Outer, [])
+    assert from_args(Outer, args) == Outer()  # a repeated option never given: the field's default
+    _, args = parse(Outer, ["--pair", "x=1", "--pair", "y=2"])
+    assert from_args(Outer, args).pairs == (("x", "1"), ("y", "2"))
+    nested = PlannerConfig(table_margin=0.15)
+    p, args = parse(PlannerConfig, [], only=("table_margin",), defaults=nested)
+    assert "(default: 0.15)" in p.format_help()
+    assert from_args(PlannerConfig, args, only=("table_margin",), defaults=nested, seed=3) == PlannerConfig(
+        table_margin=0.15, seed=3)

@@ -130,7 +130,7 @@ class PlannerConfig:
 
     def __post_init__(self) -> None:
         def bad(name: str, msg: str) -> PlannerInputError:
-            return PlannerInputError(f"PlannerConfig.{name}: {msg}, got {getattr(self, name)!r}")
+            return PlannerInputError(f"{msg}, got {getattr(self, name)!r}", field=f"PlannerConfig.{name}")
 
         for name in _INTEGERS:
             v = getattr(self, name)

@@ -99,13 +99,15 @@ class OnlineConfig:
 
     def __post_init__(self) -> None:
         if not isinstance(self.n, (int, np.integer)) or self.n < 1:
-            raise InvalidCorrection(f"OnlineConfig.n: expected a positive integer, got {self.n!r}")
+            raise InvalidCorrection(f"expected a positive integer, got {self.n!r}", field="OnlineConfig.n")
         for name in ("mu", "alpha", "epsilon", "penalty"):
             v = getattr(self, name)
             if not isinstance(v, (int, float, np.floating)) or not np.isfinite(v) or v < 0 or (name in ("mu", "penalty") and v == 0):
-                raise InvalidCorrection(f"OnlineConfig.{name}: expected a finite {'positive' if name in ('mu', 'penalty') else 'non-negative'} number, got {v!r}")
+                raise InvalidCorrection(f"expected a finite {'positive' if name in ('mu', 'penalty') else 'non-negative'} "
+                                        f"number, got {v!r}", field=f"OnlineConfig.{name}")
         if not isinstance(self.solver_iters, (int, np.integer)) or self.solver_iters < 1:
-            raise InvalidCorrection(f"OnlineConfig.solver_iters: expected a positive integer, got {self.solver_iters!r}")
+            raise InvalidCorrection(f"expected a positive integer, got {self.solver_iters!r}",
+                                    field="OnlineConfig.solver_iters")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -28,7 +28,7 @@ import types
 import typing
 from dataclasses import dataclass
 from functools import cache
-from typing import Any, Iterable, Literal, Mapping, get_args, get_origin
+from typing import Any, Callable, Iterable, Literal, Mapping, get_args, get_origin
 
 from ferl.errors import FerlError
 
@@ -42,11 +42,14 @@ class ConfigError(FerlError, ValueError):
 
 
 def option(help: str | None = None, *, flag: str | None = None, metavar: str | None = None,
-           choices: Iterable[Any] | None = None, repeat: bool = False, cli: bool = True) -> dict[str, Any]:
+           choices: Iterable[Any] | None = None, repeat: bool = False, parse: Callable[[str], Any] | None = None,
+           cli: bool = True) -> dict[str, Any]:
     """Field metadata: ``field(default=..., metadata=option(...))``. ``flag`` replaces the generated
-    flag (a bool that defaults to True needs one, e.g. ``--fast``); ``cli=False``: not an option."""
+    flag (a bool that defaults to True needs one, e.g. ``--fast``); ``repeat``: a tuple given once
+    per item (none given: the field's default); ``parse`` turns the text of one value (of a tuple:
+    one item) into the field's; ``cli=False``: not an option."""
     settings = {"help": help, "flag": flag, "metavar": metavar, "choices": None if choices is None else tuple(choices),
-                "repeat": repeat, "cli": cli}
+                "repeat": repeat, "parse": parse, "cli": cli}
     return {KEY: {k: v for k, v in settings.items() if v is not None}}
 
 
@@ -89,8 +92,9 @@ def _strip_optional(kind: Any) -> Any:
 
 
 def options_of(cls: type, *, prefix: str = "", only: Iterable[str] | None = None,
-               meta: Mapping[str, Mapping[str, Any]] | None = None) -> list[Option]:
-    """The options of ``cls``'s fields (those in ``only``, when given), in field order."""
+               meta: Mapping[str, Mapping[str, Any]] | None = None, defaults: Any = None) -> list[Option]:
+    """The options of ``cls``'s fields (those in ``only``, when given), in field order; their defaults
+    are the fields' or, given ``defaults`` (an instance, e.g. a nested config's default), its values."""
     hints = typing.get_type_hints(cls)
     wanted = None if only is None else set(only)
     out = []
@@ -98,16 +102,17 @@ def options_of(cls: type, *, prefix: str = "", only: Iterable[str] | None = None
         settings = {**f.metadata.get(KEY, {}), **(meta or {}).get(f.name, {}).get(KEY, {})}
         if not settings.get("cli", True) or (wanted is not None and f.name not in wanted):
             continue
-        if f.default is not dataclasses.MISSING:
+        if defaults is not None:
+            default = getattr(defaults, f.name)
+        elif f.default is not dataclasses.MISSING:
             default = f.default
         elif f.default_factory is not dataclasses.MISSING:
             default = f.default_factory()
         else:
             default = None
-        kebab = f.name.replace("_", "-")
-        out.append(Option(name=f.name, flag=settings.get("flag") or f"--{prefix}{kebab}",
-                          dest=f"{prefix}{kebab}".replace("-", "_"), kind=_strip_optional(hints[f.name]),
-                          default=default, settings=settings))
+        flag = settings.get("flag") or f"--{prefix}{f.name}".replace("_", "-")
+        out.append(Option(name=f.name, flag=flag, dest=flag.lstrip("-").replace("-", "_"),
+                          kind=_strip_optional(hints[f.name]), default=default, settings=settings))
     return out
 
 
@@ -120,10 +125,11 @@ def _shown(value: Any) -> str:
 
 
 def add_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls: type, *, prefix: str = "",
-                only: Iterable[str] | None = None, meta: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+                only: Iterable[str] | None = None, meta: Mapping[str, Mapping[str, Any]] | None = None,
+                defaults: Any = None) -> None:
     """Add one option per field of ``cls`` to ``parser`` (see the module docstring)."""
     docs = field_docs(cls)
-    for o in options_of(cls, prefix=prefix, only=only, meta=meta):
+    for o in options_of(cls, prefix=prefix, only=only, meta=meta, defaults=defaults):
         s = o.settings
         text = (s.get("help") or docs.get(o.name, "")).replace("%", "%%")  # argparse formats help with %
         kw: dict[str, Any] = {"dest": o.dest}
@@ -137,7 +143,7 @@ def add_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls: 
         if get_origin(o.kind) is Literal or s.get("choices"):
             kw["choices"] = tuple(s.get("choices") or get_args(o.kind))
         if get_origin(o.kind) is tuple and s.get("repeat"):
-            kw.update(action="append", default=[])
+            kw.update(action="append", default=None)
             parser.add_argument(o.flag, help=text, **kw)
             continue
         kw["default"] = o.default  # kept as is; what is typed is converted by from_args
@@ -152,13 +158,17 @@ def _convert(o: Option, raw: Any) -> Any:
     if raw is None or o.kind is bool or not isinstance(raw, (str, list)):
         return raw
     if get_origin(o.kind) is tuple:
-        item = get_args(o.kind)[0]
+        item = o.settings.get("parse") or get_args(o.kind)[0]
         parts = raw if isinstance(raw, list) else [p for p in raw.split(",") if p.strip()]
         try:
             return tuple(item(p) for p in parts)
+        except FerlError:  # a parse that names what is wrong
+            raise
         except ValueError:
             raise ConfigError(f"expected comma-separated {_NAMES.get(item, item.__name__)}s, got {raw!r}",
                               field=o.flag) from None
+    if o.settings.get("parse"):
+        return o.settings["parse"](raw)
     kind = get_args(o.kind)[0].__class__ if get_origin(o.kind) is Literal else o.kind
     if kind in (int, float):
         try:
@@ -170,12 +180,16 @@ def _convert(o: Option, raw: Any) -> Any:
 
 
 def from_args(cls: type, args: argparse.Namespace, *, prefix: str = "", only: Iterable[str] | None = None,
-              meta: Mapping[str, Mapping[str, Any]] | None = None, **values: Any) -> Any:
+              meta: Mapping[str, Mapping[str, Any]] | None = None, defaults: Any = None, **values: Any) -> Any:
     """``cls(...)`` from the parsed options (``values`` set other fields or override). A
     :class:`FerlError` whose ``field`` is one of these fields (``name`` or ``Owner.name``) is raised
     again as a :class:`ConfigError` naming the option's flag."""
-    opts = options_of(cls, prefix=prefix, only=only, meta=meta)
-    kw = {o.name: _convert(o, getattr(args, o.dest)) for o in opts}
+    opts = options_of(cls, prefix=prefix, only=only, meta=meta, defaults=defaults)
+    kw = {}
+    for o in opts:
+        raw = getattr(args, o.dest)
+        if raw is not None or not o.settings.get("repeat"):  # a repeated option never given: the default
+            kw[o.name] = _convert(o, raw)
     try:
         return cls(**{**kw, **values})
     except FerlError as exc:

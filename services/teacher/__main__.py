@@ -11,59 +11,72 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass, field
 
-from ..common.keys import BadName, check_name
-from ..common.service import ConfigError, ServiceContext, run_service
+from ..common.keys import check_name
+from ..common.options import ConfigError, add_options, from_args, option
+from ..common.service import ServiceContext, run_service
 from ..common.supervisor import Collector
 
 
+@dataclass(frozen=True)
+class TeacherServiceConfig:
+    """Options of the teacher service (each field is a ``ferl serve teacher`` option)."""
+
+    features: tuple[str, ...] = field(default=("laptop", "table"), metadata=option(
+        "feature to teach (repeatable; default: laptop and table)", flag="--feature", metavar="NAME", repeat=True))
+    traces: int = 10
+    """Traces per feature."""
+    seed: int = 0
+    """Seed of the expert's motions."""
+    pace: float = 1.5
+    """Speed of the person relative to the simulated expert."""
+    train: bool = False
+    """Ask the feature learner to train each feature afterwards."""
+    train_timeout: float = 300.0
+    """Seconds to wait for each learned feature."""
+
+    def __post_init__(self) -> None:
+        for name in self.features:
+            check_name("features", name)
+        if self.traces < 1:
+            raise ConfigError(f"expected a positive integer, got {self.traces}", field="traces")
+        if not self.pace > 0:
+            raise ConfigError(f"expected a positive number, got {self.pace}", field="pace")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--feature", action="append", default=[], metavar="NAME",
-                   help="feature to teach (repeatable; default: laptop and table)")
-    p.add_argument("--traces", type=int, default=10, help="traces per feature")
-    p.add_argument("--seed", type=int, default=0, help="seed of the expert's motions")
-    p.add_argument("--pace", type=float, default=1.5, help="speed of the person relative to the simulated expert")
-    p.add_argument("--train", action="store_true", help="ask the feature learner to train each feature afterwards")
-    p.add_argument("--train-timeout", type=float, default=300.0, help="seconds to wait for each learned feature")
+    add_options(p, TeacherServiceConfig)
 
 
-def configure(args: argparse.Namespace) -> dict:
-    try:
-        features = tuple(check_name("--feature", f) for f in args.feature) or ("laptop", "table")
-    except BadName as exc:
-        raise ConfigError(str(exc)) from None
-    if args.traces < 1:
-        raise ConfigError(f"expected a positive integer, got {args.traces}", field="--traces")
-    if not args.pace > 0:
-        raise ConfigError(f"expected a positive number, got {args.pace}", field="--pace")
-    return {"features": features, "traces": args.traces, "seed": args.seed, "pace": args.pace, "train": args.train,
-            "train_timeout": args.train_timeout}
+def configure(args: argparse.Namespace) -> TeacherServiceConfig:
+    return from_args(TeacherServiceConfig, args)
 
 
 def body(ctx: ServiceContext) -> int:
     from .teleop import Teacher, TeachingError, TeleopConfig
 
-    cfg = ctx.config
+    cfg: TeacherServiceConfig = ctx.config
     bus = ctx.bus
-    teacher = Teacher(bus, TeleopConfig(pace=cfg["pace"]), log=ctx.log, viz=ctx.viz, stop=ctx.stop)
-    models = {f: Collector() for f in cfg["features"]}
-    for f in cfg["features"]:
+    teacher = Teacher(bus, TeleopConfig(pace=cfg.pace), log=ctx.log, viz=ctx.viz, stop=ctx.stop)
+    models = {f: Collector() for f in cfg.features}
+    for f in cfg.features:
         bus.subscribe(bus.keys.feature_model(f), "learned-feature", models[f])
     ctx.ready()
     try:
-        queued = {f: teacher.motions(f, cfg["traces"], cfg["seed"]) for f in cfg["features"]}
-        for f in cfg["features"]:
+        queued = {f: teacher.motions(f, cfg.traces, cfg.seed) for f in cfg.features}
+        for f in cfg.features:
             if ctx.stop.is_set():
                 return 0
             ctx.info["teaching"] = f
-            taught = teacher.teach(f, cfg["traces"], cfg["seed"], motions=queued[f])
+            taught = teacher.teach(f, cfg.traces, cfg.seed, motions=queued[f])
             ctx.info.setdefault("taught", {})[f] = [t.trace_id for t in taught]
-        if cfg["train"]:
-            for f in cfg["features"]:
+        if cfg.train:
+            for f in cfg.features:
                 bus.put(bus.keys.feature_cmd(f), "feature-command", {"action": "train"})
-            for f in cfg["features"]:
-                if not models[f].wait(1, cfg["train_timeout"]):
-                    ctx.log.error("no-model", feature=f, timeout=cfg["train_timeout"])
+            for f in cfg.features:
+                if not models[f].wait(1, cfg.train_timeout):
+                    ctx.log.error("no-model", feature=f, timeout=cfg.train_timeout)
                     return 1
                 m = models[f].messages[-1].fields
                 ctx.log.info("learned", feature=f, version=m["version"], n_traces=m["n_traces"],
