@@ -19,6 +19,7 @@ file that cannot be served is moved to ``<session>/quarantine/traces/`` (counted
 
 from __future__ import annotations
 
+import argparse
 import os
 import queue
 import re
@@ -65,12 +66,12 @@ class CaptureServiceConfig:
             check_name("feature", self.feature)
 
 
-def add_arguments(p) -> None:
+def add_arguments(p: argparse.ArgumentParser) -> None:
     add_options(p, CaptureServiceConfig)
     add_options(p, CaptureConfig, only=CAPTURE_OPTIONS, meta=CAPTURE_OPTIONS)
 
 
-def configure(args) -> CaptureServiceConfig:
+def configure(args: argparse.Namespace) -> CaptureServiceConfig:
     cap = from_args(CaptureConfig, args, only=CAPTURE_OPTIONS, meta=CAPTURE_OPTIONS)
     if not 2 <= cap.n_states <= messages.MAX_TRACE_STATES:
         raise ConfigError(f"expected 2-{messages.MAX_TRACE_STATES}, got {cap.n_states}", field="--n-states")

@@ -71,7 +71,7 @@ def host_name() -> str:
 
 def _check_endpoint(what: str, ep: str) -> str:
     if not isinstance(ep, str) or "/" not in ep or ep.split("/", 1)[0] not in _PROTOCOLS or not ep.split("/", 1)[1]:
-        raise BusError(f"{what}: expected an endpoint like tcp/127.0.0.1:7447, got {ep!r}")
+        raise BusError(f"expected an endpoint like tcp/127.0.0.1:7447, got {ep!r}", field=what)
     return ep
 
 
@@ -79,8 +79,9 @@ def _check_endpoint(what: str, ep: str) -> str:
 class BusConfig:
     """How a service joins the zenoh network."""
 
-    mode: str = "peer"
-    """``peer`` (embedded network, no router) or ``client`` (through a router)."""
+    mode: str | None = None
+    """``peer`` (embedded network, no router) or ``client`` (through a router); None: the
+    ``config_file``'s mode, else peer."""
     listen: tuple[str, ...] = ()
     """Endpoints to listen on (peer mode). A peer with neither listen nor connect listens on DEFAULT_ENDPOINT."""
     connect: tuple[str, ...] = ()
@@ -94,8 +95,10 @@ class BusConfig:
     the keys they set (mode, listen/connect endpoints when given, multicast scouting)."""
 
     def __post_init__(self) -> None:
+        if self.mode is None:
+            object.__setattr__(self, "mode", file_mode(Path(self.config_file)) if self.config_file else "peer")
         if self.mode not in MODES:
-            raise BusError(f"mode: expected one of {MODES}, got {self.mode!r}")
+            raise BusError(f"expected one of {MODES}, got {self.mode!r}", field="mode")
         object.__setattr__(self, "listen", tuple(_check_endpoint("listen", e) for e in self.listen))
         object.__setattr__(self, "connect", tuple(_check_endpoint("connect", e) for e in self.connect))
         file_connect: list[str] = []
@@ -107,7 +110,8 @@ class BusConfig:
         if self.mode == "client" and self.listen:
             raise BusError("mode client: a client cannot --listen; use --mode peer or drop --listen")
         if not self.connect_timeout > 0:
-            raise BusError(f"connect_timeout: expected a positive number of seconds, got {self.connect_timeout!r}")
+            raise BusError(f"expected a positive number of seconds, got {self.connect_timeout!r}",
+                           field="connect_timeout")
 
     def zenoh_config(self) -> zenoh.Config:
         c = _read_config_file(self.config_file) if self.config_file is not None else zenoh.Config()
@@ -131,7 +135,7 @@ def _read_config_file(path: Path) -> zenoh.Config:
     try:
         return zenoh.Config.from_file(str(path))
     except Exception as exc:  # zenoh.ZError, or a json5 error
-        raise BusError(f"--zenoh-config: cannot read {path}: {exc}") from None
+        raise BusError(f"cannot read {path}: {exc}", field="--zenoh-config") from None
 
 
 def file_mode(path: Path) -> str:

@@ -32,95 +32,89 @@ import time
 import traceback
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 from ferl.errors import FerlError
 from ferl.fileio import write_atomic
 
 from . import codec
-from .bus import Bus, BusConfig, BusError, Counters, file_mode, host_name
-from .keys import BadName, check_name
+from .bus import MODES, Bus, BusConfig, BusError, Counters, host_name
+from .keys import check_name
 from .log import LEVELS, Logger
-from .options import ConfigError
+from .options import ConfigError, add_options, from_args, option
 
-RERUN_MODES = ("save", "connect", "off")
 EXIT_CONFIG = 2
 EXIT_FAILURE = 1
 
 
 @dataclass(frozen=True)
 class ServiceOptions:
-    """The options every service takes."""
+    """The options every service takes (``service`` and ``bus`` are not options themselves; the
+    bus's are :class:`BusConfig`'s fields, ``BUS_OPTIONS``)."""
 
-    service: str
+    service: str = field(metadata=option(cli=False))
     session: str = "default"
-    bus: BusConfig = field(default_factory=BusConfig)
-    rerun: str = "save"
+    """Session name: key prefix ferl/<session>/ and recordings/<session>/."""
+    bus: BusConfig = field(default_factory=BusConfig, metadata=option(cli=False))
+    rerun: Literal["save", "connect", "off"] = "save"
+    """Save to <recordings>/<session>/<service>.rrd, connect to a viewer, or off."""
     rerun_url: str | None = None
-    recordings: Path = Path("recordings")
+    """Viewer URL for --rerun connect (rerun+http://HOST:PORT/proxy)."""
+    recordings: Path = field(default=Path("recordings"), metadata=option(metavar="DIR"))
+    """Root folder of session recordings."""
     instance: str = ""
-    status_period: float = 1.0
-    wait_for: tuple[str, ...] = ()
-    wait_timeout: float = 30.0
-    log_level: str = "info"
+    """Instance id (default: <host>-<pid>)."""
+    status_period: float = field(default=1.0, metadata=option(metavar="S"))
+    """Seconds between status messages."""
+    wait_for: tuple[str, ...] = field(default=(), metadata=option(
+        "wait until SERVICE is alive before starting (repeatable)", metavar="SERVICE", repeat=True))
+    wait_timeout: float = field(default=30.0, metadata=option(metavar="S"))
+    """How long --wait-for waits (s)."""
+    log_level: str = field(default="info", metadata=option(choices=LEVELS))
+    """Least severe log level written."""
+
+    def __post_init__(self) -> None:
+        check_name("session", self.session)
+        object.__setattr__(self, "instance", check_name("instance", self.instance or f"{host_name()}-{os.getpid()}"))
+        for s in self.wait_for:
+            check_name("wait_for", s)
+        if not self.status_period > 0:
+            raise ConfigError(f"expected a positive number of seconds, got {self.status_period}", field="status_period")
+        if not self.wait_timeout > 0:
+            raise ConfigError(f"expected a positive number of seconds, got {self.wait_timeout}", field="wait_timeout")
+        if self.rerun_url is not None and self.rerun != "connect":
+            raise ConfigError("only used with --rerun connect", field="rerun_url")
 
     @property
     def session_dir(self) -> Path:
         return self.recordings / self.session
 
 
+BUS_OPTIONS = {
+    "mode": option("zenoh mode (peer: embedded, no router; default peer, or the --zenoh-config file's)",
+                   choices=MODES),
+    "listen": option("endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)", metavar="ENDPOINT", repeat=True),
+    "connect": option("endpoint to connect to: the listening peer or the router (repeatable)", metavar="ENDPOINT",
+                      repeat=True),
+    "multicast_scouting": option("enable UDP multicast discovery (off by default)"),
+    "config_file": option("Zenoh's own json5 configuration (TLS, user/password authentication, ACLs); "
+                          "--mode/--listen/--connect override the keys they name", flag="--zenoh-config",
+                          metavar="FILE"),
+    "connect_timeout": option("client mode: how long to keep trying to reach the router", metavar="S"),
+}
+"""The fields of :class:`BusConfig` that are options."""
+
+
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("common service options")
-    g.add_argument("--session", default="default", help="session name: key prefix ferl/<session>/ and recordings/<session>/")
-    g.add_argument("--mode", default=None, choices=("peer", "client"),
-                   help="zenoh mode (peer: embedded, no router; default peer, or the --zenoh-config file's)")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to: the listening peer or the router (repeatable)")
-    g.add_argument("--multicast-scouting", action="store_true", help="enable UDP multicast discovery (off by default)")
-    g.add_argument("--zenoh-config", default=None, metavar="FILE",
-                   help="Zenoh's own json5 configuration (TLS, user/password authentication, ACLs); "
-                        "--mode/--listen/--connect override the keys they name")
-    g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
-                   help="client mode: how long to keep trying to reach the router")
-    g.add_argument("--rerun", default="save", choices=RERUN_MODES,
-                   help="save to <recordings>/<session>/<service>.rrd, connect to a viewer, or off")
-    g.add_argument("--rerun-url", default=None, help="viewer URL for --rerun connect (rerun+http://HOST:PORT/proxy)")
-    g.add_argument("--recordings", default="recordings", metavar="DIR", help="root folder of session recordings")
-    g.add_argument("--instance", default="", help="instance id (default: <host>-<pid>)")
-    g.add_argument("--status-period", type=float, default=1.0, metavar="S", help="seconds between status messages")
-    g.add_argument("--wait-for", action="append", default=[], metavar="SERVICE",
-                   help="wait until SERVICE is alive before starting (repeatable)")
-    g.add_argument("--wait-timeout", type=float, default=30.0, metavar="S", help="how long --wait-for waits")
-    g.add_argument("--log-level", default="info", choices=LEVELS)
+    add_options(g, ServiceOptions)
+    add_options(g, BusConfig, only=BUS_OPTIONS, meta=BUS_OPTIONS)
 
 
 def options_from_args(service: str, args: argparse.Namespace) -> ServiceOptions:
     """Validated :class:`ServiceOptions`; raises ConfigError naming the bad option."""
-    try:
-        check_name("--session", args.session)
-        instance = check_name("--instance", args.instance or f"{host_name()}-{os.getpid()}")
-        for s in args.wait_for:
-            check_name("--wait-for", s)
-    except BadName as exc:
-        raise ConfigError(exc.problem, field=exc.field) from None
-    try:
-        mode = args.mode or (file_mode(Path(args.zenoh_config)) if args.zenoh_config else "peer")
-        bus = BusConfig(mode=mode, listen=tuple(args.listen), connect=tuple(args.connect),
-                        multicast_scouting=args.multicast_scouting, connect_timeout=args.connect_timeout,
-                        config_file=Path(args.zenoh_config) if args.zenoh_config else None)
-    except BusError as exc:
-        raise ConfigError(str(exc)) from None
-    if not args.status_period > 0:
-        raise ConfigError(f"expected a positive number of seconds, got {args.status_period}", field="--status-period")
-    if not args.wait_timeout > 0:
-        raise ConfigError(f"expected a positive number of seconds, got {args.wait_timeout}", field="--wait-timeout")
-    if args.rerun_url is not None and args.rerun != "connect":
-        raise ConfigError("only used with --rerun connect", field="--rerun-url")
-    return ServiceOptions(service=service, session=args.session, bus=bus, rerun=args.rerun, rerun_url=args.rerun_url,
-                          recordings=Path(args.recordings), instance=instance, status_period=args.status_period,
-                          wait_for=tuple(args.wait_for), wait_timeout=args.wait_timeout, log_level=args.log_level)
+    bus = from_args(BusConfig, args, only=BUS_OPTIONS, meta=BUS_OPTIONS)
+    return from_args(ServiceOptions, args, service=service, bus=bus)
 
 
 def _jsonable(value: Any) -> Any:

@@ -25,6 +25,7 @@ real-time loop never waits for it. Commands are reliable (BLOCK on the sender's 
 
 from __future__ import annotations
 
+import argparse
 import os
 import queue
 import sys
@@ -36,7 +37,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ferl.errors import FerlError
 from ferl.sim import Command, CommandError, SimConfig, Simulator
 from ferl.sim.interaction import InteractionConfig, InteractionDetector
 from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE
@@ -106,13 +106,13 @@ class SimServiceConfig:
         return int(round(self.physics_rate / self.rate))
 
 
-def add_arguments(p) -> None:
+def add_arguments(p: argparse.ArgumentParser) -> None:
     add_options(p, SimServiceConfig)
     add_options(p, InteractionConfig, prefix="interaction-", only=INTERACTION_OPTIONS, meta=INTERACTION_OPTIONS)
     p.add_argument("--no-interactions", action="store_true", help="do not detect or publish interactions")
 
 
-def configure(args) -> SimServiceConfig:
+def configure(args: argparse.Namespace) -> SimServiceConfig:
     interactions = None if args.no_interactions else \
         from_args(InteractionConfig, args, prefix="interaction-", only=INTERACTION_OPTIONS, meta=INTERACTION_OPTIONS)
     cfg = from_args(SimServiceConfig, args, interactions=interactions)
