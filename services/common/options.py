@@ -182,8 +182,8 @@ def _convert(o: Option, raw: Any) -> Any:
 def from_args(cls: type, args: argparse.Namespace, *, prefix: str = "", only: Iterable[str] | None = None,
               meta: Mapping[str, Mapping[str, Any]] | None = None, defaults: Any = None, **values: Any) -> Any:
     """``cls(...)`` from the parsed options (``values`` set other fields or override). A
-    :class:`FerlError` whose ``field`` is one of these fields (``name`` or ``Owner.name``) is raised
-    again as a :class:`ConfigError` naming the option's flag."""
+    :class:`FerlError` whose ``field`` is one of these fields (``name``, or ``Owner.name`` with
+    ``Owner`` this class) is raised again as a :class:`ConfigError` naming the option's flag."""
     opts = options_of(cls, prefix=prefix, only=only, meta=meta, defaults=defaults)
     kw = {}
     for o in opts:
@@ -194,7 +194,7 @@ def from_args(cls: type, args: argparse.Namespace, *, prefix: str = "", only: It
         return cls(**{**kw, **values})
     except FerlError as exc:
         flags = {o.name: o.flag for o in opts}
-        name = (exc.field or "").rpartition(".")[2]
-        if name not in flags:
+        owner, _, name = (exc.field or "").rpartition(".")
+        if name not in flags or owner not in ("", cls.__name__):
             raise
         raise ConfigError(exc.problem, field=flags[name]) from None
