@@ -31,6 +31,7 @@ bench: $(STAMP)
 	$(PY) bench/feature_learning.py
 	$(PY) bench/planner.py
 	$(PY) bench/stream.py
+	$(PY) bench/codec.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache
