@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -180,6 +180,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def configure(args: argparse.Namespace) -> RewardLearnerConfig:
     d = RewardLearnerConfig()
     online = from_args(OnlineConfig, args, only=ONLINE_OPTIONS, meta=ONLINE_OPTIONS, defaults=d.online)
-    planner = from_args(PlannerConfig, args, only=PLANNER_OPTIONS, meta=PLANNER_OPTIONS, defaults=d.planner,
-                        seed=args.seed)
-    return from_args(RewardLearnerConfig, args, online=online, planner=planner)
+    planner = from_args(PlannerConfig, args, only=PLANNER_OPTIONS, meta=PLANNER_OPTIONS, defaults=d.planner)
+    config = from_args(RewardLearnerConfig, args, online=online, planner=planner)
+    return replace(config, planner=replace(planner, seed=config.seed))  # --seed is the planner's
