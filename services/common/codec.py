@@ -125,7 +125,7 @@ class Message:
 # Kept instead of a library, by bench/codec.py (same run, same headers): fastjsonschema 2.21 knows
 # drafts 4-7 only and silently skips ``prefixItems`` (every array shape check); jsonschema 4.26 keeps
 # the checks but takes 0.4-1.7 ms per header, several times the whole decode. Both search patterns
-# (``$`` lets a final newline through) where names must match whole. tests/test_codec.py checks this
+# (``$`` lets a final newline through) where names must match whole. tests/services/common/test_codec.py checks this
 # validator against jsonschema on a valid message of every schema and ~1,500 invalid neighbours.
 Check = Callable[[Any, str], "str | None"]
 """A compiled schema node: ``check(value, path)`` returns the first violation or None."""
