@@ -445,9 +445,11 @@ def test_a_spoofed_seq_jump_never_silences_the_stream(hub):
     publish(hub, states, boot="b0b0b0b0", inject={30: spoof, 100: small, 160: old})
     assert traces.wait(1, timeout=20), ([a.fields["reason"] for a in acks.messages], hub.status()["counters"])
     assert wait_until(lambda: hub.status()["counters"].get("received.state") == len(states) + 3, 10)
+    # "received" is counted as a frame is decoded, the stream verdicts once capture's loop took it: wait for those
+    # (9 real states held back before the resync, resync_after = 10, and the old one)
+    assert wait_until(lambda: hub.status()["counters"].get("out_of_order") == 9 + 1, 10), hub.status()["counters"]
     c = hub.status()["counters"]
     assert c["jumps"] == 1 and c["resyncs"] == 1  # +1e9 held back; +50 taken, then resynced to the real stream
-    assert c["out_of_order"] == 9 + 1  # the real states held back before the resync (resync_after = 10), the old one
     assert traces.messages[0].fields["provenance"]["boot"] == "b0b0b0b0"
 
 
