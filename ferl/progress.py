@@ -1,13 +1,22 @@
-"""Progress lines of long runs (experiments, reward learning) on stderr."""
+"""Progress lines of long runs (experiments, reward learning, evaluation) on stderr.
+
+:func:`progress_printer` prints one line per step. :class:`Ticker` is a :data:`Progress` that also
+never stays silent: while a step runs longer than ``interval`` seconds it repeats the step with the
+time spent on it (every ``interval`` s when piped; one line rewritten in place on a terminal).
+"""
 
 from __future__ import annotations
 
 import sys
+import threading
 import time
-from typing import Callable
+from typing import Callable, TextIO
 
 Progress = Callable[[str], None]
 """Receives one human-readable line per step."""
+
+TICK_S = 2.0
+"""The longest silence of a :class:`Ticker` (s)."""
 
 
 def progress_printer(name: str | None = None) -> Progress:
@@ -20,3 +29,63 @@ def progress_printer(name: str | None = None) -> Progress:
         print(text, file=sys.stderr, flush=True)
 
     return progress
+
+
+class Ticker:
+    """A :data:`Progress` (and context manager) that reports the running step at least every ``interval`` s.
+
+    ``with Ticker("reward eval") as progress: progress("planning under the reward"); ...``
+    """
+
+    def __init__(self, name: str, interval: float = TICK_S, stream: TextIO | None = None) -> None:
+        self.name = name
+        self.interval = float(interval)
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._t0 = time.perf_counter()
+        self._step = ""
+        self._step_t = self._t0
+        self._last_print = self._t0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._open_line = False
+
+    def _write(self, text: str, *, transient: bool) -> None:
+        if self.tty:
+            self.stream.write(("\r\x1b[2K" if self._open_line else "") + text + ("" if transient else "\n"))
+            self._open_line = transient
+        elif not transient or text:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+        self._last_print = time.perf_counter()
+
+    def _prefix(self) -> str:
+        return f"[{self.name} {time.perf_counter() - self._t0:6.1f} s]"
+
+    def __call__(self, line: str) -> None:
+        with self._lock:
+            self._step, self._step_t = line, time.perf_counter()
+            self._write(f"{self._prefix()} {line}", transient=False)
+
+    def _tick(self) -> None:
+        while not self._stop.wait(0.25):
+            with self._lock:
+                now = time.perf_counter()
+                if self._step and now - self._last_print >= (0.5 if self.tty else self.interval):
+                    self._write(f"{self._prefix()} {self._step} ... {now - self._step_t:.0f} s", transient=True)
+
+    def __enter__(self) -> "Ticker":
+        self._thread = threading.Thread(target=self._tick, name=f"ticker {self.name}", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        with self._lock:
+            if self._open_line:
+                self.stream.write("\n")
+                self.stream.flush()
+                self._open_line = False

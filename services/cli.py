@@ -22,7 +22,7 @@ _ROOT = __name__.rsplit(".", 1)[0]
 
 def register_up(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "up", help="run the live system: sim, capture, feature-learner, taught by a scripted person",
+        "up", help=register_up.help,
         description="Starts the services as separate processes on an embedded Zenoh network on loopback, "
                     "teaches the scenario's features by teleoperation, prints MSE_norm of what was learned "
                     "and where the recordings are, then stops everything (what `make demo` runs).",
@@ -45,6 +45,9 @@ def register_up(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_up)
 
 
+register_up.help = "run the live system: sim, capture, feature-learner, taught by a scripted person"  # type: ignore[attr-defined]
+
+
 def _up(args: argparse.Namespace) -> int:
     if args.scenario == "online":
         from .scenarios.online import config_from_up_args, run_online_scenario
@@ -64,13 +67,26 @@ def _up(args: argparse.Namespace) -> int:
 def register_serve(sub: argparse._SubParsersAction) -> None:
     names = ", ".join(SERVICES)
     p = sub.add_parser(
-        "serve", help="run a bus service (sim, capture, ...)",
+        "serve", help=register_serve.help,
         description=f"Run a service until SIGINT/SIGTERM. Available: {names}. "
                     "`ferl serve NAME --help` lists its options.",
     )
     p.add_argument("name", metavar="NAME", choices=list(SERVICES), help=f"service: {names}")
     p.add_argument("args", nargs=argparse.REMAINDER, help="the service's own options")
     p.set_defaults(func=_serve)
+
+
+register_serve.help = "run a bus service (sim, capture, ...)"  # type: ignore[attr-defined]
+
+
+def register_session(sub: argparse._SubParsersAction) -> None:
+    """``ferl session``: imported only when the command line names it (``ferl --help`` reads ``.help``)."""
+    from .session.cli import register
+
+    register(sub)
+
+
+register_session.help = "list, inspect, play, export, view and recover recorded sessions"  # type: ignore[attr-defined]
 
 
 def _serve(args: argparse.Namespace) -> int:

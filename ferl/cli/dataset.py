@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from ferl.io.dataset import import_dataset
+from ferl.cli.main import COMMANDS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("dataset", help="import the published FERL dataset")
+    p = sub.add_parser("dataset", help=COMMANDS["dataset"][1])
     dsub = p.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
     imp = dsub.add_parser("import", help="convert an original traces_*.p / demos_*.p pickle (restricted unpickler)")
     imp.add_argument("path", help="original pickle file")
@@ -18,6 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _import(args: argparse.Namespace) -> int:
+    from ferl.io.dataset import import_dataset
+
     files = import_dataset(args.path, args.out, args.feature)
     print(f"imported {len(files)} items from {args.path} into {args.out}")
     return 0

@@ -21,6 +21,7 @@ import pkgutil
 import sys
 
 import ferl.experiments
+from ferl.cli.main import COMMANDS
 
 
 def experiment_modules() -> list[str]:
@@ -46,7 +47,7 @@ def _requested(argv: list[str]) -> str | None:
 
 
 def register(sub: argparse._SubParsersAction, argv: list[str] | None = None) -> None:
-    p = sub.add_parser("experiment", help="run a paper experiment (features, offline, online, ...)",
+    p = sub.add_parser("experiment", help=COMMANDS["experiment"][1],
                        description=__doc__.split("\n\n")[0])
     esub = p.add_subparsers(dest="experiment", metavar="EXPERIMENT", required=True)
     names = experiment_modules()

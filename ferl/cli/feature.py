@@ -21,13 +21,14 @@ import numpy as np
 from ferl.features.traces import FeatureTrace
 from ferl.features.spaces import space_names
 from ferl.state import check_states
+from ferl.cli.main import COMMANDS
 
 
 SPACES = space_names() + ("auto",)  # = ferl.features.training.SPACES, without importing torch here
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("feature", help="learn a feature from feature traces; evaluate a learned feature")
+    p = sub.add_parser("feature", help=COMMANDS["feature"][1])
     fsub = p.add_subparsers(dest="feature_command", metavar="ACTION", required=True)
     learn = fsub.add_parser("learn", help="learn one feature from feature traces (Alg. 1)")
     learn.add_argument("--traces", required=True, help="trace file or directory (ferl format) or an original traces_*.p")

@@ -10,15 +10,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ferl.jsonable import jsonable
-from ferl.planning import PlannerConfig, PlannerInputError, parse_gt_spec, plan
-from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE
+from ferl.cli.main import COMMANDS
 
-SCENES = {"default": DEFAULT_SCENE, "between": BETWEEN_OBJECTS_SCENE}
+SCENES = ("default", "between-objects")
+"""Scene names (as ``ferl serve sim --scene``); ``between`` is the old spelling of ``between-objects``."""
+PLANNER_ITERATIONS = 50
+PLANNER_INITS = 1
+"""= ``PlannerConfig.iterations`` / ``.n_inits``, without importing torch for --help."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("plan", help="plan a trajectory from --start to --goal under a reward",
+    p = sub.add_parser("plan", help=COMMANDS["plan"][1],
                        description="Trajectory optimisation (the project's TrajOpt). Prints JSON with the "
                                    "upsampled joint-angle waypoints, their times, the cost and the config.")
     p.add_argument("--reward", required=True,
@@ -29,15 +31,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--degrees", action="store_true", help="--start/--goal are in degrees")
     p.add_argument("--objects", help="6 comma-separated object centres (slot a xyz, slot b xyz); default: the "
                                      "reward's objects, else the scene's")
-    p.add_argument("--scene", choices=sorted(SCENES), default="default", help="scene of the objects (default: default)")
-    p.add_argument("--iterations", type=int, default=PlannerConfig.iterations, help="optimiser iterations")
-    p.add_argument("--inits", type=int, default=PlannerConfig.n_inits, help="initialisations per problem")
+    p.add_argument("--scene", choices=[*SCENES, "between"], default="default",
+                   help="scene of the objects (when neither --objects nor the reward gives them)")
+    p.add_argument("--iterations", type=int, default=PLANNER_ITERATIONS, help="optimiser iterations")
+    p.add_argument("--inits", type=int, default=PLANNER_INITS, help="initialisations per problem")
     p.add_argument("--seed", type=int, default=0, help="seed of the perturbed initialisations")
-    p.add_argument("--out", help="also write the JSON to this file")
+    p.add_argument("--out", help="write the JSON to this file instead of stdout (a one-line summary is printed)")
     p.set_defaults(func=_plan)
 
 
 def _vector(text: str, n: int, name: str, degrees: bool = False) -> np.ndarray:
+    from ferl.planning import PlannerInputError
+
     try:
         values = [float(v) for v in text.replace(" ", ",").split(",") if v]
     except ValueError:
@@ -50,6 +55,8 @@ def _vector(text: str, n: int, name: str, degrees: bool = False) -> np.ndarray:
 
 def load_state_cost(spec: str):
     """(state_cost, objects or None) of a ground-truth spec or a reward file."""
+    from ferl.planning import parse_gt_spec
+
     if spec.startswith("gt:"):
         return parse_gt_spec(spec), None
     path = Path(spec)
@@ -65,6 +72,10 @@ def load_state_cost(spec: str):
 
 
 def _plan(args: argparse.Namespace) -> int:
+    from ferl.jsonable import jsonable
+    from ferl.planning import PlannerConfig, plan
+    from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE
+
     state_cost, reward_objects = load_state_cost(args.reward)
     start = _vector(args.start, 7, "start", args.degrees)
     goal = _vector(args.goal, 7, "goal", args.degrees)
@@ -73,7 +84,7 @@ def _plan(args: argparse.Namespace) -> int:
     elif reward_objects is not None:
         objects = reward_objects
     else:
-        objects = SCENES[args.scene].objects
+        objects = (DEFAULT_SCENE if args.scene == "default" else BETWEEN_OBJECTS_SCENE).objects
     config = PlannerConfig(iterations=args.iterations, n_inits=args.inits, seed=args.seed)
     result = plan(start, goal, state_cost, objects, config)
     out = {
@@ -92,5 +103,8 @@ def _plan(args: argparse.Namespace) -> int:
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text + "\n")
-    sys.stdout.write(text + "\n")
+        print(f"wrote {args.out}: cost {out['cost']:.4g} (initial {out['initial_cost']:.4g}), "
+              f"{'feasible' if out['feasible'] else 'INFEASIBLE'}, {len(out['waypoints'])} waypoints")
+    else:
+        sys.stdout.write(text + "\n")
     return 0

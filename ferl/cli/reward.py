@@ -16,15 +16,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from ferl.planning import PlannerConfig
+from ferl.cli.main import COMMANDS
 
 METRICS = ("reward-accuracy", "behavior-accuracy", "test-probability")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("reward", help="learn rewards from demonstrations and evaluate them")
+    p = sub.add_parser("reward", help=COMMANDS["reward"][1])
     rsub = p.add_subparsers(dest="reward_command", metavar="ACTION", required=True)
 
     d = rsub.add_parser("demos", help="simulated expert demonstrations (optimal under a ground-truth reward)")
@@ -67,7 +65,9 @@ def _planner_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inits", type=int, default=1, help="planner initialisations per problem (default 1)")
 
 
-def _planner(args: argparse.Namespace) -> PlannerConfig:
+def _planner(args: argparse.Namespace):
+    from ferl.planning import PlannerConfig
+
     return PlannerConfig(iterations=args.planner_iterations, n_inits=args.inits)
 
 
@@ -116,7 +116,8 @@ def _learn(args: argparse.Namespace) -> int:
     from ferl.reward.deep_maxent import DeepMaxEntConfig, deep_maxent
     from ferl.reward.demos import load_demos
     from ferl.reward.io import save_reward
-    from ferl.reward.maxent import MaxEntConfig, demo_array, offline_ferl, stderr_progress
+    from ferl.progress import Ticker
+    from ferl.reward.maxent import MaxEntConfig, demo_array, offline_ferl
 
     features = [load_feature(f) for f in args.features]
     demos = demo_array(load_demos(args.demos), "--demos")
@@ -125,13 +126,17 @@ def _learn(args: argparse.Namespace) -> int:
         if not features:
             raise ValueError("--features: offline FERL needs at least one feature (MODEL file or gt:NAME)")
         config = MaxEntConfig(iterations=args.iterations, lr=1.0 if args.lr is None else args.lr, planner=planner)
-        result = offline_ferl(features, demos, config, args.seed, stderr_progress)
+        with Ticker("reward learn") as progress:
+            progress(f"offline FERL: {len(demos)} demonstrations, {len(features)} features, {config.iterations} iterations")
+            result = offline_ferl(features, demos, config, args.seed, progress)
         reward = result.reward.with_weights(result.reward.weights, demos=str(args.demos),
                                             features=[str(f) for f in args.features])
         summary = {"weights": dict(zip(reward.names, reward.weights.tolist()))}
     else:
         config = DeepMaxEntConfig(iterations=args.iterations, lr=1e-3 if args.lr is None else args.lr, planner=planner)
-        result = deep_maxent(demos, config, args.seed, features, stderr_progress)
+        with Ticker("reward learn") as progress:
+            progress(f"deep ME-IRL: {len(demos)} demonstrations, {config.iterations} iterations")
+            result = deep_maxent(demos, config, args.seed, features, progress)
         reward = result.reward
         reward.info = {**reward.info, "demos": str(args.demos)}
         summary = {"final_loss": float(result.losses[-1]) if len(result.losses) else None}
@@ -141,11 +146,13 @@ def _learn(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    import numpy as np
     import torch
 
     from ferl.metrics import behavior_accuracy, normalised_trajectory_rewards, reward_accuracy, \
         sample_trajectories, test_probability
     from ferl.planning import plan
+    from ferl.progress import Ticker
     from ferl.reward.demos import sample_start_goal
     from ferl.reward.io import load_reward
     from ferl.world.sampling import test_states
@@ -158,22 +165,29 @@ def _eval(args: argparse.Namespace) -> int:
     out: dict[str, Any] = {"reward": args.reward, "metric": args.metric, "gt": args.gt}
     states = test_states(_positive(args.states, "--states"), seed=args.seed)
     states[:, 91:97] = objects
-    if args.metric == "reward-accuracy":
-        out["mse"] = reward_accuracy(reward.predict_cost(states), gt.predict_cost(states))
-        out["n_states"] = len(states)
-    else:
-        starts, goals = sample_start_goal(_positive(args.pairs, "--pairs"), args.seed, focus=gt.features)
-        if args.metric == "behavior-accuracy":
-            result = behavior_accuracy(reward.cost, gt.cost, starts, goals, objects, planner)
-            out.update(ratio_mean=result.mean, ratios=result.ratios.tolist())
+    with Ticker(f"reward eval {args.metric}") as progress:
+        if args.metric == "reward-accuracy":
+            out["mse"] = reward_accuracy(reward.predict_cost(states), gt.predict_cost(states))
+            out["n_states"] = len(states)
         else:
-            with torch.no_grad():
-                gt_plans = plan(starts, goals, gt.cost, objects, planner).states
-            samples = sample_trajectories(starts, goals, objects, _positive(args.samples, "--samples"), planner,
-                                          seed=args.seed)
-            tp = test_probability(normalised_trajectory_rewards(reward.predict_cost, gt_plans, states),
-                                  normalised_trajectory_rewards(reward.predict_cost, samples, states))
-            out.update(probability_mean=tp.mean, log_probability_mean=tp.mean_log, beta=tp.beta)
-        out["n_pairs"] = len(starts)
+            starts, goals = sample_start_goal(_positive(args.pairs, "--pairs"), args.seed, focus=gt.features)
+            if args.metric == "behavior-accuracy":
+                progress(f"planning {len(starts)} start/goal pairs under the ground truth")
+                gt_cost = plan(starts, goals, gt.cost, objects, planner).cost
+                progress(f"planning {len(starts)} start/goal pairs under the learned reward")
+                result = behavior_accuracy(reward.cost, gt.cost, starts, goals, objects, planner, gt_plan_cost=gt_cost)
+                out.update(ratio_mean=result.mean, ratios=result.ratios.tolist())
+            else:
+                progress(f"planning {len(starts)} start/goal pairs under the ground truth")
+                with torch.no_grad():
+                    gt_plans = plan(starts, goals, gt.cost, objects, planner).states
+                progress(f"sampling {args.samples} trajectories per pair")
+                samples = sample_trajectories(starts, goals, objects, _positive(args.samples, "--samples"), planner,
+                                              seed=args.seed, progress=progress)
+                progress("scoring the optimal and sampled trajectories")
+                tp = test_probability(normalised_trajectory_rewards(reward.predict_cost, gt_plans, states),
+                                      normalised_trajectory_rewards(reward.predict_cost, samples, states))
+                out.update(probability_mean=tp.mean, log_probability_mean=tp.mean_log, beta=tp.beta)
+            out["n_pairs"] = len(starts)
     sys.stdout.write(json.dumps(out, indent=1) + "\n")
     return 0
