@@ -15,8 +15,8 @@ from typing import Callable, TextIO
 Progress = Callable[[str], None]
 """Receives one human-readable line per step."""
 
-TICK_S = 2.0
-"""The longest silence of a :class:`Ticker` (s)."""
+TICK_S = 1.5
+"""The longest silence of a :class:`Ticker` (s): under the 2 s a person waits before wondering."""
 
 
 def progress_printer(name: str | None = None) -> Progress:
@@ -34,7 +34,8 @@ def progress_printer(name: str | None = None) -> Progress:
 class Ticker:
     """A :data:`Progress` (and context manager) that reports the running step at least every ``interval`` s.
 
-    ``with Ticker("reward eval") as progress: progress("planning under the reward"); ...``
+    ``with Ticker("reward eval") as progress: progress("planning under the reward"); ...``; a
+    caller that announces a result and starts a step names the step: ``progress("taught 1/3", "teaching 2/3")``.
     """
 
     def __init__(self, name: str, interval: float = TICK_S, stream: TextIO | None = None) -> None:
@@ -63,9 +64,10 @@ class Ticker:
     def _prefix(self) -> str:
         return f"[{self.name} {time.perf_counter() - self._t0:6.1f} s]"
 
-    def __call__(self, line: str) -> None:
+    def __call__(self, line: str, status: str | None = None) -> None:
+        """Print ``line``; until the next call, repeat ``status`` (default: ``line``) with its time."""
         with self._lock:
-            self._step, self._step_t = line, time.perf_counter()
+            self._step, self._step_t = status or line, time.perf_counter()
             self._write(f"{self._prefix()} {line}", transient=False)
 
     def _tick(self) -> None:
@@ -73,7 +75,7 @@ class Ticker:
             with self._lock:
                 now = time.perf_counter()
                 if self._step and now - self._last_print >= (0.5 if self.tty else self.interval):
-                    self._write(f"{self._prefix()} {self._step} ... {now - self._step_t:.0f} s", transient=True)
+                    self._write(f"{self._prefix()}   ... {self._step} ({now - self._step_t:.0f} s)", transient=True)
 
     def __enter__(self) -> "Ticker":
         self._thread = threading.Thread(target=self._tick, name=f"ticker {self.name}", daemon=True)

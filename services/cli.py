@@ -40,6 +40,10 @@ def register_up(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--feature", action="append", default=[], help="teach this feature instead (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="seed of the teacher's motions and of training")
     p.add_argument("--quick", action="store_true", help="a short run: 3 traces per feature, 30 epochs")
+    p.add_argument("--log-format", choices=("text", "json"), default="text",
+                   help="text: one human line per event on stderr (JSON lines in <session>/logs/up.jsonl); "
+                        "json: the JSON lines on stderr instead")
+    p.add_argument("--quiet", action="store_true", help="only errors and the final summary")
     p.add_argument("--zenoh-config", default=None, type=Path, metavar="FILE",
                    help="Zenoh's json5 configuration for every process (TLS, authentication, ACLs)")
     p.set_defaults(func=_up)
@@ -52,14 +56,14 @@ def _up(args: argparse.Namespace) -> int:
     if args.scenario == "online":
         from .scenarios.online import config_from_up_args, run_online_scenario
 
-        return run_online_scenario(config_from_up_args(args))
+        return run_online_scenario(config_from_up_args(args), log_format=args.log_format, quiet=args.quiet)
     from .teacher.up import UpConfig, run_up
 
     config = UpConfig(
         scenario=args.scenario, session=args.session, rerun=args.rerun, rerun_url=args.rerun_url,
         recordings=Path(args.recordings), traces=args.traces or (3 if args.quick else 10),
         epochs=args.epochs or (30 if args.quick else 100), seed=args.seed, features=tuple(args.feature),
-        zenoh_config=args.zenoh_config,
+        zenoh_config=args.zenoh_config, log_format=args.log_format, quiet=args.quiet,
     )
     return run_up(config)
 

@@ -17,7 +17,13 @@ Entity layout (the blueprint from :func:`blueprint` lays these out):
 | ``world/traces/<feature>/<trace_id>`` | EE path of a trace, segments coloured by order (+ points) | ``sim_time`` |
 | ``training/<feature>/loss`` | scalar loss per epoch | ``train_iter`` |
 | ``features/<name>/learned``, ``.../ground_truth`` | point cloud coloured by value (+ ``value``) | ``train_iter`` |
+| ``features/<name>/scale`` | colour scale of the field views: swatches labelled with values | static |
+| ``robot/{q,dq,tau,tau_ext}`` | joint angles / velocities / torques / external torques, 7 series each | ``sim_time``/``step`` |
+| ``robot/ee_speed`` | EE speed (m/s, finite difference of EE positions) | ``sim_time``/``step`` |
 | ``events/<service>`` | text log of notable events | any |
+
+The blueprint opens on the ``log_time`` timeline (every service's wall clock, set on every row),
+following its end, so every view shows the newest data as a recording opens.
 
 Times: every ``log_*`` method takes the times it is logged at as keywords; unspecified timelines
 are not set (the stream's time is reset per call, so one service's timelines never leak into
@@ -48,6 +54,18 @@ STEP = "step"
 """Simulator step / state sequence number (sequence timeline)."""
 TRAIN_ITER = "train_iter"
 """Training epoch of a feature learner (sequence timeline)."""
+LOG_TIME = "log_time"
+"""Wall clock that rerun sets on every row of every service: the timeline the blueprint opens on."""
+PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+           (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207))
+"""Series colours (matplotlib's tab10); a feature's colour is :func:`series_color`."""
+FEATURE_COLORS = {"laptop": PALETTE[0], "table": PALETTE[1], "coffee": PALETTE[2], "proxemics": PALETTE[3],
+                  "between_objects": PALETTE[4]}
+ARM_SERIES = (("q", "Joint angles (rad)"), ("dq", "Joint velocities (rad/s)"), ("tau", "Joint torques (N m)"),
+              ("tau_ext", "External joint torques (N m)"))
+"""``robot/<name>``: 7 series each (j1..j7), and their view titles."""
+FIELD_RADIUS = 0.007
+"""Point radius of feature-field clouds (m): small enough that the scene shows through 10,000 points."""
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 DEFAULT_FEATURES = ("laptop", "table")
 """Features the blueprint has field views for before any field is logged."""
@@ -154,21 +172,52 @@ def link_capsules() -> list[tuple[np.ndarray, float, float, np.ndarray]]:
     return out
 
 
-def blueprint(features: tuple[str, ...] = DEFAULT_FEATURES):
-    """World (arm, objects, traces) and training loss on the left; learned vs GT field per feature on the right."""
+def series_color(name: str) -> tuple[int, int, int]:
+    """A feature's colour in every plot (fixed for the paper's features, else by a stable hash)."""
+    import zlib
+
+    return FEATURE_COLORS.get(name) or PALETTE[zlib.crc32(name.encode()) % len(PALETTE)]
+
+
+def format_values(values: Mapping[str, float], digits: int = 3) -> str:
+    """``{"laptop": np.float64(0.5)}`` -> ``laptop 0.500, table 1.20`` (for event texts, never reprs)."""
+    return ", ".join(f"{k} {float(v):.{digits}g}" if abs(float(v)) >= 1 else f"{k} {float(v):.{digits}f}"
+                     for k, v in values.items())
+
+
+def time_panel():
+    """Opens on :data:`LOG_TIME`, following the end: what every view of the blueprint shows at once."""
     import rerun.blueprint as rrb
 
-    field_tabs = [
-        rrb.Horizontal(
-            rrb.Spatial3DView(name=f"{f}: learned", origin="/",
-                              contents=[f"/features/{f}/learned/**", "/world/scene/**"]),
-            rrb.Spatial3DView(name=f"{f}: ground truth", origin="/",
-                              contents=[f"/features/{f}/ground_truth/**", "/world/scene/**"]),
-            name=f"feature {f}",
-        )
-        for f in features
-    ]
-    right = rrb.Tabs(*field_tabs, name="Feature fields") if field_tabs else rrb.TextLogView(origin="/events")
+    return rrb.TimePanel(timeline=LOG_TIME, play_state="following", state="collapsed")
+
+
+def feature_view(feature: str, which: str):
+    """One side of a feature tab: the field cloud, its colour scale, the furniture and the objects."""
+    import rerun.blueprint as rrb
+
+    label = "learned" if which == "learned" else "ground truth"
+    return rrb.Spatial3DView(name=f"{feature}: {label} (purple low .. yellow high)", origin="/",
+                             contents=[f"/features/{feature}/{which}/**", f"/features/{feature}/scale/**",
+                                       "/world/scene/**", "/world/objects/**"])
+
+
+def arm_tab():
+    """Time series of what the arm does: joint angles, velocities, torques, external torques, EE speed."""
+    import rerun.blueprint as rrb
+
+    views = [rrb.TimeSeriesView(name=title, origin=f"/robot/{name}") for name, title in ARM_SERIES]
+    return rrb.Vertical(*views, rrb.TimeSeriesView(name="EE speed (m/s)", origin="/robot/ee_speed"), name="Arm")
+
+
+def blueprint(features: tuple[str, ...] = DEFAULT_FEATURES):
+    """World (arm, objects, traces) and training loss on the left; tabs on the right: learned vs GT
+    field per feature, and the arm's time series; events below. Opens on :data:`LOG_TIME`."""
+    import rerun.blueprint as rrb
+
+    field_tabs = [rrb.Horizontal(feature_view(f, "learned"), feature_view(f, "ground_truth"), name=f"feature {f}")
+                  for f in features]
+    right = rrb.Tabs(*field_tabs, arm_tab(), name="Feature fields and arm")
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -179,6 +228,7 @@ def blueprint(features: tuple[str, ...] = DEFAULT_FEATURES):
             rrb.Vertical(right, rrb.TextLogView(name="Events", origin="/events"), row_shares=[4, 1]),
             column_shares=[1, 1],
         ),
+        time_panel(),
         collapse_panels=True,
     )
 
@@ -196,6 +246,9 @@ class Viz:
     """The ``.rrd`` file in ``save`` mode."""
     features: list[str] = field(default_factory=list)
     _arm_geometry_logged: bool = False
+    _arm_series_named: bool = False
+    _last_ee: tuple[float, np.ndarray] | None = None
+    _named_losses: set[str] = field(default_factory=set)
     _closed: bool = False
 
     @property
@@ -285,6 +338,34 @@ class Viz:
             raise ValueError(f"log_state: expected a ({STATE_DIM},) raw state, got shape {s.shape}")
         self.log_arm(s[7:70].reshape(7, 3, 3), s[70:91].reshape(7, 3), sim_time=sim_time, step=step)
 
+    def log_arm_series(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, tau_ext: np.ndarray, ee: np.ndarray, *,
+                       sim_time: float, step: int | None = None) -> None:
+        """Joint angles, velocities, torques and external torques (7,) each, and the EE speed (from
+        the EE position ``ee`` (3,) of the previous call), as time series under ``robot/``."""
+        if not self.enabled:
+            return
+        import rerun as rr
+
+        rec = self.recording
+        if not self._arm_series_named:
+            rec.reset_time()
+            names = [f"j{k + 1}" for k in range(N_JOINTS)]
+            for name, _ in ARM_SERIES:
+                rec.log(f"robot/{name}", rr.SeriesLines(names=names, colors=PALETTE[:N_JOINTS], widths=1.5), static=True)
+            rec.log("robot/ee_speed", rr.SeriesLines(names=["EE speed"], colors=[PALETTE[0]], widths=1.5), static=True)
+            self._arm_series_named = True
+        self._at(sim_time, step)
+        for name, values in zip(("q", "dq", "tau", "tau_ext"), (q, dq, tau, tau_ext)):
+            v = np.asarray(values, dtype=float).reshape(-1)
+            if v.shape != (N_JOINTS,):
+                raise ValueError(f"log_arm_series: {name} must have shape ({N_JOINTS},), got {np.shape(values)}")
+            rec.log(f"robot/{name}", rr.Scalars(v))
+        p = np.asarray(ee, dtype=float).reshape(3)
+        if self._last_ee is not None and sim_time > self._last_ee[0]:
+            speed = float(np.linalg.norm(p - self._last_ee[1]) / (sim_time - self._last_ee[0]))
+            rec.log("robot/ee_speed", rr.Scalars(speed))
+        self._last_ee = (float(sim_time), p)
+
     def log_ee_path(self, points: np.ndarray, *, sim_time: float | None = None, step: int | None = None,
                     entity: str = "world/ee_path") -> None:
         """The EE path so far (or a recent window), points (n, 3), as one line strip."""
@@ -324,8 +405,14 @@ class Viz:
             return
         import rerun as rr
 
+        entity = f"training/{check_name('feature', feature)}/loss"
+        if feature not in self._named_losses:
+            self.recording.reset_time()
+            self.recording.log(entity, rr.SeriesLines(names=[f"{feature} loss"], colors=[series_color(feature)],
+                                                      widths=2.0), static=True)
+            self._named_losses.add(feature)
         self._at(train_iter=epoch if train_iter is None else train_iter)
-        self.recording.log(f"training/{check_name('feature', feature)}/loss", rr.Scalars(float(loss)))
+        self.recording.log(entity, rr.Scalars(float(loss)))
 
     def log_feature_field(self, name: str, points: np.ndarray, values: np.ndarray, gt: np.ndarray | None = None, *,
                           train_iter: int | None = None, sim_time: float | None = None) -> None:
@@ -339,18 +426,22 @@ class Viz:
         v = np.asarray(values, dtype=float).reshape(-1)
         if v.shape != (len(p),):
             raise ValueError(f"log_feature_field: values must have shape ({len(p)},), got {np.shape(values)}")
-        if name not in self.features:
-            self.features.append(name)
-            self.recording.send_blueprint(blueprint(tuple(self.features)))
-        self._at(sim_time=sim_time, train_iter=train_iter)
-        self.recording.log(f"features/{name}/learned",
-                           rr.Points3D(p, radii=[0.012], colors=colormap(v)), rr.AnyValues(value=v))
+        g = None
         if gt is not None:
             g = np.asarray(gt, dtype=float).reshape(-1)
             if g.shape != (len(p),):
                 raise ValueError(f"log_feature_field: gt must have shape ({len(p)},), got {np.shape(gt)}")
+        if name not in self.features:
+            self.features.append(name)
+            self.recording.send_blueprint(blueprint(tuple(self.features)))
+        lo, hi = _value_range(v if g is None else np.concatenate([v, g]))
+        self._at(sim_time=sim_time, train_iter=train_iter)
+        self.recording.log(f"features/{name}/scale", *_colour_scale(rr, p, lo, hi))
+        self.recording.log(f"features/{name}/learned",
+                           rr.Points3D(p, radii=[FIELD_RADIUS], colors=colormap(v, lo, hi)), rr.AnyValues(value=v))
+        if g is not None:
             self.recording.log(f"features/{name}/ground_truth",
-                               rr.Points3D(p, radii=[0.012], colors=colormap(g)), rr.AnyValues(value=g))
+                               rr.Points3D(p, radii=[FIELD_RADIUS], colors=colormap(g, lo, hi)), rr.AnyValues(value=g))
 
     def log_event(self, text: str, *, level: str = "INFO", sim_time: float | None = None,
                   step: int | None = None, train_iter: int | None = None) -> None:
@@ -382,6 +473,28 @@ class Viz:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _value_range(values: np.ndarray) -> tuple[float, float]:
+    finite = values[np.isfinite(values)]
+    return (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+
+
+SCALE_STEPS = 11
+"""Swatches of a field view's colour scale."""
+
+
+def _colour_scale(rr, points: np.ndarray, lo: float, hi: float):
+    """A vertical bar of labelled swatches beside the field's bounding box: the legend of its colours."""
+    top = points.max(axis=0)
+    bottom = points.min(axis=0)
+    x, y = float(bottom[0]) - 0.12, float(bottom[1])
+    z = np.linspace(float(bottom[2]), float(top[2]), SCALE_STEPS)
+    values = np.linspace(lo, hi, SCALE_STEPS)
+    labels = [f"{v:.2g}" if i in (0, SCALE_STEPS // 2, SCALE_STEPS - 1) else "" for i, v in enumerate(values)]
+    centres = np.stack([np.full(SCALE_STEPS, x), np.full(SCALE_STEPS, y), z], axis=1)
+    return (rr.Points3D(centres, radii=[0.025], colors=colormap(values, lo, hi), labels=labels,
+                        show_labels=True),)
 
 
 def _object_geometry(rr, label: str):

@@ -385,9 +385,14 @@ def _result(session: str, session_dir: Path, person: OnlinePerson) -> ScenarioRe
         confidence=confidence)
 
 
-def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None] = _say) -> ScenarioResult:
-    """Run the scenario once (see the module docstring); raises ScenarioError when a step fails."""
+def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None] = _say,
+                         log_format: str = "text") -> ScenarioResult:
+    """Run the scenario once (see the module docstring); raises ScenarioError when a step fails.
+
+    ``log`` gets the human lines; the JSON event lines go to ``logs/teacher.jsonl`` (and to stderr
+    with ``log_format="json"``)."""
     from ..common import viz as V
+    from ..teacher.up import up_logger
 
     t_start = time.perf_counter()
     session = config.session or time.strftime("online-%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:4]
@@ -398,8 +403,9 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
     endpoint = loopback_endpoint()
     log(f"session {session}: the robot knows coffee and table; the person cares about the {config.person.feature}; "
         f"zenoh on {endpoint}")
-    bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "person")
-    viz = V.init_rerun("person", session, config.rerun, recordings,
+    bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "teacher",
+              log=up_logger("teacher", session, logs / "teacher.jsonl", log_format))
+    viz = V.init_rerun("teacher", session, config.rerun, recordings,
                        **({"url": config.rerun_url} if config.rerun_url else {}), features=(config.person.feature,))
     common = ["--session", session, "--connect", endpoint, "--recordings", str(recordings), "--rerun", config.rerun]
     if config.zenoh_config is not None:
@@ -484,11 +490,15 @@ def config_from_up_args(args: Any) -> OnlineScenarioConfig:
     return OnlineScenarioConfig.quick_config(**kw) if getattr(args, "quick", False) else OnlineScenarioConfig(**kw)
 
 
-def run_online_scenario(config: OnlineScenarioConfig | None = None, **kw: Any) -> int:
+def run_online_scenario(config: OnlineScenarioConfig | None = None, *, log_format: str = "text", quiet: bool = False,
+                        **kw: Any) -> int:
     """``ferl up --scenario online``: play the scenario, print its summary; returns the exit code."""
+    from ..teacher.up import terminal
+
     config = config or OnlineScenarioConfig(**kw)
     try:
-        result = play_online_scenario(config)
+        with terminal("ferl up --scenario online", log_format, quiet) as say:
+            result = play_online_scenario(config, say, log_format)
     except KeyboardInterrupt:
         _say("interrupted; the services were stopped")
         return 130

@@ -61,6 +61,11 @@ class UpConfig:
     train_timeout: float = 300.0
     features: tuple[str, ...] = field(default=())
     """Override the scenario's features."""
+    log_format: str = "text"
+    """``text``: one human line per event on stderr (JSON only in ``logs/up.jsonl``); ``json``: the
+    JSON event lines on stderr instead."""
+    quiet: bool = False
+    """Only errors and the final summary on the terminal."""
     zenoh_config: Path | None = None
     """Zenoh's json5 configuration for this process and every service (``--zenoh-config``: TLS,
     authentication, ACLs); the session still listens on a free loopback port."""
@@ -68,6 +73,8 @@ class UpConfig:
     def __post_init__(self) -> None:
         from ..common.keys import check_name, check_run_options
 
+        if self.log_format not in LOG_FORMATS:
+            raise ValueError(f"--log-format: expected one of {LOG_FORMATS}, got {self.log_format!r}")
         if self.scenario not in SCENARIOS:
             raise ValueError(f"--scenario: unknown {self.scenario!r}; known: {sorted(SCENARIOS) + ['online']}")
         check_run_options(self.session, self.rerun, traces=self.traces, epochs=self.epochs)
@@ -81,8 +88,39 @@ class UpConfig:
         return self.features or SCENARIOS[self.scenario].features
 
 
+LOG_FORMATS = ("text", "json")
+
+
 def _say(text: str) -> None:
     print(f"ferl up: {text}", file=sys.stderr, flush=True)
+
+
+def terminal(name: str, log_format: str, quiet: bool):
+    """The human progress line printer of ``ferl up`` (a :class:`ferl.progress.Ticker`: never silent
+    for more than 2 s), or a no-op with ``--quiet`` / ``--log-format json``."""
+    from ferl.progress import Ticker
+
+    if quiet or log_format == "json":
+        return _Silent()
+    return Ticker(name)
+
+
+class _Silent:
+    def __call__(self, line: str, status: str | None = None) -> None:
+        pass
+
+    def __enter__(self) -> "_Silent":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
+def up_logger(service: str, session: str, path: Path, log_format: str):
+    """The structured log of this process: always ``path``; on stderr too with ``--log-format json``."""
+    from ..common.log import Logger
+
+    return Logger(service, session, service, stream=sys.stderr if log_format == "json" else None, path=path)
 
 
 def run_up(config: UpConfig) -> int:
@@ -99,8 +137,11 @@ def run_up(config: UpConfig) -> int:
     logs = session_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     endpoint = loopback_endpoint()
-    _say(f"session {session}: {scenario.description}; zenoh on {endpoint} (this process listens, services connect)")
-    bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "up")
+    say = terminal("ferl up", config.log_format, config.quiet)
+    log = up_logger("up", session, logs / "up.jsonl", config.log_format)
+    say.__enter__()
+    say(f"session {session}: {scenario.description}; zenoh on {endpoint} (this process listens, services connect)")
+    bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "up", log=log)
     viz = V.init_rerun("teacher", session, config.rerun, recordings,
                        **({"url": config.rerun_url} if config.rerun_url else {}), features=features)
     common = ["--session", session, "--connect", endpoint, "--recordings", str(recordings), "--rerun", config.rerun]
@@ -128,25 +169,34 @@ def run_up(config: UpConfig) -> int:
             "feature-learner": group.start("feature-learner", *common, *learner_args,
                                            stderr_path=logs / "feature-learner.stderr"),
         }
+        say(f"starting {', '.join(procs)} (logs in {logs})")
         wait_up(bus, procs, config.start_timeout)
-        _say(f"recorder, sim, capture and feature-learner are up ({time.perf_counter() - t_start:.1f} s)")
+        say(f"{', '.join(procs)} are up ({time.perf_counter() - t_start:.1f} s)")
+        counts = dict.fromkeys(features, 0)
         for f in features:
+            say(f"teaching {f} 1/{config.traces}")
+
             def on_trace(tt, f=f):
-                _say(f"taught {f} trace {tt.trace_id} (v0 {tt.v0:.2f}, vn {tt.vn:.2f}, "
-                     f"{tt.duration:.1f} s, {tt.commands} joint-velocity commands)")
-                viz.log_event(f"taught {tt.trace_id}")
+                counts[f] += 1
+                i, n = counts[f], config.traces
+                say(f"taught {f} {i}/{n}: trace {tt.trace_id}, {tt.duration:.1f} s, {tt.commands} joint-velocity "
+                    f"commands", f"teaching {f} {i + 1}/{n}" if i < n else f"finishing {f}")
+                viz.log_event(f"taught {f} {i}/{n}: trace {tt.trace_id} ({tt.duration:.1f} s)")
 
             teacher.teach(f, config.traces, config.seed, on_trace=on_trace, motions=queued[f])
-        _say("teaching done; waiting for the learner")
         learned: dict[str, dict[str, Any]] = {}
         for f in features:
+            say(f"waiting for the learner to train {f} ({config.epochs} epochs)")
             if not models[f].wait(1, config.train_timeout):
                 raise RuntimeError(f"no learned {f!r} feature within {config.train_timeout:.0f} s; "
                                    f"see {procs['feature-learner'].stderr_path}")
             learned[f] = dict(models[f].messages[-1].fields)
+            mse = learned[f].get("mse_norm")
+            say(f"learned {f}" + (f": MSE_norm {mse:.3f}" if mse is not None else ""))
+        say("stopping the services")
         rc = 0
     except KeyboardInterrupt:
-        _say("interrupted; stopping the services")
+        say("interrupted; stopping the services")
         rc = 130
         learned = {}
     except Exception as exc:
@@ -159,6 +209,8 @@ def run_up(config: UpConfig) -> int:
         group.close()
         viz.close()
         bus.close()
+        say.__exit__(None, None, None)
+        log.close()
     bad = {n: c for n, c in codes.items() if c != 0}
     if bad and rc == 0:
         _say(f"services did not exit cleanly: {bad}")
