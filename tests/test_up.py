@@ -13,7 +13,7 @@ import pytest
 from ferl.features.ground_truth import ground_truth
 from ferl.features.learned import LearnedFeature
 from ferl.io.format import load_traces
-from services.common.rrd import read_session
+from services.common.rrd import read_blueprint, read_session, views_without_data
 from services.common.viz import recording_id
 from services.teacher.teleop import joint_error, paced, teleop_velocity
 
@@ -76,6 +76,17 @@ def test_the_session_recording_holds_arm_traces_fields_and_losses(up_run):
         assert rec.points(f"features/{f}/learned") == 10_000
         assert rec.points(f"features/{f}/ground_truth") == 10_000
         assert rec.count(f"training/{f}/loss", "Scalars:scalars") == 30
+    assert views_without_data(read_blueprint(session / "sim.rrd"), rec) == []
+
+
+def test_the_terminal_gets_one_human_line_per_taught_trace_and_no_json(up_run):
+    r, session = up_run
+    taught = [line for line in r.stderr.splitlines() if " taught " in line]
+    assert len(taught) == 6 and any("laptop 3/3" in line for line in taught), r.stderr
+    assert not [line for line in r.stderr.splitlines() if line.startswith("{")]
+    events = [json.loads(x) for x in (session / "logs" / "up.jsonl").read_text().splitlines()]
+    assert [e["id"] for e in events if e["event"] == "taught"] == [t.trace_id for t in sorted(
+        load_traces(session / "traces"), key=lambda t: t.trace_id)]
 
 
 def test_the_session_mcap_holds_every_message_and_a_replay_rebuilds_the_traces_exactly(up_run):

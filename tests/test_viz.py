@@ -19,7 +19,7 @@ from ferl.state import EE_POSITION, make_states
 from ferl.world.sampling import sample_realistic_configs
 from ferl.world.scene import DEFAULT_SCENE
 from services.common import viz as V
-from services.common.rrd import read_rrd, read_session, read_values
+from services.common.rrd import read_blueprint, read_rrd, read_session, read_values, views_without_data
 
 ROOT = Path(__file__).resolve().parents[1]
 N_STATES = 40
@@ -31,16 +31,17 @@ def session(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("recordings")
     q = sample_realistic_configs(N_STATES, 1)
     rot, pos = fk(q)
-    with V.init_rerun("sim", "demo", "save", root) as sim:
+    with V.init_rerun("sim", "demo", "save", root, features=("laptop",)) as sim:
         sim.log_static_scene(DEFAULT_SCENE)
         for i in range(N_STATES):
             sim.log_arm(rot[i], pos[i], sim_time=0.01 * i, step=i)
+            sim.log_arm_series(q[i], 0.1 * q[i], np.ones(7), np.zeros(7), pos[i, -1], sim_time=0.01 * i, step=i)
         sim.log_ee_path(pos[:, -1], sim_time=0.01 * N_STATES, step=N_STATES)
     states = make_states(q, DEFAULT_SCENE.objects)
     field_q = sample_realistic_configs(10_000, 2)
     _, field_pos = fk(field_q)
     points = field_pos[:, -1]
-    with V.init_rerun("feature-learner", "demo", "save", root) as learner:
+    with V.init_rerun("feature-learner", "demo", "save", root, features=("laptop",)) as learner:
         learner.log_trace("trace-0", states[:30], feature="laptop", sim_time=0.3)
         for epoch in range(4):
             learner.log_training_progress("laptop", epoch, 1.0 / (epoch + 1))
@@ -107,6 +108,64 @@ def test_feature_field_has_10000_points_learned_beside_ground_truth(session):
 def test_training_loss_is_a_time_series_on_train_iter(session):
     losses = read_values(session / "feature-learner.rrd", "training/laptop/loss", "Scalars:scalars")
     np.testing.assert_allclose(np.concatenate(losses), [1.0, 0.5, 1 / 3, 0.25])
+
+
+def test_the_blueprint_opens_on_log_time_following_the_end(session):
+    for path in sorted(session.glob("*.rrd")):
+        bp = read_blueprint(path)
+        assert bp.timeline == V.LOG_TIME, path.name
+        assert bp.play_state == 3, path.name  # following: the cursor at the newest data
+
+
+def test_every_view_has_data_on_the_timeline_it_opens_on(session):
+    bp = read_blueprint(session / "sim.rrd")
+    kinds = {v.kind for v in bp.views}
+    assert {"3D", "TimeSeries", "TextLog"} <= kinds and len(bp.views) >= 10
+    assert views_without_data(bp, read_session(session)) == []
+
+
+def test_the_emptiness_check_finds_the_views_a_sim_time_timeline_leaves_empty(session):
+    empty = views_without_data(read_blueprint(session / "sim.rrd"), read_session(session), V.SIM_TIME)
+    assert "Training loss" in empty and "Events" in empty
+    assert any(name.startswith("laptop: learned") for name in empty)
+
+
+def test_feature_views_show_the_objects_and_a_labelled_colour_scale(session):
+    views = [v for v in read_blueprint(session / "sim.rrd").views if v.name.startswith("laptop: ")]
+    assert len(views) == 2
+    for v in views:
+        assert v.selects("/world/objects/laptop/geom") and v.selects("/world/scene/table")
+        assert v.selects("/features/laptop/scale") and not v.selects("/world/arm/link_1")
+    s = read_rrd(session / "feature-learner.rrd")
+    assert s.points("features/laptop/scale") == V.SCALE_STEPS
+    (labels,) = read_values(session / "feature-learner.rrd", "features/laptop/scale", "Points3D:labels")
+    assert labels[0] and labels[-1]  # the ends of the scale are labelled with values
+
+
+def test_each_loss_curve_has_its_own_colour_and_name(tmp_path):
+    with V.init_rerun("feature-learner", "loss", "save", tmp_path) as v:
+        for f in ("laptop", "table"):
+            v.log_training_progress(f, 0, 1.0)
+    path = tmp_path / "loss" / "feature-learner.rrd"
+    colours = {f: read_values(path, f"training/{f}/loss", "SeriesLines:colors")[0].tolist() for f in ("laptop", "table")}
+    assert colours["laptop"] != colours["table"]
+    assert read_values(path, "training/table/loss", "SeriesLines:names")[0].tolist() == ["table loss"]
+
+
+def test_arm_time_series_hold_7_joints_and_the_ee_speed(session):
+    path = session / "sim.rrd"
+    for name in ("q", "dq", "tau", "tau_ext"):
+        rows = read_values(path, f"robot/{name}", "Scalars:scalars")
+        assert len(rows) == N_STATES and rows[0].shape == (7,), name
+    speed = np.concatenate(read_values(path, "robot/ee_speed", "Scalars:scalars"))
+    _, pos = fk(sample_realistic_configs(N_STATES, 1))
+    expected = np.linalg.norm(np.diff(pos[:, -1], axis=0), axis=1) / 0.01
+    np.testing.assert_allclose(speed, expected, rtol=1e-5)
+
+
+def test_event_values_read_as_numbers_not_python_reprs():
+    text = V.format_values({"laptop": np.float64(0.0), "table": np.float32(12.345)})
+    assert text == "laptop 0.000, table 12.3" and "np." not in text
 
 
 def test_off_mode_writes_nothing_and_accepts_every_call(tmp_path):

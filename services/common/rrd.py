@@ -12,6 +12,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -148,4 +149,91 @@ def read_values(path: str | Path, entity: str, component: str) -> list[np.ndarra
             for row in batch.column(component).to_pylist():
                 if row is not None:
                     out.append(np.asarray(row))
+    return out
+
+
+@dataclass
+class ViewSummary:
+    """One view of a blueprint: its class (``3D``, ``TimeSeries``, ``TextLog``, ...), name, origin, contents."""
+
+    kind: str
+    name: str
+    origin: str
+    contents: list[str]
+    """Query expressions (``$origin/**``, ``/world/scene/**``, ``-/a/b``), as logged."""
+
+    def selects(self, entity: str) -> bool:
+        """Whether ``entity`` is in the view (rerun's rules: the last matching expression decides,
+        ``-`` excludes, ``/**`` is the subtree)."""
+        chosen = False
+        for expr in self.contents:
+            exclude = expr.startswith("-")
+            rule = expr.lstrip("+-").strip().replace("$origin", self.origin.rstrip("/"))
+            rule = _norm(rule) if rule else "/"
+            if rule.endswith("/**"):
+                base = rule[:-3].rstrip("/")
+                hit = base == "" or entity == base or entity.startswith(base + "/")
+            else:
+                hit = entity == rule
+            if hit:
+                chosen = not exclude
+        return chosen
+
+
+@dataclass
+class BlueprintSummary:
+    """The default blueprint of a ``.rrd`` file: the timeline it opens on, its play state, its views."""
+
+    timeline: str | None
+    play_state: int | None
+    """rerun's PlayState: 1 paused, 2 playing, 3 following (the cursor at the newest data)."""
+    views: list[ViewSummary]
+
+
+def _last(batch, column: str):
+    if column not in batch.schema.names:
+        return None
+    rows = [r for r in batch.column(column).to_pylist() if r is not None]
+    return rows[-1] if rows else None
+
+
+def read_blueprint(path: str | Path) -> BlueprintSummary:
+    """The (last sent) default blueprint of one ``.rrd`` file."""
+    reader, _ = _reader(Path(path))
+    stores = reader.blueprints()
+    if not stores:
+        raise ValueError(f"{path}: no blueprint in this recording")
+    panel: dict[str, Any] = {}
+    views: dict[str, dict[str, Any]] = {}
+    for chunk in _chunks(Path(path), stores[-1]):
+        batch = chunk.to_record_batch()
+        entity = chunk.entity_path
+        if entity == "/time_panel":
+            for key, column in (("timeline", "TimePanelBlueprint:timeline"), ("play_state", "TimePanelBlueprint:play_state")):
+                value = _last(batch, column)
+                if value is not None:
+                    panel[key] = value[0] if isinstance(value, list) else value
+        elif entity.startswith("/view/"):
+            view_id = entity.split("/")[2]
+            v = views.setdefault(view_id, {})
+            for key, column in (("kind", "ViewBlueprint:class_identifier"), ("name", "ViewBlueprint:display_name"),
+                                ("origin", "ViewBlueprint:space_origin"), ("contents", "ViewContents:query")):
+                value = _last(batch, column)
+                if value is not None:
+                    v[key] = value if key == "contents" else value[0]
+    out = [ViewSummary(v.get("kind", "?"), v.get("name", ""), v.get("origin", "/"), list(v.get("contents", ["$origin/**"])))
+           for v in views.values()]
+    return BlueprintSummary(panel.get("timeline"), panel.get("play_state"), sorted(out, key=lambda v: v.name))
+
+
+def views_without_data(blueprint: BlueprintSummary, summary: RrdSummary, timeline: str | None = None) -> list[str]:
+    """Names of the views whose subject shows nothing on ``timeline`` (default: the blueprint's) at its
+    end: no entity of the view's first content expression (its subject: ``$origin/**``, or the field
+    of a feature view, not the furniture and objects shown beside it) holds rows on that timeline."""
+    tl = timeline or blueprint.timeline
+    out = []
+    for v in blueprint.views:
+        subject = ViewSummary(v.kind, v.name, v.origin, v.contents[:1])
+        if not any(subject.selects(e.path) and tl in e.timelines for e in summary.entities.values()):
+            out.append(v.name)
     return out

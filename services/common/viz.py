@@ -248,7 +248,8 @@ class Viz:
     _arm_geometry_logged: bool = False
     _arm_series_named: bool = False
     _last_ee: tuple[float, np.ndarray] | None = None
-    _named_losses: set[str] = field(default_factory=set)
+    styled: set[str] = field(default_factory=set)
+    """Entities whose series style (name, colour) was logged (once, static)."""
     _closed: bool = False
 
     @property
@@ -406,11 +407,11 @@ class Viz:
         import rerun as rr
 
         entity = f"training/{check_name('feature', feature)}/loss"
-        if feature not in self._named_losses:
+        if entity not in self.styled:
             self.recording.reset_time()
             self.recording.log(entity, rr.SeriesLines(names=[f"{feature} loss"], colors=[series_color(feature)],
                                                       widths=2.0), static=True)
-            self._named_losses.add(feature)
+            self.styled.add(entity)
         self._at(train_iter=epoch if train_iter is None else train_iter)
         self.recording.log(entity, rr.Scalars(float(loss)))
 

@@ -42,6 +42,7 @@ from ferl.sim.commands import Command, ExecuteTrajectory, JointTarget, Reset, St
 from ferl.state import make_states
 from ..common import codec
 from ..common.codec import Message
+from ..common.viz import format_values
 from ..common.messages import encode_command
 from ..common.service import ServiceContext
 from . import viz_online as V
@@ -305,7 +306,7 @@ class RewardLearner:
                     if self.task_plan is not None else None)
         self.log.info("executing", plan_id=self.plan_id, cmd_id=cmd_id, duration=round(float(duration), 3),
                       weights=[round(float(w), 4) for w in d.weights], distance={k: round(v, 4) for k, v in dist.items()})
-        V.log_event(self.viz, f"plan {self.plan_id}: weights {dict(zip(d.names, np.round(d.weights, 3)))}, "
+        V.log_event(self.viz, f"plan {self.plan_id}: weights {format_values(dict(zip(d.names, d.weights)))}, "
                     f"closest to {', '.join(f'{k} {v:.3f} m' for k, v in dist.items())}", sim_time=self.start_time)
         self.set_phase("executing", f"executing plan {self.plan_id}")
 
@@ -381,7 +382,7 @@ class RewardLearner:
         self.log.info("update", names=list(d.names), weights_before=[round(float(x), 4) for x in before],
                       weights=[round(float(x), 4) for x in w], feature=update.get("feature"))
         V.log_weights(self.viz, d.names, w, sim_time=self.sim_time)
-        V.log_event(self.viz, f"weights {dict(zip(d.names, np.round(w, 3)))} (updated {update.get('feature')})",
+        V.log_event(self.viz, f"weights {format_values(dict(zip(d.names, w)))} (updated {update.get('feature')})",
                     sim_time=self.sim_time)
         if reset:
             self._applied(self.send(Reset(q=q_from)), "the sim to put the arm back where it paused")

@@ -23,7 +23,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..common.viz import SIM_TIME, Viz, check_name, colormap
+from ..common.viz import PALETTE, SIM_TIME, Viz, arm_tab, check_name, colormap, series_color, time_panel
 
 PLAN_COLOURS = ((220, 50, 47), (38, 170, 80), (40, 120, 220), (200, 140, 20), (150, 60, 190))
 
@@ -50,15 +50,30 @@ def blueprint(features: Sequence[str] = ()):
     fields = [rrb.Spatial3DView(name=f"new feature: {f}", origin="/",
                                 contents=[f"/online/features/{f}/**", "/world/scene/**", "/world/objects/**"])
               for f in features]
-    right = [rrb.TimeSeriesView(name="Confidence (Eq. 12)", origin="/online/confidence"),
-             rrb.TimeSeriesView(name="Weights (Eq. 11)", origin="/online/weights")]
-    if fields:
-        right.append(rrb.Tabs(*fields, name="New features"))
-    right.append(rrb.TextLogView(name="Queries and events", contents=["/online/query/**", "/events/**"]))
+    right = [rrb.TimeSeriesView(name="Confidence (Eq. 12), one point per push", origin="/online/confidence"),
+             rrb.TimeSeriesView(name="Weights (Eq. 11)", origin="/online/weights"),
+             rrb.Tabs(*fields, arm_tab(), name="New features and arm"),
+             rrb.TextLogView(name="Queries and events", contents=["/online/query/**", "/events/**"])]
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Spatial3DView(name="World", origin="/world"), rrb.Vertical(*right), column_shares=[3, 2]),
+        time_panel(),
         collapse_panels=True,
     )
+
+
+def _style(viz: Viz, entity: str, name: str, colour, *, points: bool) -> None:
+    """Name and colour a series once (static); ``points``: markers too, for series with few samples."""
+    import rerun as rr
+
+    if entity in viz.styled:
+        return
+    viz.styled.add(entity)
+    rec = viz.recording
+    rec.reset_time()
+    parts = [rr.SeriesLines(names=[name], colors=[colour], widths=2.0)]
+    if points:
+        parts.append(rr.SeriesPoints(names=[name], colors=[colour], marker_sizes=5.0, markers="circle"))
+    rec.log(entity, *parts, static=True)
 
 
 def send_blueprint(viz: Viz | None, features: Sequence[str] = ()) -> None:
@@ -137,8 +152,11 @@ def log_confidence(viz: Viz | None, confidence: Mapping[str, float], epsilon: fl
     import rerun as rr
 
     for name, beta in confidence.items():
-        rec.log(f"online/confidence/{check_name('feature', name)}", rr.Scalars(float(min(beta, 1e6))))
-    rec.log("online/confidence/epsilon", rr.Scalars(float(epsilon)))
+        entity = f"online/confidence/{check_name('feature', name)}"
+        _style(viz, entity, name, series_color(name), points=True)
+        _rec(viz, sim_time).log(entity, rr.Scalars(float(min(beta, 1e6))))
+    _style(viz, "online/confidence/epsilon", "epsilon", PALETTE[7], points=True)
+    _rec(viz, sim_time).log("online/confidence/epsilon", rr.Scalars(float(epsilon)))
 
 
 def log_weights(viz: Viz | None, names: Sequence[str], weights: Sequence[float], *, sim_time: float | None) -> None:
@@ -148,7 +166,9 @@ def log_weights(viz: Viz | None, names: Sequence[str], weights: Sequence[float],
     import rerun as rr
 
     for name, w in zip(names, weights):
-        rec.log(f"online/weights/{check_name('feature', name)}", rr.Scalars(float(w)))
+        entity = f"online/weights/{check_name('feature', name)}"
+        _style(viz, entity, name, series_color(name), points=True)
+        _rec(viz, sim_time).log(entity, rr.Scalars(float(w)))
 
 
 def log_query(viz: Viz | None, text: str, *, sim_time: float | None, level: str = "WARN") -> None:
