@@ -35,7 +35,9 @@ def register_up(sub: argparse._SubParsersAction) -> None:
                    help="save recordings/<session>/*.rrd, stream to a viewer (--rerun-url), or off")
     p.add_argument("--rerun-url", default=None, help="viewer URL for --rerun connect (rerun+http://HOST:PORT/proxy)")
     p.add_argument("--recordings", default="recordings", help="root folder of session recordings")
-    p.add_argument("--traces", type=int, default=None, help="traces per feature (default 10; --quick: 3)")
+    p.add_argument("--n-traces", type=int, default=None, dest="traces",
+                   help="traces per feature (default 10; --quick: 3)")
+    p.add_argument("--traces", type=int, dest="traces", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --n-traces
     p.add_argument("--epochs", type=int, default=None, help="training epochs (default 100; --quick: 30)")
     p.add_argument("--feature", action="append", default=[], help="teach this feature instead (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="seed of the teacher's motions and of training")

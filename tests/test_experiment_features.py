@@ -117,21 +117,21 @@ def test_plotting_helpers(tmp_path):
 
 
 @pytest.mark.slow
-def test_render_redraws_from_results_json(quick_run, tmp_path):
+def test_replot_redraws_from_results_json(quick_run, tmp_path):
     import shutil
 
-    from ferl.experiments.features import render
+    from ferl.experiments.features import replot
 
     out, _ = quick_run
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
     (copy / "results.md").unlink()
     (copy / "mse_sim.png").unlink()
-    r = render(copy)
+    r = replot(copy)
     assert (copy / "mse_sim.png").exists() and "Hypotheses" in (copy / "results.md").read_text()
     assert r["seed"] == 3
     with pytest.raises(FileNotFoundError, match="results.json"):
-        render(tmp_path / "missing")
+        replot(tmp_path / "missing")
 
 
 def _between_traces():

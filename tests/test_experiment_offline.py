@@ -45,13 +45,13 @@ def test_quick_run_writes_results_figures_and_rewards(quick):
     # (measured: 0.0002 vs 0.015 and 0.029): offline FERL's weight learning works
     accuracy = lambda method: [r["reward_accuracy"] for r in full if r["method"] == method]  # noqa: E731
     assert max(accuracy("ferl_gt")) < 0.2 * min(accuracy("meirl"))
-    summary = saved["summary"]["two"]
+    summary = saved["summary"]["table+laptop"]
     assert summary["ferl"]["reward_accuracy"]["2"]["n"] == 2
     reward = load_reward(out / "rewards" / "two_ferl_seed0.reward")
-    assert reward.names == ("table", "laptop") and reward.info["task"] == "two"
+    assert reward.names == ("table", "laptop") and reward.info["task"] == "table+laptop"
     assert any("FERL: iteration" in line for line in lines)  # progress is shown
     assert "Two Features" in format_table(saved)
-    assert saved["ground_truth"]["two"]["weights"] == [10.0, 10.0]
+    assert saved["ground_truth"]["table+laptop"]["weights"] == [10.0, 10.0]
 
 
 @pytest.mark.slow
@@ -64,7 +64,7 @@ def test_traces_come_from_the_cache_the_second_time(quick):
 
 @pytest.mark.slow
 def test_offline_experiment_is_deterministic_with_any_number_of_jobs(tmp_path):
-    config = dataclasses.replace(OfflineConfig.quick_config(), tasks=("one", "two"), seeds=(0,), shallow_k=(),
+    config = dataclasses.replace(OfflineConfig.quick_config(), tasks=("table", "table+laptop"), seeds=(0,), shallow_k=(),
                                  n_test_samples=2, n_test_pairs=2)
     a = run(config, None, progress=lambda line: None)
     b = run(config, None, progress=lambda line: None, jobs=2)
@@ -85,9 +85,9 @@ def test_resume_reuses_stored_parts_and_reruns_only_what_changed(quick):
     changed = dataclasses.replace(OfflineConfig.quick_config(),
                                   features=dataclasses.replace(OfflineConfig.quick_config().features, epochs=4))
     for part in offline.PARTS:
-        dst = offline.part_file(out / "changed", "two", part)
+        dst = offline.part_file(out / "changed", "table+laptop", part)
         dst.parent.mkdir(parents=True, exist_ok=True)
-        dst.write_text(offline.part_file(out, "two", part).read_text())
+        dst.write_text(offline.part_file(out, "table+laptop", part).read_text())
     lines.clear()
     third = run(changed, out / "changed", progress=lines.append, cache=out / "cache", resume=True)
     assert any("FERL: iteration" in line for line in lines)
@@ -98,15 +98,15 @@ def test_resume_reuses_stored_parts_and_reruns_only_what_changed(quick):
 
 
 def test_tasks_are_balanced_over_jobs():
-    assert offline.task_groups(("one", "two", "three"), 2) == [["three"], ["two", "one"]]
-    assert offline.task_groups(("one",), 4) == [["one"]]
+    assert offline.task_groups(("table", "table+laptop", "table+laptop+proxemics"), 2) == [["table+laptop+proxemics"], ["table+laptop", "table"]]
+    assert offline.task_groups(("table",), 4) == [["table"]]
 
 
 def test_experiment_registers_its_command_and_rejects_bad_configs():
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers()
     offline.register_experiment(sub)
-    args = parser.parse_args(["offline", "--quick", "--seeds", "1", "--tasks", "one"])
+    args = parser.parse_args(["offline", "--quick", "--seeds", "1", "--tasks", "table"])
     assert args.quick and args.seeds == 1 and callable(args.func)
     with pytest.raises(ValueError, match="unknown task 'four'"):
         OfflineConfig(tasks=("four",))

@@ -35,7 +35,8 @@ def session(tmp_path_factory) -> Path:
         sim.log_static_scene(DEFAULT_SCENE)
         for i in range(N_STATES):
             sim.log_arm(rot[i], pos[i], sim_time=0.01 * i, step=i)
-            sim.log_arm_series(q[i], 0.1 * q[i], np.ones(7), np.zeros(7), pos[i, -1], sim_time=0.01 * i, step=i)
+            sim.log_arm_series(q[i], 0.1 * q[i], np.ones(7), np.zeros(7), pos[i, -1] - pos[0, -1], sim_time=0.01 * i,
+                               step=i)
         sim.log_ee_path(pos[:, -1], sim_time=0.01 * N_STATES, step=N_STATES)
     states = make_states(q, DEFAULT_SCENE.objects)
     field_q = sample_realistic_configs(10_000, 2)
@@ -126,12 +127,12 @@ def test_every_view_has_data_on_the_timeline_it_opens_on(session):
 
 def test_the_emptiness_check_finds_the_views_a_sim_time_timeline_leaves_empty(session):
     empty = views_without_data(read_blueprint(session / "sim.rrd"), read_session(session), V.SIM_TIME)
-    assert "Training loss" in empty and "Events" in empty
+    assert "Events" in empty and any(name.startswith("laptop: training loss") for name in empty)
     assert any(name.startswith("laptop: learned") for name in empty)
 
 
 def test_feature_views_show_the_objects_and_a_labelled_colour_scale(session):
-    views = [v for v in read_blueprint(session / "sim.rrd").views if v.name.startswith("laptop: ")]
+    views = [v for v in read_blueprint(session / "sim.rrd").views if v.name.startswith("laptop: ") and v.kind == "3D"]
     assert len(views) == 2
     for v in views:
         assert v.selects("/world/objects/laptop/geom") and v.selects("/world/scene/table")
@@ -159,8 +160,7 @@ def test_arm_time_series_hold_7_joints_and_the_ee_speed(session):
         assert len(rows) == N_STATES and rows[0].shape == (7,), name
     speed = np.concatenate(read_values(path, "robot/ee_speed", "Scalars:scalars"))
     _, pos = fk(sample_realistic_configs(N_STATES, 1))
-    expected = np.linalg.norm(np.diff(pos[:, -1], axis=0), axis=1) / 0.01
-    np.testing.assert_allclose(speed, expected, rtol=1e-5)
+    np.testing.assert_allclose(speed, np.linalg.norm(pos[:, -1] - pos[0, -1], axis=1), rtol=1e-6)
 
 
 def test_event_values_read_as_numbers_not_python_reprs():

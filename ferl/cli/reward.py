@@ -1,6 +1,6 @@
 """``ferl reward``: simulated demonstrations, reward learning (offline FERL / deep ME-IRL), evaluation.
 
-* ``ferl reward demos --gt gt:table=10,laptop=10 --n 6 --out DIR``: simulated expert demonstrations.
+* ``ferl reward demos --gt gt:table=10,laptop=10 --n-demos 6 --out DIR``: simulated expert demonstrations.
 * ``ferl reward learn --features MODEL... --demos PATH --out REWARD``: offline FERL (Alg. 2) over the
   given features (learned-feature files, or ``gt:NAME`` for a normalised ground-truth feature);
   ``--method meirl`` learns a deep ME-IRL reward instead (the features, if any, are its known features).
@@ -27,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     d = rsub.add_parser("demos", help="simulated expert demonstrations (optimal under a ground-truth reward)")
     d.add_argument("--gt", required=True, help="ground-truth reward, e.g. 'gt:table=10,laptop=10'")
-    d.add_argument("--n", type=int, default=6, help="number of demonstrations (default 6)")
+    d.add_argument("--n-demos", type=int, default=6, dest="n", help="number of demonstrations")
+    d.add_argument("--n", type=int, dest="n", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --n-demos
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--noise", type=float, default=0.0, help="relative weight noise of a noisy expert (default 0)")
     d.add_argument("--no-focus", action="store_true", help="purely random start/goal pairs (no feature focus)")
@@ -104,7 +105,7 @@ def _demos(args: argparse.Namespace) -> int:
     from ferl.reward.demos import simulated_demos
 
     gt = gt_reward(args.gt)
-    demos = simulated_demos(gt, _positive(args.n, "--n"), args.seed, config=_planner(args), noise=args.noise,
+    demos = simulated_demos(gt, _positive(args.n, "--n-demos"), args.seed, config=_planner(args), noise=args.noise,
                             focus=not args.no_focus)
     out = Path(args.out)
     files = [save_trajectory(out / f"{t.name}.npz", t) for t in demos.trajectories()]

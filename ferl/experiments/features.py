@@ -24,7 +24,7 @@ positions no trace used.
 Everything stochastic derives from ``--seed``: trace pools, subsets, network seeds, test states.
 Output (``--out``, default ``results/features/<UTC time>``): ``results.json`` (config with seed,
 every run, summaries, timings), ``results.md`` (tables), PNG figures. Simulated trace pools are
-cached under ``--cache``. Runs are spread over ``--workers`` processes (one torch thread each).
+cached under ``--cache``. Runs are spread over ``--jobs`` processes (one torch thread each).
 """
 
 from __future__ import annotations
@@ -169,10 +169,7 @@ _SOURCE_ID = {s: i for i, s in enumerate(SOURCES)}
 
 
 def default_dataset_dir() -> Path:
-    """The published dataset: ``$FERL_DATASET``, else ``$FERL_SHARED/data/ferl-dataset``, else
-    ``<repo>/../shared/data/ferl-dataset``."""
-    if os.environ.get("FERL_DATASET"):
-        return Path(os.environ["FERL_DATASET"])
+    """The published dataset: ``$FERL_SHARED/data/ferl-dataset``, else ``<repo>/../shared/data/ferl-dataset``."""
     shared = Path(os.environ.get("FERL_SHARED", Path(__file__).resolve().parents[2].parent / "shared"))
     return shared / "data" / "ferl-dataset"
 
@@ -194,7 +191,7 @@ def real_pool(feature: str, dataset: Path) -> list[FeatureTrace]:
     """The published traces of ``feature`` (reversed to high -> low by the importer)."""
     path = Path(dataset) / f"traces_{feature}.p"
     if not path.exists():
-        raise FileNotFoundError(f"published traces not found: {path} (set --dataset or FERL_DATASET)")
+        raise FileNotFoundError(f"published traces not found: {path} (set --dataset or FERL_SHARED)")
     return read_dataset_traces(path, feature)
 
 
@@ -568,7 +565,7 @@ def run(config: FeatureExperimentConfig = FeatureExperimentConfig(), out: str | 
                         progress(f"skipping real {f}: published traces not found in {dataset}")
                         continue
                     raise FileNotFoundError(f"published traces not found: {dataset / f'traces_{f}.p'} "
-                                            f"(use --dataset DIR or FERL_DATASET)")
+                                            f"(use --dataset DIR or FERL_SHARED)")
                 pools[(source, f)] = real_pool(f, dataset)
                 progress(f"traces: {len(pools[(source, f)])} published {f} traces from {dataset}")
     for (source, f), pool in pools.items():
@@ -755,19 +752,21 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--source", choices=("sim", "real", "both"), help="trace source (default: both; quick: sim)")
     p.add_argument("--study", choices=STUDIES, help="mse (Fig. 7/B.3, default), generalisation or all")
     p.add_argument("--features", help=f"comma-separated subset of {','.join(FEATURES)}")
-    p.add_argument("--workers", type=int, help="worker processes (default 2; quick: 1)")
+    p.add_argument("--jobs", type=int, help="worker processes (default 2; quick: 1)")
+    p.add_argument("--workers", type=int, dest="jobs", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --jobs
     common.add_cache_option(p)
-    p.add_argument("--dataset", help="folder of the published traces_*.p (default: $FERL_DATASET or ../shared)")
-    p.add_argument("--render", metavar="DIR", help="only redraw the figures and tables of an earlier run's results.json")
+    p.add_argument("--dataset", help="folder of the published traces_*.p (default: $FERL_SHARED/data/ferl-dataset)")
+    p.add_argument("--replot", action="store_true", help="only redraw the figures and tables of --out from its results.json")
+    p.add_argument("--render", metavar="DIR", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --replot --out DIR
     p.set_defaults(func=_cli)
 
 
-def render(out: str | Path) -> dict[str, Any]:
+def replot(out: str | Path) -> dict[str, Any]:
     """Redraw the figures and ``results.md`` of the run in ``out`` from its ``results.json``."""
     out = Path(out)
     path = out / "results.json"
     if not path.exists():
-        raise FileNotFoundError(f"--render: no results.json in {out}")
+        raise FileNotFoundError(f"--replot: no results.json in {out}")
     results = json.loads(path.read_text())
     results["figures"] = make_figures(results, out)
     common.write_json(path, results)
@@ -776,8 +775,12 @@ def render(out: str | Path) -> dict[str, Any]:
 
 
 def _cli(args: argparse.Namespace) -> int:
-    if args.render:
-        print(format_tables(render(args.render)))
+    old_render = getattr(args, "render", None)
+    if args.replot or old_render:
+        out = old_render or args.out
+        if not out:
+            raise ValueError("--replot: give the run's folder with --out DIR")
+        print(format_tables(replot(out)))
         return 0
     changes: dict[str, Any] = {"seed": int(args.seed)}
     if args.source:
@@ -786,8 +789,8 @@ def _cli(args: argparse.Namespace) -> int:
         changes["study"] = args.study
     if args.features:
         changes["features"] = common.comma_names(args.features)
-    if args.workers is not None:
-        changes["workers"] = args.workers
+    if args.jobs is not None:
+        changes["workers"] = args.jobs
     config = FeatureExperimentConfig.quick_config(**changes) if args.quick else FeatureExperimentConfig(**changes)
     results = run(config, args.out, cache=common.cache_option(args.cache), dataset=args.dataset)
     print(format_tables(results))

@@ -69,11 +69,14 @@ from ferl.world.sampling import test_states
 from ferl.world.scene import DEFAULT_SCENE
 
 TASKS: dict[str, tuple[str, ...]] = {
-    "one": ("table",),
-    "two": ("table", "laptop"),
-    "three": ("table", "laptop", "proxemics"),
+    "table": ("table",),
+    "table+laptop": ("table", "laptop"),
+    "table+laptop+proxemics": ("table", "laptop", "proxemics"),
 }
-TITLES = {"one": "One Feature", "two": "Two Features", "three": "Three Features"}
+"""Tasks of Sec. 7.1, named by their features (as the online experiment's tasks are)."""
+OLD_TASK_NAMES = {"one": "table", "two": "table+laptop", "three": "table+laptop+proxemics"}
+"""The old spellings, still accepted by ``--tasks``."""
+TITLES = {"table": "One Feature", "table+laptop": "Two Features", "table+laptop+proxemics": "Three Features"}
 FEATURE_ORDER = ("table", "laptop", "proxemics")
 stderr_progress = progress_printer("offline")
 
@@ -82,7 +85,7 @@ stderr_progress = progress_printer("offline")
 class OfflineConfig:
     """Settings of the offline experiment (defaults: the full run)."""
 
-    tasks: tuple[str, ...] = ("one", "two", "three")
+    tasks: tuple[str, ...] = tuple(TASKS)
     gt_weight: float = 10.0
     """Cost weight of every ground-truth feature of a task (the paper's 10)."""
     n_values: tuple[int, ...] = tuple(range(2, 11))
@@ -158,7 +161,7 @@ class OfflineConfig:
     def quick_config(cls) -> "OfflineConfig":
         """A few-minute smoke version: one task, two seeds, tiny settings (not for conclusions)."""
         planner = PlannerConfig(n_inits=1, iterations=15)
-        return cls(tasks=("two",), n_values=(2,), n_full=2, seeds=(0, 1), teacher="oracle", trace_pool=3,
+        return cls(tasks=("table+laptop",), n_values=(2,), n_full=2, seeds=(0, 1), teacher="oracle", trace_pool=3,
                    n_test_states=500, n_test_pairs=4,
                    n_test_samples=3, planner=planner, maxent=MaxEntConfig(iterations=4),
                    deep=DeepMaxEntConfig(iterations=4), features=TrainConfig(space="27d", epochs=3),
@@ -630,7 +633,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="tiny smoke settings (about a minute; not for conclusions)")
     p.add_argument("--out", default="results/offline", help="output directory (default: results/offline)")
     p.add_argument("--seeds", type=int, help="number of seeds (default: 10, quick: 2)")
-    p.add_argument("--tasks", help="comma-separated subset of one,two,three")
+    p.add_argument("--tasks", help=f"comma-separated subset of {','.join(TASKS)}")
     p.add_argument("--n-values", help="comma-separated N of the sweep (default 2,3,...,10; must contain 10)")
     p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
     common.add_cache_option(p)
@@ -671,7 +674,7 @@ def _cli(args: argparse.Namespace) -> int:
         changes["seeds"] = seeds
         changes["shallow_seeds"] = tuple(s for s in config.shallow_seeds if s < args.seeds) or (0,)
     if args.tasks:
-        changes["tasks"] = common.comma_names(args.tasks)
+        changes["tasks"] = tuple(OLD_TASK_NAMES.get(n, n) for n in common.comma_names(args.tasks))
     if args.n_values:
         changes["n_values"] = common.comma_ints(args.n_values, "--n-values")
     if args.teacher:

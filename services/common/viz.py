@@ -19,7 +19,7 @@ Entity layout (the blueprint from :func:`blueprint` lays these out):
 | ``features/<name>/learned``, ``.../ground_truth`` | point cloud coloured by value (+ ``value``) | ``train_iter`` |
 | ``features/<name>/scale`` | colour scale of the field views: swatches labelled with values | static |
 | ``robot/{q,dq,tau,tau_ext}`` | joint angles / velocities / torques / external torques, 7 series each | ``sim_time``/``step`` |
-| ``robot/ee_speed`` | EE speed (m/s, finite difference of EE positions) | ``sim_time``/``step`` |
+| ``robot/ee_speed`` | EE speed (m/s, the norm of ``J(q) dq``) | ``sim_time``/``step`` |
 | ``events/<service>`` | text log of notable events | any |
 
 The blueprint opens on the ``log_time`` timeline (every service's wall clock, set on every row),
@@ -64,8 +64,9 @@ FEATURE_COLORS = {"laptop": PALETTE[0], "table": PALETTE[1], "coffee": PALETTE[2
 ARM_SERIES = (("q", "Joint angles (rad)"), ("dq", "Joint velocities (rad/s)"), ("tau", "Joint torques (N m)"),
               ("tau_ext", "External joint torques (N m)"))
 """``robot/<name>``: 7 series each (j1..j7), and their view titles."""
-FIELD_RADIUS = 0.007
-"""Point radius of feature-field clouds (m): small enough that the scene shows through 10,000 points."""
+FIELD_RADIUS = -2.5
+"""Point radius of feature-field clouds: negative = screen pixels (rerun's UI points), so 10,000
+points never bury the scene however close the camera is."""
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 DEFAULT_FEATURES = ("laptop", "table")
 """Features the blueprint has field views for before any field is logged."""
@@ -202,30 +203,46 @@ def feature_view(feature: str, which: str):
                                        "/world/scene/**", "/world/objects/**"])
 
 
+def feature_tab(feature: str):
+    """Learned | ground truth side by side, the feature's training loss below."""
+    import rerun.blueprint as rrb
+
+    return rrb.Vertical(
+        rrb.Horizontal(feature_view(feature, "learned"), feature_view(feature, "ground_truth")),
+        rrb.TimeSeriesView(name=f"{feature}: training loss (one point per epoch)", origin=f"/training/{feature}"),
+        row_shares=[3, 1], name=f"feature {feature}")
+
+
 def arm_tab():
     """Time series of what the arm does: joint angles, velocities, torques, external torques, EE speed."""
     import rerun.blueprint as rrb
 
     views = [rrb.TimeSeriesView(name=title, origin=f"/robot/{name}") for name, title in ARM_SERIES]
-    return rrb.Vertical(*views, rrb.TimeSeriesView(name="EE speed (m/s)", origin="/robot/ee_speed"), name="Arm")
+    return rrb.Grid(*views, rrb.TimeSeriesView(name="EE speed (m/s)", origin="/robot/ee_speed"), grid_columns=2,
+                    name="Arm")
 
 
-def blueprint(features: tuple[str, ...] = DEFAULT_FEATURES):
-    """World (arm, objects, traces) and training loss on the left; tabs on the right: learned vs GT
-    field per feature, and the arm's time series; events below. Opens on :data:`LOG_TIME`."""
+def tab_names(features: tuple[str, ...] = DEFAULT_FEATURES) -> list[str]:
+    """The tabs of :func:`blueprint`, in order."""
+    return [f"feature {f}" for f in features] + ["Arm"]
+
+
+def blueprint(features: tuple[str, ...] = DEFAULT_FEATURES, active_tab: str | None = None):
+    """World (arm, objects, traces) and the events on the left; tabs on the right: per feature its
+    learned vs GT field and its training loss, and the arm's time series. Opens on :data:`LOG_TIME`,
+    showing ``active_tab`` (one of :func:`tab_names`; default the first)."""
     import rerun.blueprint as rrb
 
-    field_tabs = [rrb.Horizontal(feature_view(f, "learned"), feature_view(f, "ground_truth"), name=f"feature {f}")
-                  for f in features]
-    right = rrb.Tabs(*field_tabs, arm_tab(), name="Feature fields and arm")
+    active = None if active_tab is None else tab_names(features).index(active_tab)  # rerun matches names of views only
+    right = rrb.Tabs(*[feature_tab(f) for f in features], arm_tab(), name="Features and arm", active_tab=active)
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial3DView(name="World", origin="/world"),
-                rrb.TimeSeriesView(name="Training loss", origin="/training"),
+                rrb.TextLogView(name="Events", origin="/events"),
                 row_shares=[3, 1],
             ),
-            rrb.Vertical(right, rrb.TextLogView(name="Events", origin="/events"), row_shares=[4, 1]),
+            right,
             column_shares=[1, 1],
         ),
         time_panel(),
@@ -247,7 +264,6 @@ class Viz:
     features: list[str] = field(default_factory=list)
     _arm_geometry_logged: bool = False
     _arm_series_named: bool = False
-    _last_ee: tuple[float, np.ndarray] | None = None
     styled: set[str] = field(default_factory=set)
     """Entities whose series style (name, colour) was logged (once, static)."""
     _closed: bool = False
@@ -339,10 +355,10 @@ class Viz:
             raise ValueError(f"log_state: expected a ({STATE_DIM},) raw state, got shape {s.shape}")
         self.log_arm(s[7:70].reshape(7, 3, 3), s[70:91].reshape(7, 3), sim_time=sim_time, step=step)
 
-    def log_arm_series(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, tau_ext: np.ndarray, ee: np.ndarray, *,
-                       sim_time: float, step: int | None = None) -> None:
-        """Joint angles, velocities, torques and external torques (7,) each, and the EE speed (from
-        the EE position ``ee`` (3,) of the previous call), as time series under ``robot/``."""
+    def log_arm_series(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, tau_ext: np.ndarray,
+                       ee_velocity: np.ndarray, *, sim_time: float, step: int | None = None) -> None:
+        """Joint angles, velocities, torques and external torques (7,) each, and the EE speed (the norm
+        of the EE's linear velocity (3,), e.g. ``J(q) dq``), as time series under ``robot/``."""
         if not self.enabled:
             return
         import rerun as rr
@@ -361,11 +377,7 @@ class Viz:
             if v.shape != (N_JOINTS,):
                 raise ValueError(f"log_arm_series: {name} must have shape ({N_JOINTS},), got {np.shape(values)}")
             rec.log(f"robot/{name}", rr.Scalars(v))
-        p = np.asarray(ee, dtype=float).reshape(3)
-        if self._last_ee is not None and sim_time > self._last_ee[0]:
-            speed = float(np.linalg.norm(p - self._last_ee[1]) / (sim_time - self._last_ee[0]))
-            rec.log("robot/ee_speed", rr.Scalars(speed))
-        self._last_ee = (float(sim_time), p)
+        rec.log("robot/ee_speed", rr.Scalars(float(np.linalg.norm(np.asarray(ee_velocity, dtype=float).reshape(3)))))
 
     def log_ee_path(self, points: np.ndarray, *, sim_time: float | None = None, step: int | None = None,
                     entity: str = "world/ee_path") -> None:
@@ -489,7 +501,7 @@ def _colour_scale(rr, points: np.ndarray, lo: float, hi: float):
     """A vertical bar of labelled swatches beside the field's bounding box: the legend of its colours."""
     top = points.max(axis=0)
     bottom = points.min(axis=0)
-    x, y = float(bottom[0]) - 0.12, float(bottom[1])
+    x, y = float(top[0]), float(top[1])  # the far corner of the cloud, in view of rerun's default camera
     z = np.linspace(float(bottom[2]), float(top[2]), SCALE_STEPS)
     values = np.linspace(lo, hi, SCALE_STEPS)
     labels = [f"{v:.2g}" if i in (0, SCALE_STEPS // 2, SCALE_STEPS - 1) else "" for i, v in enumerate(values)]

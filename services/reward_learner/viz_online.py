@@ -43,8 +43,14 @@ def _pts(p: np.ndarray) -> np.ndarray:
     return a[np.all(np.isfinite(a), axis=1)]
 
 
-def blueprint(features: Sequence[str] = ()):
-    """World with the online paths; confidence and weights over time; the query log; new features' fields."""
+def tab_names(features: Sequence[str] = ()) -> list[str]:
+    """The tabs of :func:`blueprint`, in order."""
+    return [f"new feature: {f}" for f in features] + ["Arm"]
+
+
+def blueprint(features: Sequence[str] = (), active_tab: str | None = None):
+    """World with the online paths; confidence and weights over time; the query log; new features'
+    fields and the arm's time series in tabs (showing ``active_tab``, default the first)."""
     import rerun.blueprint as rrb
 
     fields = [rrb.Spatial3DView(name=f"new feature: {f}", origin="/",
@@ -52,7 +58,8 @@ def blueprint(features: Sequence[str] = ()):
               for f in features]
     right = [rrb.TimeSeriesView(name="Confidence (Eq. 12), one point per push", origin="/online/confidence"),
              rrb.TimeSeriesView(name="Weights (Eq. 11)", origin="/online/weights"),
-             rrb.Tabs(*fields, arm_tab(), name="New features and arm"),
+             rrb.Tabs(*fields, arm_tab(), name="New features and arm",
+                      active_tab=None if active_tab is None else tab_names(features).index(active_tab)),
              rrb.TextLogView(name="Queries and events", contents=["/online/query/**", "/events/**"])]
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Spatial3DView(name="World", origin="/world"), rrb.Vertical(*right), column_shares=[3, 2]),

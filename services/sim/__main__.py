@@ -253,7 +253,7 @@ def body(ctx: ServiceContext) -> int:
                                                    boot=boot))
         if viz is not None and seq % rerun_every == 0:
             viz.log_arm(st.rot, st.pos, sim_time=st.time, step=seq)
-            viz.log_arm_series(st.q, st.dq, st.tau, st.tau_ext, st.ee, sim_time=st.time, step=seq)
+            viz.log_arm_series(st.q, st.dq, st.tau, st.tau_ext, sim.ee_jacobian(st.q)[:3] @ st.dq, sim_time=st.time, step=seq)
             if not ee_path or np.linalg.norm(st.ee - ee_path[-1]) >= cfg.ee_path_step:
                 ee_path.append(st.ee.copy())
                 path_changed = True

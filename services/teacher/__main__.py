@@ -20,7 +20,8 @@ from ..common.testing import Collector
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--feature", action="append", default=[], metavar="NAME",
                    help="feature to teach (repeatable; default: laptop and table)")
-    p.add_argument("--traces", type=int, default=10, help="traces per feature")
+    p.add_argument("--n-traces", type=int, default=10, dest="traces", help="traces per feature")
+    p.add_argument("--traces", type=int, dest="traces", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --n-traces
     p.add_argument("--seed", type=int, default=0, help="seed of the expert's motions")
     p.add_argument("--pace", type=float, default=1.5, help="speed of the person relative to the simulated expert")
     p.add_argument("--train", action="store_true", help="ask the feature learner to train each feature afterwards")
@@ -33,7 +34,7 @@ def configure(args: argparse.Namespace) -> dict:
     except BadName as exc:
         raise ConfigError(str(exc)) from None
     if args.traces < 1:
-        raise ConfigError(f"--traces: expected a positive integer, got {args.traces}")
+        raise ConfigError(f"--n-traces: expected a positive integer, got {args.traces}")
     if not args.pace > 0:
         raise ConfigError(f"--pace: expected a positive number, got {args.pace}")
     return {"features": features, "traces": args.traces, "seed": args.seed, "pace": args.pace, "train": args.train,

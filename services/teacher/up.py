@@ -169,7 +169,7 @@ def run_up(config: UpConfig) -> int:
             "feature-learner": group.start("feature-learner", *common, *learner_args,
                                            stderr_path=logs / "feature-learner.stderr"),
         }
-        say(f"starting {', '.join(procs)} (logs in {logs})")
+        say(f"starting {', '.join(procs)} (logs in {logs})", "starting the services")
         wait_up(bus, procs, config.start_timeout)
         say(f"{', '.join(procs)} are up ({time.perf_counter() - t_start:.1f} s)")
         counts = dict.fromkeys(features, 0)
