@@ -96,3 +96,31 @@ def test_predict_rejects_bad_states_files(trace_dir, tmp_path, capsys):
     for name, msg in (("wrong.npz", "(n, 97)"), ("noname.npz", "no array 'states'"), ("junk.npz", "junk.npz")):
         assert main(["feature", "predict", str(model), "--states", str(tmp_path / name), "--out", str(tmp_path / "o.npy")]) == 1
         assert msg in capsys.readouterr().err
+
+
+def test_states_writes_the_npz_predict_takes_from_traces_or_a_session(trace_dir, tmp_path):
+    from ferl.io.format import load_traces
+
+    expected = np.concatenate([t.states for t in load_traces(trace_dir)])
+    session = tmp_path / "session"
+    session.mkdir()
+    (session / "traces").symlink_to(trace_dir)
+    for source in (trace_dir, session):
+        out = tmp_path / f"{source.name}.npz"
+        assert main(["feature", "states", "--from", str(source), "--out", str(out)]) == 0
+        with np.load(out, allow_pickle=False) as z:
+            np.testing.assert_array_equal(z["states"], expected)
+
+
+def test_states_of_the_paper_test_set_and_bad_sources(tmp_path, capsys):
+    from ferl.world.sampling import test_states
+
+    out = tmp_path / "test.npz"
+    assert main(["feature", "states", "--test-states", "50", "--seed", "2", "--out", str(out)]) == 0
+    with np.load(out, allow_pickle=False) as z:
+        np.testing.assert_array_equal(z["states"], test_states(50, seed=2))
+    assert main(["feature", "states", "--from", str(tmp_path / "nothing"), "--out", str(out)]) == 1
+    assert "--from" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["feature", "states", "--from", str(tmp_path / "empty"), "--out", str(out)]) == 1
+    assert "no trace or trajectory files" in capsys.readouterr().err

@@ -5,11 +5,15 @@
   original dataset pickle ``*.p`` (read with the restricted importer and reversed to high -> low).
 * ``ferl feature predict MODEL --states FILE.npz --out FILE.npy``: ``states`` (n, 97) in the
   published layout -> normalised feature values (n,) float64.
+* ``ferl feature states (--from PATH | --test-states N) --out FILE.npz``: the ``states.npz`` that
+  ``predict`` takes, from trace or trajectory files (a file, a folder, or a session folder: its
+  ``traces/``), or the paper's N random test states.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import sys
 import time
@@ -45,6 +49,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     pred.add_argument("--states", required=True, help=".npz with an array 'states' (n, 97)")
     pred.add_argument("--out", required=True, help="output .npy of normalised values (n,)")
     pred.set_defaults(func=_predict)
+    st = fsub.add_parser("states", help="write the states.npz that `predict` takes (from traces, a session, or test states)")
+    src = st.add_mutually_exclusive_group(required=True)
+    src.add_argument("--from", dest="source", metavar="PATH",
+                     help="trace or trajectory file(s): a file, a folder, or a session folder (recordings/<session>)")
+    src.add_argument("--test-states", type=int, metavar="N", help="N random test states of the paper's sampler")
+    st.add_argument("--seed", type=int, default=0, help="seed of --test-states")
+    st.add_argument("--out", required=True, help="output .npz with an array 'states' (n, 97)")
+    st.set_defaults(func=_states)
 
 
 def read_traces(path: str | Path, feature: str) -> list[FeatureTrace]:
@@ -121,4 +133,48 @@ def _predict(args: argparse.Namespace) -> int:
     np.save(out, values)
     print(json.dumps({"out": str(out), "n": int(len(values)), "min": float(values.min()) if len(values) else None,
                       "max": float(values.max()) if len(values) else None}))
+    return 0
+
+
+def collect_states(source: str | Path) -> np.ndarray:
+    """(n, 97) states of every trace or trajectory file under ``source`` (a session folder: its traces/)."""
+    from ferl.io.format import BadFile, load_traces, load_trajectories
+
+    path = Path(source)
+    if not path.exists():
+        raise FileNotFoundError(f"--from: {path}: no such file or directory")
+    if path.is_dir() and (path / "traces").is_dir():
+        path = path / "traces"
+    try:
+        parts = [t.states for t in load_traces(path)]
+    except BadFile:
+        parts = []
+    if not parts:
+        try:
+            parts = [t.states for t in load_trajectories(path)]
+        except BadFile as exc:
+            raise ValueError(f"--from: {path}: no trace or trajectory files ({exc})") from None
+    if not parts:
+        raise ValueError(f"--from: {path}: no trace or trajectory files")
+    return np.concatenate([np.asarray(s, dtype=np.float64) for s in parts])
+
+
+def _states(args: argparse.Namespace) -> int:
+    from ferl.fileio import write_atomic
+
+    if args.test_states is not None:
+        if args.test_states < 1:
+            raise ValueError(f"--test-states: expected a positive integer, got {args.test_states}")
+        from ferl.world.sampling import test_states
+
+        states = test_states(args.test_states, seed=args.seed)
+    else:
+        states = collect_states(args.source)
+    states = check_states(states, "states")
+    buf = io.BytesIO()
+    np.savez(buf, states=states)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(out, buf.getvalue(), mode=0o644)
+    print(json.dumps({"out": str(out), "n": int(len(states))}))
     return 0
