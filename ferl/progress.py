@@ -31,6 +31,15 @@ def progress_printer(name: str | None = None) -> Progress:
     return progress
 
 
+def _short(line: str, width: int = 60) -> str:
+    """The head of ``line`` up to its first ':' or ';' (at most ``width`` characters)."""
+    for sep in (";", ":"):
+        head = line.split(sep, 1)[0]
+        if len(head) < len(line):
+            line = head
+    return line if len(line) <= width else line[: width - 3] + "..."
+
+
 class Ticker:
     """A :data:`Progress` (and context manager) that reports the running step at least every ``interval`` s.
 
@@ -67,7 +76,8 @@ class Ticker:
     def __call__(self, line: str, status: str | None = None) -> None:
         """Print ``line``; until the next call, repeat ``status`` (default: ``line``) with its time."""
         with self._lock:
-            self._step, self._step_t = status or line, time.perf_counter()
+            self._step = status or f"since: {_short(line)}"
+            self._step_t = time.perf_counter()
             self._write(f"{self._prefix()} {line}", transient=False)
 
     def _tick(self) -> None:

@@ -131,16 +131,18 @@ def test_the_emptiness_check_finds_the_views_a_sim_time_timeline_leaves_empty(se
     assert any(name.startswith("laptop: learned") for name in empty)
 
 
-def test_feature_views_show_the_objects_and_a_labelled_colour_scale(session):
+def test_feature_views_show_the_objects_and_a_colour_legend_with_the_values(session):
     views = [v for v in read_blueprint(session / "sim.rrd").views if v.name.startswith("laptop: ") and v.kind == "3D"]
     assert len(views) == 2
     for v in views:
         assert v.selects("/world/objects/laptop/geom") and v.selects("/world/scene/table")
-        assert v.selects("/features/laptop/scale") and not v.selects("/world/arm/link_1")
-    s = read_rrd(session / "feature-learner.rrd")
-    assert s.points("features/laptop/scale") == V.SCALE_STEPS
-    (labels,) = read_values(session / "feature-learner.rrd", "features/laptop/scale", "Points3D:labels")
-    assert labels[0] and labels[-1]  # the ends of the scale are labelled with values
+        assert not v.selects("/world/arm/link_1")
+    (legend,) = read_values(session / "feature-learner.rrd", "features/laptop/legend", "TextDocument:text")
+    text = str(legend)
+    _, pos = fk(sample_realistic_configs(10_000, 2))
+    z = pos[:, -1, 2]
+    lo, hi = min(z.min(), -z.max()), max(z.max(), -z.min())  # learned = z, ground truth = -z: one shared scale
+    assert f"purple | {lo:.3g}" in text and f"yellow | {hi:.3g}" in text
 
 
 def test_each_loss_curve_has_its_own_colour_and_name(tmp_path):

@@ -17,7 +17,7 @@ Entity layout (the blueprint from :func:`blueprint` lays these out):
 | ``world/traces/<feature>/<trace_id>`` | EE path of a trace, segments coloured by order (+ points) | ``sim_time`` |
 | ``training/<feature>/loss`` | scalar loss per epoch | ``train_iter`` |
 | ``features/<name>/learned``, ``.../ground_truth`` | point cloud coloured by value (+ ``value``) | ``train_iter`` |
-| ``features/<name>/scale`` | colour scale of the field views: swatches labelled with values | static |
+| ``features/<name>/legend`` | the field views' colour scale (values of purple, green, yellow) as text | ``train_iter`` |
 | ``robot/{q,dq,tau,tau_ext}`` | joint angles / velocities / torques / external torques, 7 series each | ``sim_time``/``step`` |
 | ``robot/ee_speed`` | EE speed (m/s, the norm of ``J(q) dq``) | ``sim_time``/``step`` |
 | ``events/<service>`` | text log of notable events | any |
@@ -199,17 +199,19 @@ def feature_view(feature: str, which: str):
 
     label = "learned" if which == "learned" else "ground truth"
     return rrb.Spatial3DView(name=f"{feature}: {label} (purple low .. yellow high)", origin="/",
-                             contents=[f"/features/{feature}/{which}/**", f"/features/{feature}/scale/**",
-                                       "/world/scene/**", "/world/objects/**"])
+                             contents=[f"/features/{feature}/{which}/**", "/world/scene/**", "/world/objects/**"])
 
 
 def feature_tab(feature: str):
-    """Learned | ground truth side by side, the feature's training loss below."""
+    """Learned | ground truth side by side; the feature's training loss and the colour legend below."""
     import rerun.blueprint as rrb
 
     return rrb.Vertical(
         rrb.Horizontal(feature_view(feature, "learned"), feature_view(feature, "ground_truth")),
-        rrb.TimeSeriesView(name=f"{feature}: training loss (one point per epoch)", origin=f"/training/{feature}"),
+        rrb.Horizontal(
+            rrb.TimeSeriesView(name=f"{feature}: training loss (one point per epoch)", origin=f"/training/{feature}"),
+            rrb.TextDocumentView(name=f"{feature}: colours", origin=f"/features/{feature}/legend"),
+            column_shares=[2, 1]),
         row_shares=[3, 1], name=f"feature {feature}")
 
 
@@ -449,7 +451,8 @@ class Viz:
             self.recording.send_blueprint(blueprint(tuple(self.features)))
         lo, hi = _value_range(v if g is None else np.concatenate([v, g]))
         self._at(sim_time=sim_time, train_iter=train_iter)
-        self.recording.log(f"features/{name}/scale", *_colour_scale(rr, p, lo, hi))
+        self.recording.log(f"features/{name}/legend", rr.TextDocument(field_legend(name, lo, hi, len(p)),
+                                                                      media_type="text/markdown"))
         self.recording.log(f"features/{name}/learned",
                            rr.Points3D(p, radii=[FIELD_RADIUS], colors=colormap(v, lo, hi)), rr.AnyValues(value=v))
         if g is not None:
@@ -493,21 +496,12 @@ def _value_range(values: np.ndarray) -> tuple[float, float]:
     return (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
 
 
-SCALE_STEPS = 11
-"""Swatches of a field view's colour scale."""
-
-
-def _colour_scale(rr, points: np.ndarray, lo: float, hi: float):
-    """A vertical bar of labelled swatches beside the field's bounding box: the legend of its colours."""
-    top = points.max(axis=0)
-    bottom = points.min(axis=0)
-    x, y = float(top[0]), float(top[1])  # the far corner of the cloud, in view of rerun's default camera
-    z = np.linspace(float(bottom[2]), float(top[2]), SCALE_STEPS)
-    values = np.linspace(lo, hi, SCALE_STEPS)
-    labels = [f"{v:.2g}" if i in (0, SCALE_STEPS // 2, SCALE_STEPS - 1) else "" for i, v in enumerate(values)]
-    centres = np.stack([np.full(SCALE_STEPS, x), np.full(SCALE_STEPS, y), z], axis=1)
-    return (rr.Points3D(centres, radii=[0.025], colors=colormap(values, lo, hi), labels=labels,
-                        show_labels=True),)
+def field_legend(feature: str, lo: float, hi: float, n: int) -> str:
+    """The colour legend of a feature's field views (markdown)."""
+    mid = 0.5 * (lo + hi)
+    return (f"**{feature}** at {n:,} reachable EE positions, one colour scale for both views:\n\n"
+            f"| colour | value |\n|---|---|\n| purple | {lo:.3g} (low) |\n| green | {mid:.3g} |\n"
+            f"| yellow | {hi:.3g} (high) |\n\nThe furniture and the objects are drawn as in the World view.")
 
 
 def _object_geometry(rr, label: str):

@@ -425,6 +425,7 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
     codes: dict[str, int] = {}
     error: BaseException | None = None
     try:
+        log("starting recorder, sim, capture, feature-learner and reward-learner")
         procs = {
             "recorder": group.start("recorder", *common, "--rerun", "off", "--scenario", "online",
                                     stderr_path=logs / "recorder.stderr"),
