@@ -7,7 +7,7 @@ export OPENBLAS_NUM_THREADS=1
 export MKL_NUM_THREADS=1
 export PYTHONUNBUFFERED=1
 
-.PHONY: setup demo test test-fast bench clean
+.PHONY: setup demo test test-fast bench screenshots clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -31,6 +31,12 @@ bench: $(STAMP)
 	$(PY) bench/feature_learning.py
 	$(PY) bench/planner.py
 	$(PY) bench/stream.py
+
+# The viewer as a person opens it: a short session of each scenario, every blueprint tab screenshotted
+# in Rerun's web viewer (headless Chromium: apt-get install -y chromium) into docs/figures/.
+screenshots: $(STAMP)
+	$(PY) bench/screenshots.py --run
+	$(PY) bench/screenshots.py --run --scenario online
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -25,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from urllib.parse import quote
 from urllib.request import urlopen
@@ -129,6 +130,7 @@ class Chromium:
             time.sleep(0.2)
         if not pages:
             raise RuntimeError("chromium: no page target")
+        warnings.filterwarnings("ignore", message=r"connect\(\) must be used as a context manager")
         return connect(pages[0]["webSocketDebuggerUrl"], max_size=64 * 2**20, open_timeout=30)
 
     def call(self, method: str, **params):
@@ -141,12 +143,25 @@ class Chromium:
                     raise RuntimeError(f"chromium {method}: {msg['error']}")
                 return msg.get("result", {})
 
-    def shoot(self, url: str, png: Path, wait_s: float) -> None:
+    def shoot(self, url: str, png: Path, min_wait: float, max_wait: float, width: int, height: int) -> float:
+        """Load ``url``; once the page below the top bar (whose latency counter always changes) looks
+        the same twice in a row, 5 s apart (after ``min_wait``, at most ``max_wait``), save ``png``.
+        Returns the seconds it took to settle."""
         self.call("Page.enable")
+        t0 = time.monotonic()
         self.call("Page.navigate", url=url)
-        time.sleep(wait_s)
+        time.sleep(min_wait)
+        clip = {"x": 0, "y": 40, "width": width, "height": height - 40, "scale": 1}
+        previous = None
+        while True:
+            current = self.call("Page.captureScreenshot", format="png", clip=clip)["data"]
+            if current == previous or time.monotonic() - t0 > max_wait:
+                break
+            previous = current
+            time.sleep(5.0)
         data = self.call("Page.captureScreenshot", format="png")["data"]
         png.write_bytes(base64.b64decode(data))
+        return time.monotonic() - t0
 
     def close(self) -> None:
         try:
@@ -161,8 +176,9 @@ class Chromium:
             self._profile.cleanup()
 
 
-def screenshot(browser: Chromium, rrds: list[Path], rbl: Path, png: Path, *, wait_s: float, log: Path) -> None:
-    """Serve ``rrds`` + ``rbl`` with the rerun binary, load the web viewer, wait ``wait_s``, save ``png``."""
+def screenshot(browser: Chromium, rrds: list[Path], rbl: Path, png: Path, *, min_wait: float, max_wait: float,
+               size: tuple[int, int], log: Path) -> float:
+    """Serve ``rrds`` + ``rbl`` with the rerun binary, load the web viewer until it settles, save ``png``."""
     grpc, web = free_port(), free_port()
     cmd = [str(rerun_binary()), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc), "--web-viewer-port", str(web),
            "--hide-welcome-screen", *map(str, rrds), str(rbl)]
@@ -172,7 +188,7 @@ def screenshot(browser: Chromium, rrds: list[Path], rbl: Path, png: Path, *, wai
             wait_port(web, 30)
             wait_port(grpc, 30)
             url = (f"http://127.0.0.1:{web}/?renderer=webgl&url=" + quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe=""))
-            browser.shoot(url, png, wait_s)
+            return browser.shoot(url, png, min_wait, max_wait, *size)
         finally:
             server.terminate()
             try:
@@ -204,7 +220,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "figures", help="folder of the PNGs")
     p.add_argument("--width", type=int, default=1600)
     p.add_argument("--height", type=int, default=1000)
-    p.add_argument("--wait", type=float, default=20.0, help="seconds the viewer gets to load before each shot")
+    p.add_argument("--min-wait", type=float, default=45.0, help="seconds the viewer gets to load before it is watched")
+    p.add_argument("--max-wait", type=float, default=90.0, help="the longest wait for the viewer to settle (s)")
+    p.add_argument("--keep-log", action="store_true", help="keep the viewer's and Chromium's log in --out/viewer.log")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="ferl-screenshots-") as tmp:
         session = args.session or run_session(Path(tmp) / "recordings", args.scenario)
@@ -213,17 +231,17 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--session: no .rrd files in {session}")
         kind, features = session_layout(Path(session))
         args.out.mkdir(parents=True, exist_ok=True)
-        log = Path(tmp) / "viewer.log"
+        log = args.out / "viewer.log" if args.keep_log else Path(tmp) / "viewer.log"
         browser = Chromium(args.width, args.height, log)
         try:
             for tab in tabs_for(kind, features):
                 rbl = Path(tmp) / f"{slug(tab)}.rbl"
                 blueprint_for(kind, features, tab).save("ferl", rbl)
                 png = args.out / f"viewer_{kind}_{slug(tab)}.png"
-                t0 = time.perf_counter()
-                screenshot(browser, rrds, rbl, png, wait_s=args.wait, log=log)
+                settled = screenshot(browser, rrds, rbl, png, min_wait=args.min_wait, max_wait=args.max_wait,
+                                     size=(args.width, args.height), log=log)
                 print(f"{png.relative_to(ROOT) if png.is_relative_to(ROOT) else png}: tab {tab!r} "
-                      f"({time.perf_counter() - t0:.1f} s)", flush=True)
+                      f"(settled after {settled:.0f} s)", flush=True)
         except BaseException:
             print(log.read_text(errors="replace")[-3000:], file=sys.stderr)
             raise

@@ -18,7 +18,7 @@ pytestmark = pytest.mark.slow  # the whole online scenario, four services end to
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     config = OnlineScenarioConfig.quick_config(recordings=tmp_path_factory.mktemp("online"), rerun="save")
-    return config, play_online_scenario(config, log=lambda line: None)
+    return config, play_online_scenario(config, log=lambda line, status=None: None)
 
 
 def test_the_push_is_not_explained_so_the_robot_asks_for_the_missing_feature(run):

@@ -192,7 +192,7 @@ class ScenarioResult:
                 "exit_codes": self.exit_codes, "final": self.final}
 
 
-def _say(text: str) -> None:
+def _say(text: str, status: str | None = None) -> None:
     print(f"ferl up --scenario online: {text}", file=sys.stderr, flush=True)
 
 
@@ -245,7 +245,7 @@ def push_direction(ee: np.ndarray, laptop: np.ndarray) -> np.ndarray:
 class OnlinePerson:
     """The scripted person: pushes the arm away from the laptop and answers the robot's queries."""
 
-    def __init__(self, bus: Bus, config: OnlineScenarioConfig, viz=None, log: Callable[[str], None] = _say,
+    def __init__(self, bus: Bus, config: OnlineScenarioConfig, viz=None, log: Callable[..., None] = _say,
                  check: Callable[[], None] | None = None):
         from ..teacher.teleop import Teacher, TeleopConfig
 
@@ -307,10 +307,14 @@ class OnlinePerson:
         n = int(query.fields["n_traces"])
         self.mark("query")
         self.say(f"the robot asks: {query.fields.get('message')}")
-        self.say(f"teaching {n} {self.p.feature} traces")
+        self.say(f"teaching {self.p.feature} 1/{n}")
+        taught = [0]
 
         def on_trace(tt) -> None:
-            self.say(f"taught {self.p.feature} trace {tt.trace_id} ({tt.duration:.1f} s)")
+            taught[0] += 1
+            i = taught[0]
+            self.say(f"taught {self.p.feature} {i}/{n}: trace {tt.trace_id}, {tt.duration:.1f} s",
+                     *([f"teaching {self.p.feature} {i + 1}/{n}"] if i < n else []))
 
         motions = (self._motions or [])[:n]
         if len(motions) < n:
