@@ -76,7 +76,7 @@ class Ticker:
     def __call__(self, line: str, status: str | None = None) -> None:
         """Print ``line``; until the next call, repeat ``status`` (default: ``line``) with its time."""
         with self._lock:
-            self._step = status or f"since: {_short(line)}"
+            self._step = status or _short(line)
             self._step_t = time.perf_counter()
             self._write(f"{self._prefix()} {line}", transient=False)
 

@@ -44,7 +44,7 @@ def ferl(*args: str, cwd, check: bool = True) -> Result:
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
     d = tmp_path_factory.mktemp("cli_reward")
-    ferl("reward", "demos", "--gt", "gt:table=10,coffee=10", "--n", "3", *FAST, "--out", "demos", cwd=d)
+    ferl("reward", "demos", "--gt", "gt:table=10,coffee=10", "--n-demos", "3", *FAST, "--out", "demos", cwd=d)
     return d
 
 
@@ -91,7 +91,7 @@ def test_deep_maxent_from_the_command_line(workdir):
     (["reward", "learn", "--features", "gt:table", "--demos", "nowhere", "--out", "x.reward"], "does not exist"),
     (["reward", "eval", "missing.reward", "--metric", "reward-accuracy", "--gt", "gt:table=1"], "no such file"),
     (["reward", "demos", "--gt", "gt:teapot=1", "--out", "d2"], "unknown ground-truth feature 'teapot'"),
-    (["reward", "demos", "--gt", "gt:table=1", "--n", "0", "--out", "d2"], "--n: expected a positive integer"),
+    (["reward", "demos", "--gt", "gt:table=1", "--n-demos", "0", "--out", "d2"], "--n-demos: expected a positive integer"),
 ])
 def test_bad_input_gives_a_clean_error(workdir, args, message):
     p = ferl(*args, cwd=workdir, check=False)

@@ -30,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--n-demos", type=int, default=6, dest="n", help="number of demonstrations")
     d.add_argument("--n", type=int, dest="n", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --n-demos
     d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--noise", type=float, default=0.0, help="relative weight noise of a noisy expert (default 0)")
+    d.add_argument("--noise", type=float, default=0.0, help="relative weight noise of a noisy expert")
     d.add_argument("--no-focus", action="store_true", help="purely random start/goal pairs (no feature focus)")
     _planner_args(d)
     d.add_argument("--out", required=True, help="output directory of trajectory files")
@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="trajectory file or directory (ferl reward demos, ferl dataset import), or a demos_*.p pickle")
     lp.add_argument("--out", required=True, help="reward file to write")
     lp.add_argument("--method", choices=("ferl", "meirl"), default="ferl", help="learner (default: ferl)")
-    lp.add_argument("--iterations", type=int, default=50, help="IRL iterations K (default 50)")
+    lp.add_argument("--iterations", type=int, default=50, help="IRL iterations K")
     lp.add_argument("--lr", type=float, help="learning rate (default: 1.0 for ferl, 1e-3 for meirl)")
     lp.add_argument("--seed", type=int, default=0)
     _planner_args(lp)
@@ -53,17 +53,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("reward", help="reward file")
     e.add_argument("--metric", choices=METRICS, required=True)
     e.add_argument("--gt", required=True, help="ground-truth reward, e.g. 'gt:table=10,laptop=10'")
-    e.add_argument("--states", type=int, default=10000, help="test states (default 10000)")
-    e.add_argument("--pairs", type=int, default=100, help="start/goal pairs (default 100)")
-    e.add_argument("--samples", type=int, default=100, help="sampled trajectories per pair (default 100)")
+    e.add_argument("--states", type=int, default=10000, help="test states")
+    e.add_argument("--pairs", type=int, default=100, help="start/goal pairs")
+    e.add_argument("--samples", type=int, default=100, help="sampled trajectories per pair")
     e.add_argument("--seed", type=int, default=0)
     _planner_args(e)
     e.set_defaults(func=_eval)
 
 
 def _planner_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--planner-iterations", type=int, default=50, help="planner iterations (default 50)")
-    p.add_argument("--inits", type=int, default=1, help="planner initialisations per problem (default 1)")
+    p.add_argument("--planner-iterations", type=int, default=50, help="planner iterations")
+    p.add_argument("--inits", type=int, default=1, help="planner initialisations per problem")
 
 
 def _planner(args: argparse.Namespace):
