@@ -76,7 +76,7 @@ services:
 
   teacher:
     image: ferl:0.1.0
-    command: ["serve", "teacher", "--session", "${FERL_SESSION:-demo}", "--mode", "client", "--connect", "tls/router:7447", "--zenoh-config", "/config/certs/client-${FERL_SESSION:-demo}.json5", "--recordings", "/recordings", "--rerun", "save", "--wait-for", "sim", "--wait-for", "capture", "--wait-for", "feature-learner", "--wait-timeout", "120", "--feature", "laptop", "--feature", "table", "--traces", "10"]
+    command: ["serve", "teacher", "--session", "${FERL_SESSION:-demo}", "--mode", "client", "--connect", "tls/router:7447", "--zenoh-config", "/config/certs/client-${FERL_SESSION:-demo}.json5", "--recordings", "/recordings", "--rerun", "save", "--wait-for", "sim", "--wait-for", "capture", "--wait-for", "feature-learner", "--wait-timeout", "120", "--feature", "laptop", "--feature", "table", "--n-traces", "10"]
     volumes:
       - recordings:/recordings
       - ./deploy/certs:/config/certs:ro

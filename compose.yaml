@@ -80,7 +80,7 @@ services:
 
   teacher:
     image: ferl:0.1.0
-    command: ["serve", "teacher", "--session", "${FERL_SESSION:-demo}", "--mode", "client", "--connect", "tcp/router:7447", "--recordings", "/recordings", "--rerun", "save", "--wait-for", "sim", "--wait-for", "capture", "--wait-for", "feature-learner", "--wait-timeout", "120", "--feature", "laptop", "--feature", "table", "--traces", "10"]
+    command: ["serve", "teacher", "--session", "${FERL_SESSION:-demo}", "--mode", "client", "--connect", "tcp/router:7447", "--recordings", "/recordings", "--rerun", "save", "--wait-for", "sim", "--wait-for", "capture", "--wait-for", "feature-learner", "--wait-timeout", "120", "--feature", "laptop", "--feature", "table", "--n-traces", "10"]
     volumes:
       - recordings:/recordings
     depends_on:

@@ -75,7 +75,7 @@ def test_a_wheel_installed_outside_the_checkout_runs_a_live_session(tmp_path):
     assert generic.returncode == 1 and "No module named 'services'" in generic.stderr
     helps = run(str(venv / "bin" / "ferl"), "--help")
     assert helps.returncode == 0 and " up " in helps.stdout and " serve " in helps.stdout
-    up = run(str(venv / "bin" / "ferl"), "up", "--feature", "table", "--traces", "2", "--epochs", "5",
+    up = run(str(venv / "bin" / "ferl"), "up", "--feature", "table", "--n-traces", "2", "--epochs", "5",
              "--rerun", "off", "--recordings", "rec", "--session", "wheel1", timeout=400)
     assert up.returncode == 0, up.stderr[-3000:]
     assert "Learned in session wheel1" in up.stdout

@@ -89,7 +89,7 @@ def test_every_service_exited_cleanly(run):
 def test_bad_person_settings_name_the_field():
     with pytest.raises(ValueError, match="PersonConfig.force"):
         PersonConfig(force=0.0)
-    with pytest.raises(ValueError, match="--traces"):
+    with pytest.raises(ValueError, match="--n-traces"):
         OnlineScenarioConfig(traces=0)
 
 
@@ -98,7 +98,7 @@ def test_ferl_up_options_map_onto_the_scenario(tmp_path):
     from services.scenarios.online import config_from_up_args
 
     args = build_parser("up").parse_args(["up", "--scenario", "online", "--quick", "--seed", "3", "--rerun", "off",
-                                          "--recordings", str(tmp_path), "--traces", "5"])
+                                          "--recordings", str(tmp_path), "--n-traces", "5"])
     c = config_from_up_args(args)
     assert c.quick and c.seed == 3 and c.rerun == "off" and c.recordings == tmp_path and c.traces == 5
     assert c.epochs == OnlineScenarioConfig.quick_config().epochs and c.person.feature == "laptop"

@@ -47,7 +47,8 @@ def check_run_options(session: str, rerun: str, **counts: int) -> None:
         raise ValueError(f"--rerun: expected {', '.join(MODES[:-1])} or {MODES[-1]}, got {rerun!r}")
     for name, v in counts.items():
         if not isinstance(v, int) or v < 1:
-            raise ValueError(f"--{name}: expected a positive integer, got {v!r}")
+            option = "n-traces" if name == "traces" else name
+            raise ValueError(f"--{option}: expected a positive integer, got {v!r}")
 
 
 KEY_TABLE: tuple[tuple[str, str, str, str], ...] = (

@@ -478,7 +478,7 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
 
 def config_from_up_args(args: Any) -> OnlineScenarioConfig:
     """The scenario's configuration from ``ferl up``'s options (``--session --rerun --rerun-url
-    --recordings --traces --epochs --seed --quick``; ``--feature`` is the person's feature)."""
+    --recordings --n-traces --epochs --seed --quick``; ``--feature`` is the person's feature)."""
     kw: dict[str, Any] = {"session": getattr(args, "session", "") or "", "rerun": getattr(args, "rerun", "save"),
                           "rerun_url": getattr(args, "rerun_url", None),
                           "recordings": Path(getattr(args, "recordings", "recordings")), "seed": int(getattr(args, "seed", 0)),
