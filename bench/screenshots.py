@@ -217,15 +217,16 @@ def main(argv: list[str] | None = None) -> int:
     src.add_argument("--session", type=Path, help="an existing session folder (recordings/<session>)")
     src.add_argument("--run", action="store_true", help="run `ferl up --quick` first (in a temporary folder)")
     p.add_argument("--scenario", default="default", choices=("default", "online"), help="scenario of --run")
+    p.add_argument("--recordings", type=Path, help="keep the session of --run under this folder (default: a temporary one)")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "figures", help="folder of the PNGs")
     p.add_argument("--width", type=int, default=1600)
     p.add_argument("--height", type=int, default=1000)
-    p.add_argument("--min-wait", type=float, default=45.0, help="seconds the viewer gets to load before it is watched")
-    p.add_argument("--max-wait", type=float, default=90.0, help="the longest wait for the viewer to settle (s)")
+    p.add_argument("--min-wait", type=float, default=90.0, help="seconds the viewer gets to load before it is watched")
+    p.add_argument("--max-wait", type=float, default=180.0, help="the longest wait for the viewer to settle (s)")
     p.add_argument("--keep-log", action="store_true", help="keep the viewer's and Chromium's log in --out/viewer.log")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="ferl-screenshots-") as tmp:
-        session = args.session or run_session(Path(tmp) / "recordings", args.scenario)
+        session = args.session or run_session(args.recordings or Path(tmp) / "recordings", args.scenario)
         rrds = sorted(Path(session).glob("*.rrd"))
         if not rrds:
             p.error(f"--session: no .rrd files in {session}")
@@ -251,5 +252,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # stop the viewer and Chromium on the way out
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     sys.exit(main())
