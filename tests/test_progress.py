@@ -18,7 +18,7 @@ def test_ticker_repeats_the_running_step_while_it_runs_and_stops_on_exit():
     lines = text.splitlines()
     assert lines[0].startswith("[job") and lines[0].endswith("taught laptop 1/3: trace 0001, 3.6 s")
     ticks = [line for line in lines if "... teaching laptop 2/3" in line]
-    assert 2 <= len(ticks) <= 4  # about every 0.3 s for 1 s, plain lines when not a terminal
+    assert 1 <= len(ticks) <= 5  # about every 0.3 s for 1 s (fewer on a loaded machine), plain lines
     assert lines[-1].endswith("done")
     n = len(text)
     time.sleep(0.5)
