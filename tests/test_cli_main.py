@@ -53,7 +53,7 @@ def test_usage_errors_exit_2_and_runtime_errors_exit_1(tmp_path, capsys):
     (["reward", "demos", "--gt", "gt:table=1", "--out", "d", "--n", "3"], "n", 3),
     (["reward", "demos", "--gt", "gt:table=1", "--out", "d", "--n-demos", "2"], "n", 2),
     (["experiment", "features", "--workers", "3"], "jobs", 3), (["experiment", "features", "--jobs", "2"], "jobs", 2),
-    (["plan", "--reward", "gt:table=1", "--start", "0", "--goal", "0", "--scene", "between"], "scene", "between"),
+    (["plan", "--reward", "gt:table=1", "--start", "0", "--goal", "0", "--scene", "between"], "scene", "between-objects"),
 ])
 def test_old_spellings_still_parse_beside_the_one_documented_name(argv, dest, value):
     assert getattr(build_parser(argv[0]).parse_args(argv), dest) == value

@@ -31,13 +31,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--degrees", action="store_true", help="--start/--goal are in degrees")
     p.add_argument("--objects", help="6 comma-separated object centres (slot a xyz, slot b xyz); default: the "
                                      "reward's objects, else the scene's")
-    p.add_argument("--scene", choices=[*SCENES, "between"], default="default",
+    p.add_argument("--scene", choices=SCENES, default="default", type=_scene_name,
                    help="scene of the objects (when neither --objects nor the reward gives them)")
     p.add_argument("--iterations", type=int, default=PLANNER_ITERATIONS, help="optimiser iterations")
     p.add_argument("--inits", type=int, default=PLANNER_INITS, help="initialisations per problem")
     p.add_argument("--seed", type=int, default=0, help="seed of the perturbed initialisations")
     p.add_argument("--out", help="write the JSON to this file instead of stdout (a one-line summary is printed)")
     p.set_defaults(func=_plan)
+
+
+def _scene_name(text: str) -> str:
+    return "between-objects" if text == "between" else text
 
 
 def _vector(text: str, n: int, name: str, degrees: bool = False) -> np.ndarray:
