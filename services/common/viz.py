@@ -448,7 +448,7 @@ class Viz:
                 raise ValueError(f"log_feature_field: gt must have shape ({len(p)},), got {np.shape(gt)}")
         if name not in self.features:
             self.features.append(name)
-            self.recording.send_blueprint(blueprint(tuple(self.features)))
+            self.recording.send_blueprint(blueprint(tuple(self.features)), make_active=False)  # a default, like save()'s
         lo, hi = _value_range(v if g is None else np.concatenate([v, g]))
         self._at(sim_time=sim_time, train_iter=train_iter)
         self.recording.log(f"features/{name}/legend", rr.TextDocument(field_legend(name, lo, hi, len(p)),

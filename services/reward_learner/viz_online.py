@@ -85,7 +85,7 @@ def _style(viz: Viz, entity: str, name: str, colour, *, points: bool) -> None:
 
 def send_blueprint(viz: Viz | None, features: Sequence[str] = ()) -> None:
     if viz is not None and viz.enabled:
-        viz.recording.send_blueprint(blueprint(tuple(features)))
+        viz.recording.send_blueprint(blueprint(tuple(features)), make_active=False)  # a default only
 
 
 def log_plan(viz: Viz | None, plan_id: int, ee: np.ndarray, *, sim_time: float | None, values: np.ndarray | None = None) -> None:
