@@ -22,7 +22,7 @@ _ROOT = __name__.rsplit(".", 1)[0]
 
 def register_up(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "up", help="run the live system: sim, capture, feature-learner, taught by a scripted person",
+        "up", help=register_up.help,
         description="Starts the services as separate processes on an embedded Zenoh network on loopback, "
                     "teaches the scenario's features by teleoperation, prints MSE_norm of what was learned "
                     "and where the recordings are, then stops everything (what `make demo` runs).",
@@ -35,28 +35,37 @@ def register_up(sub: argparse._SubParsersAction) -> None:
                    help="save recordings/<session>/*.rrd, stream to a viewer (--rerun-url), or off")
     p.add_argument("--rerun-url", default=None, help="viewer URL for --rerun connect (rerun+http://HOST:PORT/proxy)")
     p.add_argument("--recordings", default="recordings", help="root folder of session recordings")
-    p.add_argument("--traces", type=int, default=None, help="traces per feature (default 10; --quick: 3)")
+    p.add_argument("--n-traces", type=int, default=None, dest="traces",
+                   help="traces per feature (default 10; --quick: 3)")
+    p.add_argument("--traces", type=int, dest="traces", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --n-traces
     p.add_argument("--epochs", type=int, default=None, help="training epochs (default 100; --quick: 30)")
     p.add_argument("--feature", action="append", default=[], help="teach this feature instead (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="seed of the teacher's motions and of training")
     p.add_argument("--quick", action="store_true", help="a short run: 3 traces per feature, 30 epochs")
+    p.add_argument("--log-format", choices=("text", "json"), default="text",
+                   help="text: one human line per event on stderr (JSON lines in <session>/logs/up.jsonl); "
+                        "json: the JSON lines on stderr instead")
+    p.add_argument("--quiet", action="store_true", help="only errors and the final summary")
     p.add_argument("--zenoh-config", default=None, type=Path, metavar="FILE",
                    help="Zenoh's json5 configuration for every process (TLS, authentication, ACLs)")
     p.set_defaults(func=_up)
+
+
+register_up.help = "run the live system: sim, capture, feature-learner, taught by a scripted person"  # type: ignore[attr-defined]
 
 
 def _up(args: argparse.Namespace) -> int:
     if args.scenario == "online":
         from .scenarios.online import config_from_up_args, run_online_scenario
 
-        return run_online_scenario(config_from_up_args(args))
+        return run_online_scenario(config_from_up_args(args), log_format=args.log_format, quiet=args.quiet)
     from .teacher.up import UpConfig, run_up
 
     config = UpConfig(
         scenario=args.scenario, session=args.session, rerun=args.rerun, rerun_url=args.rerun_url,
         recordings=Path(args.recordings), traces=args.traces or (3 if args.quick else 10),
         epochs=args.epochs or (30 if args.quick else 100), seed=args.seed, features=tuple(args.feature),
-        zenoh_config=args.zenoh_config,
+        zenoh_config=args.zenoh_config, log_format=args.log_format, quiet=args.quiet,
     )
     return run_up(config)
 
@@ -64,13 +73,26 @@ def _up(args: argparse.Namespace) -> int:
 def register_serve(sub: argparse._SubParsersAction) -> None:
     names = ", ".join(SERVICES)
     p = sub.add_parser(
-        "serve", help="run a bus service (sim, capture, ...)",
+        "serve", help=register_serve.help,
         description=f"Run a service until SIGINT/SIGTERM. Available: {names}. "
                     "`ferl serve NAME --help` lists its options.",
     )
     p.add_argument("name", metavar="NAME", choices=list(SERVICES), help=f"service: {names}")
     p.add_argument("args", nargs=argparse.REMAINDER, help="the service's own options")
     p.set_defaults(func=_serve)
+
+
+register_serve.help = "run a bus service (sim, capture, ...)"  # type: ignore[attr-defined]
+
+
+def register_session(sub: argparse._SubParsersAction) -> None:
+    """``ferl session``: imported only when the command line names it (``ferl --help`` reads ``.help``)."""
+    from .session.cli import register
+
+    register(sub)
+
+
+register_session.help = "list, inspect, play, export, view and recover recorded sessions"  # type: ignore[attr-defined]
 
 
 def _serve(args: argparse.Namespace) -> int:

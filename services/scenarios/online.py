@@ -193,7 +193,7 @@ class ScenarioResult:
                 "exit_codes": self.exit_codes, "final": self.final}
 
 
-def _say(text: str) -> None:
+def _say(text: str, status: str | None = None) -> None:
     print(f"ferl up --scenario online: {text}", file=sys.stderr, flush=True)
 
 
@@ -246,7 +246,7 @@ def push_direction(ee: np.ndarray, laptop: np.ndarray) -> np.ndarray:
 class OnlinePerson:
     """The scripted person: pushes the arm away from the laptop and answers the robot's queries."""
 
-    def __init__(self, bus: Bus, config: OnlineScenarioConfig, viz=None, log: Callable[[str], None] = _say,
+    def __init__(self, bus: Bus, config: OnlineScenarioConfig, viz=None, log: Callable[..., None] = _say,
                  check: Callable[[], None] | None = None):
         from ..teacher.teleop import Teacher, TeleopConfig
 
@@ -308,10 +308,14 @@ class OnlinePerson:
         n = int(query.fields["n_traces"])
         self.mark("query")
         self.say(f"the robot asks: {query.fields.get('message')}")
-        self.say(f"teaching {n} {self.p.feature} traces")
+        self.say(f"teaching {self.p.feature} 1/{n}")
+        taught = [0]
 
         def on_trace(tt) -> None:
-            self.say(f"taught {self.p.feature} trace {tt.trace_id} ({tt.duration:.1f} s)")
+            taught[0] += 1
+            i = taught[0]
+            self.say(f"taught {self.p.feature} {i}/{n}: trace {tt.trace_id}, {tt.duration:.1f} s",
+                     *([f"teaching {self.p.feature} {i + 1}/{n}"] if i < n else []))
 
         motions = (self._motions or [])[:n]
         if len(motions) < n:
@@ -386,9 +390,14 @@ def _result(session: str, session_dir: Path, person: OnlinePerson) -> ScenarioRe
         confidence=confidence)
 
 
-def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None] = _say) -> ScenarioResult:
-    """Run the scenario once (see the module docstring); raises ScenarioError when a step fails."""
+def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None] = _say,
+                         log_format: str = "text") -> ScenarioResult:
+    """Run the scenario once (see the module docstring); raises ScenarioError when a step fails.
+
+    ``log`` gets the human lines; the JSON event lines go to ``logs/teacher.jsonl`` (and to stderr
+    with ``log_format="json"``)."""
     from ..common import viz as V
+    from ..teacher.up import up_logger
 
     t_start = time.perf_counter()
     session = config.session or time.strftime("online-%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:4]
@@ -399,8 +408,9 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
     endpoint = loopback_endpoint()
     log(f"session {session}: the robot knows coffee and table; the person cares about the {config.person.feature}; "
         f"zenoh on {endpoint}")
-    bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "person")
-    viz = V.init_rerun("person", session, config.rerun, recordings,
+    bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "teacher",
+              log=up_logger("teacher", session, logs / "teacher.jsonl", log_format))
+    viz = V.init_rerun("teacher", session, config.rerun, recordings,
                        **({"url": config.rerun_url} if config.rerun_url else {}), features=(config.person.feature,))
     common = ["--session", session, "--connect", endpoint, "--recordings", str(recordings), "--rerun", config.rerun]
     if config.zenoh_config is not None:
@@ -420,6 +430,7 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
     codes: dict[str, int] = {}
     error: BaseException | None = None
     try:
+        log("starting recorder, sim, capture, feature-learner and reward-learner")
         procs = {
             "recorder": group.start("recorder", *common, "--rerun", "off", "--scenario", "online",
                                     stderr_path=logs / "recorder.stderr"),
@@ -468,7 +479,7 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
 
 def config_from_up_args(args: Any) -> OnlineScenarioConfig:
     """The scenario's configuration from ``ferl up``'s options (``--session --rerun --rerun-url
-    --recordings --traces --epochs --seed --quick``; ``--feature`` is the person's feature)."""
+    --recordings --n-traces --epochs --seed --quick``; ``--feature`` is the person's feature)."""
     kw: dict[str, Any] = {"session": getattr(args, "session", "") or "", "rerun": getattr(args, "rerun", "save"),
                           "rerun_url": getattr(args, "rerun_url", None),
                           "recordings": Path(getattr(args, "recordings", "recordings")), "seed": int(getattr(args, "seed", 0)),
@@ -485,11 +496,15 @@ def config_from_up_args(args: Any) -> OnlineScenarioConfig:
     return OnlineScenarioConfig.quick_config(**kw) if getattr(args, "quick", False) else OnlineScenarioConfig(**kw)
 
 
-def run_online_scenario(config: OnlineScenarioConfig | None = None, **kw: Any) -> int:
+def run_online_scenario(config: OnlineScenarioConfig | None = None, *, log_format: str = "text", quiet: bool = False,
+                        **kw: Any) -> int:
     """``ferl up --scenario online``: play the scenario, print its summary; returns the exit code."""
+    from ..teacher.up import terminal
+
     config = config or OnlineScenarioConfig(**kw)
     try:
-        result = play_online_scenario(config)
+        with terminal("ferl up --scenario online", log_format, quiet) as say:
+            result = play_online_scenario(config, say, log_format)
     except KeyboardInterrupt:
         _say("interrupted; the services were stopped")
         return 130

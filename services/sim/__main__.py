@@ -260,6 +260,8 @@ class SimService:
         if viz is None or seq % self.rerun_every:
             return
         viz.log_arm(st.rot, st.pos, sim_time=st.time, step=seq)
+        viz.log_arm_series(st.q, st.dq, st.tau, st.tau_ext, self.sim.ee_jacobian(st.q)[:3] @ st.dq,
+                           sim_time=st.time, step=seq)
         if not self.ee_path or np.linalg.norm(st.ee - self.ee_path[-1]) >= cfg.ee_path_step:
             self.ee_path.append(st.ee.copy())
             self.path_changed = True

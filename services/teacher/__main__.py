@@ -1,6 +1,6 @@
 """``ferl serve teacher``: a scripted person teaches features through the bus, then exits.
 
-Waits for sim and capture (``--wait-for``, liveliness), teaches ``--traces`` traces of each
+Waits for sim and capture (``--wait-for``, liveliness), teaches ``--n-traces`` traces of each
 ``--feature`` by teleoperating the arm (:mod:`services.teacher.teleop`) and pressing capture's
 record/stop buttons; with ``--train`` it then asks the feature learner to train each feature
 (``.../feature/<name>/cmd``) and waits for the learned model. Exits 0 when done, or early on
@@ -25,8 +25,7 @@ class TeacherServiceConfig:
 
     features: tuple[str, ...] = field(default=("laptop", "table"), metadata=option(
         "feature to teach (repeatable; default: laptop and table)", flag="--feature", metavar="NAME", repeat=True))
-    traces: int = 10
-    """Traces per feature."""
+    traces: int = field(default=10, metadata=option("traces per feature", flag="--n-traces"))
     seed: int = 0
     """Seed of the expert's motions."""
     pace: float = 1.5
@@ -47,6 +46,7 @@ class TeacherServiceConfig:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_options(p, TeacherServiceConfig)
+    p.add_argument("--traces", type=int, dest="n_traces", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling
 
 
 def configure(args: argparse.Namespace) -> TeacherServiceConfig:

@@ -18,7 +18,7 @@ pytestmark = pytest.mark.slow  # the whole online scenario, four services end to
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     config = OnlineScenarioConfig.quick_config(recordings=tmp_path_factory.mktemp("online"), rerun="save")
-    return config, play_online_scenario(config, log=lambda line: None)
+    return config, play_online_scenario(config, log=lambda line, status=None: None)
 
 
 def test_the_push_is_not_explained_so_the_robot_asks_for_the_missing_feature(run):
@@ -101,7 +101,7 @@ def test_every_service_exited_cleanly(run):
 def test_bad_person_settings_name_the_field():
     with pytest.raises(ValueError, match="PersonConfig.force"):
         PersonConfig(force=0.0)
-    with pytest.raises(ValueError, match="--traces"):
+    with pytest.raises(ValueError, match="--n-traces"):
         OnlineScenarioConfig(traces=0)
 
 
@@ -110,7 +110,7 @@ def test_ferl_up_options_map_onto_the_scenario(tmp_path):
     from services.scenarios.online import config_from_up_args
 
     args = build_parser("up").parse_args(["up", "--scenario", "online", "--quick", "--seed", "3", "--rerun", "off",
-                                          "--recordings", str(tmp_path), "--traces", "5"])
+                                          "--recordings", str(tmp_path), "--n-traces", "5"])
     c = config_from_up_args(args)
     assert c.quick and c.seed == 3 and c.rerun == "off" and c.recordings == tmp_path and c.traces == 5
     assert c.epochs == OnlineScenarioConfig.quick_config().epochs and c.person.feature == "laptop"
