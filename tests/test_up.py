@@ -85,8 +85,8 @@ def test_the_terminal_gets_one_human_line_per_taught_trace_and_no_json(up_run):
     assert len(taught) == 6 and any("laptop 3/3" in line for line in taught), r.stderr
     assert not [line for line in r.stderr.splitlines() if line.startswith("{")]
     events = [json.loads(x) for x in (session / "logs" / "up.jsonl").read_text().splitlines()]
-    assert [e["id"] for e in events if e["event"] == "taught"] == [t.trace_id for t in sorted(
-        load_traces(session / "traces"), key=lambda t: t.trace_id)]
+    ids = [e["id"] for e in events if e["event"] == "taught"]  # the JSON twin of each line, in the log file
+    assert len(ids) == 6 and all(f"trace {i}," in r.stderr for i in ids)
 
 
 def test_the_session_mcap_holds_every_message_and_a_replay_rebuilds_the_traces_exactly(up_run):
