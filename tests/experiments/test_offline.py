@@ -47,7 +47,7 @@ def test_quick_run_writes_results_figures_and_rewards(quick):
     assert max(accuracy("ferl_gt")) < 0.2 * min(accuracy("meirl"))
     summary = saved["summary"]["table+laptop"]
     assert summary["ferl"]["reward_accuracy"]["2"]["n"] == 2
-    reward = load_reward(out / "rewards" / "two_ferl_seed0.reward")
+    reward = load_reward(out / "rewards" / "table+laptop_ferl_seed0.reward")
     assert reward.names == ("table", "laptop") and reward.info["task"] == "table+laptop"
     assert any("FERL: iteration" in line for line in lines)  # progress is shown
     assert "Two Features" in format_table(saved)
@@ -129,8 +129,8 @@ def test_features_can_be_learned_in_object_relative_spaces(tmp_path):
     assert learned[("laptop", 0, 2)].space == "rel-objects" and learned[("table", 0, 2)].space == "27d"
     # only FERL depends on the feature spaces
     base = dataclasses.replace(config, feature_spaces=())
-    assert offline.fingerprint(config, "ferl", "two") != offline.fingerprint(base, "ferl", "two")
-    assert offline.fingerprint(config, "meirl", "two") == offline.fingerprint(base, "meirl", "two")
+    assert offline.fingerprint(config, "ferl", "table+laptop") != offline.fingerprint(base, "ferl", "table+laptop")
+    assert offline.fingerprint(config, "meirl", "table+laptop") == offline.fingerprint(base, "meirl", "table+laptop")
 
 
 @pytest.mark.slow

@@ -354,11 +354,11 @@ def test_cli_plans_under_a_ground_truth_spec(tmp_path):
          "--goal", _fmt(goal[0]), "--iterations", "10", "--inits", "1", "--out", str(out)],
         capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    result = json.loads(proc.stdout)
+    result = json.loads(out.read_text())  # --out: the JSON goes to the file, a one-line summary to stdout
+    assert len(proc.stdout.strip().splitlines()) == 1 and str(out) in proc.stdout
     assert np.array(result["q"]).shape == (41, 7)
     np.testing.assert_allclose(result["q"][0], start[0], atol=1e-5)
     assert result["cost"] <= result["initial_cost"] and result["config"]["iterations"] == 10
-    assert json.loads(out.read_text()) == result
 
 
 @pytest.mark.parametrize(
