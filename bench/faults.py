@@ -166,8 +166,7 @@ class System:
         self.bus.put_encoded(self.bus.keys.sim_cmd, "command", messages.encode_command(EEVelocity(v=v, duration=0.8), i))
 
     def status(self, name: str) -> dict:
-        replies = self.bus.query(self.bus.keys.status(name), "service-status", timeout=3.0)
-        return replies[0].fields if replies else {}
+        return self.bus.status(name, timeout=3.0)
 
     def close(self) -> None:
         self.group.close()

@@ -50,11 +50,6 @@ from services.session.reader import open_recording  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _status(bus: Bus, service: str) -> dict:
-    replies = bus.query(bus.keys.status(service), "service-status", timeout=5.0)
-    return replies[0].fields if replies else {}
-
-
 def state_seqs(path: Path) -> list[int]:
     rec = open_recording(path, allow_cut=True)
     return [e.record()["fields"]["seq"] for e in rec.entries() if e.schema == "state"]
@@ -114,8 +109,8 @@ def run_rate(rate: float, seconds: float, root: Path, chunk: float) -> dict:
             raise RuntimeError("no final status from sim")
         final = sim_status.messages[-1].fields
         published = int(final["counters"].get("published.state", 0))
-        wait_until(lambda: _status(bus, "recorder").get("counters", {}).get("recorded", 0) >= published, 30)
-        st = _status(bus, "recorder")
+        wait_until(lambda: bus.status("recorder").get("counters", {}).get("recorded", 0) >= published, 30)
+        st = bus.status("recorder")
         cpu = (cpu_seconds(rec.pid) - cpu0) / wall
         rec.signal(signal.SIGINT)
         rc = rec.wait(60)

@@ -55,11 +55,6 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK  # fields 14 and 15 of stat(5)
 
 
-def _status(bus: Bus, service: str) -> dict:
-    replies = bus.query(bus.keys.status(service), "service-status", timeout=5.0)
-    return replies[0].fields if replies else {}
-
-
 def run_stream(rate: float, seconds: float, recordings: Path) -> dict:
     """Stream ``seconds`` of simulated time at ``rate`` Hz from sim to capture; returns the figures."""
     ep = loopback_endpoint()
@@ -90,9 +85,9 @@ def run_stream(rate: float, seconds: float, recordings: Path) -> dict:
         if not wait_until(lambda: sim_status.messages and sim_status.messages[-1].fields["state"] in ("stopped", "failed"), 10):
             raise RuntimeError("no final status from sim")
         published = int(sim_status.messages[-1].fields["counters"].get("published.state", 0))
-        wait_until(lambda: _status(bus, "capture").get("counters", {}).get("received.state", 0) >= published, 30)
+        wait_until(lambda: bus.status("capture").get("counters", {}).get("received.state", 0) >= published, 30)
         time.sleep(0.6)  # one more info refresh of capture (every 0.5 s)
-        st = _status(bus, "capture")
+        st = bus.status("capture")
         cpu_capture_end = cpu_seconds(capture.pid)
         cap_wall = time.perf_counter() - t0
         counters, info = st.get("counters", {}), st.get("info", {})

@@ -420,6 +420,11 @@ class Bus:
                 out.append((parts[-2], parts[-1]))
         return sorted(out)
 
+    def status(self, service: str, timeout: float = 5.0) -> dict[str, Any]:
+        """The fields of ``service``'s status (its queryable ``status/<service>``); {} when none replies."""
+        replies = self.query(self.keys.status(service), "service-status", timeout=timeout)
+        return replies[0].fields if replies else {}
+
     def wait_for(self, service: str, timeout: float = 30.0, instance: str | None = None) -> list[str]:
         """Instances of ``service`` once one (or ``instance``) is alive; [] after ``timeout`` seconds."""
         found: set[str] = set()

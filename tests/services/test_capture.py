@@ -54,9 +54,9 @@ class Hub:
         return p
 
     def status(self, service: str = "capture") -> dict:
-        replies = self.bus.query(self.bus.keys.status(service), "service-status", timeout=5.0)
-        assert replies
-        return replies[0].fields
+        fields = self.bus.status(service)
+        assert fields
+        return fields
 
     def close(self) -> None:
         self.group.close()

@@ -74,9 +74,9 @@ class Hub:
         return trace_id
 
     def status(self, service: str = "feature-learner") -> dict:
-        replies = self.bus.query(self.keys.status(service), "service-status", timeout=5.0)
-        assert replies
-        return replies[0].fields
+        fields = self.bus.status(service)
+        assert fields
+        return fields
 
     def close(self) -> None:
         self.group.close()

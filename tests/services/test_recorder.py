@@ -120,8 +120,7 @@ class Hub:
         return p
 
     def status(self, service: str = "recorder") -> dict:
-        replies = self.bus.query(self.bus.keys.status(service), "service-status", timeout=5.0)
-        return replies[0].fields if replies else {}
+        return self.bus.status(service)
 
     def close(self) -> None:
         self.group.close()

@@ -35,9 +35,9 @@ def hub(tmp_path):
 
 
 def _status(bus: Bus, service: str) -> dict:
-    replies = bus.query(bus.keys.status(service), "service-status", timeout=5.0)
-    assert replies, f"no status from {service}"
-    return replies[0].fields
+    fields = bus.status(service)
+    assert fields, f"no status from {service}"
+    return fields
 
 
 @pytest.mark.slow
