@@ -33,6 +33,8 @@ from typing import Any, Callable
 
 import fastjsonschema
 import jsonschema
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # services/ of this checkout
+
 import numpy as np
 
 from ferl.features.traces import FeatureTrace

@@ -43,6 +43,8 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # services/ of this checkout
+
 import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
