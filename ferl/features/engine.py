@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 from dataclasses import dataclass
 from typing import Callable
 
@@ -32,6 +33,10 @@ CHUNK_BATCHES = 1024
 """Batches planned at a time (memory of a plan ~ CHUNK_BATCHES x (unique states + 8 kB))."""
 Progress = Callable[[dict], None]
 """Receives one dict per epoch: ``{phase, space, epoch, epochs, loss, range}``."""
+TRAIN_HOOK = threading.local()
+"""``TRAIN_HOOK.submit``, where a thread sets it, receives that thread's :meth:`Run.train` calls of the
+fast trainer (``submit(run, data, epochs, phase, space, progress, state_rows)``): the lockstep trainer
+(:mod:`ferl.features.lockstep`) trains them together with other threads' runs, the same steps."""
 
 
 @dataclass(frozen=True)
@@ -298,6 +303,10 @@ class Run:
               state_rows: np.ndarray | None = None) -> None:
         """``epochs`` epochs over ``data`` (whose state indices are rows of ``self.X`` via ``state_rows``)."""
         cfg = self.config
+        submit = getattr(TRAIN_HOOK, "submit", None)
+        if submit is not None and cfg.trainer == "fast":
+            submit(self, data, epochs, phase, space, progress, state_rows)
+            return
         rows = np.arange(len(data.states)) if state_rows is None else state_rows
         X = self.X[rows]
         if cfg.trainer == "fast":
