@@ -49,6 +49,8 @@ from ferl.features.traces import FeatureTrace
 
 __all__ = ["DEVICES", "DTYPES", "FeatureJob", "learn_features_lockstep", "run_lockstep"]
 
+leaky_relu = torch.nn.functional.leaky_relu
+leaky_relu_backward = torch.ops.aten.leaky_relu_backward
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 DEVICES = ("cpu", "cuda")
 T = TypeVar("T")
@@ -287,8 +289,7 @@ class _Group:
         """(len(idx), u_max) values of networks ``idx`` (positions in the stack) on their training states."""
         x = self.X[self.value_rows[torch.as_tensor(self.alive[idx.cpu().numpy()], device=self.device)]]
         for W, b in layers[:-1]:
-            h = torch.baddbmm(b[idx].unsqueeze(1), x, W[idx])
-            x = torch.where(h > 0, h, h * LEAKY_SLOPE)
+            x = leaky_relu(torch.baddbmm(b[idx].unsqueeze(1), x, W[idx]), LEAKY_SLOPE)
         W, b = layers[-1]
         return torch.nn.functional.softplus(torch.baddbmm(b[idx].unsqueeze(1), x, W[idx]).squeeze(-1))
 
@@ -383,15 +384,14 @@ class _Group:
             kt = torch.as_tensor(ks, device=dev)
             jt = torch.as_tensor(j, device=dev)
             # forward on each network's unique batch states
-            x = self.X[self.U[kt, jt]]  # (n, 2B, D)
-            acts, slopes = [x], []
+            x = self.X.index_select(0, self.U[kt, jt].view(-1)).view(n, 2 * self.B, -1)  # (n, 2B, D)
+            acts, pre = [x], []
             h = x
             for W, b in layers[:-1]:
                 z = torch.baddbmm(b.unsqueeze(1), h, W)
-                s = torch.where(z > 0, 1.0, LEAKY_SLOPE).to(dt)
-                h = z * s
+                h = leaky_relu(z, LEAKY_SLOPE)
                 acts.append(h)
-                slopes.append(s)
+                pre.append(z)
             W_last, b_last = layers[-1]
             z = torch.baddbmm(b_last.unsqueeze(1), h, W_last).squeeze(-1)  # (n, 2B)
             phi = torch.nn.functional.softplus(z)
@@ -408,7 +408,7 @@ class _Group:
             gb.copy_(g.sum(1))
             g = g * W_last.transpose(1, 2)  # (n, 2B, H)
             for layer in range(len(layers) - 2, -1, -1):
-                g = g * slopes[layer]
+                g = leaky_relu_backward(g, pre[layer], LEAKY_SLOPE, False)
                 gW, gb = glayers[layer]
                 gW.copy_(torch.bmm(acts[layer].transpose(1, 2), g))
                 gb.copy_(g.sum(1))
