@@ -12,10 +12,18 @@ same shuffles (so they take the same steps up to float rounding):
 * ``naive``: a per-tuple trainer: per step a Python loop over the 32 tuples, each tuple's loss
   from ``naive_tuple_loss`` (two forward passes per tuple), summed, autograd, ``torch.optim.Adam``.
 
+* ``lockstep``: K networks (seeds 0..K-1, half on 36d and half on 9d: two input widths) trained by
+  ``ferl.features.lockstep.learn_features_lockstep`` in one run, against the same K trained one at a
+  time with ``learn_feature``: models per second of each, and the largest difference of their
+  normalised predictions on the test states (training is chaotic over many epochs: float rounding
+  alone moves predictions by a few 0.01 after 5+ epochs, as ``torch`` vs ``ours`` shows).
+  ``--device cuda`` (where a GPU is lent) adds the same lockstep run on the GPU (``--devices cpu,cuda``).
+
 Quality: MSE_norm (``ferl.features.evaluation.mse_norm``) on the paper's 10,000 test states.
 Writes ``results/bench_feature_learning.json`` (with its config) and prints a table.
 
     python bench/feature_learning.py [--dataset DIR] [--epochs 100] [--naive-epochs 100] [--quick]
+        [--lockstep-models 32] [--lockstep-epochs 20] [--devices cpu[,cuda]] [--only-lockstep]
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ from ferl.features.loss import naive_tuple_loss  # noqa: E402
 from ferl.features.network import make_net  # noqa: E402
 from ferl.features.pairs import TupleDataset  # noqa: E402
 from ferl.features.engine import flush_denormals  # noqa: E402
+from ferl.features.lockstep import FeatureJob, learn_features_lockstep  # noqa: E402
 from ferl.features.training import TrainConfig, learn_feature  # noqa: E402
 from ferl.seeding import Learning, derive_seed  # noqa: E402
 from ferl.io.dataset import read_dataset_traces  # noqa: E402
@@ -94,6 +103,33 @@ def train_reference(data: TupleDataset, cfg: TrainConfig, seed: int, epochs: int
     return model, steps
 
 
+def bench_lockstep(traces, S, models: int, epochs: int, devices: list[str], seed: int) -> dict:
+    """Models per second: K networks one at a time vs in lockstep (per device), same jobs, same run."""
+    jobs = [FeatureJob(traces, "laptop", TrainConfig(epochs=epochs), seed=seed + k, space=("36d", "9d")[k % 2])
+            for k in range(models)]
+    t0 = time.perf_counter()
+    one = [learn_feature(list(j.traces), j.feature, j.config, j.seed, j.space) for j in jobs]
+    t_one = time.perf_counter() - t0
+    print(f"lockstep bench: {models} models one at a time: {t_one:.2f} s", file=sys.stderr)
+    ref = np.array([m.predict(S) for m in one])
+    rows = {"one_at_a_time": {"seconds": t_one, "models_per_s": models / t_one}}
+    for dev in devices:
+        if dev.startswith("cuda") and not torch.cuda.is_available():
+            rows[f"lockstep_{dev}"] = {"skipped": "no CUDA device"}
+            continue
+        if dev.startswith("cuda"):  # warm up the CUDA context and kernels outside the timing
+            learn_features_lockstep(jobs[:2], device=dev)
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        lock = learn_features_lockstep(jobs, device=dev)
+        sec = time.perf_counter() - t0
+        diff = float(np.abs(np.array([m.predict(S) for m in lock]) - ref).max())
+        rows[f"lockstep_{dev}"] = {"seconds": sec, "models_per_s": models / sec, "speedup_vs_one_at_a_time": t_one / sec,
+                                   "max_abs_prediction_difference": diff}
+        print(f"lockstep {dev}: {sec:.2f} s ({t_one / sec:.1f}x), max |diff| {diff:.2e}", file=sys.stderr)
+    return {"models": models, "epochs": epochs, "spaces": ["36d", "9d"], "rows": rows}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", default=str(ROOT.parent / "shared" / "data" / "ferl-dataset"))
@@ -104,10 +140,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-test", type=int, default=10000)
     ap.add_argument("--repeats", type=int, default=3, help="timed runs of our trainer (the best is reported)")
     ap.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
+    ap.add_argument("--lockstep-models", type=int, default=32, help="networks of the lockstep comparison (0: skip it)")
+    ap.add_argument("--lockstep-epochs", type=int, default=20)
+    ap.add_argument("--devices", default="cpu", help="comma list of devices for the lockstep run: cpu, cuda")
+    ap.add_argument("--only-lockstep", action="store_true", help="run only the lockstep comparison")
     ap.add_argument("--out", default=str(ROOT / "results" / "bench_feature_learning.json"))
     args = ap.parse_args(argv)
     if args.quick:
         args.epochs, args.naive_epochs, args.n_test, args.repeats = 2, 1, 500, 1
+        args.lockstep_models, args.lockstep_epochs = min(args.lockstep_models, 4), 2
     naive_epochs = args.epochs if args.naive_epochs is None else args.naive_epochs
     torch.set_num_threads(1)
 
@@ -120,6 +161,47 @@ def main(argv: list[str] | None = None) -> int:
     print(f"laptop, {len(traces)} traces, {len(data.states)} unique states, {data.n_tuples} tuples/epoch, "
           f"36d, {cfg.hidden}, {args.epochs} epochs", file=sys.stderr)
 
+    lockstep = (bench_lockstep(traces, S, args.lockstep_models, args.lockstep_epochs, args.devices.split(","), args.seed)
+                if args.lockstep_models else None)
+    rows = {} if args.only_lockstep else trainer_rows(args, traces, cfg, data, S, truth, rand, naive_epochs)
+    result = {
+        "config": {"script": "bench/feature_learning.py", "seed": args.seed, "feature": "laptop", "n_traces": len(traces),
+                   "space": cfg.space, "train_config": dataclasses.asdict(cfg), "n_test": args.n_test, "test_seed": 0,
+                   "n_random_nets": 10, "tuples_per_epoch": data.n_tuples, "unique_states": int(len(data.states)),
+                   "torch_threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
+                   "cpu_count": os.cpu_count(), "load_average": os.getloadavg()},
+        "results": rows,
+        "lockstep": lockstep,
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    if rows:
+        print(f"{'trainer':10s} {'epochs':>6s} {'steps':>7s} {'seconds':>9s} {'cpu s':>8s} {'x ours':>7s} {'MSE_norm':>9s}")
+    for name, row in rows.items():
+        sec = row.get("seconds_extrapolated", row["seconds"])
+        mark = "*" if "seconds_extrapolated" in row else " "
+        csec = row.get("cpu_seconds_extrapolated", row["cpu_seconds"])
+        print(f"{name:10s} {row['epochs']:6d} {row['steps']:7d} {sec:8.2f}{mark} {csec:8.2f} "
+              f"{row['ratio_vs_ours']:7.1f} {row['mse_norm']:9.4f}")
+    if any("seconds_extrapolated" in r for r in rows.values()):
+        print("* extrapolated to the full number of epochs from a shorter run")
+    if lockstep:
+        print(f"lockstep: {lockstep['models']} models (36d / 9d), {lockstep['epochs']} epochs each")
+        for name, row in lockstep["rows"].items():
+            if "skipped" in row:
+                print(f"  {name:16s} skipped: {row['skipped']}")
+                continue
+            extra = (f" {row['speedup_vs_one_at_a_time']:5.1f}x  max |pred diff| {row['max_abs_prediction_difference']:.1e}"
+                     if "speedup_vs_one_at_a_time" in row else "")
+            print(f"  {name:16s} {row['seconds']:8.2f} s {row['models_per_s']:7.2f} models/s{extra}")
+    print(f"wrote {out}")
+    return 0
+
+
+def trainer_rows(args, traces, cfg, data, S, truth, rand, naive_epochs) -> dict:
+    """One network, our trainer vs the naive ones (the original benchmark)."""
     rows = {}
     times = []
     cpu = []
@@ -158,29 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, row in rows.items():
         row["ratio_vs_ours"] = row.get("seconds_extrapolated", row["seconds"]) / ours_s
         row["cpu_ratio_vs_ours"] = row.get("cpu_seconds_extrapolated", row["cpu_seconds"]) / ours_c
-    result = {
-        "config": {"script": "bench/feature_learning.py", "seed": args.seed, "feature": "laptop", "n_traces": len(traces),
-                   "space": cfg.space, "train_config": dataclasses.asdict(cfg), "n_test": args.n_test, "test_seed": 0,
-                   "n_random_nets": 10, "tuples_per_epoch": data.n_tuples, "unique_states": int(len(data.states)),
-                   "torch_threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
-                   "cpu_count": os.cpu_count(), "load_average": os.getloadavg()},
-        "results": rows,
-    }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
-    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"{'trainer':10s} {'epochs':>6s} {'steps':>7s} {'seconds':>9s} {'cpu s':>8s} {'x ours':>7s} {'MSE_norm':>9s}")
-    for name, row in rows.items():
-        sec = row.get("seconds_extrapolated", row["seconds"])
-        mark = "*" if "seconds_extrapolated" in row else " "
-        csec = row.get("cpu_seconds_extrapolated", row["cpu_seconds"])
-        print(f"{name:10s} {row['epochs']:6d} {row['steps']:7d} {sec:8.2f}{mark} {csec:8.2f} "
-              f"{row['ratio_vs_ours']:7.1f} {row['mse_norm']:9.4f}")
-    if any("seconds_extrapolated" in r for r in rows.values()):
-        print("* extrapolated to the full number of epochs from a shorter run")
-    print(f"wrote {out}")
-    return 0
+    return rows
 
 
 if __name__ == "__main__":
