@@ -32,11 +32,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import multiprocessing as mp
 import os
 import platform
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -45,10 +43,12 @@ import numpy as np
 import torch
 
 from ferl.experiments import common
+from ferl.experiments.executor import ExecutorConfig, add_executor_options, executor_from_args, make_executor
 from ferl.experiments import plotting as P
 from ferl.features.evaluation import mse_norm, normalise01, normalise_truth, random_predictions, spearman
 from ferl.features.ground_truth import NORMALISERS, canonical_name, ground_truth
 from ferl.features.learned import LearnedFeature
+from ferl.features.lockstep import run_lockstep
 from ferl.features.network import make_net
 from ferl.features.pairs import NoTuples
 from ferl.features.spaces import input_space, space_names
@@ -117,6 +117,11 @@ class FeatureExperimentConfig:
     rank_margin: float = 0.05
     """Ground-truth ranking accuracy counts pairs whose normalised truth differs by more than this."""
     workers: int = 2
+    lockstep: int = 64
+    """Trainings run together by the lockstep trainer (:mod:`ferl.features.lockstep`) per batch of
+    jobs (same steps as one at a time, up to float rounding); 1: one at a time."""
+    device: str = "cpu"
+    """Device of the lockstep trainer (``cpu``, ``cuda``)."""
     quick: bool = False
 
     def __post_init__(self) -> None:
@@ -133,7 +138,8 @@ class FeatureExperimentConfig:
                 raise ValueError(f"variants: expected names from {VARIANTS}, got {v!r}")
         if not self.n_values or any(int(n) < 1 for n in self.n_values):
             raise ValueError(f"n_values: expected positive integers, got {self.n_values!r}")
-        for name in ("subsets", "pool", "pool_large", "n_test", "n_random", "study_n", "study_subsets", "workers"):
+        for name in ("subsets", "pool", "pool_large", "n_test", "n_random", "study_n", "study_subsets", "workers",
+                     "lockstep"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
@@ -386,13 +392,18 @@ def _test_set(feature: str, laptop=None) -> TestSet:
     return tests[key]
 
 
-def _run_job(job: Job) -> dict[str, Any]:
+def _run_job(job: Job, trained: tuple[tuple[Any, str, dict[str, Any]], float] | None = None) -> dict[str, Any]:
+    """Train (unless ``trained`` = (learn's result, seconds) is given) and evaluate one job."""
     config: FeatureExperimentConfig = _WORKER["config"]
     pool = _WORKER["pools"][(job.source, job.feature)]
     traces = [pool[i] for i in job.traces]
     t0 = time.perf_counter()
-    model, used, record = learn(traces, job.feature, job.space, config, job.seed)
-    t_train = time.perf_counter() - t0
+    if trained is None:
+        model, used, record = learn(traces, job.feature, job.space, config, job.seed)
+        t_train = time.perf_counter() - t0
+    else:
+        (model, used, record), t_train = trained
+        t0 -= t_train
     out: dict[str, Any] = {**dataclasses.asdict(job), "space_used": used, "train_s": t_train, **record}
     if job.kind == "unseen":
         seen = sorted({tuple(t.states[0, 94:97]) for t in traces})
@@ -456,8 +467,32 @@ def make_jobs(config: FeatureExperimentConfig, pools: dict[tuple[str, str], list
     return jobs
 
 
-def run_jobs(jobs: list[Job], config: FeatureExperimentConfig, pools, progress: Progress) -> list[dict[str, Any]]:
-    """Run every job (in ``config.workers`` processes), reporting one line per finished job."""
+def _run_batch(batch: list[Job]) -> list[dict[str, Any]]:
+    """Train a batch of jobs together (lockstep, ``config.lockstep`` > 1) or one at a time, then evaluate each."""
+    config: FeatureExperimentConfig = _WORKER["config"]
+    if config.lockstep == 1 or len(batch) == 1:
+        return [_run_job(job) for job in batch]
+    pools = _WORKER["pools"]
+    t0 = time.perf_counter()
+    fns = [lambda job=job: learn([pools[(job.source, job.feature)][i] for i in job.traces], job.feature, job.space,
+                                 config, job.seed) for job in batch]
+    trained = run_lockstep(fns, device=config.device, max_networks=config.lockstep)
+    t_train = (time.perf_counter() - t0) / len(batch)
+    return [_run_job(job, trained=(t, t_train)) for job, t in zip(batch, trained)]
+
+
+def batches(jobs: list[Job], size: int) -> list[list[int]]:
+    """Job indices cut into lockstep batches of up to ``size``, jobs of similar size (source, feature,
+    N) together, so that few networks wait for the others."""
+    order = sorted(range(len(jobs)), key=lambda i: (jobs[i].source, jobs[i].feature, jobs[i].n, jobs[i].kind, i))
+    return [order[k : k + size] for k in range(0, len(order), size)]
+
+
+def run_jobs(jobs: list[Job], config: FeatureExperimentConfig, pools, progress: Progress,
+             executor: ExecutorConfig | None = None) -> list[dict[str, Any]]:
+    """Run every job (batches of ``config.lockstep`` over ``executor``, default ``config.workers`` local
+    processes), reporting one line per finished job."""
+    executor = executor or ExecutorConfig(workers=config.workers)
     results: list[dict[str, Any] | None] = [None] * len(jobs)
     t0 = time.perf_counter()
 
@@ -470,21 +505,16 @@ def run_jobs(jobs: list[Job], config: FeatureExperimentConfig, pools, progress: 
                  f"{'->' + r['space_used'] if r['space_used'] != r['space'] else ''} N={r['n']} #{r['subset']}: "
                  f"MSE_norm {metric:.3f} ({r['train_s']:.1f} s), eta {eta / 60:.1f} min")
 
-    if config.workers == 1 or len(jobs) < 2:
-        _init_worker(config, pools)
-        for i, job in enumerate(jobs):
-            report(i, _run_job(job), i + 1)
-    else:
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(config.workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(config, pools)) as ex:
-            futures = {ex.submit(_run_job, job): i for i, job in enumerate(jobs)}
-            try:
-                for done, fut in enumerate(as_completed(futures), start=1):
-                    report(futures[fut], fut.result(), done)
-            except BaseException:
-                ex.shutdown(wait=False, cancel_futures=True)  # fail now, not after every other job
-                raise
+    # batches small enough to keep every worker busy to the end
+    size = max(1, min(config.lockstep, -(-len(jobs) // (4 * executor.workers))))
+    groups = batches(jobs, size)
+    with make_executor(executor, init=(_init_worker, (config, pools))) as ex:
+        futures = {ex.submit(_run_batch, [jobs[i] for i in g]): g for g in groups}
+        done = 0
+        for fut in ex.as_completed(futures):
+            for i, r in zip(futures[fut], fut.result()):
+                done += 1
+                report(i, r, done)
     return [r for r in results if r is not None]
 
 
@@ -543,8 +573,12 @@ def summarise(runs: list[dict[str, Any]], config: FeatureExperimentConfig) -> di
 
 def run(config: FeatureExperimentConfig = FeatureExperimentConfig(), out: str | Path | None = None,
         cache: str | Path | None = "results/cache/traces", dataset: str | Path | None = None,
-        progress: Progress = stderr_progress) -> dict[str, Any]:
-    """Run the experiment; writes ``results.json``, ``results.md`` and figures to ``out``; returns the results."""
+        progress: Progress = stderr_progress, executor: ExecutorConfig | None = None) -> dict[str, Any]:
+    """Run the experiment; writes ``results.json``, ``results.md`` and figures to ``out``; returns the results.
+
+    ``executor``: where the trainings run (default: ``config.workers`` local processes; the results
+    do not depend on it)."""
+    executor = executor or ExecutorConfig(workers=config.workers)
     torch.set_num_threads(1)
     t_start = time.perf_counter()
     out = Path(out) if out is not None else Path("results/features") / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
@@ -574,9 +608,10 @@ def run(config: FeatureExperimentConfig = FeatureExperimentConfig(), out: str | 
             raise ValueError(f"{source} {f}: the pool has {len(pool)} traces, the experiment needs {needed}")
     t_data = time.perf_counter() - t_start
     jobs = make_jobs(config, pools)
-    progress(f"{len(jobs)} trainings on {config.workers} worker(s)")
+    progress(f"{len(jobs)} trainings on {executor.workers} {executor.kind} worker(s), lockstep batches of up to "
+             f"{config.lockstep}")
     t1 = time.perf_counter()
-    runs = run_jobs(jobs, config, pools, progress)
+    runs = run_jobs(jobs, config, pools, progress, executor)
     t_runs = time.perf_counter() - t1
     random = {f: make_test_set(f, config).random_mse_norms("36d") for f in config.features}
     results = {
@@ -591,6 +626,7 @@ def run(config: FeatureExperimentConfig = FeatureExperimentConfig(), out: str | 
         "random_baseline": {f: {"values": v, "mean": float(np.mean(v))} for f, v in random.items()},
         "summary": summarise(runs, config),
         "runs": runs,
+        "executor": executor.to_dict(),
         "timing": {"data_s": t_data, "runs_s": t_runs, "total_s": time.perf_counter() - t_start,
                    "train_s_sum": float(sum(r["train_s"] for r in runs)), "jobs": len(runs)},
     }
@@ -754,6 +790,9 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--features", help=f"comma-separated subset of {','.join(FEATURES)}")
     p.add_argument("--jobs", type=int, help="worker processes (default 2; quick: 1)")
     p.add_argument("--workers", type=int, dest="jobs", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --jobs
+    add_executor_options(p)
+    p.add_argument("--lockstep", type=int, help="trainings run together by the lockstep trainer (default 64; 1: one at a time)")
+    p.add_argument("--device", choices=("cpu", "cuda"), help="device of the lockstep trainer (default cpu)")
     common.add_cache_option(p)
     p.add_argument("--dataset", help="folder of the published traces_*.p (default: $FERL_SHARED/data/ferl-dataset)")
     p.add_argument("--replot", action="store_true", help="only redraw the figures and tables of --out from its results.json")
@@ -791,7 +830,12 @@ def _cli(args: argparse.Namespace) -> int:
         changes["features"] = common.comma_names(args.features)
     if args.jobs is not None:
         changes["workers"] = args.jobs
+    if args.lockstep is not None:
+        changes["lockstep"] = args.lockstep
+    if args.device:
+        changes["device"] = args.device
     config = FeatureExperimentConfig.quick_config(**changes) if args.quick else FeatureExperimentConfig(**changes)
-    results = run(config, args.out, cache=common.cache_option(args.cache), dataset=args.dataset)
+    results = run(config, args.out, cache=common.cache_option(args.cache), dataset=args.dataset,
+                  executor=executor_from_args(args, config.workers))
     print(format_tables(results))
     return 0
