@@ -21,7 +21,7 @@ r = -c; see :mod:`ferl.reward.linear`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -215,8 +215,12 @@ RANDOM_OBJECTIVE_FEATURES = ("table", "coffee", "laptop", "human", "proxemics")
 def sample_trajectories(starts: np.ndarray, goals: np.ndarray, objects: np.ndarray, n_samples: int, config: Any,
                         seed: int = 0, weight_range: float = 10.0,
                         features: tuple[str, ...] = RANDOM_OBJECTIVE_FEATURES,
-                        progress: Callable[[str], None] | None = None) -> np.ndarray:
+                        progress: Callable[[str], None] | None = None,
+                        objectives: Sequence[int] | None = None) -> np.ndarray:
     """(P, S, T, 97) trajectories per start/goal pair, each optimal for a random objective.
+
+    ``objectives``: only these of the ``n_samples`` objectives (the same trajectories as in the full
+    set: the pieces of a set split over workers concatenate to it).
 
     The paper's footnote: "we sampled random objectives given by linear combinations of various
     features, and optimized them with TrajOpt". Here objective (p, j) has cost weights
@@ -235,9 +239,12 @@ def sample_trajectories(starts: np.ndarray, goals: np.ndarray, objects: np.ndarr
     rng = np.random.default_rng(seed)
     weights = rng.uniform(-weight_range, weight_range, size=(n_samples, len(starts), len(feats)))
     out = []
-    for j in range(n_samples):
+    todo = range(n_samples) if objectives is None else [int(j) for j in objectives]
+    if any(not 0 <= j < n_samples for j in todo):
+        raise ValueError(f"objectives: expected indices in [0, {n_samples}), got {list(todo)!r}")
+    for k, j in enumerate(todo):
         cost = RowLinearCost(feats, weights[j], starts, goals)
         out.append(plan(starts, goals, cost, np.array(objects, dtype=np.float64), config).states)
-        if progress is not None and (j + 1) % max(1, n_samples // 10) == 0:
-            progress(f"test-probability samples: {j + 1}/{n_samples} objectives x {len(starts)} pairs")
+        if progress is not None and (k + 1) % max(1, len(todo) // 10) == 0:
+            progress(f"test-probability samples: {k + 1}/{len(todo)} objectives x {len(starts)} pairs")
     return np.stack(out, axis=1)

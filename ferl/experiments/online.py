@@ -38,18 +38,22 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import functools
+import hashlib
+import json
 import math
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 
 from ferl.experiments import common
 from ferl.experiments.common import TEACHERS
+from ferl.experiments.executor import ExecutorConfig, add_executor_options, executor_from_args, make_executor
 from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, mean_se, save_tagged_reward
 from ferl.experiments.plotting import (
     BLUE, GREY, ORANGE, YELLOW, method_bars_figure, panel_grid, reward_accuracy_figure, save_figure, style_panel,
@@ -459,15 +463,48 @@ def run_online(task: str, seed: int, online_task: OnlineTask, pool: list[Feature
 # Evaluation
 
 
-def make_test_set(config: OnlineExperimentConfig, progress: Progress) -> TestSet:
-    """S_test, the evaluation start/goal pairs (focused in turn on table, laptop, proxemics) and samples."""
+def test_pairs(config: OnlineExperimentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """S_test and the evaluation start/goal pairs (focused in turn on table, laptop, proxemics)."""
     states = test_states(config.n_test_states, seed=config.seed(Seed.TEST_STATES) % 2**31, scene=DEFAULT_SCENE)
     focus = [GroundTruthFeature(f) for f in ("table", "laptop", "proxemics")]
     starts, goals = sample_start_goal(config.n_test_pairs, np.random.default_rng(config.seed(Seed.TEST_PAIRS)),
                                       DEFAULT_SCENE, focus=focus)
+    return states, starts, goals
+
+
+def _samples_job(config: OnlineExperimentConfig, objectives: Sequence[int]) -> np.ndarray:
+    """Test Probability samples of some of the objectives (all pairs): a piece of the test set."""
+    _, starts, goals = test_pairs(config)
+    return sample_trajectories(starts, goals, DEFAULT_SCENE.objects, config.n_test_samples, config.planner,
+                               seed=config.seed(Seed.TEST_SAMPLES), objectives=objectives)
+
+
+def samples_key(config: OnlineExperimentConfig) -> str:
+    """A hash of the config fields the test samples depend on (their cache file name)."""
+    d = config.to_dict()
+    keep = {k: d[k] for k in ("seed_base", "n_test_states", "n_test_pairs", "n_test_samples", "planner")}
+    return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def make_test_set(config: OnlineExperimentConfig, progress: Progress, executor: Any = None,
+                  cache: Path | None = None) -> TestSet:
+    """S_test, the evaluation start/goal pairs and samples; the samples planned over ``executor``
+    (pieces of the objectives; the same trajectories) and kept in ``cache``."""
+    states, starts, goals = test_pairs(config)
     t0 = time.perf_counter()
-    samples = sample_trajectories(starts, goals, DEFAULT_SCENE.objects, config.n_test_samples, config.planner,
-                                  seed=config.seed(Seed.TEST_SAMPLES), progress=progress)
+    cached = None if cache is None else cache / f"online_test_samples_{samples_key(config)}.npy"
+    if cached is not None and cached.exists():
+        samples = np.load(cached)
+        progress(f"test set: samples from the cache {cached}")
+    else:
+        if executor is None:
+            samples = _samples_job(config, range(config.n_test_samples))
+        else:
+            pieces = [c.tolist() for c in np.array_split(np.arange(config.n_test_samples), 8) if len(c)]
+            samples = np.concatenate(executor.map(functools.partial(_samples_job, config), pieces), axis=1)
+        if cached is not None:
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            np.save(cached, samples)
     progress(f"test set: {len(states)} states, {len(starts)} pairs x {config.n_test_samples} samples "
              f"({time.perf_counter() - t0:.1f} s)")
     return TestSet(states, starts, goals, samples)
@@ -486,10 +523,86 @@ def make_demos(task: str, config: OnlineExperimentConfig, progress: Progress) ->
 # The experiment
 
 
+# Jobs, each a function of its arguments only (run by any executor: ferl.experiments.executor).
+MEIRL_SEEDS_PER_JOB = 5
+"""Deep ME-IRL runs of a task go in lockstep (one planner call per iteration) in jobs of this many seeds."""
+
+
+def _ground_truth_job(task: str, config: OnlineExperimentConfig, test: TestSet) -> dict[str, Any]:
+    """The task's ground-truth plan of the test pairs and its metrics; the online tasks of every seed."""
+    t0 = time.perf_counter()
+    truth = true_reward(task, config)
+    gt_plan = plan(test.starts, test.goals, truth.cost, DEFAULT_SCENE.objects.copy(), config.planner)
+    ground_truth = {"features": list(task_features(task)), "weights": list(config.true_weights),
+                    "gt_plan_cost_mean": float(gt_plan.cost.mean()), **evaluate_probability(truth, gt_plan.states, test)}
+    t1 = time.perf_counter()
+    tasks = make_online_tasks(task, config)
+    return {"ground_truth": ground_truth, "gt_plan": gt_plan, "online_tasks": tasks,
+            "seconds": {"ground_truth": t1 - t0, "online_ferl": time.perf_counter() - t1}}
+
+
+def _row(task: str, method: str, s: int, n: int, model: Any, config: OnlineExperimentConfig,
+         test: TestSet) -> dict[str, Any]:
+    truth = true_reward(task, config)
+    row: dict[str, Any] = {"task": task, "method": method, "seed": s, "N": n,
+                           "reward_accuracy": reward_accuracy(model.predict_cost(test.states), truth.predict_cost(test.states))}
+    return row
+
+
+def _online_job(task: str, seed: int, online_task: OnlineTask, pool: list[FeatureTrace], config: OnlineExperimentConfig,
+                test: TestSet, gt_plan: Any) -> dict[str, Any]:
+    """Online FERL for one (task, seed), every N, with its metrics; returns rows and the rewards at n_full."""
+    t0 = time.perf_counter()
+    res = run_online(task, seed, online_task, pool, config, stderr_progress)
+    t1 = time.perf_counter()
+    truth = true_reward(task, config)
+    rows, rewards = {}, {}
+    for n, r in res.items():
+        row = _row(task, "ferl", seed, n, r["reward"], config, test)
+        row.update(r["record"])
+        if n == config.n_full:
+            row.update(full_metrics(r["reward"], truth, test, gt_plan, config.planner))
+            rewards[(task, "ferl", seed)] = r["reward"]
+        rows[(task, seed, n, "ferl")] = row
+    return {"rows": rows, "rewards": rewards,
+            "seconds": {"online_ferl": t1 - t0, "metrics": time.perf_counter() - t1}}
+
+
+def _meirl_job(task: str, seeds: tuple[int, ...], config: OnlineExperimentConfig, test: TestSet,
+               gt_plan: Any) -> dict[str, Any]:
+    """Deep ME-IRL for the given seeds of a task (every N, in lockstep) with its metrics."""
+    t0 = time.perf_counter()
+    sub = dataclasses.replace(config, seeds=tuple(seeds))
+    demos = make_demos(task, sub, stderr_progress)
+    truth = true_reward(task, config)
+    t_idx = list(TASKS).index(task)
+    keys = [(s, n) for s in seeds for n in config.n_values]
+    problems = [DeepMaxEntProblem(demos[k], config.seed(Seed.MEIRL, t_idx, *k), truth.features[:2],
+                                  f"meirl {task} s{k[0]} N{k[1]}") for k in keys]
+    meirl = dict(zip(keys, deep_maxent_many(problems, config.deep, stderr_progress, label=f"{TITLES[task]} ME-IRL")))
+    t1 = time.perf_counter()
+    rows, rewards = {}, {}
+    for (s, n), res in meirl.items():
+        row = _row(task, "meirl", s, n, res.reward, config, test)
+        row["n_demos"] = n
+        row["loss_history"] = res.losses.tolist()
+        if n == config.n_full:
+            row.update(full_metrics(res.reward, truth, test, gt_plan, config.planner))
+            rewards[(task, "meirl", s)] = res.reward
+        rows[(task, s, n, "meirl")] = row
+    return {"rows": rows, "rewards": rewards, "seconds": {"meirl": t1 - t0, "metrics": time.perf_counter() - t1}}
+
+
 def run(config: OnlineExperimentConfig = OnlineExperimentConfig(), out: str | Path | None = None,
-        progress: Progress = stderr_progress, cache: str | Path | None = None) -> dict[str, Any]:
-    """Run the whole experiment; returns (and writes to ``out``) the results dictionary."""
+        progress: Progress = stderr_progress, cache: str | Path | None = None,
+        executor: ExecutorConfig | None = None) -> dict[str, Any]:
+    """Run the whole experiment; returns (and writes to ``out``) the results dictionary.
+
+    ``executor``: where the jobs run (default: 2 local processes): per task the ground truth, per
+    (task, seed) online FERL, per (task, 5 seeds) deep ME-IRL, each with its metrics. The results do
+    not depend on it."""
     torch.set_num_threads(1)
+    executor = executor or ExecutorConfig()
     out = Path(out) if out is not None else None
     cache = Path(cache) if cache is not None else None
     if out is not None:
@@ -497,73 +610,59 @@ def run(config: OnlineExperimentConfig = OnlineExperimentConfig(), out: str | Pa
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
 
-    def timed(name: str, t0: float) -> None:
-        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+    def timed(name: str, seconds: float) -> None:
+        timings[name] = timings.get(name, 0.0) + seconds
 
     progress(f"config: tasks {config.tasks}, N {config.n_values}, {len(config.seeds)} seeds, {config.teacher} traces"
-             f"{' (quick)' if config.quick else ''}")
+             f"{' (quick)' if config.quick else ''}; {executor.workers} {executor.kind} worker(s)")
     t0 = time.perf_counter()
-    test = make_test_set(config, progress)
-    timed("test_set", t0)
-    runs: list[dict[str, Any]] = []
+    pools = {task: trace_pool(TASKS[task][1], config, progress, cache) for task in config.tasks}
+    timed("traces", time.perf_counter() - t0)
+    rows: dict[tuple, dict[str, Any]] = {}
+    rewards: dict[tuple, Any] = {}
     ground_truth: dict[str, Any] = {}
-    for t_idx, task in enumerate(config.tasks):
-        truth = true_reward(task, config)
-        known, unknown = TASKS[task]
-        gt_test_cost = truth.predict_cost(test.states)
-        t0 = time.perf_counter()
-        gt_plan = plan(test.starts, test.goals, truth.cost, DEFAULT_SCENE.objects.copy(), config.planner)
-        ground_truth[task] = {"features": list(task_features(task)), "weights": list(config.true_weights),
-                              "gt_plan_cost_mean": float(gt_plan.cost.mean()),
-                              **evaluate_probability(truth, gt_plan.states, test)}
-        timed("ground_truth", t0)
 
-        # online FERL
-        t0 = time.perf_counter()
-        pool = trace_pool(unknown, config, progress, cache)
-        timed("traces", t0)
-        t0 = time.perf_counter()
-        tasks = make_online_tasks(task, config)
-        ferl: dict[tuple[int, int], dict[str, Any]] = {}
-        for s in config.seeds:
-            for n, res in run_online(task, s, tasks[s], pool, config, progress).items():
-                ferl[(s, n)] = res
-        timed("online_ferl", t0)
+    def collect(res: dict[str, Any]) -> None:
+        rows.update(res["rows"])
+        rewards.update(res["rewards"])
+        for k, v in res["seconds"].items():
+            timed(k, v)
 
-        # deep ME-IRL with the known features
+    with make_executor(executor) as ex:
         t0 = time.perf_counter()
-        demos = make_demos(task, config, progress)
-        keys = [(s, n) for s in config.seeds for n in config.n_values]
-        problems = [DeepMaxEntProblem(demos[k], config.seed(Seed.MEIRL, t_idx, *k), truth.features[:2],
-                                      f"meirl {task} s{k[0]} N{k[1]}") for k in keys]
-        meirl = dict(zip(keys, deep_maxent_many(problems, config.deep, progress, label=f"{TITLES[task]} ME-IRL")))
-        timed("meirl", t0)
-
-        t0 = time.perf_counter()
-        for s, n in keys:
-            for method in METHODS:
-                model = ferl[(s, n)]["reward"] if method == "ferl" else meirl[(s, n)].reward
-                row: dict[str, Any] = {"task": task, "method": method, "seed": s, "N": n,
-                                       "reward_accuracy": reward_accuracy(model.predict_cost(test.states), gt_test_cost)}
-                if method == "ferl":
-                    row.update(ferl[(s, n)]["record"])
-                else:
-                    row["n_demos"] = n
-                    row["loss_history"] = meirl[(s, n)].losses.tolist()
-                if n == config.n_full:
-                    row.update(full_metrics(model, truth, test, gt_plan, config.planner))
-                    if out is not None:
-                        save_tagged_reward(out / "rewards" / f"{task}_{method}_seed{s}.reward", model,
-                                           task=task, N=n, seed=s)
-                runs.append(row)
-        timed("metrics", t0)
+        test = make_test_set(config, progress, ex, cache)
+        timed("test_set", time.perf_counter() - t0)
+        chunks = [tuple(config.seeds[i : i + MEIRL_SEEDS_PER_JOB]) for i in range(0, len(config.seeds), MEIRL_SEEDS_PER_JOB)]
+        gt_jobs = {ex.submit(_ground_truth_job, task, config, test): task for task in config.tasks}
+        gts: dict[str, dict[str, Any]] = {}
+        later = []
+        for fut in ex.as_completed(gt_jobs):
+            task = gt_jobs[fut]
+            gts[task] = g = fut.result()
+            ground_truth[task] = g["ground_truth"]
+            for k, v in g["seconds"].items():
+                timed(k, v)
+            # the longest jobs (ME-IRL) first, then online FERL per seed
+            later += [ex.submit(_meirl_job, task, c, config, test, g["gt_plan"]) for c in chunks]
+            later += [ex.submit(_online_job, task, s, g["online_tasks"][s], pools[task], config, test, g["gt_plan"])
+                      for s in config.seeds]
+        for fut in ex.as_completed(later):
+            collect(fut.result())
+    for task in config.tasks:
         progress(f"{TITLES[task]} done ({time.perf_counter() - t_start:.0f} s so far)")
+    runs = [rows[(task, s, n, method)] for task in config.tasks for s in config.seeds for n in config.n_values
+            for method in METHODS]
+    if out is not None:
+        for (task, method, s), model in sorted(rewards.items(), key=lambda kv: kv[0]):
+            save_tagged_reward(out / "rewards" / f"{task}_{method}_seed{s}.reward", model,
+                               task=task, N=config.n_full, seed=s)
 
     timings["total"] = time.perf_counter() - t_start
     results = jsonable({
         "experiment": "online",
         "description": "Online FERL from simulated physical corrections vs deep ME-IRL with known features (Sec. 6.1)",
         "config": config.to_dict(),
+        "executor": executor.to_dict(),
         "ground_truth": ground_truth,
         "runs": runs,
         "summary": summarise(runs, config),
@@ -688,6 +787,8 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tasks", help="comma-separated subset of laptop,table,proxemics")
     p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
     p.add_argument("--n-values", help="comma-separated N of the sweep (default: 1,2,4,6,8,10; the last is n_full)")
+    p.add_argument("--jobs", type=int, default=None, help="worker processes (default 2; 1: in this process)")
+    add_executor_options(p)
     p.set_defaults(func=_cli)
 
 
@@ -706,7 +807,8 @@ def _cli(args: argparse.Namespace) -> int:
         changes["n_values"], changes["n_full"] = ns, ns[-1]
     if changes:
         config = dataclasses.replace(config, **changes)
-    results = run(config, args.out, cache=common.cache_option(args.cache))
+    results = run(config, args.out, cache=common.cache_option(args.cache),
+                  executor=executor_from_args(args, 2 if args.jobs is None else args.jobs))
     print(format_table(results))
     return 0
 
