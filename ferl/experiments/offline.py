@@ -34,9 +34,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -45,6 +43,8 @@ import numpy as np
 import torch
 
 from ferl.experiments import common
+from ferl.features.lockstep import FeatureJob, learn_features_lockstep
+from ferl.experiments.executor import ExecutorConfig, add_executor_options, executor_from_args, make_executor
 from ferl.experiments.common import TEACHERS
 from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, save_tagged_reward
 from ferl.experiments.plotting import (
@@ -214,20 +214,22 @@ def make_features(config: OfflineConfig, progress: Progress, out: Path | None, c
         names = [f for f in FEATURE_ORDER if any(f in TASKS[t] for t in config.tasks)]
     learned: dict[tuple[str, int, int], Any] = {}
     spaces = dict(config.feature_spaces)
-    for name in names:
+    for name in names:  # every (seed, N) network of a feature trained together (lockstep: the same steps)
         f_idx = FEATURE_ORDER.index(name)
         pool = trace_pool(name, config, progress, cache)
+        keys, jobs = [], []
+        t0 = time.perf_counter()
         for s in config.seeds:
             order = np.random.default_rng(config.seed(Seed.TRACE_ORDER, f_idx, s)).permutation(len(pool))
-            t0 = time.perf_counter()
             for n in config.n_values:
-                traces = [pool[i] for i in order[:n]]
-                lf = learn_feature(traces, name, config.features, seed=config.seed(Seed.FEATURE_TRAINING, f_idx, s, n),
-                                   space=spaces.get(name))
-                learned[(name, s, n)] = lf
-                if out is not None and n == config.n_full:
-                    lf.save(out / "features" / f"{name}_seed{s}_N{n}.safetensors")
-            progress(f"features: {name} seed {s}: {len(config.n_values)} networks in {time.perf_counter() - t0:.1f} s")
+                keys.append((name, s, n))
+                jobs.append(FeatureJob([pool[i] for i in order[:n]], name, config.features,
+                                       seed=config.seed(Seed.FEATURE_TRAINING, f_idx, s, n), space=spaces.get(name)))
+        for key, lf in zip(keys, learn_features_lockstep(jobs, max_networks=64)):
+            learned[key] = lf
+            if out is not None and key[2] == config.n_full:
+                lf.save(out / "features" / f"{name}_seed{key[1]}_N{key[2]}.safetensors")
+        progress(f"features: {name}: {len(jobs)} networks in lockstep in {time.perf_counter() - t0:.1f} s")
     return learned
 
 
@@ -413,28 +415,31 @@ def _worker(kind: str, payload: tuple) -> Any:
 
 def run(config: OfflineConfig = OfflineConfig(), out: str | Path | None = None,
         progress: Progress = stderr_progress, cache: str | Path | None = None, jobs: int = 1,
-        resume: bool = False) -> dict[str, Any]:
+        resume: bool = False, executor: ExecutorConfig | None = None) -> dict[str, Any]:
     """Run the whole experiment; returns (and writes to ``out``) the results dictionary.
 
     ``cache``: a directory holding the trace pools between runs (the simulated teacher is slow).
     ``jobs`` > 1: test samples, features and tasks in that many worker processes (one thread each).
     ``resume``: reuse the parts of tasks already in ``out/tasks`` whose config fields are unchanged
     (e.g. rerun only FERL after changing the feature-learning settings). The Test Probability samples
-    are kept in ``cache`` too.
+    are kept in ``cache`` too. ``executor``: where the jobs run (default: ``jobs`` local processes;
+    :mod:`ferl.experiments.executor`, e.g. Ray); the results do not depend on it.
     """
     if not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs: expected a positive integer, got {jobs!r}")
+    executor = executor or ExecutorConfig(workers=jobs)
     torch.set_num_threads(1)
     flush = torch.set_flush_denormal(True)  # denormal floats in the planner's gradients cost ~25 % of its time
     try:
-        return _run(config, out, progress, cache, jobs, resume)
+        return _run(config, out, progress, cache, executor, resume)
     finally:
         if flush:
             torch.set_flush_denormal(False)
 
 
-def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cache: str | Path | None, jobs: int,
-         resume: bool) -> dict[str, Any]:
+def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cache: str | Path | None,
+         executor: ExecutorConfig, resume: bool) -> dict[str, Any]:
+    jobs = executor.workers
     out = Path(out) if out is not None else None
     cache = None if cache is None else Path(cache)
     if out is not None:
@@ -448,8 +453,8 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
     need_features = [t for t in todo if not stored[t].get("ferl", False)]
     done: dict[str, dict[str, Any]] = {}
     pool = None
-    if jobs > 1 and todo:
-        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+    if (jobs > 1 or executor.kind != "local") and todo:
+        pool = make_executor(executor)
     try:
         t0 = time.perf_counter()
         states, starts, goals = make_test_states_and_pairs(config)
@@ -509,6 +514,7 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
         "config": config.to_dict(),
         "fingerprint": fingerprint(config),
         "jobs": jobs,
+        "executor": executor.to_dict(),
         "ground_truth": {t: done[t]["ground_truth"] for t in config.tasks},
         "runs": runs,
         "summary": summarise(runs, config),
@@ -641,6 +647,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
                    help="per-feature input spaces of FERL's features, e.g. laptop=rel-objects,proxemics=rel-objects "
                         "(default: the 27-D subspace for all)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1; 2 on a 2-core machine)")
+    add_executor_options(p)
     p.add_argument("--resume", action="store_true", help="reuse finished tasks in --out/tasks of the same config")
     p.add_argument("--replot", action="store_true", help="only redraw the figures of --out from its results.json")
     p.set_defaults(func=_cli)
@@ -686,7 +693,8 @@ def _cli(args: argparse.Namespace) -> int:
         changes["feature_spaces"] = tuple((f.strip(), s.strip()) for f, s in pairs)
     if changes:
         config = dataclasses.replace(config, **changes)
-    results = run(config, args.out, cache=common.cache_option(args.cache), jobs=args.jobs, resume=args.resume)
+    results = run(config, args.out, cache=common.cache_option(args.cache), jobs=args.jobs, resume=args.resume,
+                  executor=executor_from_args(args, args.jobs))
     print(format_table(results))
     return 0
 
