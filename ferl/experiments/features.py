@@ -505,9 +505,7 @@ def run_jobs(jobs: list[Job], config: FeatureExperimentConfig, pools, progress: 
                  f"{'->' + r['space_used'] if r['space_used'] != r['space'] else ''} N={r['n']} #{r['subset']}: "
                  f"MSE_norm {metric:.3f} ({r['train_s']:.1f} s), eta {eta / 60:.1f} min")
 
-    # batches small enough to keep every worker busy to the end
-    size = max(1, min(config.lockstep, -(-len(jobs) // (4 * executor.workers))))
-    groups = batches(jobs, size)
+    groups = batches(jobs, config.lockstep)  # the same batches for every executor and number of workers
     with make_executor(executor, init=(_init_worker, (config, pools))) as ex:
         futures = {ex.submit(_run_batch, [jobs[i] for i in g]): g for g in groups}
         done = 0
