@@ -293,35 +293,49 @@ def _save_part(out: Path | None, task: str, part: str, config: OfflineConfig, co
     return content
 
 
-def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tuple[str, int, int], Any],
-             out: Path | None, progress: Progress, resume: bool = False) -> dict[str, Any]:
-    """Everything of one task: demonstrations, FERL, ME-IRL, metrics, shallow baseline.
-
-    Returns ``{"task", "ground_truth", "runs", "timings_s"}``. With ``out`` each part (ground truth,
-    ferl, meirl, shallow) is also written to ``out/tasks/<task>_<part>.json`` with the fingerprint of
-    the config fields it depends on; with ``resume`` such stored parts are reused.
-    """
+def prepare_task(task: str, config: OfflineConfig, test: TestSet, progress: Progress) -> dict[str, Any]:
+    """What every part of a task needs: its demonstrations and the ground truth's plan of the test pairs."""
     torch.set_num_threads(1)
-    t_idx = list(TASKS).index(task)
-    parts = {p: load_part(out, task, p, config) if resume else None for p in PARTS}
-    for p, saved in parts.items():
-        if saved is not None:
-            progress(f"{TITLES[task]} {p}: reused from {part_file(out, task, p)}")
-    if all(v is not None for v in parts.values()):
-        return {"task": task, "ground_truth": parts["ground_truth"]["ground_truth"],
-                "runs": [r for p in PARTS if p != "ground_truth" for r in parts[p]["runs"]],
-                "timings_s": {p: parts[p]["seconds"] for p in PARTS}}
-
     gt = gt_reward(task, config)
-    k = len(TASKS[task])
-    gt_test_cost = gt.predict_cost(test.states)
     t0 = time.perf_counter()
     demos = make_demos(task, config, progress)
     gt_plan = plan(test.starts, test.goals, gt.cost, DEFAULT_SCENE.objects.copy(), config.planner)
     ground_truth = {"weights": gt.weights.tolist(), "features": list(TASKS[task]),
                     "gt_plan_cost_mean": float(gt_plan.cost.mean()), **evaluate_probability(gt, gt_plan.states, test)}
-    parts["ground_truth"] = _save_part(out, task, "ground_truth", config,
-                                       {"ground_truth": ground_truth, "seconds": time.perf_counter() - t0})
+    return {"demos": demos, "gt_plan": gt_plan, "ground_truth": ground_truth, "seconds": time.perf_counter() - t0}
+
+
+def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tuple[str, int, int], Any],
+             out: Path | None, progress: Progress, resume: bool = False, only: Sequence[str] | None = None,
+             prepared: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Everything of one task: demonstrations, FERL, ME-IRL, metrics, shallow baseline.
+
+    Returns ``{"task", "ground_truth", "runs", "timings_s"}``. With ``out`` each part (ground truth,
+    ferl, meirl, shallow) is also written to ``out/tasks/<task>_<part>.json`` with the fingerprint of
+    the config fields it depends on; with ``resume`` such stored parts are reused. ``only``: just
+    these parts (the others are another job's); ``prepared``: :func:`prepare_task`'s result.
+    """
+    torch.set_num_threads(1)
+    t_idx = list(TASKS).index(task)
+    wanted = set(PARTS) if only is None else set(only) | {"ground_truth"}
+    skipped = {"runs": [], "seconds": 0.0}
+    parts = {p: (load_part(out, task, p, config) if resume else None) if p in wanted else skipped for p in PARTS}
+    for p, saved in parts.items():
+        if saved is not None and saved is not skipped:
+            progress(f"{TITLES[task]} {p}: reused from {part_file(out, task, p)}")
+    if all(v is not None for v in parts.values()):
+        return {"task": task, "ground_truth": parts["ground_truth"]["ground_truth"],
+                "runs": [r for p in PARTS if p != "ground_truth" for r in parts[p]["runs"]],
+                "timings_s": {p: parts[p]["seconds"] for p in PARTS if p in wanted}}
+
+    gt = gt_reward(task, config)
+    k = len(TASKS[task])
+    gt_test_cost = gt.predict_cost(test.states)
+    prepared = prepared or prepare_task(task, config, test, progress)
+    demos, gt_plan = prepared["demos"], prepared["gt_plan"]
+    if parts["ground_truth"] is None or only is None:
+        parts["ground_truth"] = _save_part(out, task, "ground_truth", config,
+                                           {"ground_truth": prepared["ground_truth"], "seconds": prepared["seconds"]})
     keys = [(s, n) for s in config.seeds for n in config.n_values]
 
     def evaluate(method: str, results: list, k_demos: Callable[[int], int]) -> list[dict[str, Any]]:
@@ -381,8 +395,9 @@ def run_task(task: str, config: OfflineConfig, test: TestSet, features: dict[tup
                              "reward_accuracy": reward_accuracy(res.reward.predict_cost(test.states), gt_test_cost),
                              "weights": res.reward.weights.tolist()})
         parts["shallow"] = _save_part(out, task, "shallow", config, {"runs": rows, "seconds": time.perf_counter() - t0})
-    timings = {p: parts[p]["seconds"] for p in PARTS}
-    progress(f"{TITLES[task]} done ({sum(timings.values()):.0f} s)")
+    timings = {p: parts[p]["seconds"] for p in PARTS if p in wanted}
+    progress(f"{TITLES[task]} {'done' if only is None else ', '.join(sorted(wanted - {'ground_truth'}))} "
+             f"({sum(timings.values()):.0f} s)")
     return {"task": task, "ground_truth": parts["ground_truth"]["ground_truth"],
             "runs": [r for p in PARTS if p != "ground_truth" for r in parts[p]["runs"]], "timings_s": timings}
 
@@ -398,6 +413,11 @@ def task_groups(tasks: Sequence[str], jobs: int) -> list[list[str]]:
     return [g for g in groups if g]
 
 
+def _part_of(method: str) -> str:
+    """The task part whose runs have this method name (shallow1, shallow2, ... -> shallow)."""
+    return "shallow" if method.startswith("shallow") else method
+
+
 def _worker(kind: str, payload: tuple) -> Any:
     """Entry point of the worker processes (``jobs`` > 1)."""
     torch.set_num_threads(1)
@@ -409,6 +429,12 @@ def _worker(kind: str, payload: tuple) -> Any:
     if kind == "features":
         config, names, out, cache = payload
         return make_features(config, stderr_progress, out, cache, names)
+    if kind == "prepare":
+        config, task, test = payload
+        return prepare_task(task, config, test, stderr_progress)
+    if kind == "part":
+        config, task, part, test, features, out, resume, prepared = payload
+        return run_task(task, config, test, features, out, stderr_progress, resume, only=(part,), prepared=prepared)
     config, tasks, test, features, out, resume = payload
     return [run_task(t, config, test, features, out, stderr_progress, resume) for t in tasks]
 
@@ -492,15 +518,30 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
         if pool is None:
             for task in todo:
                 done[task] = run_task(task, config, test, features, out, progress, resume)
-        else:
-            groups = task_groups(todo, jobs)
-            task_jobs = [pool.submit(_worker, "tasks", (config, g, test,
-                                                        {k: v for k, v in features.items()
-                                                         if any(k[0] in TASKS[t] for t in g)}, out, resume))
-                         for g in groups]
-            for j in task_jobs:
-                for result in j.result():
-                    done[result["task"]] = result
+        else:  # per task: prepare (demonstrations, ground truth), then its parts as separate jobs, longest first
+            prep = {t: pool.submit(_worker, "prepare", (config, t, test)) for t in todo}
+            order = ("meirl", "shallow", "ferl", "ferl_gt")
+            part_jobs = []
+            for part in order:
+                for t in sorted(todo, key=lambda t: -len(TASKS[t])):
+                    feats = {k: v for k, v in features.items() if k[0] in TASKS[t]} if part == "ferl" else {}
+                    part_jobs.append((t, part, feats))
+            prepared = {t: f.result() for t, f in prep.items()}
+            futures = [(t, pool.submit(_worker, "part", (config, t, part, test, feats, out, resume, prepared[t])))
+                       for t, part, feats in part_jobs]
+            pieces: dict[str, list[dict[str, Any]]] = {t: [] for t in todo}
+            for t, f in futures:
+                pieces[t].append(f.result())
+            for t in todo:
+                runs_by_part = {}
+                timing: dict[str, float] = {}
+                for piece in pieces[t]:
+                    timing.update(piece["timings_s"])
+                    for r in piece["runs"]:
+                        runs_by_part.setdefault(_part_of(r["method"]), []).append(r)
+                done[t] = {"task": t, "ground_truth": pieces[t][0]["ground_truth"],
+                           "runs": [r for p in PARTS if p != "ground_truth" for r in runs_by_part.get(p, [])],
+                           "timings_s": timing}
         timings["tasks"] = time.perf_counter() - t0
     finally:
         if pool is not None:
