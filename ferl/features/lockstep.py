@@ -24,7 +24,8 @@ spaces are padded with zero input columns (their first-layer weights there start
 zero gradient and stay zero). Networks with different numbers of tuples or epochs step together
 until each has taken its own steps; finished ones are written back (weights, Adam moments, step
 count, loss history) and dropped from the stack. Networks are grouped by (hidden sizes, batch
-size); learning rate, weight decay and lambda may differ within a group.
+size) and, where 16 or more share one, input width; learning rate, weight decay and lambda may differ
+within a group.
 
 ``device="cuda"`` runs the same code on a GPU; ``dtype="float64"`` trains in double precision
 (the result is stored in the float32 :class:`FeatureNet`), where lockstep and one-at-a-time agree
@@ -34,6 +35,7 @@ to float64 rounding. Only ``trainer="fast"`` runs are stacked; ``trainer="torch"
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence, TypeVar
@@ -51,6 +53,8 @@ __all__ = ["DEVICES", "DTYPES", "FeatureJob", "learn_features_lockstep", "run_lo
 
 leaky_relu = torch.nn.functional.leaky_relu
 leaky_relu_backward = torch.ops.aten.leaky_relu_backward
+OWN_GROUP = 16
+"""Networks of one input width that train in a group of their own (fewer: padded into a shared group)."""
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 DEVICES = ("cpu", "cuda")
 T = TypeVar("T")
@@ -202,7 +206,15 @@ def train_together(requests: Sequence[_Request], device: torch.device, dtype: to
             continue
         groups.setdefault((tuple(r.run.net.hidden), r.run.config.batch_size), []).append(r)
     for (hidden, batch_size), rs in groups.items():
-        _Group(rs, hidden, batch_size, device, dtype).train()
+        # an input width with many networks gets a group of its own (no zero columns to multiply);
+        # the rest share one, padded to the widest
+        by_width: dict[int, list[_Request]] = {}
+        for r in rs:
+            by_width.setdefault(r.run.net.input_dim, []).append(r)
+        own = [g for g in by_width.values() if len(g) >= OWN_GROUP]
+        rest = [r for g in by_width.values() if len(g) < OWN_GROUP for r in g]
+        for g in own + ([rest] if rest else []):
+            _Group(g, hidden, batch_size, device, dtype).train()
 
 
 def _split(flat: np.ndarray, dims: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -219,6 +231,8 @@ class _Group:
 
     def __init__(self, requests: list[_Request], hidden: tuple[int, ...], batch_size: int,
                  device: torch.device, dtype: torch.dtype) -> None:
+        # networks with equal Adam step counts next to each other: one fused Adam call per such run
+        requests = sorted(requests, key=lambda r: r.run.adam.step)
         self.reqs = requests
         self.device, self.dtype, self.B = device, dtype, batch_size
         K = len(requests)
@@ -263,6 +277,7 @@ class _Group:
         t = torch.from_numpy(state).to(device=device, dtype=dtype)
         self.theta, self.m, self.v = t[0].clone(), t[1].clone(), t[2].clone()
         self.grad = torch.zeros_like(self.theta)
+        self._no_correction = torch.tensor(2.0**40, device=device)  # FusedAdam's trick: the kernel's own corrections are 1
         self.history: list[list[float]] = [[] for _ in requests]
         self.value_range = np.zeros(K)
         self.alive = np.arange(K)  # indices (into requests) of the networks still stepping
@@ -274,6 +289,8 @@ class _Group:
         self.C = torch.zeros_like(self.A)
         self.SH = torch.zeros_like(self.A)
         self.Dlog = torch.zeros_like(self.A)
+        self.n_unique = np.zeros((K, nb_max), np.int64)
+        """Unique states of each network's batches this epoch (the rows beyond the largest are skipped)."""
         self.plans: list[Any] = [None] * K
 
     # ----- views of the stacked parameters ---------------------------------------------------
@@ -317,8 +334,10 @@ class _Group:
             parts = [plan_epoch(r.data, perm[c0 : c0 + chunk], B) for c0 in range(0, len(perm), chunk)]
             u = np.full((int(self.nb[k]), 2 * B), self.pad_row, np.int64)
             nb0 = 0
+            self.n_unique[k] = 0
             for plan in parts:
                 counts = np.diff(plan.starts)
+                self.n_unique[k, nb0 : nb0 + plan.n_batches] = counts
                 batch = np.repeat(np.arange(plan.n_batches), counts)
                 col = np.arange(len(plan.unique)) - plan.starts[batch]
                 u[nb0 + batch, col] = plan.unique + self.offset[k]
@@ -370,7 +389,6 @@ class _Group:
     # ----- the lockstep loop ----------------------------------------------------------------------
     def train(self) -> None:
         dev, dt = self.device, self.dtype
-        b1, b2, eps = 0.9, 0.999, 1e-8
         t = 0
         while len(self.alive):
             ks = self.alive
@@ -384,7 +402,8 @@ class _Group:
             kt = torch.as_tensor(ks, device=dev)
             jt = torch.as_tensor(j, device=dev)
             # forward on each network's unique batch states
-            x = self.X.index_select(0, self.U[kt, jt].view(-1)).view(n, 2 * self.B, -1)  # (n, 2B, D)
+            nu = int(self.n_unique[ks, j].max())  # rows beyond every network's unique states: padding only
+            x = self.X.index_select(0, self.U[kt, jt, :nu].reshape(-1)).view(n, nu, -1)  # (n, nu, D)
             acts, pre = [x], []
             h = x
             for W, b in layers[:-1]:
@@ -414,17 +433,7 @@ class _Group:
                 gb.copy_(g.sum(1))
                 if layer:
                     g = torch.bmm(g, layers[layer][0].transpose(1, 2))
-            # Adam (torch's formula with L2 weight decay; bias corrections folded as in FusedAdam)
-            step = self.step0[ks] + t + 1
-            bc1 = 1 - b1**step
-            bc2s = np.sqrt(1 - b2**step)
-            lr = torch.as_tensor(self.lr[ks] * bc2s / bc1, device=dev, dtype=dt).unsqueeze(1)
-            ep = torch.as_tensor(eps * bc2s, device=dev, dtype=dt).unsqueeze(1)
-            wd = torch.as_tensor(self.wd[ks], device=dev, dtype=dt).unsqueeze(1)
-            g = self.grad.addcmul_(wd, self.theta)
-            self.m.lerp_(g, 1 - b1)
-            self.v.mul_(b2).addcmul_(g, g, value=1 - b2)
-            self.theta.sub_(lr * self.m / (self.v.sqrt() + ep))
+            self._adam(ks, self.step0[ks] + t + 1)
             t += 1
             ending = np.flatnonzero((t % self.nb[ks]) == 0)
             if len(ending):
@@ -432,6 +441,35 @@ class _Group:
             finished = np.flatnonzero(self.total[ks] <= t)
             if len(finished):
                 self._finish(finished, t)
+
+    def _adam(self, ks: np.ndarray, step: np.ndarray) -> None:
+        """One Adam step of every network (torch's Adam with L2 weight decay, bias-corrected).
+
+        Networks with equal step counts (contiguous in the stack), learning rate and weight decay take
+        one call of torch's fused Adam kernel, with the bias corrections folded into lr and eps as in
+        :class:`ferl.features.engine.FusedAdam`; otherwise the same formula per network, vectorised."""
+        b1, b2, eps = 0.9, 0.999, 1e-8
+        fused = getattr(torch, "_fused_adam_", None)
+        cut = np.flatnonzero((np.diff(step) != 0) | (np.diff(self.lr[ks]) != 0) | (np.diff(self.wd[ks]) != 0)) + 1
+        runs = list(zip(np.concatenate([[0], cut]), np.concatenate([cut, [len(ks)]])))
+        if fused is not None:
+            for a, b in runs:
+                st = int(step[a])
+                bc1, bc2s = 1 - b1**st, math.sqrt(1 - b2**st)
+                fused([self.theta[a:b]], [self.grad[a:b]], [self.m[a:b]], [self.v[a:b]], [], [self._no_correction],
+                      lr=float(self.lr[ks[a]]) * bc2s / bc1, beta1=b1, beta2=b2, weight_decay=float(self.wd[ks[a]]),
+                      eps=eps * bc2s, amsgrad=False, maximize=False)
+            return
+        dev, dt = self.device, self.dtype
+        bc1 = 1 - b1**step
+        bc2s = np.sqrt(1 - b2**step)
+        lr = torch.as_tensor(self.lr[ks] * bc2s / bc1, device=dev, dtype=dt).unsqueeze(1)
+        ep = torch.as_tensor(eps * bc2s, device=dev, dtype=dt).unsqueeze(1)
+        wd = torch.as_tensor(self.wd[ks], device=dev, dtype=dt).unsqueeze(1)
+        g = self.grad.addcmul_(wd, self.theta)
+        self.m.lerp_(g, 1 - b1)
+        self.v.mul_(b2).addcmul_(g, g, value=1 - b2)
+        self.theta.sub_(lr * self.m / (self.v.sqrt() + ep))
 
     def _finish(self, pos: np.ndarray, t: int) -> None:
         """Write the finished networks back into their runs and drop them from the stack."""
