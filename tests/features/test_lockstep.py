@@ -160,3 +160,13 @@ def test_on_cuda_the_networks_match_the_cpu_trainer():
     jobs = mixed_jobs()
     for job, ours in zip(jobs, learn_features_lockstep(jobs, device="cuda")):
         np.testing.assert_allclose(ours.history, alone(job).history, rtol=1e-4)
+
+
+def test_an_input_width_with_many_networks_trains_in_its_own_group_with_the_same_steps():
+    jobs = [FeatureJob(traces_for(2, seed=k), "table", TINY, seed=k, space="9d") for k in range(17)]
+    jobs += [FeatureJob(traces_for(2, seed=50), "table", TINY, seed=50, space="36d")]
+    together = learn_features_lockstep(jobs, dtype="float64")
+    for i in (0, 16, 17):
+        (solo,) = learn_features_lockstep([jobs[i]], dtype="float64")
+        for k, v in weights(solo).items():
+            assert torch.equal(weights(together[i])[k], v), (i, k)
