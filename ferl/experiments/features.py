@@ -52,9 +52,9 @@ from ferl.features.learned import LearnedFeature
 from ferl.features.network import make_net
 from ferl.features.pairs import NoTuples
 from ferl.features.spaces import input_space, space_names
-from ferl.features.subspace import informative_split
+from ferl.features.selection import ranking_accuracy  # noqa: F401 - the experiment's metric, re-exported
 from ferl.features.traces import FeatureTrace
-from ferl.features.training import TrainConfig, learn_feature
+from ferl.features.training import CV_CANDIDATES, TrainConfig, learn_feature
 from ferl.fileio import write_atomic
 from ferl.io.dataset import read_dataset_traces
 from ferl.jsonable import jsonable
@@ -81,7 +81,6 @@ ORACLE = {"table": "27d", "coffee": "9d", "laptop": "6d-laptop", "test_laptop_lo
           "proxemics": "6d-human", "human": "6d-human", "between_objects": "9d-objects"}
 """The hand-picked subspace per feature (the paper's separate subspaces, App. B.3 / D.1)."""
 STUDY_SPACES = ("36d", "auto", "oracle", "rel-objects", "ee-rel", "36d+rel", "cv")
-CV_CANDIDATES = ("9d", "27d", "rel-objects", "ee-rel")
 UNSEEN_LAPTOPS = (2, 8, 13, 16, 19, 27)
 """Indices into LAPTOP_MOVING never used for training in the unseen-position study (plus the held-out
 L26 of :data:`ferl.teach.HELD_OUT_LAPTOP`): spread over the table area."""
@@ -243,14 +242,6 @@ def make_test_set(feature: str, config: FeatureExperimentConfig, laptop=None) ->
 # ---------------------------------------------------------------------------------------------
 
 
-def ranking_accuracy(values: np.ndarray) -> float:
-    """Fraction of in-trace pairs (i < j) that a feature orders as the trace does (v_i > v_j; ties 1/2)."""
-    v = np.asarray(values, dtype=float)
-    i, j = np.triu_indices(len(v), k=1)
-    d = v[i] - v[j]
-    return float(np.mean((d > 0) + 0.5 * (d == 0))) if len(d) else float("nan")
-
-
 def gt_ranking_accuracy(values: np.ndarray, truth: np.ndarray, margin: float) -> tuple[float, int]:
     """Fraction of in-trace pairs whose truth differs by more than ``margin`` that ``values`` order
     like the truth, and the number of such pairs."""
@@ -279,33 +270,6 @@ def held_out_scores(model: Any, traces: Sequence[FeatureTrace], feature: str, ma
             "rank_gt": float(np.average(gt, weights=pairs)) if gt else float("nan")}
 
 
-def _interleaved(trace: FeatureTrace) -> tuple[FeatureTrace, FeatureTrace]:
-    kw = dict(v0=trace.v0, vn=trace.vn, feature=trace.feature)
-    return (FeatureTrace(trace.states[0::2], name=f"{trace.name}[0::2]", **kw),
-            FeatureTrace(trace.states[1::2], name=f"{trace.name}[1::2]", **kw))
-
-
-def cv_select(traces: Sequence[FeatureTrace], feature: str, candidates: Sequence[str], config: TrainConfig,
-              seed: int) -> tuple[str, dict[str, float]]:
-    """Cross-validated input space: each candidate trains ``config.heuristic_epochs`` epochs on half the
-    traces (N = 1: the even states) and is scored by ranking accuracy on the rest; best wins."""
-    traces = list(traces)
-    if len(traces) == 1:
-        train, test = map(lambda x: [x], _interleaved(traces[0]))
-    else:
-        rng = np.random.default_rng(seed31(seed, Seed.CV_SPLIT))
-        held = set(informative_split(traces, rng.choice(len(traces), size=len(traces) // 2, replace=False).tolist()))
-        train = [t for i, t in enumerate(traces) if i not in held]
-        test = [t for i, t in enumerate(traces) if i in held]
-    scores = {}
-    for c in candidates:
-        m = learn_feature(train, feature, dataclasses.replace(config, epochs=config.heuristic_epochs), seed, space=c)
-        vals = [ranking_accuracy(m.predict(t.states)) for t in test if t.v0 > t.vn]
-        scores[c] = float(np.mean(vals)) if vals else 0.0
-    chosen = max(candidates, key=lambda c: (scores[c], -list(candidates).index(c)))
-    return chosen, scores
-
-
 def learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureExperimentConfig,
           seed: int) -> tuple[Any, str, dict[str, Any]]:
     """(model, input space used, record) for one training on ``space`` (any study space).
@@ -316,7 +280,7 @@ def learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureE
     try:
         return _learn(traces, feature, space, config, seed)
     except NoTuples as exc:
-        used = ORACLE[feature] if space == "oracle" else config.train.space if space in ("auto", "cv") else space
+        used = ORACLE[feature] if space == "oracle" else "36d" if space in ("auto", "cv") else space
         return untrained_feature(traces, feature, used, config.train, seed), used, {"untrained": str(exc)}
 
 
@@ -338,11 +302,11 @@ def _learn(traces: list[FeatureTrace], feature: str, space: str, config: Feature
     record: dict[str, Any] = {}
     if space == "oracle":
         space = ORACLE[feature]
-    if space == "cv":
-        chosen, scores = cv_select(traces, name, config.cv_candidates, config.train, seed)
-        record["cv"] = {"chosen": chosen, "scores": scores}
-        return learn_feature(traces, name, config.train, seed=seed, space=chosen), chosen, record
-    lf = learn_feature(traces, name, config.train, seed=seed, space=space)
+    train = dataclasses.replace(config.train, cv_candidates=config.cv_candidates)
+    lf = learn_feature(traces, name, train, seed=seed, space=space)
+    if lf.selection is not None:
+        record["cv"] = {"chosen": lf.selection["chosen"], "scores": lf.selection["scores"],
+                        "seconds": lf.selection["seconds"]}
     if lf.heuristic is not None:
         h = lf.heuristic
         record["heuristic"] = {k: h[k] for k in ("chosen", "losses", "ordered_losses", "equivalence_losses")}

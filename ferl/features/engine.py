@@ -24,9 +24,19 @@ from ferl.features.pairs import TupleDataset
 from ferl.features.spaces import input_space, space_names
 from ferl.state import HEURISTIC_SPLIT
 
-SPACES = space_names() + ("auto",)
+SELECTORS = ("auto", "cv")
+"""Space names that choose an input space from the traces: ``auto`` (the heuristic of App. B.3,
+:mod:`ferl.features.subspace`) and ``cv`` (cross-validation on held-out traces,
+:mod:`ferl.features.selection`)."""
+SPACES = space_names() + SELECTORS
 """Names ``learn_feature`` takes: the paper's subspaces, the object-relative spaces of
-:mod:`ferl.features.spaces`, and ``auto`` (the heuristic of App. B.3)."""
+:mod:`ferl.features.spaces`, and the :data:`SELECTORS`."""
+DEFAULT_SPACE = "cv"
+"""The input space every entry point uses unless told otherwise (``ferl feature learn``, the
+feature-learner service, ``ferl up``, the online scenario): measured to generalise best
+(docs/results.md). The paper's choices stay available by name: ``36d``, ``27d``, ``auto``."""
+CV_CANDIDATES = ("rel-objects", "ee-rel", "27d", "9d")
+"""Candidates of ``cv``, most object-relative first (the earliest within ``cv_tolerance`` of the best wins)."""
 TRAINERS = ("fast", "torch")
 CHUNK_BATCHES = 1024
 """Batches planned at a time (memory of a plan ~ CHUNK_BATCHES x (unique states + 8 kB))."""
@@ -51,15 +61,26 @@ class TrainConfig:
     """Copies of each equivalence tuple in the dataset (data augmentation, App. C.1)."""
     lam: float = 10.0
     """lambda of Eq. 6 (paper 10; see the module docstring for the reference's 11)."""
-    space: str = "36d"
+    space: str = DEFAULT_SPACE
     """Input space (a ``ferl.state.SUBSPACES`` subspace or an object-relative space of
-    :mod:`ferl.features.spaces`) or ``"auto"`` for the heuristic of App. B.3."""
+    :mod:`ferl.features.spaces`), ``"auto"`` for the heuristic of App. B.3 or ``"cv"`` (default) for
+    cross-validation over held-out traces (:mod:`ferl.features.selection`). The paper: ``36d``."""
     normalise_every_epoch: bool = True
     """Track the min/max normaliser every epoch (paper); False: once, from the initial network."""
     heuristic_epochs: int = 10
     """Epochs per candidate subspace in the heuristic."""
     heuristic_candidates: tuple[str, ...] = HEURISTIC_SPLIT
     """Candidate subspaces of the heuristic (paper: the 9-D orientation and 27-D position halves of 36d)."""
+    cv_candidates: tuple[str, ...] = CV_CANDIDATES
+    """Candidate spaces of ``cv``."""
+    cv_folds: int = 3
+    """Folds of held-out traces of ``cv`` (at most the number of traces)."""
+    cv_epochs: int = 10
+    """Epochs per candidate and fold of ``cv``."""
+    cv_tolerance: float = 0.01
+    """Held-out ranking accuracies within this of the best count as a tie, won by the earliest candidate:
+    where the traces cannot tell spaces apart (a laptop that never moved), the object-relative one,
+    which also holds where the objects move."""
     standardise_inputs: bool = False
     """Standardise network inputs with the training states' mean / std (not in the paper). Measured on
     10 real traces (36d, 3 seeds): MSE_norm laptop 0.018 -> 0.009, proxemics 0.40 -> 0.32, coffee
@@ -70,22 +91,26 @@ class TrainConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(self.hidden))
         object.__setattr__(self, "heuristic_candidates", tuple(self.heuristic_candidates))
+        object.__setattr__(self, "cv_candidates", tuple(self.cv_candidates))
         if not self.hidden or not all(isinstance(h, int) and h > 0 for h in self.hidden):
             raise ValueError(f"hidden: expected positive layer sizes, got {self.hidden!r}")
-        for f in ("epochs", "batch_size", "equiv_repeat"):
+        for f in ("epochs", "batch_size", "equiv_repeat", "cv_folds", "cv_epochs"):
             v = getattr(self, f)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{f}: expected a positive integer, got {v!r}")
         if not isinstance(self.heuristic_epochs, int) or self.heuristic_epochs < 1:
             raise ValueError(f"heuristic_epochs: expected a positive integer, got {self.heuristic_epochs!r}")
-        for f in ("lr", "weight_decay", "lam"):
+        for f in ("lr", "weight_decay", "lam", "cv_tolerance"):
             v = getattr(self, f)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (f == "lr" and v == 0):
                 raise ValueError(f"{f}: expected a finite non-negative number{' > 0' if f == 'lr' else ''}, got {v!r}")
         if self.space not in SPACES:
             raise ValueError(f"space: expected one of {SPACES}, got {self.space!r}")
-        if len(self.heuristic_candidates) < 2 or any(c not in SPACES[:-1] for c in self.heuristic_candidates):
-            raise ValueError(f"heuristic_candidates: expected 2+ names from {SPACES[:-1]}, got {self.heuristic_candidates!r}")
+        named = space_names()
+        if len(self.heuristic_candidates) < 2 or any(c not in named for c in self.heuristic_candidates):
+            raise ValueError(f"heuristic_candidates: expected 2+ names from {named}, got {self.heuristic_candidates!r}")
+        if len(self.cv_candidates) < 1 or any(c not in named for c in self.cv_candidates):
+            raise ValueError(f"cv_candidates: expected names from {named}, got {self.cv_candidates!r}")
         if self.trainer not in TRAINERS:
             raise ValueError(f"trainer: expected one of {TRAINERS}, got {self.trainer!r}")
 

@@ -5,7 +5,9 @@ are the network's ``state_dict`` (float32) and whose header metadata holds ``for
 ``schema_version`` and ``model``: UTF-8 JSON with feature name, input space name and indices
 (empty for an object-relative space of :mod:`ferl.features.spaces`, which version 1.1 added),
 hidden sizes, normaliser, training config, seed, provenance (trace names and files), the
-subspace-heuristic record and the per-epoch training loss. No pickle. Readers accept any minor
+subspace-heuristic record, the input-space selection record (``selection``: the ``cv`` choice and
+every candidate's held-out score, added in 1.2; absent in older files, read as None) and the
+per-epoch training loss. No pickle. Readers accept any minor
 version of the same major; anything else raises :class:`BadModel` naming the file.
 
 Three levels, as in reward-learning libraries: :meth:`LearnedFeature.forward` (torch, with
@@ -32,7 +34,7 @@ from ferl.features.spaces import input_space
 from ferl.state import STATE_DIM
 
 SCHEMA = "ferl.learned_feature"
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 MAX_LAYERS = 16
 """Most hidden layers a model file may declare."""
 MAX_LAYER_SIZE = 4096
@@ -65,6 +67,9 @@ class LearnedFeature:
     """Trace names and files, numbers of traces, states and tuples."""
     heuristic: dict[str, Any] | None = None
     """Record of the subspace heuristic (App. B.3) when it chose ``space``; else None."""
+    selection: dict[str, Any] | None = None
+    """Record of the cross-validated space selection (``space="cv"``, :mod:`ferl.features.selection`):
+    ``chosen``, per-candidate held-out ranking ``scores``, folds; else None."""
     history: list[float] = field(default_factory=list)
     """Mean training loss per epoch of the final training."""
 
@@ -143,6 +148,7 @@ class LearnedFeature:
             "seed": self.seed,
             "provenance": self.provenance,
             "heuristic": self.heuristic,
+            "selection": self.selection,
             "history": list(self.history),
         }
 
@@ -194,6 +200,7 @@ class LearnedFeature:
                 seed=int(m.get("seed", 0)),
                 provenance=dict(m.get("provenance") or {}, model_file=str(path)),
                 heuristic=m.get("heuristic"),
+                selection=m.get("selection"),
                 history=[float(x) for x in m.get("history", [])],
             )
         except (KeyError, TypeError, ValueError) as exc:

@@ -34,6 +34,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from ferl.features.engine import (
+    CV_CANDIDATES,
+    DEFAULT_SPACE,
     SPACES,
     Progress,
     TrainConfig,
@@ -45,12 +47,13 @@ from ferl.features.engine import (
 from ferl.features.learned import LearnedFeature
 from ferl.features.network import FeatureNet
 from ferl.features.pairs import TupleDataset, as_trace_list
+from ferl.features.selection import select_space
 from ferl.features.spaces import input_space
 from ferl.features.subspace import select_subspace
 from ferl.features.traces import FeatureTrace, InvalidTrace
 from ferl.seeding import Learning, derive_seed
 
-__all__ = ["SPACES", "Fit", "TrainConfig", "check_traces", "fit_inputs", "learn_feature"]
+__all__ = ["CV_CANDIDATES", "DEFAULT_SPACE", "SPACES", "Fit", "TrainConfig", "check_traces", "fit_inputs", "learn_feature"]
 
 
 def check_traces(traces: Sequence[FeatureTrace], feature: str) -> list[FeatureTrace]:
@@ -98,7 +101,10 @@ def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig 
     """Learn the feature ``feature`` from feature traces (Alg. 1); ``space`` overrides ``config.space``.
 
     ``space="auto"`` first runs the subspace heuristic (App. B.3, :mod:`ferl.features.subspace`)
-    and continues training its chosen network on all traces. ``progress`` receives one dict per
+    and continues training its chosen network on all traces. ``space="cv"`` (the default of
+    ``TrainConfig``) first cross-validates ``config.cv_candidates`` on held-out traces
+    (:mod:`ferl.features.selection`) and trains a fresh network on the winner, exactly as
+    ``space=<winner>`` would; the record is ``LearnedFeature.selection``. ``progress`` receives one dict per
     epoch: ``{phase, space, epoch, epochs, loss, range}``.
     """
     traces = check_traces(traces, feature)
@@ -112,8 +118,12 @@ def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig 
         raise ValueError(f"space: expected one of {SPACES}, got {space!r}")
     config = dataclasses.replace(config, space=space)
     data = TupleDataset.from_traces(traces, config.equiv_repeat)
-    heuristic = None
+    heuristic = selection = None
     with flush_denormals(), one_torch_thread():
+        if space == "cv":
+            result = select_space(traces, config, seed, progress=progress, data=data)
+            selection = result.to_dict()
+            space = result.chosen
         if space == "auto":
             result, run = select_subspace(traces, config, seed, progress=progress, data=data)
             heuristic = result.to_dict()
@@ -135,6 +145,7 @@ def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig 
         seed=seed,
         provenance=_provenance(traces, data),
         heuristic=heuristic,
+        selection=selection,
         history=list(run.history[-config.epochs :]),
     )
 
