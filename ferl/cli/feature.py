@@ -23,12 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from ferl.features.traces import FeatureTrace
-from ferl.features.spaces import space_names
+from ferl.features.spaces import DEFAULT_SPACE, SELECTORS, space_names
 from ferl.state import check_states
 from ferl.cli.main import COMMANDS
 
 
-SPACES = space_names() + ("auto",)  # = ferl.features.training.SPACES, without importing torch here
+SPACES = space_names() + SELECTORS  # = ferl.features.training.SPACES, without importing torch here
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -39,7 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     learn.add_argument("--feature", required=True, help="name of the feature the traces teach")
     learn.add_argument("--n-traces", type=int, default=None, help="use only the first N traces (default: all)")
     learn.add_argument("--seed", type=int, default=0)
-    learn.add_argument("--space", choices=SPACES, default="36d", help="input space: a subspace of the paper, an object-relative space (rel-objects, ...), or auto = heuristic of App. B.3")
+    learn.add_argument("--space", choices=SPACES, default=DEFAULT_SPACE,
+                       help=f"input space (default {DEFAULT_SPACE}): cv = cross-validated on held-out traces over "
+                            "rel-objects, ee-rel, 27d, 9d; a subspace of the paper (36d, 27d, ...); an object-relative "
+                            "space (rel-objects, ...); or auto = heuristic of App. B.3")
     learn.add_argument("--epochs", type=int, default=None, help="epochs (default 100, App. C.1)")
     learn.add_argument("--out", required=True, help="output model file (.safetensors)")
     learn.add_argument("--quiet", action="store_true", help="no per-epoch progress on stderr")
@@ -97,7 +100,7 @@ def _learn(args: argparse.Namespace) -> int:
     def progress(d: dict) -> None:
         if args.quiet:
             return
-        if d["epoch"] == d["epochs"] or d["epoch"] % 10 == 0 or d["phase"] != "train":
+        if d["epoch"] == d["epochs"] or (d["phase"] != "cv" and (d["epoch"] % 10 == 0 or d["phase"] != "train")):
             print(f"[{d['phase']} {d['space']}] epoch {d['epoch']}/{d['epochs']} loss {d['loss']:.4f}",
                   file=sys.stderr, flush=True)
 
@@ -108,6 +111,8 @@ def _learn(args: argparse.Namespace) -> int:
                "seconds": round(time.perf_counter() - t0, 3)}
     if model.heuristic:
         summary["heuristic_losses"] = model.heuristic["losses"]
+    if model.selection:
+        summary["cv_scores"] = {k: round(v, 4) for k, v in model.selection["scores"].items()}
     print(json.dumps(summary))
     return 0
 

@@ -21,20 +21,12 @@ import torch.nn.functional as F
 
 from ferl.features.network import LEAKY_SLOPE, FeatureNet, make_net
 from ferl.features.pairs import TupleDataset
-from ferl.features.spaces import input_space, space_names
+from ferl.features.spaces import DEFAULT_SPACE, SELECTORS, input_space, space_names
 from ferl.state import HEURISTIC_SPLIT
 
-SELECTORS = ("auto", "cv")
-"""Space names that choose an input space from the traces: ``auto`` (the heuristic of App. B.3,
-:mod:`ferl.features.subspace`) and ``cv`` (cross-validation on held-out traces,
-:mod:`ferl.features.selection`)."""
 SPACES = space_names() + SELECTORS
 """Names ``learn_feature`` takes: the paper's subspaces, the object-relative spaces of
 :mod:`ferl.features.spaces`, and the :data:`SELECTORS`."""
-DEFAULT_SPACE = "cv"
-"""The input space every entry point uses unless told otherwise (``ferl feature learn``, the
-feature-learner service, ``ferl up``, the online scenario): measured to generalise best
-(docs/results.md). The paper's choices stay available by name: ``36d``, ``27d``, ``auto``."""
 CV_CANDIDATES = ("rel-objects", "ee-rel", "27d", "9d")
 """Candidates of ``cv``, most object-relative first (the earliest within ``cv_tolerance`` of the best wins)."""
 TRAINERS = ("fast", "torch")

@@ -98,3 +98,17 @@ def _ranks(x: np.ndarray) -> np.ndarray:
         if hi - lo > 1:
             ranks[order[lo:hi]] = (lo + hi - 1) / 2.0
     return ranks
+
+
+def reference_scores(feature: LearnedFeature, states: np.ndarray, truth_feature: str | None = None,
+                     n_random: int = 10, seed: int = 12345) -> dict[str, float]:
+    """MSE_norm of ``feature`` on ``states`` next to what it means: ``mse_norm_untrained`` (1 by
+    construction: the mean of untrained networks) and ``mse_norm_zero`` (an all-zero predictor,
+    i.e. the mean square of the normalised truth: a feature that is 0 almost everywhere scores low
+    without learning anything)."""
+    name = truth_feature or feature.feature
+    truth = ground_truth(name, states)
+    rand = random_predictions(feature.space, states, feature.net.hidden, n_random, seed)
+    return {"mse_norm": mse_norm(feature.predict(states), truth, rand),
+            "mse_norm_zero": mse_norm(np.zeros(len(states)), truth, rand),
+            "mse_norm_untrained": 1.0}

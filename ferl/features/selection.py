@@ -38,6 +38,7 @@ from ferl.features.engine import Progress, TrainConfig, new_run
 from ferl.features.pairs import NoTuples, TupleDataset
 from ferl.features.spaces import space_names
 from ferl.features.traces import FeatureTrace, InvalidTrace
+from ferl.jsonable import jsonable
 from ferl.seeding import Learning, derive_seed
 
 CV_SEED = 3
@@ -76,10 +77,11 @@ class SelectionResult:
     seconds: float
 
     def to_dict(self) -> dict[str, Any]:
-        return {"method": "cv", "chosen": self.chosen, "scores": dict(self.scores),
+        """JSON-ready (a score no fold could measure is None)."""
+        return jsonable({"method": "cv", "chosen": self.chosen, "scores": dict(self.scores),
                 "fold_scores": {k: list(v) for k, v in self.fold_scores.items()},
                 "folds": [list(f) for f in self.folds], "split": self.split, "epochs": self.epochs,
-                "seconds": self.seconds}
+                "seconds": self.seconds})
 
 
 def _row_index(sub: np.ndarray, full: np.ndarray) -> np.ndarray:
@@ -177,3 +179,30 @@ def select_space(traces: Sequence[FeatureTrace], config: TrainConfig = TrainConf
     return SelectionResult(chosen=chosen, scores=scores, fold_scores=fold_scores,
                            folds=[f.names for f in folds], split=split, epochs=config.cv_epochs,
                            seconds=time.perf_counter() - t0)
+
+
+def cross_validated_ranking(traces: Sequence[FeatureTrace], space: str, config: TrainConfig = TrainConfig(),
+                            seed: int = 0) -> float:
+    """Held-out ranking accuracy of ``space`` on the person's own traces, cross-validated as ``cv``
+    scores its candidates (short networks on all folds but one; NaN when no fold can be scored)."""
+    return select_space(traces, config, seed, candidates=(space,)).scores[space]
+
+
+def untrained_ranking(traces: Sequence[FeatureTrace], space: str, hidden: Sequence[int] = (64, 64),
+                      seed: int = 0) -> float:
+    """:func:`held_out_ranking` of the untrained network ``learn_feature`` would start from on ``space``
+    (the reference for the trained one: about 0.5 when a random network orders nothing)."""
+    import torch
+
+    from ferl.features.network import make_net
+    from ferl.features.spaces import input_space
+
+    sp = input_space(space)
+    net = make_net(sp.dim, tuple(hidden), derive_seed(seed, Learning.INIT))
+    vals = []
+    with torch.no_grad():
+        for t in traces:
+            if t.v0 != t.vn:
+                x = torch.from_numpy(np.ascontiguousarray(sp(np.asarray(t.states, np.float64)), np.float32))
+                vals.append(ranking_accuracy(net(x).double().numpy()))
+    return float(np.mean(vals)) if vals else float("nan")

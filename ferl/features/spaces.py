@@ -131,6 +131,17 @@ RELATIVE_SPACES: dict[str, InputSpace] = {
 """The object-relative spaces of this module."""
 
 
+SELECTORS = ("auto", "cv")
+"""Names that choose an input space from the traces instead of naming one: ``auto`` (the
+heuristic of App. B.3, :mod:`ferl.features.subspace`) and ``cv`` (cross-validation on held-out
+traces, :mod:`ferl.features.selection`)."""
+DEFAULT_SPACE = "cv"
+"""The input space every entry point uses unless told otherwise (``TrainConfig.space``,
+``ferl feature learn``, the feature-learner service, ``ferl up``, the online scenario): measured to
+generalise best (docs/results.md). The paper's choices stay available by name: ``36d``, ``27d``,
+``auto``."""
+
+
 def space_names() -> tuple[str, ...]:
     """Every name :func:`input_space` resolves: the paper's subspaces, then the relative spaces."""
     return tuple(SUBSPACES) + tuple(RELATIVE_SPACES)

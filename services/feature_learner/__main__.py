@@ -33,6 +33,7 @@ import numpy as np
 import zenoh
 
 from ferl.features.learned import BadModel, LearnedFeature
+from ferl.jsonable import jsonable
 from ..common.codec import Message
 from ..common.keys import BadName, check_name
 from ..common.options import add_options, from_args
@@ -251,7 +252,8 @@ class FeatureLearnerService:
              "trace_ids": result.trace_ids, "path": rel, "format": "safetensors", "mse_norm": result.mse_norm,
              "train_seconds": result.train_seconds,
              "info": {"epochs": epochs, "final_loss": result.losses[-1] if result.losses else None,
-                      "seed": self.config.seed, "heuristic": result.model.heuristic}},
+                      "seed": self.config.seed, "heuristic": result.model.heuristic,
+                      "selection": jsonable(result.model.selection), "quality": jsonable(result.quality)}},
             {"model": np.frombuffer(result.path.read_bytes(), dtype=np.uint8)},
         )
         self.ctx.counters.inc("trainings")

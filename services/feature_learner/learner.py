@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 
 from ferl.features.learned import MAX_LAYER_SIZE, MAX_LAYERS
-from ferl.features.spaces import space_names
+from ferl.features.spaces import DEFAULT_SPACE, SELECTORS, space_names
 from ferl.features.traces import FeatureTrace
 from ferl.state import EE_POSITION, make_states
 from ferl.world.scene import Scene
@@ -60,8 +60,9 @@ class LearnerConfig:
     """Train automatically each time this many new traces of a feature have arrived (0: only when asked)."""
     epochs: int = 100
     """Training epochs (paper: 100)."""
-    space: str = "36d"
-    """Input space (36d, 27d, 9d, 6d-laptop, ... ``ferl.features.spaces.space_names()``) or ``auto``
+    space: str = DEFAULT_SPACE
+    """Input space (36d, 27d, 9d, 6d-laptop, ... ``ferl.features.spaces.space_names()``), ``cv`` (default:
+    cross-validated on held-out traces, ``ferl.features.selection``) or ``auto``
     (the heuristic of App. B.3)."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes, e.g. 64,64."""
@@ -79,7 +80,7 @@ class LearnerConfig:
     def __post_init__(self) -> None:
         for name in self.features:
             check_name("features", name)
-        spaces = space_names() + ("auto",)
+        spaces = space_names() + SELECTORS
         if not isinstance(self.n_traces, int) or self.n_traces < 0:
             raise ConfigError(f"expected an integer >= 0, got {self.n_traces!r}", field="n_traces")
         if not isinstance(self.epochs, int) or not 1 <= self.epochs <= MAX_EPOCHS:
@@ -235,12 +236,14 @@ class TrainResult:
     field_values: np.ndarray | None
     field_truth: np.ndarray | None
     losses: list[float]
+    quality: dict = field(default_factory=dict)
+    """What the numbers mean (:func:`quality`): references and the held-out ranking accuracy."""
 
 
 def train(book: FeatureBook, config: LearnerConfig, features_dir: Path,
           progress: Callable[[dict], None] | None = None) -> TrainResult:
     """Train ``book``'s feature on all its traces, store it as ``<features_dir>/<name>.safetensors``."""
-    from ferl.features.evaluation import evaluate
+    from ferl.features.evaluation import reference_scores
     from ferl.features.ground_truth import ground_truth
     from ferl.features.training import TrainConfig, learn_feature
 
@@ -265,13 +268,38 @@ def train(book: FeatureBook, config: LearnerConfig, features_dir: Path,
     scene = scene_of(traces)
     truth_name = known_feature(book.name)
     mse = None
+    q = quality(model, traces, cfg, config.seed)
     if truth_name is not None and config.test_states:
         test = make_states(_paper_configs(config.test_states, 0), scene.objects)
-        mse = float(evaluate(model, test, truth_name))
+        q.update(reference_scores(model, test, truth_name))
+        mse = q["mse_norm"]
     pts = vals = gt = None
     if config.field_points:
         states = make_states(_field_configs(config.field_points, config.field_seed), scene.objects)
         pts = states[:, EE_POSITION]
         vals = model.predict(states)
         gt = ground_truth(truth_name, states) if truth_name is not None else None
-    return TrainResult(book.name, book.version + 1, model, path, ids, seconds, mse, pts, vals, gt, losses)
+    return TrainResult(book.name, book.version + 1, model, path, ids, seconds, mse, pts, vals, gt, losses, q)
+
+
+def quality(model, traces: list[FeatureTrace], cfg, seed: int) -> dict:
+    """Scores a person can judge without ground truth: the held-out ranking accuracy on their own
+    traces (cross-validated, ``ferl.features.selection``; from ``cv``'s record when it chose the
+    space) and the same for the untrained network (the reference)."""
+    from ferl.features.selection import cross_validated_ranking, untrained_ranking
+
+    sel = model.selection
+    if sel is not None and sel.get("scores", {}).get(model.space) is not None:
+        held = float(sel["scores"][model.space])
+    else:
+        try:
+            held = cross_validated_ranking(traces, model.space, cfg, seed)
+        except ValueError:  # too few states to hold any out
+            held = float("nan")
+    out = {"held_out_ranking": None if np.isnan(held) else held,
+           "untrained_ranking": untrained_ranking(traces, model.space, cfg.hidden, seed)}
+    if np.isnan(out["untrained_ranking"]):
+        out["untrained_ranking"] = None
+    if sel is not None:
+        out["cv_scores"] = dict(sel["scores"])
+    return out

@@ -35,6 +35,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ferl.features.spaces import DEFAULT_SPACE
+
 from ferl.errors import FerlError
 from ferl.sim.commands import Push
 from ..common.bus import Bus, BusConfig, loopback_endpoint
@@ -87,8 +89,9 @@ class OnlineScenarioConfig:
     traces: int = 10
     """Traces the robot asks for (and the person teaches)."""
     epochs: int = 100
-    space: str = "27d"
-    """Input subspace of the new feature (App. C: the 27-D Euclidean space)."""
+    space: str = DEFAULT_SPACE
+    """Input space of the new feature (default ``cv``: cross-validated on the person's held-out traces,
+    ``ferl.features.selection``; App. C used the 27-D Euclidean space: ``27d``)."""
     duration: float = 20.0
     """Sim seconds the robot takes for the whole task."""
     seed: int = 0

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ferl.features.spaces import DEFAULT_SPACE
+
 from ..common.bus import Bus, BusConfig, loopback_endpoint
 from ..common.supervisor import Collector, ServiceGroup, wait_up
 
@@ -54,7 +56,7 @@ class UpConfig:
     """Traces per feature."""
     epochs: int = 100
     seed: int = 0
-    space: str = "36d"
+    space: str = DEFAULT_SPACE
     pace: float = 1.5
     """The scripted person moves this much faster than the simulated expert (same paths)."""
     start_timeout: float = 60.0
@@ -191,8 +193,7 @@ def run_up(config: UpConfig) -> int:
                 raise RuntimeError(f"no learned {f!r} feature within {config.train_timeout:.0f} s; "
                                    f"see {procs['feature-learner'].stderr_path}")
             learned[f] = dict(models[f].messages[-1].fields)
-            mse = learned[f].get("mse_norm")
-            say(f"learned {f}" + (f": MSE_norm {mse:.3f}" if mse is not None else ""))
+            say(f"learned {f}: {short_quality(learned[f])}")
         say("stopping the services")
         rc = 0
     except KeyboardInterrupt:
@@ -220,15 +221,58 @@ def run_up(config: UpConfig) -> int:
     return rc
 
 
+def _quality(m: dict[str, Any]) -> dict[str, Any]:
+    return dict((m.get("info") or {}).get("quality") or {})
+
+
+def _num(v: Any, fmt: str = ".2f") -> str:
+    return format(v, fmt) if isinstance(v, (int, float)) else "n/a"
+
+
+def short_quality(m: dict[str, Any]) -> str:
+    """One line: held-out ranking accuracy (own traces) and MSE_norm with its all-zero reference."""
+    q = _quality(m)
+    parts = []
+    if q.get("held_out_ranking") is not None:
+        parts.append(f"held-out ranking {_num(q['held_out_ranking'])} (untrained {_num(q.get('untrained_ranking'))})")
+    if m.get("mse_norm") is not None:
+        parts.append(f"MSE_norm {_num(m['mse_norm'], '.3f')} (untrained 1, all-zero {_num(q.get('mse_norm_zero'), '.3f')})")
+    return ", ".join(parts) or "trained"
+
+
+def quality_lines(m: dict[str, Any]) -> list[str]:
+    """What was learned for one feature, each number next to what it means."""
+    q = _quality(m)
+    lines = []
+    cv = q.get("cv_scores")
+    chose = f" (chosen by cross-validation: {', '.join(f'{k} {_num(v)}' for k, v in cv.items())})" if cv else ""
+    lines.append(f"from {m['n_traces']} traces, {m['subspace']} input{chose}")
+    if q.get("held_out_ranking") is not None:
+        lines.append(f"held-out ranking accuracy {_num(q['held_out_ranking'])} on your own traces "
+                     f"(pairs of states in traces it did not see, ordered as you did; untrained network "
+                     f"{_num(q.get('untrained_ranking'))}, chance 0.50, perfect 1)")
+    mse = m.get("mse_norm")
+    if mse is not None:
+        zero = q.get("mse_norm_zero")
+        verdict = ""
+        if isinstance(zero, (int, float)):
+            verdict = "better than" if mse < zero else "no better than"
+            verdict = f"; {verdict} predicting 0 everywhere"
+        lines.append(f"MSE_norm {_num(mse, '.3f')} vs ground truth on 10,000 paper test states (joints uniform, "
+                     f"most far from any trace): 0 perfect, untrained network 1.000, all-zero predictor "
+                     f"{_num(zero, '.3f')}{verdict}")
+    else:
+        lines.append("no ground truth for this feature: judge it by the held-out ranking accuracy")
+    return lines
+
+
 def summary(session_dir: Path, learned: dict[str, dict[str, Any]], seconds: float, config: UpConfig) -> str:
-    """What was learned, where the recordings are, how to open them."""
+    """What was learned (each number next to what it means), where the recordings are, how to open them."""
     lines = [f"Learned in session {session_dir.name} ({seconds:.0f} s):"]
     for f, m in learned.items():
-        mse = m.get("mse_norm")
-        q = f"MSE_norm {mse:.3f}" if mse is not None else "no ground truth"
-        lines.append(f"  {f:<8} from {m['n_traces']} traces, {m['subspace']} input: {q} "
-                     f"(vs ground truth on 10,000 paper test states; 0 perfect, 1 = untrained network) "
-                     f"-> {session_dir / m['path']}")
+        q = quality_lines(m)
+        lines.append(f"  {f:<8} {q[0]} -> {session_dir / m['path']}")
+        lines += [f"  {'':<8} {x}" for x in q[1:]]
     rrds = sorted(p.name for p in session_dir.glob("*.rrd"))
     traces = len(list((session_dir / "traces").glob("*.npz")))
     lines.append(f"Recordings in {session_dir}/: session.mcap (every message), {', '.join(rrds) or '(Rerun off)'}; "

@@ -62,7 +62,7 @@ def test_file_is_safetensors_with_a_json_header_and_no_pickle(model, tmp_path):
     data = model.save(tmp_path / "m.safetensors").read_bytes()
     n = int.from_bytes(data[:8], "little")
     meta = json.loads(data[8 : 8 + n])["__metadata__"]
-    assert meta["format"] == SCHEMA and meta["schema_version"] == SCHEMA_VERSION == "1.1"
+    assert meta["format"] == SCHEMA and meta["schema_version"] == SCHEMA_VERSION == "1.2"
     assert json.loads(meta["model"])["space"] == model.space
     assert b"\x80\x04\x95" not in data  # no pickle protocol-4 stream anywhere
 
@@ -117,6 +117,29 @@ def test_other_major_version_is_rejected_minor_accepted(model, tmp_path, states)
         LearnedFeature.load(_rewrite(model, tmp_path / "v2.safetensors", schema_version="2.0"))
     ok = LearnedFeature.load(_rewrite(model, tmp_path / "v11.safetensors", schema_version="1.1"))
     np.testing.assert_array_equal(ok.predict(states), model.predict(states))
+
+
+def test_a_1_1_file_without_a_selection_record_still_loads(model, tmp_path, states):
+    meta = model._model_meta()
+    del meta["selection"]  # what version 1.1 wrote
+    path = _rewrite(model, tmp_path / "old.safetensors", schema_version="1.1", model=json.dumps(meta))
+    old = LearnedFeature.load(path)
+    assert old.selection is None and old.space == model.space
+    np.testing.assert_array_equal(old.predict(states), model.predict(states))
+
+
+def test_the_cross_validated_choice_and_its_scores_are_saved_and_reload(tmp_path, states):
+    rng = np.random.default_rng(3)
+    traces = []
+    for k in range(3):
+        s = make_states(sample_within_limits(12, rng), DEFAULT_SCENE.objects)
+        traces.append(FeatureTrace(s[np.argsort(-ground_truth("laptop", s))], feature="laptop", name=f"t{k}"))
+    lf = learn_feature(traces, "laptop", TrainConfig(hidden=(8,), epochs=2, cv_epochs=1,
+                                                     cv_candidates=("27d", "rel-objects")), seed=0)
+    assert lf.selection["chosen"] == lf.space and set(lf.selection["scores"]) == {"27d", "rel-objects"}
+    back = LearnedFeature.load(lf.save(tmp_path / "cv.safetensors"))
+    assert back.selection == lf.selection and back.config["space"] == "cv"
+    np.testing.assert_array_equal(back.predict(states), lf.predict(states))
 
 
 def test_files_that_are_not_models_are_rejected(model, tmp_path):
