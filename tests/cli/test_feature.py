@@ -43,8 +43,11 @@ def test_learn_then_predict(trace_dir, tmp_path):
               "--out", str(model))
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
-    assert summary["traces"] == 3 and summary["space"] == "36d" and summary["tuples"] == 3 * 28 + 2 * 3 * 5
-    assert "epoch 2/2" in r.stderr
+    assert summary["traces"] == 3 and summary["tuples"] == 3 * 28 + 2 * 3 * 5
+    # the default space is chosen by cross-validation on held-out traces, recorded in the summary and the file
+    assert set(summary["cv_scores"]) == {"rel-objects", "ee-rel", "27d", "9d"}
+    assert summary["space"] in summary["cv_scores"]
+    assert "epoch 2/2" in r.stderr and "[cv rel-objects] epoch 10/10" in r.stderr
     states = make_states(sample_within_limits(20, 1), DEFAULT_SCENE.objects)
     np.savez(tmp_path / "states.npz", states=states)
     assert main(["feature", "predict", str(model), "--states", str(tmp_path / "states.npz"), "--out", str(tmp_path / "v.npy")]) == 0
@@ -53,6 +56,7 @@ def test_learn_then_predict(trace_dir, tmp_path):
     np.testing.assert_array_equal(values, LearnedFeature.load(model).predict(states))
     m = LearnedFeature.load(model)
     assert m.seed == 3 and m.config["epochs"] == 2 and len(m.provenance["trace_files"]) == 3
+    assert m.selection["chosen"] == m.space == summary["space"] and m.config["space"] == "cv"
 
 
 def test_learn_on_an_object_relative_space(trace_dir, tmp_path):

@@ -19,7 +19,7 @@ from ferl.state import make_states
 from ferl.world.sampling import sample_within_limits, test_states
 from ferl.world.scene import DEFAULT_SCENE
 
-TINY = TrainConfig(hidden=(16, 16), epochs=3, heuristic_epochs=2)
+TINY = TrainConfig(hidden=(16, 16), epochs=3, heuristic_epochs=2, space="36d")  # the paper's training path
 
 
 def synthetic_traces(n_traces: int, n_states: int = 12, feature: str = "table", seed: int = 0,

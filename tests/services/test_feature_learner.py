@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from ferl.features.ground_truth import ground_truth
+from ferl.features.engine import CV_CANDIDATES
 from ferl.features.learned import LearnedFeature
 from ferl.features.traces import FeatureTrace
 from ferl.io.format import save_trace
@@ -112,6 +113,10 @@ def test_learns_stores_and_publishes_a_feature_after_n_traces(hub):
     assert f["path"] == "features/table.safetensors" and path.exists()
     assert path.read_bytes() == model.arrays["model"].tobytes()  # stored before published, same bytes
     assert 0.0 <= f["mse_norm"] < 1.0  # better than an untrained network on the paper's test set
+    q = f["info"]["quality"]  # what the number means, and a score that needs no ground truth
+    assert q["mse_norm"] == f["mse_norm"] and q["mse_norm_untrained"] == 1.0 and q["mse_norm_zero"] > 0
+    assert 0.5 < q["held_out_ranking"] <= 1.0 and 0.0 <= q["untrained_ranking"] <= 1.0
+    assert f["subspace"] == f["info"]["selection"]["chosen"] and set(q["cv_scores"]) == set(CV_CANDIDATES)
     learned = LearnedFeature.load(path)
     values = learned.predict(traces[0].states)
     assert np.corrcoef(values, np.arange(len(values))[::-1])[0, 1] > 0.5  # high -> low, as taught

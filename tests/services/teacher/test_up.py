@@ -34,10 +34,16 @@ def test_exits_0_and_prints_what_was_learned_and_how_to_open_it(up_run):
     r, session = up_run
     assert r.returncode == 0, r.stderr[-4000:]
     for feature in ("laptop", "table"):
-        m = re.search(rf"{feature}\s+from (\d+) traces.*MSE_norm ([0-9.]+)", r.stdout)
+        # each number next to what it means: the held-out ranking on the person's own traces (with the
+        # untrained network's), MSE_norm with the untrained (1) and all-zero references
+        m = re.search(rf"{feature}\s+from (\d+) traces, \S+ input \(chosen by cross-validation: [^)]+\) -> .*\n"
+                      rf"\s+held-out ranking accuracy ([0-9.]+) on your own traces .*untrained network ([0-9.]+),"
+                      rf" chance 0.50.*\n\s+MSE_norm ([0-9.]+) vs ground truth .*untrained network 1.000, "
+                      rf"all-zero predictor ([0-9.]+)", r.stdout)
         assert m, r.stdout
         assert int(m.group(1)) == 3
-        assert 0.0 <= float(m.group(2)) < 1.0  # better than an untrained network
+        assert float(m.group(2)) > 0.8  # orders held-out traces as the person did
+        assert 0.0 <= float(m.group(4)) < 1.0  # better than an untrained network
     assert f"rerun {session}/*.rrd" in r.stdout
 
 
