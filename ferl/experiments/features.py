@@ -76,11 +76,14 @@ REAL_FEATURES = ("laptop", "coffee", "proxemics")
 """Features with published traces (``traces_<feature>.p``)."""
 SOURCES = ("sim", "real")
 VARIANTS = ("36d", "auto")
-STUDIES = ("mse", "generalisation", "all")
+STUDIES = ("mse", "generalisation", "default", "all")
 ORACLE = {"table": "27d", "coffee": "9d", "laptop": "6d-laptop", "test_laptop_location": "6d-laptop",
           "proxemics": "6d-human", "human": "6d-human", "between_objects": "9d-objects"}
 """The hand-picked subspace per feature (the paper's separate subspaces, App. B.3 / D.1)."""
 STUDY_SPACES = ("36d", "auto", "oracle", "rel-objects", "ee-rel", "36d+rel", "cv")
+DEFAULT_STUDY_SPACES = ("36d", "27d", "cv")
+"""Study ``default``: the default space (``cv``) against the paper's 36d and 27d (the generalisation
+study's jobs, these spaces only)."""
 UNSEEN_LAPTOPS = (2, 8, 13, 16, 19, 27)
 """Indices into LAPTOP_MOVING never used for training in the unseen-position study (plus the held-out
 L26 of :data:`ferl.teach.HELD_OUT_LAPTOP`): spread over the table area."""
@@ -94,7 +97,8 @@ class FeatureExperimentConfig:
     features: tuple[str, ...] = FEATURES
     sources: tuple[str, ...] = SOURCES
     study: str = "mse"
-    """``mse`` (Fig. 7 / B.3), ``generalisation`` or ``all``."""
+    """``mse`` (Fig. 7 / B.3), ``generalisation``, ``default`` (the generalisation study on
+    :data:`DEFAULT_STUDY_SPACES`: what ``ferl feature learn`` gives by default) or ``all``."""
     n_values: tuple[int, ...] = tuple(range(1, 11))
     subsets: int = 10
     """Random trace subsets per N (the paper's 10 'seeds')."""
@@ -150,7 +154,7 @@ class FeatureExperimentConfig:
         base = dict(features=("table", "test_laptop_location"), sources=("sim",), n_values=(1, 4), subsets=2,
                     pool=6, pool_large=8, n_test=2000, n_random=3, study_n=4, study_subsets=1,
                     study_spaces=("36d", "auto", "rel-objects", "cv"), cv_candidates=("27d", "rel-objects"),
-                    train=TrainConfig(epochs=8, heuristic_epochs=2), workers=1, quick=True)
+                    train=TrainConfig(epochs=8, heuristic_epochs=2, cv_epochs=2), workers=1, quick=True)
         base.update(changes)
         return cls(**base)
 
@@ -362,14 +366,16 @@ def _run_job(job: Job) -> dict[str, Any]:
         seen = sorted({tuple(t.states[0, 94:97]) for t in traces})
         unseen = [LAPTOP_MOVING[i] for i in UNSEEN_LAPTOPS + (HELD_OUT_LAPTOP,)]
         for label, positions in (("seen", seen), ("unseen", unseen)):
-            vals, vals36 = [], []
+            vals, vals36, zero = [], [], []
             for p in positions:
                 ts = _test_set(job.feature, tuple(float(v) for v in p))
                 pred = model.predict(ts.states)
                 vals.append(ts.mse_norm(pred, used))
                 vals36.append(ts.mse_norm(pred, "36d"))
+                zero.append(ts.mse_norm(np.zeros(len(pred)), "36d"))
             out[f"mse_norm_{label}"] = float(np.mean(vals))
             out[f"mse_norm_36d_{label}"] = float(np.mean(vals36))
+            out[f"mse_norm_zero_{label}"] = float(np.mean(zero))
         out["seen_laptops"] = [list(p) for p in seen]
     else:
         ts = _test_set(job.feature)
@@ -377,6 +383,7 @@ def _run_job(job: Job) -> dict[str, Any]:
         out["mse_norm"] = ts.mse_norm(pred, used)
         if job.kind == "gen":
             out["mse_norm_36d"] = ts.mse_norm(pred, "36d")
+            out["mse_norm_zero"] = ts.mse_norm(np.zeros(len(pred)), "36d")
             held = [t for i, t in enumerate(pool) if i not in set(job.traces)]
             out.update(held_out_scores(model, held, job.feature, config.rank_margin))
     out["total_s"] = time.perf_counter() - t0
@@ -401,11 +408,12 @@ def make_jobs(config: FeatureExperimentConfig, pools: dict[tuple[str, str], list
                     for variant in config.variants:
                         seed = seed31(config.seed, Seed.MSE_TRAINING, _SOURCE_ID[source], _FEATURE_ID[feature], n, k)
                         jobs.append(Job("mse", source, feature, variant, n, k, subset, seed))
-        if config.study in ("generalisation", "all"):
+        if config.study in ("generalisation", "default", "all"):
             n = config.study_n
+            spaces = DEFAULT_STUDY_SPACES if config.study == "default" else config.study_spaces
             for k, subset in enumerate(_subsets(config, source, feature, n, config.study_subsets, len(pool),
                                                   Seed.GENERALISATION_SUBSETS)):
-                for space in config.study_spaces:
+                for space in spaces:
                     seed = seed31(config.seed, Seed.GENERALISATION_TRAINING, _SOURCE_ID[source], _FEATURE_ID[feature], k)
                     jobs.append(Job("gen", source, feature, space, n, k, subset, seed))
             if feature == "test_laptop_location" and source == "sim":
@@ -414,7 +422,7 @@ def make_jobs(config: FeatureExperimentConfig, pools: dict[tuple[str, str], list
                 if len(allowed) >= n:
                     for k, subset in enumerate(_subsets(config, source, feature, n, config.study_subsets,
                                                         len(pool), Seed.UNSEEN_SUBSETS, allowed)):
-                        for space in config.study_spaces:
+                        for space in spaces:
                             seed = seed31(config.seed, Seed.UNSEEN_TRAINING, k)
                             jobs.append(Job("unseen", source, feature, space, n, k, subset, seed))
     return jobs
@@ -496,12 +504,14 @@ def summarise(runs: list[dict[str, Any]], config: FeatureExperimentConfig) -> di
         for f, spaces in src.items():
             for s, rs in spaces.items():
                 used = [x["space_used"] for x in rs]
-                spaces[s] = {m: entry([x[m] for x in rs]) for m in ("mse_norm", "mse_norm_36d", "rank_order", "rank_gt")}
+                spaces[s] = {m: entry([x[m] for x in rs]) for m in ("mse_norm", "mse_norm_36d", "rank_order", "rank_gt",
+                                                                     "mse_norm_zero") if all(m in x for x in rs)}
                 spaces[s]["chosen"] = {u: used.count(u) for u in sorted(set(used))}
     for f, spaces in out["unseen"].items():
         for s, rs in spaces.items():
             spaces[s] = {m: entry([x[m] for x in rs]) for m in
-                         ("mse_norm_seen", "mse_norm_unseen", "mse_norm_36d_seen", "mse_norm_36d_unseen")}
+                         ("mse_norm_seen", "mse_norm_unseen", "mse_norm_36d_seen", "mse_norm_36d_unseen",
+                          "mse_norm_zero_seen", "mse_norm_zero_unseen") if all(m in x for x in rs)}
     return out
 
 
@@ -652,6 +662,31 @@ def _fmt(e: dict[str, Any] | None) -> str:
     return f"{e['mean']:.3f} ± {e['se']:.3f}"
 
 
+def default_table(s: dict[str, Any]) -> list[str]:
+    """The default space (``cv``) on every feature and source: MSE_norm with the 36d and all-zero
+    references, held-out ranking accuracy (trace order: no ground truth needed; and vs the truth)."""
+    rows = []
+    for source, feats in s["generalisation"].items():
+        for f in ORDER:
+            e = feats.get(f, {})
+            if "cv" not in e:
+                continue
+            cv, p36 = e["cv"], e.get("36d", {})
+            zero = cv.get("mse_norm_zero") or p36.get("mse_norm_zero")
+            rows.append(f"| {source} | {TITLES[f]} | {_fmt(cv['mse_norm_36d'])} | {_fmt(p36.get('mse_norm_36d'))} | "
+                        f"{_fmt(zero)} | {_fmt(cv['rank_order'])} | {_fmt(p36.get('rank_order'))} | "
+                        f"{_fmt(cv['rank_gt'])} | {cv.get('chosen', {})} |")
+    if not rows:
+        return []
+    return ["## The default input space (cv) on every feature (N = study N; mean ± s.e. over subsets)", "",
+            "MSE_norm vs the 36d random nets (1 = untrained; all-zero = predicting 0 everywhere); held-out "
+            "ranking accuracy on the pool's other traces: against the traces' order (what a person can check) "
+            "and against the ground truth.", "",
+            "| source | feature | cv MSE_norm | 36d MSE_norm | all-zero MSE_norm | cv held-out rank (order) | "
+            "36d held-out rank (order) | cv held-out rank (truth) | cv chose |",
+            "|---|---|---|---|---|---|---|---|---|", *rows, ""]
+
+
 def format_tables(results: dict[str, Any]) -> str:
     """Markdown tables: MSE_norm at N = 4 and N = 10 (largest N) per feature, variant and source;
     the generalisation study; the unseen-position study."""
@@ -688,12 +723,16 @@ def format_tables(results: dict[str, Any]) -> str:
             if cv:
                 lines += ["", f"cv chose: {cv}"]
             lines.append("")
+    lines += default_table(s)
     if s["unseen"]:
         lines += ["## Test laptop location: laptop positions seen vs unseen in training (MSE_norm vs 36d random nets)", ""]
         for f, spaces in s["unseen"].items():
+            zero = next((e for e in spaces.values() if "mse_norm_zero_unseen" in e), None)
             lines += ["| space | seen | unseen |", "|---|---|---|"]
             for sp, e in spaces.items():
                 lines.append(f"| {sp} | {_fmt(e['mse_norm_36d_seen'])} | {_fmt(e['mse_norm_36d_unseen'])} |")
+            if zero:
+                lines.append(f"| all-zero predictor | {_fmt(zero['mse_norm_zero_seen'])} | {_fmt(zero['mse_norm_zero_unseen'])} |")
         lines.append("")
     lines += hypotheses(results)
     t = results["timing"]
