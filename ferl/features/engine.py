@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from ferl.features.network import LEAKY_SLOPE, FeatureNet, make_net
-from ferl.features.pairs import TupleDataset
+from ferl.features.pairs import PACES, TupleDataset
 from ferl.features.spaces import DEFAULT_SPACE, SELECTORS, input_space, space_names
 from ferl.state import HEURISTIC_SPLIT
 
@@ -73,6 +73,10 @@ class TrainConfig:
     """Held-out ranking accuracies within this of the best count as a tie, won by the earliest candidate:
     where the traces cannot tell spaces apart (a laptop that never moved), the object-relative one,
     which also holds where the objects move."""
+    pace: str = "none"
+    """Shape prior from the traces' pace (:data:`ferl.features.pairs.PACES`; not in the paper): ``none``,
+    ``time`` or ``ee`` add relative-value tuples asking every state of a trace to lie where an even
+    fall from v0 to vn puts it (:func:`ferl.features.pairs.pace_tuples`)."""
     standardise_inputs: bool = False
     """Standardise network inputs with the training states' mean / std (not in the paper). Measured on
     10 real traces (36d, 3 seeds): MSE_norm laptop 0.018 -> 0.009, proxemics 0.40 -> 0.32, coffee
@@ -103,6 +107,8 @@ class TrainConfig:
             raise ValueError(f"heuristic_candidates: expected 2+ names from {named}, got {self.heuristic_candidates!r}")
         if len(self.cv_candidates) < 1 or any(c not in named for c in self.cv_candidates):
             raise ValueError(f"cv_candidates: expected names from {named}, got {self.cv_candidates!r}")
+        if self.pace not in PACES:
+            raise ValueError(f"pace: expected one of {PACES}, got {self.pace!r}")
         if self.trainer not in TRAINERS:
             raise ValueError(f"trainer: expected one of {TRAINERS}, got {self.trainer!r}")
 

@@ -33,6 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from ferl.features.traces import FeatureTrace, InvalidTrace
+from ferl.state import EE_POSITION
 
 
 def as_trace_list(traces: Sequence[FeatureTrace]) -> list[FeatureTrace]:
@@ -119,6 +120,44 @@ def equivalence_offsets(traces: Sequence[FeatureTrace]) -> np.ndarray:
     return np.asarray(starts + ends, dtype=np.float64).reshape(-1, 2)
 
 
+PACES = ("none", "time", "ee")
+"""Shape priors from the traces' pace (:func:`pace_values`): ``none`` (the paper), ``time`` (the
+feature falls evenly in time along a trace), ``ee`` (evenly along the EE's path)."""
+
+
+def pace_values(trace: FeatureTrace, pace: str) -> np.ndarray:
+    """(n,) the values a trace implies if the feature falls from ``v0`` to ``vn`` at the trace's pace:
+    evenly per state (``time``: the states are sampled evenly in time) or evenly per metre of the
+    EE's path (``ee``)."""
+    n = len(trace)
+    if pace == "time":
+        c = np.linspace(0.0, 1.0, n)
+    elif pace == "ee":
+        ee = np.asarray(trace.states[:, EE_POSITION], dtype=np.float64)
+        d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ee, axis=0), axis=1))])
+        c = d / d[-1] if d[-1] > 0 else np.linspace(0.0, 1.0, n)
+    else:
+        raise ValueError(f"pace: expected one of {PACES[1:]}, got {pace!r}")
+    return trace.v0 - (trace.v0 - trace.vn) * c
+
+
+def pace_tuples(traces: Sequence[FeatureTrace], per_trace: list[np.ndarray], pace: str) -> tuple[np.ndarray, np.ndarray]:
+    """Relative-value tuples (App. A's scheme, extended from the trace ends to every state): each
+    inner state ``s_i`` of a non-level trace against the trace's start and end, with coefficients
+    ``c = -y`` (``y``: :func:`pace_values`) so that the tuple asks ``phi(s_i) - phi(s_0) =
+    (y_i - v0) * phi_range``. Returns (m, 2) index pairs and (m, 2) coefficients."""
+    pairs, offs = [np.zeros((0, 2), np.int64)], [np.zeros((0, 2))]
+    for t, idx in zip(traces, per_trace):
+        if t.v0 == t.vn or len(idx) < 3:
+            continue
+        y = pace_values(t, pace)
+        inner = np.arange(1, len(idx) - 1)
+        for end in (0, len(idx) - 1):
+            pairs.append(np.stack([idx[inner], np.full(len(inner), idx[end])], axis=1))
+            offs.append(np.stack([-y[inner], np.full(len(inner), -y[end])], axis=1))
+    return np.concatenate(pairs).astype(np.int64), np.concatenate(offs)
+
+
 class NoTuples(InvalidTrace):
     """The traces imply no training tuple (a single level trace): there is nothing to learn from."""
 
@@ -141,9 +180,13 @@ class TupleDataset:
     equiv_repeat: int
 
     @classmethod
-    def from_traces(cls, traces: Sequence[FeatureTrace], equiv_repeat: int = 5) -> "TupleDataset":
+    def from_traces(cls, traces: Sequence[FeatureTrace], equiv_repeat: int = 5, pace: str = "none") -> "TupleDataset":
+        """``pace`` other than ``none`` adds :func:`pace_tuples` (once each) after the repeated
+        equivalence tuples."""
         if not isinstance(equiv_repeat, (int, np.integer)) or equiv_repeat < 1:
             raise ValueError(f"equiv_repeat: expected a positive integer, got {equiv_repeat!r}")
+        if pace not in PACES:
+            raise ValueError(f"pace: expected one of {PACES}, got {pace!r}")
         traces = as_trace_list(traces)
         states, per_trace = unique_states(traces)
         eq = _equivalence(per_trace)
@@ -152,11 +195,15 @@ class TupleDataset:
         if len(ordered) + len(eq) == 0:
             raise NoTuples(f"traces: {traces[0].name!r} alone is level (v0 == vn = {traces[0].v0}) and gives "
                                "no training tuples; add traces")
+        eq_all, off_all = np.repeat(eq, equiv_repeat, axis=0), np.repeat(off, equiv_repeat, axis=0)
+        if pace != "none":
+            p_pairs, p_offs = pace_tuples(traces, per_trace, pace)
+            eq_all, off_all = np.concatenate([eq_all, p_pairs]), np.concatenate([off_all, p_offs])
         return cls(
             states=states,
             ordered=ordered,
-            equivalence=np.repeat(eq, equiv_repeat, axis=0),
-            equivalence_offsets=np.repeat(off, equiv_repeat, axis=0),
+            equivalence=eq_all,
+            equivalence_offsets=off_all,
             trace_states=tuple(per_trace),
             trace_names=tuple(t.name for t in traces),
             equiv_repeat=int(equiv_repeat),

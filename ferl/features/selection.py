@@ -151,7 +151,7 @@ def select_space(traces: Sequence[FeatureTrace], config: TrainConfig = TrainConf
     if not candidates or any(c not in space_names() for c in candidates):
         raise ValueError(f"cv_candidates: expected names from {space_names()}, got {candidates!r}")
     if data is None:
-        data = TupleDataset.from_traces(traces, config.equiv_repeat)
+        data = TupleDataset.from_traces(traces, config.equiv_repeat, config.pace)
     folds, split = make_folds(traces, data, config.cv_folds, seed)
     tasks: list[CandidateTask] = []
     where: list[tuple[str, int]] = []
@@ -159,7 +159,7 @@ def select_space(traces: Sequence[FeatureTrace], config: TrainConfig = TrainConf
         if not fold.test:
             continue
         try:
-            train_data = TupleDataset.from_traces(fold.train, config.equiv_repeat)
+            train_data = TupleDataset.from_traces(fold.train, config.equiv_repeat, config.pace)
         except NoTuples:
             continue
         rows = _row_index(train_data.states, data.states)

@@ -104,7 +104,7 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
     if len(candidates) < 1 or any(c not in space_names() for c in candidates):
         raise ValueError(f"candidates: expected names from {space_names()}, got {candidates!r}")
     if data is None:
-        data = TupleDataset.from_traces(traces, config.equiv_repeat)
+        data = TupleDataset.from_traces(traces, config.equiv_repeat, config.pace)
     n = len(traces)
     R = config.equiv_repeat
     if n == 1:
@@ -128,7 +128,7 @@ def select_subspace(traces: Sequence[FeatureTrace], config: TrainConfig = TrainC
         test_eq = np.repeat(eq[keep], R, axis=0)
         test_off = np.repeat(equivalence_offsets(traces)[keep], R, axis=0)
         test_names = tuple(traces[i].name for i in test)
-    train_data = TupleDataset.from_traces(train_traces, R)
+    train_data = TupleDataset.from_traces(train_traces, R, config.pace)
     rows = _row_index(train_data.states, data.states)
 
     losses, train_losses, ord_losses, eq_losses, runs = {}, {}, {}, {}, {}

@@ -117,7 +117,7 @@ def learn_feature(traces: list[FeatureTrace], feature: str, config: TrainConfig 
     if space not in SPACES:
         raise ValueError(f"space: expected one of {SPACES}, got {space!r}")
     config = dataclasses.replace(config, space=space)
-    data = TupleDataset.from_traces(traces, config.equiv_repeat)
+    data = TupleDataset.from_traces(traces, config.equiv_repeat, config.pace)
     heuristic = selection = None
     with flush_denormals(), one_torch_thread():
         if space == "cv":

@@ -123,3 +123,23 @@ def test_a_level_trace_gives_no_ordered_tuples_but_keeps_its_equivalences():
 def test_a_single_level_trace_is_rejected_as_giving_nothing_to_learn():
     with pytest.raises(InvalidTrace, match="level"):
         TupleDataset.from_traces([_trace(3, 0, "flat", v0=0.5, vn=0.5)])
+
+
+def test_pace_tuples_ask_each_inner_state_to_lie_where_an_even_fall_puts_it():
+    from ferl.features.pairs import pace_tuples, pace_values
+
+    rng = np.random.default_rng(4)
+    t = FeatureTrace(rng.normal(size=(5, 97)), v0=0.9, vn=0.1, feature="table", name="p")
+    np.testing.assert_allclose(pace_values(t, "time"), [0.9, 0.7, 0.5, 0.3, 0.1])
+    ee = pace_values(t, "ee")
+    assert ee[0] == 0.9 and ee[-1] == pytest.approx(0.1) and np.all(np.diff(ee) <= 0)
+    pairs, offs = pace_tuples([t], [np.arange(5)], "time")
+    assert pairs.tolist() == [[1, 0], [2, 0], [3, 0], [1, 4], [2, 4], [3, 4]]
+    # the relative-value logit phi_a - phi_b + (c_a - c_b) R vanishes for the evenly falling values
+    phi = pace_values(t, "time") * 2.0  # range R = 2
+    d = phi[pairs[:, 0]] - phi[pairs[:, 1]] + (offs[:, 0] - offs[:, 1]) * 2.0
+    np.testing.assert_allclose(d, 0.0, atol=1e-12)
+    data = TupleDataset.from_traces([t], pace="time")
+    assert len(data.equivalence) == 6 and TupleDataset.from_traces([t]).equivalence.shape == (0, 2)
+    with pytest.raises(ValueError, match="pace"):
+        TupleDataset.from_traces([t], pace="speed")
