@@ -42,6 +42,8 @@ def register_up(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--feature", action="append", default=[], help="teach this feature instead (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="seed of the teacher's motions and of training")
     p.add_argument("--quick", action="store_true", help="a short run: 3 traces per feature, 30 epochs")
+    p.add_argument("--space", default="cv", help="input space of the learned features (default cv: chosen by "
+                   "cross-validation on held-out traces; the paper: 36d; see ferl feature learn --help)")
     p.add_argument("--log-format", choices=("text", "json"), default="text",
                    help="text: one human line per event on stderr (JSON lines in <session>/logs/up.jsonl); "
                         "json: the JSON lines on stderr instead")
@@ -65,7 +67,7 @@ def _up(args: argparse.Namespace) -> int:
         scenario=args.scenario, session=args.session, rerun=args.rerun, rerun_url=args.rerun_url,
         recordings=Path(args.recordings), traces=args.traces or (3 if args.quick else 10),
         epochs=args.epochs or (30 if args.quick else 100), seed=args.seed, features=tuple(args.feature),
-        zenoh_config=args.zenoh_config, log_format=args.log_format, quiet=args.quiet,
+        zenoh_config=args.zenoh_config, log_format=args.log_format, quiet=args.quiet, space=args.space,
     )
     return run_up(config)
 

@@ -80,6 +80,10 @@ class UpConfig:
         if self.scenario not in SCENARIOS:
             raise ValueError(f"--scenario: unknown {self.scenario!r}; known: {sorted(SCENARIOS) + ['online']}")
         check_run_options(self.session, self.rerun, traces=self.traces, epochs=self.epochs)
+        from ferl.features.spaces import SELECTORS, space_names
+
+        if self.space not in space_names() + SELECTORS:
+            raise ValueError(f"--space: expected one of {space_names() + SELECTORS}, got {self.space!r}")
         for f in self.features:
             check_name("--feature", f)
         if self.zenoh_config is not None:
