@@ -260,8 +260,10 @@ def quality_lines(m: dict[str, Any]) -> list[str]:
         zero = q.get("mse_norm_zero")
         verdict = ""
         if isinstance(zero, (int, float)):
-            verdict = "better than" if mse < zero else "no better than"
-            verdict = f"; {verdict} predicting 0 everywhere"
+            verdict = ("; far better than" if mse < 0.5 * zero else "; better than" if mse < zero
+                       else "; no better than") + " predicting 0 everywhere"
+            if mse >= zero and zero < 0.2:
+                verdict += " (the truth is 0 on most of these states: judge it by the held-out ranking)"
         lines.append(f"MSE_norm {_num(mse, '.3f')} vs ground truth on 10,000 paper test states (joints uniform, "
                      f"most far from any trace): 0 perfect, untrained network 1.000, all-zero predictor "
                      f"{_num(zero, '.3f')}{verdict}")
