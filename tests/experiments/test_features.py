@@ -168,3 +168,14 @@ def test_the_heuristic_split_never_trains_on_a_single_level_trace():
     assert informative_split([level, falling], [1]) == [0]  # swapped: train on the falling trace
     assert informative_split([level, falling], [0]) == [0]
     assert informative_split([level, level, falling], [2]) == [2]  # two level traces still give equivalences
+
+
+def test_the_default_study_compares_cv_with_the_papers_spaces_on_the_same_subsets():
+    cfg = FeatureExperimentConfig.quick_config(study="default", sources=("sim",))
+    pools = {("sim", f): [None] * cfg.pool for f in ("laptop", "coffee")}
+    jobs = make_jobs(cfg, pools)
+    gen = [j for j in jobs if j.kind == "gen"]
+    assert {j.space for j in gen} == {"36d", "27d", "cv"} and not [j for j in jobs if j.kind == "mse"]
+    for feature in ("laptop", "coffee"):
+        subsets = {j.space: j.traces for j in gen if j.feature == feature and j.subset == 0}
+        assert len(set(subsets.values())) == 1  # every space learns from the same traces
