@@ -52,9 +52,9 @@ from ferl.features.lockstep import run_lockstep
 from ferl.features.network import make_net
 from ferl.features.pairs import NoTuples
 from ferl.features.spaces import input_space, space_names
-from ferl.features.subspace import informative_split
+from ferl.features.selection import ranking_accuracy  # noqa: F401 - the experiment's metric, re-exported
 from ferl.features.traces import FeatureTrace
-from ferl.features.training import TrainConfig, learn_feature
+from ferl.features.training import CV_CANDIDATES, TrainConfig, learn_feature
 from ferl.fileio import write_atomic
 from ferl.io.dataset import read_dataset_traces
 from ferl.jsonable import jsonable
@@ -76,12 +76,14 @@ REAL_FEATURES = ("laptop", "coffee", "proxemics")
 """Features with published traces (``traces_<feature>.p``)."""
 SOURCES = ("sim", "real")
 VARIANTS = ("36d", "auto")
-STUDIES = ("mse", "generalisation", "all")
+STUDIES = ("mse", "generalisation", "default", "all")
 ORACLE = {"table": "27d", "coffee": "9d", "laptop": "6d-laptop", "test_laptop_location": "6d-laptop",
           "proxemics": "6d-human", "human": "6d-human", "between_objects": "9d-objects"}
 """The hand-picked subspace per feature (the paper's separate subspaces, App. B.3 / D.1)."""
 STUDY_SPACES = ("36d", "auto", "oracle", "rel-objects", "ee-rel", "36d+rel", "cv")
-CV_CANDIDATES = ("9d", "27d", "rel-objects", "ee-rel")
+DEFAULT_STUDY_SPACES = ("36d", "27d", "cv")
+"""Study ``default``: the default space (``cv``) against the paper's 36d and 27d (the generalisation
+study's jobs, these spaces only)."""
 UNSEEN_LAPTOPS = (2, 8, 13, 16, 19, 27)
 """Indices into LAPTOP_MOVING never used for training in the unseen-position study (plus the held-out
 L26 of :data:`ferl.teach.HELD_OUT_LAPTOP`): spread over the table area."""
@@ -95,7 +97,8 @@ class FeatureExperimentConfig:
     features: tuple[str, ...] = FEATURES
     sources: tuple[str, ...] = SOURCES
     study: str = "mse"
-    """``mse`` (Fig. 7 / B.3), ``generalisation`` or ``all``."""
+    """``mse`` (Fig. 7 / B.3), ``generalisation``, ``default`` (the generalisation study on
+    :data:`DEFAULT_STUDY_SPACES`: what ``ferl feature learn`` gives by default) or ``all``."""
     n_values: tuple[int, ...] = tuple(range(1, 11))
     subsets: int = 10
     """Random trace subsets per N (the paper's 10 'seeds')."""
@@ -157,7 +160,7 @@ class FeatureExperimentConfig:
         base = dict(features=("table", "test_laptop_location"), sources=("sim",), n_values=(1, 4), subsets=2,
                     pool=6, pool_large=8, n_test=2000, n_random=3, study_n=4, study_subsets=1,
                     study_spaces=("36d", "auto", "rel-objects", "cv"), cv_candidates=("27d", "rel-objects"),
-                    train=TrainConfig(epochs=8, heuristic_epochs=2), workers=1, quick=True)
+                    train=TrainConfig(epochs=8, heuristic_epochs=2, cv_epochs=2), workers=1, quick=True)
         base.update(changes)
         return cls(**base)
 
@@ -249,14 +252,6 @@ def make_test_set(feature: str, config: FeatureExperimentConfig, laptop=None) ->
 # ---------------------------------------------------------------------------------------------
 
 
-def ranking_accuracy(values: np.ndarray) -> float:
-    """Fraction of in-trace pairs (i < j) that a feature orders as the trace does (v_i > v_j; ties 1/2)."""
-    v = np.asarray(values, dtype=float)
-    i, j = np.triu_indices(len(v), k=1)
-    d = v[i] - v[j]
-    return float(np.mean((d > 0) + 0.5 * (d == 0))) if len(d) else float("nan")
-
-
 def gt_ranking_accuracy(values: np.ndarray, truth: np.ndarray, margin: float) -> tuple[float, int]:
     """Fraction of in-trace pairs whose truth differs by more than ``margin`` that ``values`` order
     like the truth, and the number of such pairs."""
@@ -285,33 +280,6 @@ def held_out_scores(model: Any, traces: Sequence[FeatureTrace], feature: str, ma
             "rank_gt": float(np.average(gt, weights=pairs)) if gt else float("nan")}
 
 
-def _interleaved(trace: FeatureTrace) -> tuple[FeatureTrace, FeatureTrace]:
-    kw = dict(v0=trace.v0, vn=trace.vn, feature=trace.feature)
-    return (FeatureTrace(trace.states[0::2], name=f"{trace.name}[0::2]", **kw),
-            FeatureTrace(trace.states[1::2], name=f"{trace.name}[1::2]", **kw))
-
-
-def cv_select(traces: Sequence[FeatureTrace], feature: str, candidates: Sequence[str], config: TrainConfig,
-              seed: int) -> tuple[str, dict[str, float]]:
-    """Cross-validated input space: each candidate trains ``config.heuristic_epochs`` epochs on half the
-    traces (N = 1: the even states) and is scored by ranking accuracy on the rest; best wins."""
-    traces = list(traces)
-    if len(traces) == 1:
-        train, test = map(lambda x: [x], _interleaved(traces[0]))
-    else:
-        rng = np.random.default_rng(seed31(seed, Seed.CV_SPLIT))
-        held = set(informative_split(traces, rng.choice(len(traces), size=len(traces) // 2, replace=False).tolist()))
-        train = [t for i, t in enumerate(traces) if i not in held]
-        test = [t for i, t in enumerate(traces) if i in held]
-    scores = {}
-    for c in candidates:
-        m = learn_feature(train, feature, dataclasses.replace(config, epochs=config.heuristic_epochs), seed, space=c)
-        vals = [ranking_accuracy(m.predict(t.states)) for t in test if t.v0 > t.vn]
-        scores[c] = float(np.mean(vals)) if vals else 0.0
-    chosen = max(candidates, key=lambda c: (scores[c], -list(candidates).index(c)))
-    return chosen, scores
-
-
 def learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureExperimentConfig,
           seed: int) -> tuple[Any, str, dict[str, Any]]:
     """(model, input space used, record) for one training on ``space`` (any study space).
@@ -322,7 +290,7 @@ def learn(traces: list[FeatureTrace], feature: str, space: str, config: FeatureE
     try:
         return _learn(traces, feature, space, config, seed)
     except NoTuples as exc:
-        used = ORACLE[feature] if space == "oracle" else config.train.space if space in ("auto", "cv") else space
+        used = ORACLE[feature] if space == "oracle" else "36d" if space in ("auto", "cv") else space
         return untrained_feature(traces, feature, used, config.train, seed), used, {"untrained": str(exc)}
 
 
@@ -344,11 +312,11 @@ def _learn(traces: list[FeatureTrace], feature: str, space: str, config: Feature
     record: dict[str, Any] = {}
     if space == "oracle":
         space = ORACLE[feature]
-    if space == "cv":
-        chosen, scores = cv_select(traces, name, config.cv_candidates, config.train, seed)
-        record["cv"] = {"chosen": chosen, "scores": scores}
-        return learn_feature(traces, name, config.train, seed=seed, space=chosen), chosen, record
-    lf = learn_feature(traces, name, config.train, seed=seed, space=space)
+    train = dataclasses.replace(config.train, cv_candidates=config.cv_candidates)
+    lf = learn_feature(traces, name, train, seed=seed, space=space)
+    if lf.selection is not None:
+        record["cv"] = {"chosen": lf.selection["chosen"], "scores": lf.selection["scores"],
+                        "seconds": lf.selection["seconds"]}
     if lf.heuristic is not None:
         h = lf.heuristic
         record["heuristic"] = {k: h[k] for k in ("chosen", "losses", "ordered_losses", "equivalence_losses")}
@@ -409,14 +377,16 @@ def _run_job(job: Job, trained: tuple[tuple[Any, str, dict[str, Any]], float] | 
         seen = sorted({tuple(t.states[0, 94:97]) for t in traces})
         unseen = [LAPTOP_MOVING[i] for i in UNSEEN_LAPTOPS + (HELD_OUT_LAPTOP,)]
         for label, positions in (("seen", seen), ("unseen", unseen)):
-            vals, vals36 = [], []
+            vals, vals36, zero = [], [], []
             for p in positions:
                 ts = _test_set(job.feature, tuple(float(v) for v in p))
                 pred = model.predict(ts.states)
                 vals.append(ts.mse_norm(pred, used))
                 vals36.append(ts.mse_norm(pred, "36d"))
+                zero.append(ts.mse_norm(np.zeros(len(pred)), "36d"))
             out[f"mse_norm_{label}"] = float(np.mean(vals))
             out[f"mse_norm_36d_{label}"] = float(np.mean(vals36))
+            out[f"mse_norm_zero_{label}"] = float(np.mean(zero))
         out["seen_laptops"] = [list(p) for p in seen]
     else:
         ts = _test_set(job.feature)
@@ -424,6 +394,7 @@ def _run_job(job: Job, trained: tuple[tuple[Any, str, dict[str, Any]], float] | 
         out["mse_norm"] = ts.mse_norm(pred, used)
         if job.kind == "gen":
             out["mse_norm_36d"] = ts.mse_norm(pred, "36d")
+            out["mse_norm_zero"] = ts.mse_norm(np.zeros(len(pred)), "36d")
             held = [t for i, t in enumerate(pool) if i not in set(job.traces)]
             out.update(held_out_scores(model, held, job.feature, config.rank_margin))
     out["total_s"] = time.perf_counter() - t0
@@ -448,11 +419,12 @@ def make_jobs(config: FeatureExperimentConfig, pools: dict[tuple[str, str], list
                     for variant in config.variants:
                         seed = seed31(config.seed, Seed.MSE_TRAINING, _SOURCE_ID[source], _FEATURE_ID[feature], n, k)
                         jobs.append(Job("mse", source, feature, variant, n, k, subset, seed))
-        if config.study in ("generalisation", "all"):
+        if config.study in ("generalisation", "default", "all"):
             n = config.study_n
+            spaces = DEFAULT_STUDY_SPACES if config.study == "default" else config.study_spaces
             for k, subset in enumerate(_subsets(config, source, feature, n, config.study_subsets, len(pool),
                                                   Seed.GENERALISATION_SUBSETS)):
-                for space in config.study_spaces:
+                for space in spaces:
                     seed = seed31(config.seed, Seed.GENERALISATION_TRAINING, _SOURCE_ID[source], _FEATURE_ID[feature], k)
                     jobs.append(Job("gen", source, feature, space, n, k, subset, seed))
             if feature == "test_laptop_location" and source == "sim":
@@ -461,7 +433,7 @@ def make_jobs(config: FeatureExperimentConfig, pools: dict[tuple[str, str], list
                 if len(allowed) >= n:
                     for k, subset in enumerate(_subsets(config, source, feature, n, config.study_subsets,
                                                         len(pool), Seed.UNSEEN_SUBSETS, allowed)):
-                        for space in config.study_spaces:
+                        for space in spaces:
                             seed = seed31(config.seed, Seed.UNSEEN_TRAINING, k)
                             jobs.append(Job("unseen", source, feature, space, n, k, subset, seed))
     return jobs
@@ -560,12 +532,14 @@ def summarise(runs: list[dict[str, Any]], config: FeatureExperimentConfig) -> di
         for f, spaces in src.items():
             for s, rs in spaces.items():
                 used = [x["space_used"] for x in rs]
-                spaces[s] = {m: entry([x[m] for x in rs]) for m in ("mse_norm", "mse_norm_36d", "rank_order", "rank_gt")}
+                spaces[s] = {m: entry([x[m] for x in rs]) for m in ("mse_norm", "mse_norm_36d", "rank_order", "rank_gt",
+                                                                     "mse_norm_zero") if all(m in x for x in rs)}
                 spaces[s]["chosen"] = {u: used.count(u) for u in sorted(set(used))}
     for f, spaces in out["unseen"].items():
         for s, rs in spaces.items():
             spaces[s] = {m: entry([x[m] for x in rs]) for m in
-                         ("mse_norm_seen", "mse_norm_unseen", "mse_norm_36d_seen", "mse_norm_36d_unseen")}
+                         ("mse_norm_seen", "mse_norm_unseen", "mse_norm_36d_seen", "mse_norm_36d_unseen",
+                          "mse_norm_zero_seen", "mse_norm_zero_unseen") if all(m in x for x in rs)}
     return out
 
 
@@ -722,6 +696,31 @@ def _fmt(e: dict[str, Any] | None) -> str:
     return f"{e['mean']:.3f} ± {e['se']:.3f}"
 
 
+def default_table(s: dict[str, Any]) -> list[str]:
+    """The default space (``cv``) on every feature and source: MSE_norm with the 36d and all-zero
+    references, held-out ranking accuracy (trace order: no ground truth needed; and vs the truth)."""
+    rows = []
+    for source, feats in s["generalisation"].items():
+        for f in ORDER:
+            e = feats.get(f, {})
+            if "cv" not in e:
+                continue
+            cv, p36 = e["cv"], e.get("36d", {})
+            zero = cv.get("mse_norm_zero") or p36.get("mse_norm_zero")
+            rows.append(f"| {source} | {TITLES[f]} | {_fmt(cv['mse_norm_36d'])} | {_fmt(p36.get('mse_norm_36d'))} | "
+                        f"{_fmt(zero)} | {_fmt(cv['rank_order'])} | {_fmt(p36.get('rank_order'))} | "
+                        f"{_fmt(cv['rank_gt'])} | {cv.get('chosen', {})} |")
+    if not rows:
+        return []
+    return ["## The default input space (cv) on every feature (N = study N; mean ± s.e. over subsets)", "",
+            "MSE_norm vs the 36d random nets (1 = untrained; all-zero = predicting 0 everywhere); held-out "
+            "ranking accuracy on the pool's other traces: against the traces' order (what a person can check) "
+            "and against the ground truth.", "",
+            "| source | feature | cv MSE_norm | 36d MSE_norm | all-zero MSE_norm | cv held-out rank (order) | "
+            "36d held-out rank (order) | cv held-out rank (truth) | cv chose |",
+            "|---|---|---|---|---|---|---|---|---|", *rows, ""]
+
+
 def format_tables(results: dict[str, Any]) -> str:
     """Markdown tables: MSE_norm at N = 4 and N = 10 (largest N) per feature, variant and source;
     the generalisation study; the unseen-position study."""
@@ -758,12 +757,16 @@ def format_tables(results: dict[str, Any]) -> str:
             if cv:
                 lines += ["", f"cv chose: {cv}"]
             lines.append("")
+    lines += default_table(s)
     if s["unseen"]:
         lines += ["## Test laptop location: laptop positions seen vs unseen in training (MSE_norm vs 36d random nets)", ""]
         for f, spaces in s["unseen"].items():
+            zero = next((e for e in spaces.values() if "mse_norm_zero_unseen" in e), None)
             lines += ["| space | seen | unseen |", "|---|---|---|"]
             for sp, e in spaces.items():
                 lines.append(f"| {sp} | {_fmt(e['mse_norm_36d_seen'])} | {_fmt(e['mse_norm_36d_unseen'])} |")
+            if zero:
+                lines.append(f"| all-zero predictor | {_fmt(zero['mse_norm_zero_seen'])} | {_fmt(zero['mse_norm_zero_unseen'])} |")
         lines.append("")
     lines += hypotheses(results)
     t = results["timing"]
