@@ -12,9 +12,12 @@ starts with (coffee, known) at their true weights (0, 10) and a start/goal pair 
 clearly worse under the true reward than the true optimum (picked per seed from candidates focused
 on the unknown feature). A simulated person (:class:`SimulatedHuman`) pushes the end effector
 during execution while the plan's true cost exceeds the optimum's by more than ``tolerance``:
-at the waypoint before the plan's peak of the unknown feature, a constant force of U(10, 40) N
-along minus the unknown feature's gradient at the end effector (away from the laptop, down to the
-table, away from the person), for U(0.5, 1) s, recorded at 100 Hz as joint torques J^T F. If the
+near where the plan shows the unknown feature most in excess of the optimum, a spring force of
+10-40 N along minus the unknown feature's gradient at the end effector (away from the laptop, down
+to the table, away from the person) - or, where the robot over-avoids (shows less of the feature
+than the optimum), along plus the gradient, back towards it - for U(0.5, 1) s or until the plan
+is where the person wants it, recorded at 100 Hz as joint torques J^T F; the robot updates and
+replans during the push (every ``chunk_s``). If the
 confidence (Eq. 12) says no known feature explains the push, the person teaches the unknown
 feature with N traces (once): learned by Alg. 1 and appended with weight 0; then the push updates
 the weights (Eq. 11) and the robot replans; at most ``max_corrections`` pushes.
@@ -99,8 +102,12 @@ class HumanConfig:
     """Range of the push duration (s), drawn uniformly per push."""
     rate: float = 100.0
     """Recording rate of the deviations (Hz)."""
-    chunk_s: float = 0.25
-    """The robot updates and replans every ``chunk_s`` of a push (the reference: every sample)."""
+    chunk_s: float = 0.05
+    """The robot updates (every sample, Eq. 11) and replans every ``chunk_s`` of a push, warm-started
+    with ``OnlineConfig.replan_iterations`` iterations, and with the full planner once the push is
+    over. The reference replans after every 100 Hz sample; 20 Hz with 15 iterations tracked the
+    weights better than 100 Hz with 5 (bench/online_method.py, docs/results.md). It was 0.25 s:
+    25 samples applied against one plan overshot the learned weight 2-4x."""
     max_corrections: int = 3
     """Pushes per task at most."""
     tolerance: float = 0.05
@@ -233,8 +240,11 @@ class Push:
     waypoint: int
     """Waypoint just passed when the push starts."""
     direction: np.ndarray
-    """(3,) unit force direction: minus the unknown feature's gradient at the end effector."""
+    """(3,) unit force direction: minus (``sign`` +1) or plus (-1) the unknown feature's gradient
+    at the end effector."""
     duration_s: float
+    sign: float = 1.0
+    """+1: the plan shows too much of the unknown feature; -1: too little (the robot over-avoids)."""
 
 
 @dataclass
@@ -284,33 +294,38 @@ class SimulatedHuman:
         v.backward()
         return float(v.detach()), s.grad[EE_POSITION].numpy()
 
-    def _force(self, q: np.ndarray, waypoint: int) -> float:
+    def _force(self, q: np.ndarray, waypoint: int, sign: float = 1.0) -> float:
         """Spring force (N, uncapped) at the waypoint the deformation moves most: stiffness times
-        the distance (m, to first order) by which the end effector would have to move down the
-        feature's gradient to show no more of it than the true optimum there."""
+        the distance (m, to first order) by which the end effector would have to move along the
+        feature's gradient to show as much of it as the true optimum there. ``sign`` +1: the plan
+        shows too much of the feature (pushed down the gradient: away from the laptop); -1: too
+        little, the robot over-avoids (pushed up the gradient: back towards it)."""
         i = min(waypoint + 2, len(q) - 2)
         v, grad = self._value_grad(q, i)
         norm = float(np.linalg.norm(grad))
         if not norm > 0:
             return 0.0
-        return self.config.stiffness * max(v - float(self._opt_phi[i]), 0.0) / norm
+        return self.config.stiffness * max(sign * (v - float(self._opt_phi[i])), 0.0) / norm
 
     def begin(self, q: np.ndarray) -> Push | None:
-        """Start a push on plan ``q`` where it shows the unknown feature in excess of the optimum
-        (a waypoint drawn with probability proportional to the excess), or None."""
+        """Start a push on plan ``q`` where it differs most from the optimum in the unknown feature:
+        on the side (too much or too little of it) with the larger total gap, at a waypoint drawn
+        with probability proportional to the gap there; or None."""
         st = torch.as_tensor(make_states(q, self.objects))
         with torch.no_grad():
             v = self.unknown.forward(st).numpy()
         last = len(q) - 3  # a push must leave a waypoint to deform before the goal
-        excess = np.clip((v - self._opt_phi)[1:last + 3], 0.0, None)  # waypoints the push would move
-        if not excess.sum() > 0:
+        gap = (v - self._opt_phi)[1:last + 3]  # waypoints the push would move
+        excess, deficit = np.clip(gap, 0.0, None), np.clip(-gap, 0.0, None)
+        sign, side = (1.0, excess) if excess.sum() >= deficit.sum() else (-1.0, deficit)
+        if not side.sum() > 0:
             return None
-        target = int(self.rng.choice(len(excess), p=excess / excess.sum())) + 1
+        target = int(self.rng.choice(len(side), p=side / side.sum())) + 1
         waypoint = int(np.clip(target - self.config.lead, 0, last))
         _, grad = self._value_grad(q, min(waypoint + 2, len(q) - 2))
-        if not np.linalg.norm(grad) > 0 or self._force(q, waypoint) < self.config.force[0]:
+        if not np.linalg.norm(grad) > 0 or self._force(q, waypoint, sign) < self.config.force[0]:
             return None
-        return Push(waypoint, -grad / np.linalg.norm(grad), float(self.rng.uniform(*self.config.duration)))
+        return Push(waypoint, -sign * grad / np.linalg.norm(grad), float(self.rng.uniform(*self.config.duration)), sign)
 
     def samples(self, q: np.ndarray, push: Push, t0: float, dt: float) -> tuple[np.ndarray, np.ndarray, float] | None:
         """(waypoints (m,), joint torques (m, 7), force N) recorded from ``t0`` s into the push for one
@@ -322,7 +337,7 @@ class SimulatedHuman:
             return None
         last = len(q) - 3
         indices = np.minimum(push.waypoint + np.floor(t / dt).astype(int), last)
-        f = self._force(q, int(indices[0]))
+        f = self._force(q, int(indices[0]), push.sign)
         if f < self.config.stop_force:
             return None
         force = min(f, self.config.force[1]) * push.direction
@@ -386,12 +401,14 @@ def correct_once(driver: OnlineFERL, human: SimulatedHuman, q: np.ndarray, push:
     while chunk is not None:
         forces.append(chunk[2])
         driver.apply_correction()
-        q = driver.replan()
+        q = driver.replan(quick=True)  # during the push: warm-started, a few iterations
         t0 += human.config.chunk_s
         chunk = human.samples(q, push, t0, dt)
         if chunk is not None:
             driver.observe_correction(q, chunk[0], chunk[1], estimate=False)
-    return q, {"waypoint": push.waypoint, "direction": push.direction.tolist(), "duration_s": push.duration_s,
+    q = driver.replan()  # the push is over: the full planner (warm-started too)
+    return q, {"waypoint": push.waypoint, "direction": push.direction.tolist(), "sign": push.sign,
+               "duration_s": push.duration_s,
                "forces_n": forces, **decision.to_dict(), "names_after": list(driver.names),
                "weights_after": driver.weights.tolist(), "excess_after": human.excess(q)}
 

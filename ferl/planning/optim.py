@@ -46,7 +46,7 @@ def _value(fun: Objective, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, iterations: int, *,
           memory: int = 8, max_step: float = 0.5, first_step: float = 0.05, max_backtracks: int = 4,
-          c1: float = 1e-4, tol: float = 1e-9,
+          c1: float = 1e-4, tol: float = 1e-9, stall_window: int = 0, stall_tol: float = 0.0,
           prune: Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor] | None = None) -> OptimResult:
     """Projected L-BFGS with a backtracking (Armijo) line search, batched over problems.
 
@@ -59,7 +59,9 @@ def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
     of every such problem are evaluated in one batch and the longest acceptable one is taken.
     A problem whose line search fails is reset; after three failures in a row, or a decrease below
     ``tol`` (relative), it is converged and no longer evaluated. ``prune(iteration, f, running) ->
-    running`` may stop further problems.
+    running`` may stop further problems. ``stall_window`` > 0: a problem whose objective decreased by
+    at most ``stall_tol * (1 + |f|)`` over its last ``stall_window`` iterations has stalled and is
+    converged too (each problem on its own, so a result does not depend on the batch).
     """
     n, d = x0.shape
     x = _project(x0.detach().clone(), lo, hi)
@@ -110,17 +112,20 @@ def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
         ok = torch.isfinite(ft) & (ft <= fi + c1 * (gi * (xt - xi)).sum(1))
         first_ok = ok.clone()
         pend = (~ok).nonzero().flatten()
-        if len(pend):  # all backtracking steps alpha = 2^-1 .. 2^-max_backtracks in one evaluation
-            steps = 0.5 ** torch.arange(1, max_backtracks + 1, dtype=x.dtype)  # (S,)
-            n_p, n_s = len(pend), len(steps)
-            xp = _project(xi[pend][:, None] + steps[None, :, None] * direction[pend][:, None], lo, hi)
-            fp = _value(fun, xp.reshape(n_p * n_s, d), idx[pend].repeat_interleave(n_s)).reshape(n_p, n_s)
-            evaluations += n_p * n_s
-            decrease = c1 * (gi[pend][:, None] * (xp - xi[pend][:, None])).sum(-1)
-            okp = torch.isfinite(fp) & (fp <= fi[pend][:, None] + decrease)
-            first = torch.where(okp.any(1), okp.to(torch.int8).argmax(1), torch.zeros_like(pend))
-            rows = torch.arange(n_p)
-            xt[pend], ft[pend], ok[pend] = xp[rows, first], fp[rows, first], okp.any(1)
+        # backtracking alpha = 2^-1 .. 2^-max_backtracks: the longest acceptable step, or (none
+        # acceptable) the shortest. Tried one step length at a time for the problems still pending
+        # (the same choice as trying all at once, with fewer evaluations).
+        alpha = 1.0
+        for _ in range(max_backtracks):
+            if not len(pend):
+                break
+            alpha *= 0.5
+            xp = _project(xi[pend] + alpha * direction[pend], lo, hi)
+            fp = _value(fun, xp, idx[pend])
+            evaluations += len(pend)
+            okp = torch.isfinite(fp) & (fp <= fi[pend] + c1 * (gi[pend] * (xp - xi[pend])).sum(1))
+            xt[pend], ft[pend], ok[pend] = xp, fp, okp
+            pend = pend[~okp]
         # adapt the step radius: grow after a full step, shrink to what the line search accepted
         taken = (xt - xi).abs().amax(1)
         radius[idx] = torch.where(first_ok, (2.0 * radius[idx]).clamp(max=max_step),
@@ -156,6 +161,9 @@ def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
         f[idx] = torch.where(ok, ft, fi)
         g[idx] = torch.where(ok[:, None], gt, gi)
         done = (failures[idx] >= 3) | (ok & (decrease <= tol * (1.0 + fi.abs())) & ~use_steepest)
+        if stall_window > 0 and it >= stall_window:
+            before = history[idx, it - stall_window]
+            done = done | (before - f[idx] <= stall_tol * (1.0 + f[idx].abs()))
         running[idx[done]] = False
         if prune is not None:
             running = prune(it, f, running)

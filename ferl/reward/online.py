@@ -52,7 +52,7 @@ space between the push and each feature's gradient.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -69,6 +69,9 @@ from ferl.state_torch import make_states_torch
 LearnMissing = Callable[[], "tuple[str, Feature] | None"]
 """Hook called when a feature is missing: returns (name, feature) of a newly learned feature, or
 None when the person does not teach one (the push then updates the known features only)."""
+
+
+CONFIDENCE_MODES = ("joint", "per_feature")
 
 
 class InvalidCorrection(FerlError, ValueError):
@@ -96,6 +99,15 @@ class OnlineConfig:
     shrunk projection of the push on each feature's gradient (see the module docstring)."""
     solver_iters: int = 60
     """L-BFGS iterations for u*."""
+    confidence: str = "joint"
+    """``joint`` (default): one u* that achieves the change of *all* known features at once and one
+    beta for the feature set (Bobu et al. 2020, Eq. 21, the joint form; :func:`joint_confidence`);
+    ``per_feature``: the reference's one u*_i and beta_i per feature, missing when max_i beta_i <
+    epsilon (:func:`confidence`). Both are always computed and recorded; this picks the decision."""
+    replan_iterations: int = 15
+    """Planner iterations of the warm-started replans *during* a push (the reference replans after
+    every 100 Hz sample; a warm start from the last plan needs few iterations because a few samples
+    change the weights a little). The replan after the push uses the full planner."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.n, (int, np.integer)) or self.n < 1:
@@ -105,9 +117,13 @@ class OnlineConfig:
             if not isinstance(v, (int, float, np.floating)) or not np.isfinite(v) or v < 0 or (name in ("mu", "penalty") and v == 0):
                 raise InvalidCorrection(f"expected a finite {'positive' if name in ('mu', 'penalty') else 'non-negative'} "
                                         f"number, got {v!r}", field=f"OnlineConfig.{name}")
-        if not isinstance(self.solver_iters, (int, np.integer)) or self.solver_iters < 1:
-            raise InvalidCorrection(f"expected a positive integer, got {self.solver_iters!r}",
-                                    field="OnlineConfig.solver_iters")
+        for name in ("solver_iters", "replan_iterations"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise InvalidCorrection(f"expected a positive integer, got {v!r}", field=f"OnlineConfig.{name}")
+        if self.confidence not in CONFIDENCE_MODES:
+            raise InvalidCorrection(f"expected one of {CONFIDENCE_MODES}, got {self.confidence!r}",
+                                    field="OnlineConfig.confidence")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -213,14 +229,17 @@ def input_objective(u: torch.Tensor, q: torch.Tensor, index: int, target: float,
 
 
 def optimal_inputs(q: np.ndarray, index: int, targets: np.ndarray, features: Sequence[Feature], objects: np.ndarray,
-                   config: OnlineConfig, init: np.ndarray) -> np.ndarray:
+                   config: OnlineConfig, init: np.ndarray, joint: bool = False) -> np.ndarray:
     """u*_i = argmin ||u||^2 + penalty (Phi_i(deform(u)) - Phi_i(tau_H))^2 for every feature i at once.
+
+    ``joint``: one more row, the joint problem's u* = argmin ||u||^2 + penalty ||Phi(deform(u)) -
+    Phi(tau_H)||^2 over all features together (:func:`joint_confidence`), solved in the same batch.
 
     ``targets`` (F,) are the window sums of the features over tau_H (see :func:`input_objective`).
     One batched L-BFGS (:func:`ferl.planning.optim.lbfgs`, one problem per feature) from ``init``
     (the push), in units of ``|init|`` so that its step limits fit any push magnitude; the
     gradients are exact (autograd through the deformation, the kinematics and each feature).
-    Returns (F, 7).
+    Returns (F, 7), or (F + 1, 7) with the joint u* last.
     """
     qt = torch.as_tensor(np.asarray(q, dtype=np.float64))
     u0 = np.asarray(init, dtype=np.float64)
@@ -231,18 +250,24 @@ def optimal_inputs(q: np.ndarray, index: int, targets: np.ndarray, features: Seq
     tgt = torch.as_tensor(np.asarray(targets, dtype=np.float64))
     obj = torch.as_tensor(np.asarray(objects, dtype=np.float64))
 
+    n = len(features)
+
     def fun(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         u = x * scale  # (k, 7)
         qh = base[None] + config.mu * h[None, :, None] * u[:, None, :]  # (k, window, 7)  Eq. 10
         states = make_states_torch(qh, obj)
         out = []
         for row, i in enumerate(idx.tolist()):
-            phi = _call(features[i], states[row]).sum()
-            out.append((u[row] ** 2).sum() + config.penalty * (phi - tgt[i]) ** 2)
+            if i < n:  # feature i alone
+                phi = _call(features[i], states[row]).sum()
+                out.append((u[row] ** 2).sum() + config.penalty * (phi - tgt[i]) ** 2)
+            else:  # every feature at once (the joint form)
+                phi = torch.stack([_call(f, states[row]).sum() for f in features])
+                out.append((u[row] ** 2).sum() + config.penalty * ((phi - tgt) ** 2).sum())
         return torch.stack(out) / scale**2
 
-    n = len(features)
-    x0 = torch.as_tensor(np.tile(u0 / scale, (n, 1)))
+    rows = n + 1 if joint else n
+    x0 = torch.as_tensor(np.tile(u0 / scale, (rows, 1)))
     inf = torch.full((7,), float("inf"), dtype=torch.float64)
     res = lbfgs(fun, x0, -inf, inf, config.solver_iters, max_step=0.5, first_step=0.05, tol=1e-12)
     return res.x.numpy() * scale
@@ -254,13 +279,25 @@ def optimal_input(q: np.ndarray, index: int, target: float, feature: Feature, ob
     return optimal_inputs(q, index, np.array([target]), [feature], objects, config, init)[0]
 
 
-def confidence(q: np.ndarray, index: int, u_h: np.ndarray, features: Sequence[Feature], objects: np.ndarray,
-               config: OnlineConfig = OnlineConfig()) -> np.ndarray:
-    """beta_i = ||u*_i||^2 / | ||u_H||^2 - ||u*_i||^2 | per feature.  # Eq. 12
+def beta_hat(norm_h: float | np.ndarray, norm_star: float | np.ndarray, k: int = 1, dim: int = 7) -> np.ndarray:
+    """beta = c_k ||u*||^2 / | ||u_H||^2 - ||u*||^2 |, c_k = (dim - k) / ((dim - 1) k), from the squared
+    norms, u* explaining the change of ``k`` features with a ``dim``-D input.  # Eq. 12
 
-    High when the push is (nearly) the most efficient way to change feature i as much as it did;
-    low when a much smaller push would have done the same, i.e. the push was about something else.
+    (Bobu et al. 2020: beta-hat = k / (2 (||u_H||^2 - ||u*||^2)); the reference's scale-free form
+    puts ||u*||^2 in place of k / 2, so that beta does not depend on the units of the push.)
+    c_k is 1 for one feature (the reference's per-feature beta, unchanged). For k features, u* is
+    (in the linear regime) the push's projection on a k-dimensional subspace of the 7-D input, so
+    a push about none of them still keeps k/7 of its square norm on average and the unscaled ratio
+    grows with k; c_k is the ratio of degrees of freedom (an F statistic) that makes beta of such a
+    push the same for any k, so that epsilon keeps the meaning it has per feature (paper: 0.1).
     """
+    c = (dim - k) / ((dim - 1) * k)
+    norm_star = np.asarray(norm_star, dtype=np.float64)
+    return c * norm_star / np.maximum(np.abs(norm_h - norm_star), 1e-12)
+
+
+def _confidences(q: np.ndarray, index: int, u_h: np.ndarray, features: Sequence[Feature], objects: np.ndarray,
+                 config: OnlineConfig, joint: bool) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     u_h = np.asarray(u_h, dtype=np.float64)
     _check(q, index, u_h)
@@ -268,14 +305,43 @@ def confidence(q: np.ndarray, index: int, u_h: np.ndarray, features: Sequence[Fe
     if stop <= start:
         raise InvalidCorrection(f"index: a push at waypoint {index} of {len(q)} leaves no waypoint to deform")
     if not features:
-        return np.zeros(0)
+        return np.zeros(1 if joint else 0)
     with torch.no_grad():
         q_h = torch.as_tensor(deform(q, int(index), u_h, config)[start:stop])
         targets = trajectory_features(q_h, features, objects).numpy()
-    u_star = optimal_inputs(q, int(index), targets, features, objects, config, init=u_h)
-    norm_h = float(u_h @ u_h)
-    norm_star = (u_star**2).sum(1)
-    return norm_star / np.maximum(np.abs(norm_h - norm_star), 1e-12)
+    u_star = optimal_inputs(q, int(index), targets, features, objects, config, init=u_h, joint=joint)
+    norms = (u_star**2).sum(1)
+    per = beta_hat(float(u_h @ u_h), norms[: len(features)], 1, len(u_h))
+    if not joint:
+        return per
+    return np.append(per, beta_hat(float(u_h @ u_h), norms[-1], min(len(features), len(u_h) - 1), len(u_h)))
+
+
+def confidence(q: np.ndarray, index: int, u_h: np.ndarray, features: Sequence[Feature], objects: np.ndarray,
+               config: OnlineConfig = OnlineConfig()) -> np.ndarray:
+    """beta_i = ||u*_i||^2 / | ||u_H||^2 - ||u*_i||^2 | per feature (the reference's form).  # Eq. 12
+
+    High when the push is (nearly) the most efficient way to change feature i as much as it did;
+    low when a much smaller push would have done the same, i.e. the push was about something else.
+    """
+    return _confidences(q, index, u_h, features, objects, config, joint=False)
+
+
+def joint_confidence(q: np.ndarray, index: int, u_h: np.ndarray, features: Sequence[Feature], objects: np.ndarray,
+                     config: OnlineConfig = OnlineConfig()) -> tuple[float, np.ndarray]:
+    """(beta, beta_i): the confidence in the known feature *set*, Bobu et al. 2020 Eq. 21 (joint form)
+    in Eq. 12, and the per-feature ones (from the same batched solve).  # Eq. 12 with Bobu 2020 Eq. 21
+
+    u* = argmin_u ||u||^2 + penalty ||Phi(tau + mu A^-1 u) - Phi(tau_H)||^2 over the vector of all
+    known features: the most efficient push that changes every known feature as the person's push
+    did, and beta with k = F degrees of freedom (:func:`beta_hat`). A push about the known features
+    is that push (beta large); a push about something else
+    moves the known features only as a side effect, which a much smaller push achieves (beta small).
+    Judged per feature, a side effect on one feature (a push down tilting the hand: coffee) can look
+    like a deliberate correction of it; jointly, the other features' changes must be matched too.
+    """
+    betas = _confidences(q, index, u_h, features, objects, config, joint=True)
+    return float(betas[-1]), betas[:-1]
 
 
 def feature_missing(beta: np.ndarray, epsilon: float = 0.1) -> bool:
@@ -301,6 +367,22 @@ def update_weights(theta: np.ndarray, phi_h: np.ndarray, phi: np.ndarray, alpha:
         raise ValueError(f"index: feature {i} outside 0..{len(theta) - 1}")
     out = theta.copy()
     out[i] = max(0.0, out[i] - alpha * diff[i])
+    return out
+
+
+def warm_waypoints(q: np.ndarray, start: np.ndarray, k: int) -> np.ndarray:
+    """(k, 7) waypoints to warm-start a replan from ``start`` with: the rest of trajectory ``q``
+    (T, 7) from its configuration closest to ``start`` to its end, resampled to ``k`` waypoints
+    equally spaced in time, its first row replaced by ``start``."""
+    q = np.asarray(q, dtype=np.float64)
+    s = np.asarray(start, dtype=np.float64)
+    i = int(np.argmin(np.linalg.norm(q - s, axis=1)))
+    i = min(i, len(q) - 2)
+    t = np.linspace(i, len(q) - 1, k)
+    lo = np.minimum(np.floor(t).astype(int), len(q) - 2)
+    w = (t - lo)[:, None]
+    out = (1.0 - w) * q[lo] + w * q[lo + 1]
+    out[0] = s
     return out
 
 
@@ -354,10 +436,14 @@ class Decision:
     names: tuple[str, ...]
     """The features known when the push arrived."""
     confidence: np.ndarray
-    """(F,) beta per known feature (Eq. 12)."""
+    """(F,) beta per known feature (Eq. 12, the reference's per-feature form)."""
     epsilon: float
     missing: bool
-    """max beta < epsilon: no known feature explains the push."""
+    """The known features cannot explain the push: ``joint`` < epsilon (mode ``joint``) or every
+    per-feature beta < epsilon (mode ``per_feature``)."""
+    joint: float = float("nan")
+    """beta of the known feature set (Eq. 12 with Bobu et al. 2020 Eq. 21, the joint form)."""
+    mode: str = "joint"
 
     @property
     def best(self) -> str | None:
@@ -365,8 +451,8 @@ class Decision:
         return self.names[int(np.argmax(self.confidence))] if len(self.names) else None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"confidence": dict(zip(self.names, map(float, self.confidence))), "epsilon": self.epsilon,
-                "missing": self.missing, "best": self.best}
+        return {"confidence": dict(zip(self.names, map(float, self.confidence))), "joint_confidence": float(self.joint),
+                "confidence_mode": self.mode, "epsilon": self.epsilon, "missing": self.missing, "best": self.best}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -438,14 +524,25 @@ class OnlineFERL:
         self.history.append({"step": len(self.history), "event": event, **data})
 
     # ---- Alg. 3 steps ----------------------------------------------------------------------
-    def plan(self, start: np.ndarray | None = None, goal: np.ndarray | None = None) -> np.ndarray:
-        """Plan the trajectory optimal under the current weights (from ``start``, default the task's)."""
+    def plan(self, start: np.ndarray | None = None, goal: np.ndarray | None = None, warm: bool = False,
+             quick: bool = False) -> np.ndarray:
+        """Plan the trajectory optimal under the current weights (from ``start``, default the task's).
+
+        ``warm``: also start the optimiser from the last plan (from where it is closest to
+        ``start`` on; see :func:`warm_waypoints`): the straight line is still tried, and the best
+        is kept, so a warm plan is never worse than either. ``quick``: only
+        ``config.replan_iterations`` iterations (the replans during a push).
+        """
         s = self.start if start is None else np.asarray(start, dtype=np.float64)
         g = self.goal if goal is None else np.asarray(goal, dtype=np.float64)
-        p: Plan = plan(s, g, self._cost(), self.objects, self.planner)
+        init = None
+        if warm and self.trajectory is not None:
+            init = warm_waypoints(self.trajectory, s, self.planner.n_waypoints)[None]
+        cfg = replace(self.planner, iterations=self.config.replan_iterations) if quick else self.planner
+        p: Plan = plan(s, g, self._cost(), self.objects, cfg, init=init)
         self.trajectory = p.q[0].copy()
         self._log("plan", q=self.trajectory.copy(), weights=self.weights.copy(), names=list(self.names),
-                  cost=float(p.cost[0]))
+                  cost=float(p.cost[0]), warm=init is not None, iterations=cfg.iterations)
         return self.trajectory.copy()
 
     def observe_correction(self, q: np.ndarray, index: int | Sequence[int], u_h: np.ndarray,
@@ -463,8 +560,11 @@ class OnlineFERL:
             self._pending = c
             self._log("correction", index=c.indices.copy(), u_h=c.u_h.copy(), q=c.q.copy(), continued=True)
             return None
-        beta = confidence(c.q, int(c.indices[0]), c.u_h[0], [f for _, f in self.features], self.objects, self.config)
-        d = Decision(self.names, beta, float(self.config.epsilon), feature_missing(beta, self.config.epsilon))
+        joint, beta = joint_confidence(c.q, int(c.indices[0]), c.u_h[0], [f for _, f in self.features], self.objects,
+                                       self.config)
+        eps = float(self.config.epsilon)
+        missing = joint < eps if self.config.confidence == "joint" else feature_missing(beta, eps)
+        d = Decision(self.names, beta, eps, bool(missing), joint, self.config.confidence)
         self._pending, self._push_features = c, len(self.features)
         self._log("correction", index=c.indices.copy(), u_h=c.u_h.copy(), q=c.q.copy(), continued=False, **d.to_dict())
         return d
@@ -510,9 +610,10 @@ class OnlineFERL:
                   q_deformed=deformed[0])
         return self.weights.copy()
 
-    def replan(self, start: np.ndarray | None = None) -> np.ndarray:
-        """Replan under the new weights (from ``start``, default the task's start)."""
-        return self.plan(start)
+    def replan(self, start: np.ndarray | None = None, quick: bool = False) -> np.ndarray:
+        """Replan under the new weights (from ``start``, default the task's start), warm-started
+        from the last plan; ``quick``: the few iterations of a replan during a push."""
+        return self.plan(start, warm=True, quick=quick)
 
     def correct(self, q: np.ndarray, index: int | Sequence[int], u_h: np.ndarray,
                 start: np.ndarray | None = None) -> Decision:
@@ -529,7 +630,8 @@ class OnlineFERL:
 
 
 __all__ = [
-    "Correction", "Decision", "InvalidCorrection", "OnlineConfig", "OnlineFERL", "confidence", "deform",
-    "deformation_shape", "ee_jacobian", "ee_push", "feature_missing", "input_objective", "jsonable",
-    "optimal_input", "trajectory_features", "update_weights", "window",
+    "CONFIDENCE_MODES", "Correction", "Decision", "InvalidCorrection", "OnlineConfig", "OnlineFERL", "beta_hat",
+    "confidence", "deform", "deformation_shape", "ee_jacobian", "ee_push", "feature_missing", "input_objective",
+    "joint_confidence", "jsonable", "optimal_input", "trajectory_features", "update_weights", "warm_waypoints",
+    "window",
 ]
