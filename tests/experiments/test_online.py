@@ -85,9 +85,32 @@ def test_the_simulated_person_pushes_away_from_the_laptop_until_satisfied():
     assert human.excess(initial) == pytest.approx(task.initial_excess, rel=1e-6) and not human.satisfied(initial)
     push = human.begin(initial)
     indices, u_h, force = human.samples(initial, push, 0.0, config.planner.dt)
-    assert len(indices) == 25 and u_h.shape == (25, 7) and config.human.force[0] <= force <= config.human.force[1]
+    chunk = round(config.human.chunk_s * config.human.rate)  # the samples between two replans (5 at 20 Hz)
+    assert len(indices) == chunk and u_h.shape == (chunk, 7) and config.human.force[0] <= force <= config.human.force[1]
     assert abs(push.direction[2]) < 1e-9  # the laptop feature is horizontal: so is the push
+    assert push.sign == 1.0  # the plan comes too close: pushed away
     assert human.begin(task.optimum_q) is None  # nothing to correct on the optimum
+
+
+@pytest.mark.slow
+def test_the_simulated_person_pushes_back_towards_the_laptop_when_the_robot_over_avoids_it():
+    config = OnlineExperimentConfig.quick_config()
+    task = online.make_online_tasks("laptop", config)[0]
+    truth = online.true_reward("laptop", config)
+    human = online.SimulatedHuman(truth, truth.features[2], task.optimum_q, task.optimum_cost, truth.objects,
+                                  config.planner, config.human, np.random.default_rng(0))
+    from ferl.planning import plan
+
+    # a robot that weighs the laptop 20x too much keeps farther from it than the optimum does
+    over = plan(task.start, task.goal, online.LinearReward(truth.features, np.array([0.0, 10.0, 200.0])).cost,
+                truth.objects, config.planner).q[0]
+    push = human.begin(over)  # (the person's loop only asks when the plan is not satisfying)
+    assert push is not None and push.sign == -1.0
+    i = min(push.waypoint + 2, len(over) - 2)
+    _, grad = human._value_grad(over, i)
+    assert push.direction @ grad > 0  # up the laptop feature's gradient: back towards the laptop
+    indices, u_h, force = human.samples(over, push, 0.0, config.planner.dt)
+    assert force >= config.human.stop_force
 
 
 def test_bad_configs_name_the_field():
