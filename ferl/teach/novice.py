@@ -15,7 +15,7 @@ where its value comes from):
   start that is not at the feature's maximum is mislabelled, as a real novice's is.
 * **Wiggles that break monotonicity.** "I know what it wants, but the interface makes it difficult
   to give those exact traces" (Sec. 5.1.2): a drag is corrected by moving back part of the way, or
-  past the end and back; the hand's wobble is about twice the expert's. The published *expert*
+  past the end and back, and drags bow more than a hand's motion. The published *expert*
   traces are 85-91 % monotone in the ground truth (REFERENCE_NOTES §2; our simulated expert: about
   the same); the novice's are less (:data:`STATED_MONOTONE` is the rate the tests hold it to).
 * **Poorer coverage.** "Surprised that with limited coverage it generalized pretty well" (a
@@ -40,7 +40,7 @@ direction and height), as one participant gave all 10 traces of a feature.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -77,13 +77,12 @@ NOVICE_STYLE = HumanStyle(
     ee_speed=(0.03, 0.25),  # expert (0.05, 0.12): drags are sometimes slow and careful, sometimes hasty
     hesitation_prob=0.9,  # expert 0.35: more pauses (re-grabbing the arm with the mouse, re-aiming the view)
     hesitation_s=(0.5, 2.0),  # expert (0.3, 0.8)
-    jitter=(0.006, 0.014),  # expert (0.004, 0.009) m: a mouse drag maps 2-D to 3-D motion imprecisely
-    jitter_rot=0.05,  # expert 0.03 rad
-    jitter_hz=(0.2, 0.8),  # expert (0.4, 1.6): a slow drift in depth rather than a hand's tremor
+    jitter=(0.004, 0.009),  # as the expert's (m), but slow (below): a drift in depth, no hand tremor
+    jitter_hz=(0.2, 0.8),  # expert (0.4, 1.6)
     bow=0.18,  # expert 0.08: a drag in the screen plane is not a straight line in 3-D
 )
 """The novice's motion: the expert's kinesthetic :class:`~ferl.teach.motion.HumanStyle` with a
-wider spread of speeds, more and longer hesitations and about twice the wobble (uneven pace)."""
+wider spread of speeds, more and longer hesitations, a slower wobble and larger bows (uneven pace)."""
 
 
 @dataclass(frozen=True)
@@ -104,7 +103,7 @@ class NoviceConfig:
     """Range of the distance a novice moves away as a multiple of the contour's distance (expert
     0.97-1.12): stops short of it (the end, labelled 0, is still above zero) or goes well past it;
     "no easy way to approximate distances ... with a 2D interface" (Sec. 7.2, offline FERL with non-expert users)."""
-    coverage: float = 0.35
+    coverage: float = 0.25
     """Fraction of the expert's range of directions (all 360 degrees) and heights a novice's traces
     of one feature span, around their favourite side and height: "limited coverage" (Sec. 5.1.2)."""
     table_start: tuple[float, float] = (0.25, 0.6)
@@ -121,6 +120,10 @@ class NoviceConfig:
     """Chance per trace of overshooting the end (by :attr:`overshoot` of the trace's length) and
     coming back to it: for *table* this passes below the end height, for the others beyond the contour."""
     overshoot: tuple[float, float] = (0.1, 0.3)
+    drags: tuple[int, int] = (1, 3)
+    """Range (inclusive) of the number of separate mouse drags a straight stretch of a trace is made
+    of: the cursor reaches the edge of the view or the person re-aims, releases and grabs again, so
+    the arm stops between drags and each drag has its own speed (stop-and-go pace)."""
     max_attempts: int = 60
     max_track_error: float = 0.035
     end_tolerance: float = 0.02
@@ -133,6 +136,8 @@ class NoviceConfig:
             if not np.isfinite(v) or v < 0 or (name != "start_error" and v > 1):
                 raise ValueError(f"NoviceConfig.{name}: expected a number in [0, 1]"
                                  f"{' (m, >= 0)' if name == 'start_error' else ''}, got {v!r}")
+        if not (1 <= self.drags[0] <= self.drags[1]):
+            raise ValueError(f"NoviceConfig.drags: expected a range (lo, hi) with 1 <= lo <= hi, got {self.drags!r}")
         for name in ("states", "end_scale", "table_start", "table_end", "correction_back", "overshoot"):
             lo, hi = getattr(self, name)
             if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo <= hi):
@@ -152,7 +157,8 @@ class Persona:
     """One novice's habits (drawn once per seed): favourite side and height."""
 
     direction: float
-    """Favourite direction (rad, in the xy plane) to move away from an object."""
+    """Favourite direction (rad, in the xy plane) to move away from an object, relative to the direction
+    from the object towards the robot's base (where the arm can go)."""
     azimuth: float
     """Favourite azimuth offset (rad) of table traces around the side of the table facing the robot."""
     height: float
@@ -161,7 +167,7 @@ class Persona:
     @classmethod
     def draw(cls, seed: int) -> "Persona":
         g = np.random.default_rng([int(seed), 77_001])
-        return cls(float(g.uniform(-np.pi, np.pi)), float(g.uniform(-1.0, 1.0)), float(g.uniform(0.0, 1.0)))
+        return cls(float(g.uniform(-np.pi / 2, np.pi / 2)), float(g.uniform(-1.0, 1.0)), float(g.uniform(0.0, 1.0)))
 
 
 # --- plans ----------------------------------------------------------------------------------------
@@ -195,7 +201,13 @@ def _with_mistakes(points: list[np.ndarray], rng: np.random.Generator, config: N
         out.append(end + rng.uniform(*config.overshoot) * d)
         info["overshoot"] = True
     out.append(end)
-    return out, info
+    k = [int(rng.integers(config.drags[0], config.drags[1] + 1)) for _ in out[1:]]
+    split = [out[0]]
+    for a, b, m in zip(out[:-1], out[1:], k):  # each stretch in m drags of random lengths
+        cuts = np.sort(rng.uniform(0.2, 0.8, size=m - 1)) if m > 1 else np.zeros(0)
+        split += [a + c * (b - a) for c in cuts] + [b]
+    info["drags"] = int(sum(k))
+    return split, info
 
 
 def _plan(feature: str, positions: list[np.ndarray], rng: np.random.Generator, scene: Scene, kind: str,
@@ -213,7 +225,8 @@ def _radial(feature: str, centre_xy: np.ndarray, radius_of: Callable[[float], fl
     """From roughly above ``centre_xy`` away in (about) the favourite direction, to a misjudged contour."""
     start = np.array([*(centre_xy + rng.normal(scale=config.start_error, size=2)),
                       _height(rng, z_range, persona, config.coverage)])
-    phi = _around(rng, persona.direction, np.pi, config.coverage)
+    towards_base = float(np.arctan2(-centre_xy[1], -centre_xy[0]))
+    phi = _around(rng, towards_base + persona.direction, np.pi, config.coverage)
     r = radius_of(phi) * rng.uniform(*config.end_scale)
     end = start + np.array([r * np.cos(phi), r * np.sin(phi), rng.uniform(-0.1, 0.1) * config.coverage])
     end[2] = np.clip(end[2], z_range[0], z_range[1] + 0.1)
@@ -293,8 +306,9 @@ def novice_traces(feature: str, n: int, seed: int = 0, scene: Scene | None = Non
         rng = np.random.default_rng([int(seed), 50 + _FEATURE_IDS[key], int(i)])
         last = ""
         for attempt in range(config.max_attempts):
-            try:
-                plan = PLANNERS[key](rng, sc, persona, config)
+            try:  # a person whose favourite motion is out of reach tries a little wider each time
+                wider = replace(config, coverage=min(1.0, config.coverage * (1.0 + attempt / 10)))
+                plan = PLANNERS[key](rng, sc, persona, wider)
                 motion = realise(plan, rng, exec_config)
                 break
             except UnreachablePlan as exc:
