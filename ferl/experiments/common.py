@@ -30,11 +30,13 @@ from ferl.reward.demos import expert_demos, sample_start_goal
 from ferl.reward.linear import LinearReward
 from ferl.state import make_states
 from ferl.teach.expert import TEACHER_VERSION, expert_traces
+from ferl.teach.novice import NOVICE_VERSION, novice_traces
 from ferl.world.sampling import sample_realistic_configs
 from ferl.world.scene import DEFAULT_SCENE, Scene
 
-TEACHERS = ("expert", "oracle")
-"""Trace teachers of the reward experiments: the simulated expert, or the idealised :class:`OracleTeacher`."""
+TEACHERS = ("expert", "oracle", "novice")
+"""Trace teachers of the reward experiments: the simulated expert, the idealised :class:`OracleTeacher`,
+or the simulated novice of the user study (:mod:`ferl.teach.novice`; H4, H8, H10)."""
 METRICS = ("reward_accuracy", "behavior_accuracy", "test_probability", "test_log_probability")
 """The per-run metrics of the reward experiments (Sec. 6.1.1) that are summarised over seeds."""
 
@@ -125,15 +127,18 @@ def trace_pool(feature: str, teacher: str, seed: int, size: int, oracle: OracleT
                progress: Progress, scene: Scene = DEFAULT_SCENE) -> list[FeatureTrace]:
     """The ``size`` traces of ``feature`` a reward experiment draws from (read from ``cache`` when it
     has them). The cache key holds everything the traces depend on: the expert's
-    ``TEACHER_VERSION`` (a changed teacher invalidates its traces) or the oracle's salt and pool."""
+    ``TEACHER_VERSION`` or the novice's ``NOVICE_VERSION`` (a changed teacher invalidates its traces)
+    or the oracle's salt and pool."""
     if teacher not in TEACHERS:
         raise ValueError(f"teacher: expected one of {TEACHERS}, got {teacher!r}")
-    version = [TEACHER_VERSION] if teacher == "expert" else [oracle.salt, oracle.pool_size]
+    version = {"expert": [TEACHER_VERSION], "novice": [NOVICE_VERSION]}.get(teacher, [oracle.salt, oracle.pool_size])
     folder = cache_folder(cache, f"{teacher}_{feature}", [teacher, *version, feature, seed, size])
 
     def make() -> list[FeatureTrace]:
         if teacher == "expert":
             return expert_traces(feature, size, seed=seed, scene=scene)
+        if teacher == "novice":
+            return novice_traces(feature, size, seed=seed, scene=scene)
         return oracle.traces(feature, size, seed, scene)
 
     return cached_traces(folder, size, make, f"{teacher} {feature}", progress)

@@ -9,7 +9,10 @@ on 36d without (``36d``) and with (``auto``) the subspace heuristic of App. B.3,
 MSE_norm (:mod:`ferl.features.evaluation`) on 10,000 test states (joints uniform in [0, 2pi), the
 feature's scene; test laptop location: the laptop at a position no training trace used).
 Sources: ``sim`` = the simulated expert (:mod:`ferl.teach`), ``real`` = the published traces
-(laptop, coffee, proxemics).
+(laptop, coffee, proxemics), ``novice`` (``--teacher novice``) = the simulated non-experts of the user
+study (:mod:`ferl.teach.novice`; table, laptop, proxemics, human): subset k of every N is the first N
+traces of novice k (one person gives all traces of a feature, as in Sec. 5.1.2), and the tables give
+the verdict on H4 beside the expert.
 
 Study ``generalisation``: at N = 10 (``study_subsets`` subsets), input spaces compared: the
 paper's 36d, its heuristic (``auto``), the hand-picked small subspace of each feature
@@ -64,6 +67,7 @@ from ferl.seeding import Features as Seed
 from ferl.teach import HELD_OUT_LAPTOP
 from ferl.teach.expert import TEACHER_VERSION, expert_traces
 from ferl.teach.motion import monotone_fraction
+from ferl.teach.novice import NOVICE_FEATURES, NOVICE_VERSION, novice_traces
 from ferl.world.sampling import test_states
 from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE, LAPTOP_MOVING, Scene
 
@@ -75,6 +79,8 @@ ORDER = FEATURES + ("human",)
 REAL_FEATURES = ("laptop", "coffee", "proxemics")
 """Features with published traces (``traces_<feature>.p``)."""
 SOURCES = ("sim", "real")
+"""The default sources; ``novice`` is added by ``--teacher novice``."""
+ALL_SOURCES = SOURCES + ("novice",)
 VARIANTS = ("36d", "auto")
 STUDIES = ("mse", "generalisation", "all")
 ORACLE = {"table": "27d", "coffee": "9d", "laptop": "6d-laptop", "test_laptop_location": "6d-laptop",
@@ -124,8 +130,8 @@ class FeatureExperimentConfig:
             if f not in ORDER:
                 raise ValueError(f"features: unknown feature {f!r}; known: {list(ORDER)}")
         for s in self.sources:
-            if s not in SOURCES:
-                raise ValueError(f"sources: expected names from {SOURCES}, got {s!r}")
+            if s not in ALL_SOURCES:
+                raise ValueError(f"sources: expected names from {ALL_SOURCES}, got {s!r}")
         if self.study not in STUDIES:
             raise ValueError(f"study: expected one of {STUDIES}, got {self.study!r}")
         for v in self.variants:
@@ -160,7 +166,7 @@ class FeatureExperimentConfig:
 
 
 _FEATURE_ID = {f: i for i, f in enumerate(FEATURES + ("human",))}
-_SOURCE_ID = {s: i for i, s in enumerate(SOURCES)}
+_SOURCE_ID = {s: i for i, s in enumerate(ALL_SOURCES)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -185,6 +191,24 @@ def sim_pool(feature: str, config: FeatureExperimentConfig, cache: Path | None, 
     folder = common.cache_folder(cache, f"features_sim_{feature}", ["features", TEACHER_VERSION, feature, seed, n])
     return common.cached_traces(folder, n, lambda: expert_traces(feature, n, seed=seed), f"simulated {feature}",
                                 progress)
+
+
+def novice_per_person(config: FeatureExperimentConfig) -> int:
+    """Traces each simulated novice gives (enough for the largest N of either study)."""
+    return max(max(config.n_values), config.study_n)
+
+
+def novice_pool(feature: str, config: FeatureExperimentConfig, cache: Path | None, progress: Progress) -> list[FeatureTrace]:
+    """The traces of ``max(subsets, study_subsets)`` simulated novices, person after person
+    (:func:`novice_per_person` each; from the cache when it has them)."""
+    n = novice_per_person(config)
+    pool: list[FeatureTrace] = []
+    for person in range(max(config.subsets, config.study_subsets)):
+        seed = seed31(config.seed, Seed.SIM_POOL, 100 + _FEATURE_ID[feature], person)
+        folder = common.cache_folder(cache, f"features_novice_{feature}", ["features", NOVICE_VERSION, feature, seed, n])
+        pool += common.cached_traces(folder, n, lambda: novice_traces(feature, n, seed=seed),
+                                     f"novice {person} {feature}", progress)
+    return pool
 
 
 def real_pool(feature: str, dataset: Path) -> list[FeatureTrace]:
@@ -421,6 +445,9 @@ def _run_job(job: Job) -> dict[str, Any]:
 
 def _subsets(config: FeatureExperimentConfig, source: str, feature: str, n: int, count: int, pool: int,
              purpose: Seed, allowed: Sequence[int] | None = None) -> list[tuple[int, ...]]:
+    if source == "novice":  # subset k: the first n traces novice k gave (see novice_pool)
+        per = novice_per_person(config)
+        return [tuple(range(k * per, k * per + n)) for k in range(count)]
     rng = np.random.default_rng(seed31(config.seed, purpose, _SOURCE_ID[source], _FEATURE_ID[feature], n))
     idx = np.arange(pool) if allowed is None else np.asarray(allowed)
     return [tuple(sorted(rng.choice(idx, size=n, replace=False).tolist())) for _ in range(count)]
@@ -558,6 +585,12 @@ def run(config: FeatureExperimentConfig = FeatureExperimentConfig(), out: str | 
         for f in config.features:
             if source == "sim":
                 pools[(source, f)] = sim_pool(f, config, cache, progress)
+            elif source == "novice":
+                if f not in NOVICE_FEATURES:
+                    skipped.append(f"novice {f}: not a feature of the user study")
+                    progress(f"skipping novice {f}: the simulated novice teaches only {list(NOVICE_FEATURES)}")
+                    continue
+                pools[(source, f)] = novice_pool(f, config, cache, progress)
             elif f in REAL_FEATURES:
                 if not (dataset / f"traces_{f}.p").exists():
                     if "sim" in config.sources:
@@ -682,6 +715,38 @@ def hypotheses(results: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
+def novice_hypothesis(results: dict[str, Any]) -> list[str]:
+    """Markdown lines on H4 (Sec. 5.1.2: FERL learns good features from non-expert data): per feature
+    and variant at the largest N, the simulated novices' MSE_norm beside the simulated expert's and the
+    random networks'. The paper's test: novice better than random (here: mean + 2 s.e. below the random
+    mean) and closer to the expert than to random (the study found no significant expert-user difference)."""
+    s = results["summary"]["mse"]
+    if "novice" not in s:
+        return []
+    lines = ["## H4 (Sec. 5.1.2): features from simulated non-experts (novice) beside the expert (sim)", "",
+             "| variant | feature | N | expert | novice | random | novice < random? | closer to expert than random? | H4 |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for var, feats in s["novice"].items():
+        for f in ORDER:
+            if f not in feats:
+                continue
+            n = str(max(int(k) for k in feats[f]))
+            nov = feats[f][n]
+            exp = s.get("sim", {}).get(var, {}).get(f, {}).get(n)
+            rnd = results["random_baseline"].get(f, {}).get("mean", 1.0)
+            better = nov["mean"] + 2 * nov["se"] < rnd
+            closer = exp is not None and (nov["mean"] - exp["mean"]) < (rnd - nov["mean"])
+            verdict = "yes" if better and closer else ("partly" if better else "no")
+            lines.append(f"| {var} | {TITLES[f]} | {n} | {_fmt(exp)} | {_fmt(nov)} | {rnd:.3f} | "
+                         f"{'yes' if better else 'no'} | {'-' if exp is None else ('yes' if closer else 'no')} | {verdict} |")
+    pools = results.get("pools", {})
+    mono = {k: v.get("monotone_fraction") for k, v in pools.items() if k.split("/")[0] in ("sim", "novice", "real")}
+    if mono:
+        lines += ["", "Monotone steps of the ground truth along the traces: " + ", ".join(
+            f"{k} {v:.2f}" for k, v in mono.items() if v is not None) + "."]
+    return lines + [""]
+
+
 def _fmt(e: dict[str, Any] | None) -> str:
     if not e or e.get("mean") is None:
         return "-"
@@ -732,6 +797,7 @@ def format_tables(results: dict[str, Any]) -> str:
                 lines.append(f"| {sp} | {_fmt(e['mse_norm_36d_seen'])} | {_fmt(e['mse_norm_36d_unseen'])} |")
         lines.append("")
     lines += hypotheses(results)
+    lines += novice_hypothesis(results)
     t = results["timing"]
     lines.append(f"{t['jobs']} trainings, {t['runs_s'] / 60:.1f} min wall ({t['train_s_sum'] / 60:.1f} min of training), "
                  f"total {t['total_s'] / 60:.1f} min.")
@@ -750,6 +816,9 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="output directory (default: results/features/<UTC time>)")
     p.add_argument("--seed", type=int, default=0, help="base seed of everything stochastic (default 0)")
     p.add_argument("--source", choices=("sim", "real", "both"), help="trace source (default: both; quick: sim)")
+    p.add_argument("--teacher", choices=("expert", "novice"), default="expert",
+                   help="novice: also the simulated non-experts of the user study (source 'novice', H4) beside the "
+                        "expert (default: expert only)")
     p.add_argument("--study", choices=STUDIES, help="mse (Fig. 7/B.3, default), generalisation or all")
     p.add_argument("--features", help=f"comma-separated subset of {','.join(FEATURES)}")
     p.add_argument("--jobs", type=int, help="worker processes (default 2; quick: 1)")
@@ -787,6 +856,9 @@ def _cli(args: argparse.Namespace) -> int:
         changes["sources"] = SOURCES if args.source == "both" else (args.source,)
     if args.study:
         changes["study"] = args.study
+    if args.teacher == "novice":
+        base = changes.get("sources", ("sim",) if args.quick else SOURCES)
+        changes["sources"] = tuple(dict.fromkeys(base + ("sim", "novice")))
     if args.features:
         changes["features"] = common.comma_names(args.features)
     if args.jobs is not None:
