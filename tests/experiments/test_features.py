@@ -168,3 +168,25 @@ def test_the_heuristic_split_never_trains_on_a_single_level_trace():
     assert informative_split([level, falling], [1]) == [0]  # swapped: train on the falling trace
     assert informative_split([level, falling], [0]) == [0]
     assert informative_split([level, level, falling], [2]) == [2]  # two level traces still give equivalences
+
+
+@pytest.mark.slow
+def test_teacher_novice_runs_beside_the_expert_with_one_person_per_subset_and_an_h4_verdict(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "ferl.cli.main", "experiment", "features", "--quick", "--teacher", "novice",
+           "--features", "laptop,test_laptop_location", "--seed", "2", "--out", str(out), "--cache", str(tmp_path / "c")]
+    proc = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads((out / "results.json").read_text())
+    assert r["config"]["sources"] == ["sim", "novice"]
+    assert "novice/laptop" in r["pools"] and "novice/test_laptop_location" not in r["pools"]
+    assert any("novice test_laptop_location" in s for s in r["skipped"])
+    novice = [x for x in r["runs"] if x["source"] == "novice"]
+    assert novice and {x["feature"] for x in novice} == {"laptop"}
+    per = max(r["config"]["n_values"] + [r["config"]["study_n"]])
+    for x in novice:  # subset k is the first N traces of novice k
+        assert x["traces"] == list(range(x["subset"] * per, x["subset"] * per + x["n"]))
+    assert r["pools"]["novice/laptop"]["monotone_fraction"] < r["pools"]["sim/laptop"]["monotone_fraction"]
+    md = (out / "results.md").read_text()
+    assert "## H4" in md and "| 36d | laptop |" in md.split("## H4")[1]
