@@ -26,7 +26,7 @@ from ferl.features.traces import FeatureTrace
 from ferl.fileio import fsync_dir, write_atomic
 from ferl.io.format import load_traces, save_trace
 from ferl.progress import Progress
-from ferl.reward.demos import expert_demos, sample_start_goal
+from ferl.reward.demos import HumanDemoConfig, expert_demos, human_demos, sample_start_goal
 from ferl.reward.linear import LinearReward
 from ferl.state import make_states
 from ferl.teach.expert import TEACHER_VERSION, expert_traces
@@ -37,11 +37,14 @@ from ferl.world.scene import DEFAULT_SCENE, Scene
 TEACHERS = ("expert", "oracle", "novice")
 """Trace teachers of the reward experiments: the simulated expert, the idealised :class:`OracleTeacher`,
 or the simulated novice of the user study (:mod:`ferl.teach.novice`; H4, H8, H10)."""
+DEMONSTRATORS = ("exact", "human")
+"""Demonstrators of the reward experiments: planner optima under the truth, or the human-like one of
+:func:`ferl.reward.demos.human_demos` (a person on the physical robot, App. B.2 / D)."""
 METRICS = ("reward_accuracy", "behavior_accuracy", "test_probability", "test_log_probability")
 """The per-run metrics of the reward experiments (Sec. 6.1.1) that are summarised over seeds."""
 
 __all__ = [
-    "METRICS", "OracleTeacher", "TEACHERS", "add_cache_option", "cache_folder", "cache_option", "cached_traces",
+    "DEMONSTRATORS", "METRICS", "OracleTeacher", "TEACHERS", "add_cache_option", "cache_folder", "cache_option", "cached_traces",
     "comma_ints", "comma_names", "make_demos", "metric_summary", "seed_count", "summary_table", "trace_pool",
     "write_json", "write_results",
 ]
@@ -150,9 +153,14 @@ def trace_pool(feature: str, teacher: str, seed: int, size: int, oracle: OracleT
 
 def make_demos(truth: LinearReward, requests: Sequence[tuple[Hashable, int, int]], focus: Sequence[Any],
                planner: Any, title: str, progress: Progress, noise: float = 0.0,
-               noise_seed: int = 0) -> dict[Hashable, np.ndarray]:
-    """key -> (n, T, 97) demonstrations optimal under ``truth``, for ``requests`` of (key, n, seed of
-    the start/goal pairs); pairs focused on ``focus`` in turn; one planner call for all."""
+               noise_seed: int = 0, demonstrator: str = "exact",
+               human: HumanDemoConfig | None = None) -> dict[Hashable, np.ndarray]:
+    """key -> (n, T, 97) demonstrations under ``truth``, for ``requests`` of (key, n, seed of the
+    start/goal pairs); pairs focused on ``focus`` in turn; one planner call for all.
+    ``demonstrator``: ``exact`` (optimal, or noisy-optimal with ``noise``) or ``human``
+    (:func:`ferl.reward.demos.human_demos` with ``human``, seeded by ``noise_seed``)."""
+    if demonstrator not in DEMONSTRATORS:
+        raise ValueError(f"demonstrator: expected one of {DEMONSTRATORS}, got {demonstrator!r}")
     keys, starts, goals = [], [], []
     for key, n, pair_seed in requests:
         a, b = sample_start_goal(n, np.random.default_rng(pair_seed), DEFAULT_SCENE, focus=focus)
@@ -160,8 +168,12 @@ def make_demos(truth: LinearReward, requests: Sequence[tuple[Hashable, int, int]
         starts.append(a)
         goals.append(b)
     t0 = time.perf_counter()
-    demos = expert_demos(truth, np.concatenate(starts), np.concatenate(goals), planner, noise, noise_seed)
-    progress(f"{title}: {len(demos)} demonstrations in {time.perf_counter() - t0:.1f} s")
+    if demonstrator == "human":
+        demos = human_demos(truth, np.concatenate(starts), np.concatenate(goals), planner,
+                            human or HumanDemoConfig(), noise_seed)
+    else:
+        demos = expert_demos(truth, np.concatenate(starts), np.concatenate(goals), planner, noise, noise_seed)
+    progress(f"{title}: {len(demos)} {demonstrator} demonstrations in {time.perf_counter() - t0:.1f} s")
     out, i = {}, 0
     for key, a in zip(keys, starts):
         out[key] = demos.states[i:i + len(a)]
@@ -209,6 +221,46 @@ def summary_table(results: dict[str, Any], titles: dict[str, str], widths: tuple
         if extra is not None:
             lines += extra(methods)
     return "\n".join(lines)
+
+
+def comparison_lines(results: dict[str, Any], hypothesis: str, claim: str, titles: dict[str, str],
+                     pairs: Sequence[tuple[str, str, str]]) -> list[str]:
+    """Markdown lines testing ``hypothesis`` (FERL beats ME-IRL) on a reward experiment's summary:
+    per task and ``pairs`` of (FERL method, ME-IRL method, label of the data), Reward Accuracy,
+    Behavior Accuracy and Test Probability at ``n_full`` (mean ± s.e.) and the N at which FERL's Reward
+    Accuracy is lower. FERL "better" on a metric: its mean is better; "*": by more than 2 s.e. of
+    the difference. Verdict: better on all three metrics (yes), on some (partly), on none (no)."""
+    n_full = str(results["config"]["n_full"])
+    metrics = (("reward_accuracy", "RA", True), ("behavior_accuracy", "BA", True), ("test_probability", "TP", False))
+
+    def fmt(e: dict[str, Any] | None) -> str:
+        return "-" if not e or e.get("mean") is None else f"{e['mean']:.3f} ± {(e.get('se') or 0.0):.3f}"
+
+    lines = [f"## {hypothesis}: {claim}", "",
+             "| task | data | " + " | ".join(f"{m} FERL | {m} ME-IRL" for _, m, _ in metrics) +
+             f" | RA: FERL lower at | FERL better on (N = {n_full}) | {hypothesis} |",
+             "|" + "---|" * (5 + 2 * len(metrics))]
+    for task, methods in results["summary"].items():
+        for ferl, meirl, label in pairs:
+            f, m = methods.get(ferl), methods.get(meirl)
+            if not f or not m:
+                continue
+            cells, wins = [], []
+            for metric, short, lower in metrics:
+                a, b = f.get(metric, {}).get(n_full), m.get(metric, {}).get(n_full)
+                cells += [fmt(a), fmt(b)]
+                if a and b and a.get("mean") is not None and b.get("mean") is not None:
+                    diff = (b["mean"] - a["mean"]) if lower else (a["mean"] - b["mean"])
+                    se = float(np.hypot(a.get("se") or 0.0, b.get("se") or 0.0))
+                    if diff > 0:
+                        wins.append(short + ("*" if diff > 2 * se else ""))
+            ra_f, ra_m = f.get("reward_accuracy", {}), m.get("reward_accuracy", {})
+            ns = [n for n in ra_f if n in ra_m and ra_f[n]["mean"] is not None and ra_m[n]["mean"] is not None]
+            lower_at = sum(ra_f[n]["mean"] < ra_m[n]["mean"] for n in ns)
+            verdict = "yes" if len(wins) == len(metrics) else ("partly" if wins else "no")
+            lines.append(f"| {titles.get(task, task)} | {label} | " + " | ".join(cells) +
+                         f" | {lower_at}/{len(ns)} N | {', '.join(wins) or '-'} | {verdict} |")
+    return lines + [""]
 
 
 def write_results(out: Path, results: dict[str, Any], make_figures: Callable[[dict[str, Any]], list[str]]) -> None:

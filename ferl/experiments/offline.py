@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 from ferl.experiments import common
-from ferl.experiments.common import TEACHERS
+from ferl.experiments.common import DEMONSTRATORS, TEACHERS
 from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, save_tagged_reward
 from ferl.experiments.plotting import (
     BLUE, GREY, ORANGE, YELLOW, method_bars_figure, panel_grid, plot_bars, plot_curve, reward_accuracy_figure,
@@ -53,12 +53,13 @@ from ferl.experiments.plotting import (
 )
 from ferl.features.traces import FeatureTrace
 from ferl.features.training import SPACES, TrainConfig, learn_feature
+from ferl.fileio import write_atomic
 from ferl.jsonable import jsonable
 from ferl.metrics import reward_accuracy, sample_trajectories
 from ferl.planning import PlannerConfig, plan
 from ferl.progress import Progress, progress_printer
 from ferl.reward.deep_maxent import DeepMaxEntConfig, DeepMaxEntProblem, deep_maxent_many
-from ferl.reward.demos import sample_start_goal
+from ferl.reward.demos import HumanDemoConfig, sample_start_goal
 from ferl.reward.io import load_reward
 from ferl.reward.linear import GroundTruthFeature, LinearReward
 from ferl.reward.maxent import MaxEntConfig, MaxEntProblem, offline_ferl_many
@@ -109,6 +110,13 @@ class OfflineConfig:
     """Trajectories per pair approximating the integral of Eq. 7 (Test Probability)."""
     demo_noise: float = 0.0
     """Noisy experts: relative std of per-demonstration weight perturbations (0: optimal demos)."""
+    demonstrator: str = "exact"
+    """Who gives the demonstrations of both FERL and ME-IRL: ``exact`` (planner optima under the ground
+    truth), ``human`` (the human-like demonstrator, :func:`ferl.reward.demos.human_demos`: a person on the
+    physical robot, as the paper's were) or ``both`` (every method with each; the human-demo methods are
+    named ``<method>_human`` and their parts stored under ``<out>/human-demos``)."""
+    human_demo: HumanDemoConfig = field(default_factory=HumanDemoConfig)
+    """The human-like demonstrator's settings (measured on the published demonstrations)."""
     planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(n_inits=1))
     """One planner for demonstrations, D^theta and evaluation (the reference's TrajOpt: one
     straight-line initialisation, 50 iterations)."""
@@ -143,6 +151,9 @@ class OfflineConfig:
             raise ValueError("OfflineConfig.seeds: expected at least one seed")
         if self.teacher not in TEACHERS:
             raise ValueError(f"OfflineConfig.teacher: expected one of {TEACHERS}, got {self.teacher!r}")
+        if self.demonstrator not in DEMONSTRATORS + ("both",):
+            raise ValueError(f"OfflineConfig.demonstrator: expected one of {DEMONSTRATORS + ('both',)}, "
+                             f"got {self.demonstrator!r}")
         if max(self.n_values) > self.trace_pool:
             raise ValueError(f"OfflineConfig.trace_pool: must hold max(n_values) = {max(self.n_values)} traces, "
                              f"got {self.trace_pool}")
@@ -193,7 +204,8 @@ def make_demos(task: str, config: OfflineConfig, progress: Progress) -> dict[tup
     requests = [((s, n), n * k, config.seed(Seed.DEMO_PAIRS, t_idx, s, n)) for s in config.seeds
                 for n in sorted(set(config.n_values) | set(config.shallow_n_values))]
     return common.make_demos(gt, requests, gt.features, config.planner, TITLES[task], progress, config.demo_noise,
-                             config.seed(Seed.DEMO_NOISE, t_idx))
+                             config.seed(Seed.DEMO_NOISE, t_idx), demonstrator=config.demonstrator,
+                             human=config.human_demo)
 
 
 ORACLE = common.OracleTeacher(salt=29, pool_size=4000)
@@ -268,7 +280,8 @@ def fingerprint(config: OfflineConfig, part: str | None = None, task: str | None
     """A short hash of the configuration (all of it, or what one part of one task depends on)."""
     d = config.to_dict()
     if part is not None:
-        d = {"part": part, "task": task, **{k: d[k] for k in COMMON_FIELDS + PARTS[part]}}
+        extra = ("demonstrator", "human_demo") if config.demonstrator != "exact" else ()  # exact: as before
+        d = {"part": part, "task": task, **{k: d[k] for k in COMMON_FIELDS + extra + PARTS[part]}}
     return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -443,10 +456,13 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
     timings: dict[str, float] = {}
     progress(f"config: tasks {config.tasks}, N {config.n_values}, {len(config.seeds)} seeds, {jobs} job(s)"
              f"{' (quick)' if config.quick else ''}")
-    stored = {t: {p: load_part(out, t, p, config) is not None for p in PARTS} if resume else {} for t in config.tasks}
-    todo = [t for t in config.tasks if not all(stored[t].get(p, False) for p in PARTS)]
-    need_features = [t for t in todo if not stored[t].get("ferl", False)]
-    done: dict[str, dict[str, Any]] = {}
+    variants = demo_variants(config, out)
+    keys = [(v, t) for v in range(len(variants)) for t in config.tasks]
+    stored = {(v, t): {p: load_part(variants[v][1], t, p, variants[v][0]) is not None for p in PARTS} if resume else {}
+              for v, t in keys}
+    todo = [k for k in keys if not all(stored[k].get(p, False) for p in PARTS)]
+    need_features = [t for v, t in todo if not stored[(v, t)].get("ferl", False)]
+    done: dict[tuple[int, str], dict[str, Any]] = {}
     pool = None
     if jobs > 1 and todo:
         pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
@@ -455,7 +471,8 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
         states, starts, goals = make_test_states_and_pairs(config)
         test = TestSet(states, starts, goals, np.zeros((len(starts), 0, 2, 97), dtype=np.float32))
         names = [f for f in FEATURE_ORDER if any(f in TASKS[t] for t in need_features)]
-        cached = None if cache is None else cache / f"offline_test_samples_{fingerprint(config, 'ground_truth')}.npy"
+        exact = dataclasses.replace(config, demonstrator="exact")  # the test set does not depend on the demonstrations
+        cached = None if cache is None else cache / f"offline_test_samples_{fingerprint(exact, 'ground_truth')}.npy"
         have_samples = cached is not None and cached.exists()
         if todo and have_samples:
             test.samples = np.load(cached)
@@ -481,27 +498,29 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
         progress(f"test set ({test.samples.shape[1]} samples per pair) and {len(features)} features ready")
 
         t0 = time.perf_counter()
-        for t in config.tasks:
-            if t not in todo:
-                done[t] = run_task(t, config, test, features, out, progress, resume=True)
+        for v, t in keys:
+            if (v, t) not in todo:
+                done[(v, t)] = run_task(t, variants[v][0], test, features, variants[v][1], progress, resume=True)
         if pool is None:
-            for task in todo:
-                done[task] = run_task(task, config, test, features, out, progress, resume)
+            for v, task in todo:
+                done[(v, task)] = run_task(task, variants[v][0], test, features, variants[v][1], progress, resume)
         else:
-            groups = task_groups(todo, jobs)
-            task_jobs = [pool.submit(_worker, "tasks", (config, g, test,
-                                                        {k: v for k, v in features.items()
-                                                         if any(k[0] in TASKS[t] for t in g)}, out, resume))
-                         for g in groups]
-            for j in task_jobs:
+            task_jobs = []
+            for v, (vconfig, vout, _) in enumerate(variants):
+                for g in task_groups([t for vv, t in todo if vv == v], jobs):
+                    task_jobs.append((v, pool.submit(_worker, "tasks", (vconfig, g, test,
+                                                                        {k: f for k, f in features.items()
+                                                                         if any(k[0] in TASKS[t] for t in g)}, vout, resume))))
+            for v, j in task_jobs:
                 for result in j.result():
-                    done[result["task"]] = result
+                    done[(v, result["task"])] = result
         timings["tasks"] = time.perf_counter() - t0
     finally:
         if pool is not None:
             pool.shutdown()
 
-    runs = [r for t in config.tasks for r in done[t]["runs"]]
+    runs = [{**r, "method": r["method"] + variants[v][2], "demonstrator": variants[v][0].demonstrator}
+            for v, t in keys for r in done[(v, t)]["runs"]]
     timings["total"] = time.perf_counter() - t_start
     results = {
         "experiment": "offline",
@@ -509,16 +528,27 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
         "config": config.to_dict(),
         "fingerprint": fingerprint(config),
         "jobs": jobs,
-        "ground_truth": {t: done[t]["ground_truth"] for t in config.tasks},
+        "ground_truth": {t: done[(0, t)]["ground_truth"] for t in config.tasks},
         "runs": runs,
         "summary": summarise(runs, config),
-        "timings_s": {**timings, "per_task": {t: done[t]["timings_s"] for t in config.tasks}},
+        "timings_s": {**timings, "per_task": {f"{t}{variants[v][2]}": done[(v, t)]["timings_s"] for v, t in keys}},
     }
     results = jsonable(results)
     if out is not None:
         common.write_results(out, results, lambda r: make_figures(r, out, test))
+        write_atomic(out / "results.md", (format_table(results) + "\n\n" + "\n".join(hypotheses(results)) + "\n").encode())
         progress(f"wrote {out / 'results.json'} and {len(results['figures'])} figures ({timings['total']:.0f} s in all)")
     return results
+
+
+def demo_variants(config: OfflineConfig, out: Path | None) -> list[tuple[OfflineConfig, Path | None, str]]:
+    """(config, output folder, method suffix) per demonstrator of the run: ``both`` -> exact in ``out``,
+    human in ``out/human-demos`` (its methods ``<method>_human``)."""
+    sub = None if out is None else out / "human-demos"
+    if config.demonstrator == "both":  # the shallow baseline (App. D.2) with the exact demonstrations only
+        return [(dataclasses.replace(config, demonstrator="exact"), out, ""),
+                (dataclasses.replace(config, demonstrator="human", shallow_k=()), sub, "_human")]
+    return [(config, out if config.demonstrator == "exact" else sub, "" if config.demonstrator == "exact" else "_human")]
 
 
 def summarise(runs: list[dict[str, Any]], config: OfflineConfig) -> dict[str, Any]:
@@ -544,7 +574,8 @@ def make_figures(results: dict[str, Any], out: Path, test: TestSet | None = None
     tasks, runs, cfg = results["config"]["tasks"], results["runs"], results["config"]
     files: list[str] = []
     main = [(m, label, color) for m, label, color in
-            (("ferl", "FERL", ORANGE), ("ferl_gt", "FERL, GT features", YELLOW), ("meirl", "ME-IRL", GREY))
+            (("ferl", "FERL", ORANGE), ("ferl_gt", "FERL, GT features", YELLOW), ("meirl", "ME-IRL", GREY),
+             ("ferl_human", "FERL, human-like demos", "#b35806"), ("meirl_human", "ME-IRL, human-like demos", BLUE))
             if any(r["method"] == m for r in runs)]
 
     def values(task: str, method: str, metric: str, n: int) -> list[float]:
@@ -635,7 +666,11 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=int, help="number of seeds (default: 10, quick: 2)")
     p.add_argument("--tasks", help=f"comma-separated subset of {','.join(TASKS)}")
     p.add_argument("--n-values", help="comma-separated N of the sweep (default 2,3,...,10; must contain 10)")
-    p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
+    p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle; novice: the "
+                   "user study's non-experts, H10)")
+    p.add_argument("--demonstrator", choices=DEMONSTRATORS + ("both",),
+                   help="demonstrations of FERL and ME-IRL: exact planner optima (default), human-like (a person on "
+                        "the robot), or both side by side")
     common.add_cache_option(p)
     p.add_argument("--feature-spaces", metavar="F=SPACE,...",
                    help="per-feature input spaces of FERL's features, e.g. laptop=rel-objects,proxemics=rel-objects "
@@ -679,6 +714,8 @@ def _cli(args: argparse.Namespace) -> int:
         changes["n_values"] = common.comma_ints(args.n_values, "--n-values")
     if args.teacher:
         changes["teacher"] = args.teacher
+    if args.demonstrator:
+        changes["demonstrator"] = args.demonstrator
     if args.feature_spaces:
         pairs = [item.split("=", 1) for item in args.feature_spaces.split(",") if item.strip()]
         if any(len(p) != 2 for p in pairs):
@@ -688,9 +725,19 @@ def _cli(args: argparse.Namespace) -> int:
         config = dataclasses.replace(config, **changes)
     results = run(config, args.out, cache=common.cache_option(args.cache), jobs=args.jobs, resume=args.resume)
     print(format_table(results))
+    print("\n".join(hypotheses(results)))
     return 0
+
+
+def hypotheses(results: dict[str, Any]) -> list[str]:
+    """H9 (expert or oracle features) or H10 (simulated novice features) on these runs, with each
+    demonstrator: FERL and ME-IRL always learn from the same demonstrator."""
+    teacher = results["config"]["teacher"]
+    h, who = ("H10", "non-expert (simulated novice)") if teacher == "novice" else ("H9", f"{teacher}")
+    return common.comparison_lines(results, h, f"offline FERL with {who} features vs deep ME-IRL", TITLES,
+                                   (("ferl", "meirl", "exact demos"), ("ferl_human", "meirl_human", "human-like demos")))
 
 
 def format_table(results: dict[str, Any]) -> str:
     """A plain-text table of the summary (means over seeds)."""
-    return common.summary_table(results, TITLES, (16, 11, 44))
+    return common.summary_table(results, TITLES, (16, 15, 44))

@@ -141,3 +141,25 @@ def test_replot_redraws_the_figures_of_a_finished_run(quick):
     assert "reward_accuracy.png" in files and (out / "reward_accuracy.png").exists()
     with pytest.raises(FileNotFoundError, match="no results.json"):
         offline.replot(out / "nothing")
+
+
+@pytest.mark.slow
+def test_both_demonstrators_side_by_side_with_novice_features_and_an_h10_table(tmp_path):
+    config = dataclasses.replace(OfflineConfig.quick_config(), tasks=("table",), seeds=(0,), shallow_k=(1,),
+                                 teacher="novice", demonstrator="both")
+    both = run(config, tmp_path / "both", progress=lambda line: None, cache=tmp_path / "cache")
+    methods = {r["method"] for r in both["runs"]}
+    assert methods == {"ferl", "ferl_gt", "meirl", "shallow1", "ferl_human", "ferl_gt_human", "meirl_human"}
+    assert {r["demonstrator"] for r in both["runs"] if r["method"].endswith("_human")} == {"human"}
+    assert (tmp_path / "both" / "human-demos" / "tasks" / "table_meirl.json").exists()
+    # the exact half is what an exact-only run gives; the human-like demonstrations change what is learned
+    exact = run(dataclasses.replace(config, demonstrator="exact"), None, progress=lambda line: None,
+                cache=tmp_path / "cache")
+    ra = {r["method"]: r["reward_accuracy"] for r in both["runs"]}
+    for r in exact["runs"]:
+        assert r["reward_accuracy"] == ra[r["method"]], r["method"]
+    assert ra["meirl_human"] != ra["meirl"] and ra["ferl_human"] != ra["ferl"]
+    md = (tmp_path / "both" / "results.md").read_text()
+    assert "## H10" in md and "| One Feature | exact demos |" in md and "| One Feature | human-like demos |" in md
+    with pytest.raises(ValueError, match="OfflineConfig.demonstrator"):
+        dataclasses.replace(config, demonstrator="robot")
