@@ -1,13 +1,15 @@
 """``ferl serve capture``: segments the state stream into feature traces and stores them durably.
 
 Subscribes to ``ferl/<session>/sim/state`` and ``ferl/<session>/capture/cmd`` (record / stop /
-discard / configure, in arrival order with the states). Traces are cut explicitly between record
+discard / configure / delete, in arrival order with the states). Traces are cut explicitly between record
 and stop, or automatically from rest to rest (``--no-auto`` turns that off), trimmed and resampled
 (:mod:`ferl.capture`), written with ``ferl.io.format.save_trace`` (fsync + atomic rename) to
 ``<recordings>/<session>/traces/<id>.npz`` and only then announced on
 ``ferl/<session>/capture/trace/<id>`` and acknowledged on ``.../capture/ack``. The queryable
 ``ferl/<session>/capture/traces`` replies with every stored trace (``?feature=NAME``, ``?id=ID``)
-or a ``trace-index`` (``?index``), so late joiners catch up, also across restarts. Sequence-number
+or a ``trace-index`` (``?index``), so late joiners catch up, also across restarts. ``delete`` withdraws
+a stored trace: its file moves to ``<session>/deleted/traces/``, it is no longer served, and the ack
+``deleted`` names it. Sequence-number
 gaps are counted, logged durably to ``logs/capture.jsonl`` and kept in each trace's provenance;
 one sim stream is followed at a time (:mod:`.stream`).
 
@@ -155,6 +157,24 @@ class TraceStore:
         save_trace(path, trace)
         return self._add(trace_id, trace, stored_at), path
 
+    def delete(self, trace_id: str) -> Path:
+        """Withdraw a stored trace: its file moves (atomically) to ``<session>/deleted/traces/``, kept
+        for the record but no longer served, announced or loaded at start-up; returns where it went."""
+        check_name("trace", trace_id, MAX_TRACE_ID)
+        with self._lock:
+            if trace_id not in self._index:
+                raise KeyError(trace_id)
+            deleted = self.session_dir / "deleted" / "traces"
+            deleted.mkdir(parents=True, exist_ok=True)
+            dest = deleted / f"{trace_id}.npz"
+            n = 1
+            while dest.exists():
+                dest = deleted / f"{trace_id}.{n}.npz"
+                n += 1
+            os.replace(self.dir / f"{trace_id}.npz", dest)
+            del self._index[trace_id], self._messages[trace_id]
+        return dest
+
     def __len__(self) -> int:
         with self._lock:
             return len(self._index)
@@ -263,6 +283,8 @@ class CaptureService:
             elif action == "discard":
                 n = seg.discard()
                 self.ack("discarded", "", cmd_id, reason=f"{n} samples dropped")
+            elif action == "delete":
+                self.delete(f["trace"], cmd_id)
             elif action == "configure":
                 if "feature" in f:
                     seg.feature = f["feature"]
@@ -273,6 +295,16 @@ class CaptureService:
         except (CaptureError, BadName) as exc:
             self.bus.reject(self.keys.capture_cmd, exc, reason="invalid-command")
             self.ack("rejected", "", cmd_id, reason=str(exc))
+
+    def delete(self, trace_id: str, cmd_id: int) -> None:
+        """Withdraw a stored trace (a person's "delete" in ``ferl teach``); unknown ids are rejected."""
+        try:
+            dest = self.store.delete(trace_id)
+        except KeyError:
+            raise CaptureError(f"trace: no stored trace {trace_id!r} in this session") from None
+        self.ctx.counters.inc("traces.deleted")
+        self.log.event("trace-deleted", durable=True, id=trace_id, moved_to=str(dest))
+        self.ack("deleted", trace_id, cmd_id, path=dest.relative_to(self.ctx.session_dir).as_posix())
 
     def handle_state(self, msg: Message) -> None:
         """Follow one sim stream (gaps counted and noted), segment its states."""

@@ -57,7 +57,7 @@ KEY_TABLE: tuple[tuple[str, str, str, str], ...] = (
     # key expression, schema, who writes it, what it is
     ("ferl/<session>/sim/state", "state", "sim (put)", "full raw state at the state rate"),
     ("ferl/<session>/sim/cmd", "command", "anyone (put)", "simulator commands: targets, teleoperation, trajectory, push, objects, reset"),
-    ("ferl/<session>/capture/cmd", "capture-command", "anyone (put)", "record / stop / discard / configure"),
+    ("ferl/<session>/capture/cmd", "capture-command", "anyone (put)", "record / stop / discard / configure / delete a stored trace"),
     ("ferl/<session>/capture/ack", "trace-ack", "capture (put)", "what happened to each capture command and trace"),
     ("ferl/<session>/capture/trace/<id>", "trace", "capture (put)", "a trace, announced after it is stored durably"),
     ("ferl/<session>/capture/traces", "trace / trace-index", "capture (queryable)",

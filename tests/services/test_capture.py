@@ -268,6 +268,33 @@ def test_invalid_capture_commands_are_rejected_and_acknowledged(hub):
 
 
 @pytest.mark.slow
+def test_a_deleted_trace_is_withdrawn_acknowledged_and_stays_deleted_after_a_restart(hub):
+    acks = Collector()
+    hub.bus.subscribe(hub.bus.keys.capture_ack, "trace-ack", acks)
+    traces = hub.announcements()
+    capture = hub.start_capture("--feature", "table")
+    publish(hub, simulated_states(ONE_TRACE * 2))
+    assert traces.wait(2, timeout=20)
+    first, second = (m.fields["id"] for m in traces.messages)
+    k = hub.bus.keys
+    hub.bus.put(k.capture_cmd, "capture-command", {"action": "delete", "trace": first, "id": 7})
+    assert wait_until(lambda: any(a.fields["event"] == "deleted" for a in acks.messages), 10)
+    ack = next(a.fields for a in acks.messages if a.fields["event"] == "deleted")
+    assert (ack["id"], ack["cmd_id"], ack["path"]) == (first, 7, f"deleted/traces/{first}.npz")
+    assert not (hub.session_dir / "traces" / f"{first}.npz").exists()
+    assert (hub.session_dir / ack["path"]).is_file()  # kept for the record, no longer served
+    (index,) = hub.bus.query(k.capture_traces + "?index", "trace-index")
+    assert [t["id"] for t in index.fields["traces"]] == [second]
+    hub.bus.put(k.capture_cmd, "capture-command", {"action": "delete", "trace": first, "id": 8})
+    assert wait_until(lambda: any(a.fields["cmd_id"] == 8 for a in acks.messages), 10)
+    again = next(a.fields for a in acks.messages if a.fields["cmd_id"] == 8)
+    assert again["event"] == "rejected" and f"no stored trace {first!r}" in again["reason"]
+    capture.stop()
+    hub.start_capture("--feature", "table")
+    assert [m.fields["id"] for m in hub.bus.query(k.capture_traces, "trace")] == [second]
+
+
+@pytest.mark.slow
 def test_sigkill_mid_session_loses_no_announced_trace_and_a_restart_serves_them(hub):
     traces = hub.announcements()
     capture = hub.start_capture("--feature", "table")
