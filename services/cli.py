@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sys
 from pathlib import Path
 
 SERVICES = {
@@ -14,6 +15,7 @@ SERVICES = {
     "reward-learner": "reward_learner",
     "teacher": "teacher",
     "recorder": "recorder",
+    "bridge": "bridge",
 }
 """``ferl serve NAME``: service name -> sub-package of this package with a ``__main__``."""
 
@@ -68,6 +70,55 @@ def _up(args: argparse.Namespace) -> int:
         zenoh_config=args.zenoh_config, log_format=args.log_format, quiet=args.quiet,
     )
     return run_up(config)
+
+
+def register_teach(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "teach", help=register_teach.help,
+        description="Starts the live system as `ferl up` does, without the scripted person, and serves the teaching "
+                    "page (Rerun's viewer beside record/stop/save/discard, jogging, traces, training and the learned "
+                    "field) on 127.0.0.1; prints its URL; runs until Ctrl-C.",
+    )
+    p.add_argument("--scenario", default="default", choices=("default", "online"),
+                   help="default: teach features; online: the robot runs its task, push it, answer its query on the page")
+    p.add_argument("--session", default="", help="session name (default: teach-<date>-<time>-<random>)")
+    p.add_argument("--recordings", default="recordings", help="root folder of session recordings")
+    p.add_argument("--host", default="127.0.0.1", help="address of the page (not loopback: needs --allow-remote and --token)")
+    p.add_argument("--port", type=int, default=8765, help="port of the page (0: a free one)")
+    p.add_argument("--allow-remote", action="store_true", help="allow a --host other than loopback")
+    p.add_argument("--token", default="", help="secret every request must carry (at least 16 characters; 'auto': random)")
+    p.add_argument("--feature", action="append", default=[], help="feature offered on the page (repeatable; "
+                                                                   "default laptop, table)")
+    p.add_argument("--rerun", default="viewer", choices=("viewer", "save", "off"),
+                   help="viewer: a local Rerun web viewer embedded in the page; save: .rrd files; off")
+    p.add_argument("--viewer", default="off", choices=("on", "off", "auto"),
+                   help="the sim's MuJoCo desktop viewer, with its teaching keys (needs a display)")
+    p.add_argument("--epochs", type=int, default=100, help="training epochs (default 100; --quick: 30)")
+    p.add_argument("--seed", type=int, default=0, help="seed of training")
+    p.add_argument("--quick", action="store_true", help="shorter trainings, smaller evaluations")
+    p.add_argument("--max-time", type=float, default=0.0, help="stop after this many seconds (0: until Ctrl-C)")
+    p.add_argument("--zenoh-config", default=None, type=Path, metavar="FILE", help="Zenoh's json5 configuration")
+    p.set_defaults(func=_teach)
+
+
+register_teach.help = "teach the live system yourself, in a web page (record, save, discard, train, see the field)"  # type: ignore[attr-defined]
+
+
+def _teach(args: argparse.Namespace) -> int:
+    from ferl.errors import FerlError
+
+    from .bridge.teach import TeachConfig, run_teach
+
+    try:
+        config = TeachConfig(
+            scenario=args.scenario, session=args.session, recordings=Path(args.recordings), host=args.host,
+            port=args.port, allow_remote=args.allow_remote, token=args.token,
+            features=tuple(args.feature) or ("laptop", "table"), rerun=args.rerun, viewer=args.viewer,
+            epochs=args.epochs, seed=args.seed, quick=args.quick, max_time=args.max_time, zenoh_config=args.zenoh_config)
+    except FerlError as exc:
+        print(f"ferl teach: error: {exc}", file=sys.stderr)
+        return 2
+    return run_teach(config)
 
 
 def register_serve(sub: argparse._SubParsersAction) -> None:
