@@ -15,6 +15,7 @@ import asyncio
 import ipaddress
 import secrets
 import sys
+import threading
 from dataclasses import dataclass, field
 
 from ..common.options import ConfigError, add_options, from_args, option
@@ -105,10 +106,11 @@ class BridgeService:
     """The bridge: the teaching state on the bus and the web server, until stopped."""
 
     def __init__(self, ctx: ServiceContext):
-        from .teaching import Teaching
+        from .teaching import Teaching, field_configs
 
         self.ctx, self.cfg = ctx, ctx.config
         self.teaching = Teaching(ctx.bus, features=self.cfg.features, online=self.cfg.online, log=ctx.log)
+        threading.Thread(target=field_configs, name="field-configs", daemon=True).start()  # the first field is quick
 
     async def serve(self) -> int:
         from aiohttp import web

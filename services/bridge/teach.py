@@ -178,7 +178,8 @@ def run_teach(config: TeachConfig) -> int:
                 "--planner-iterations", str(oc.planner_iterations), "--seed", str(config.seed),
                 "--field-points", str(min(oc.field_points, 4000)), "--query-timeout", "3600",
                 stderr_path=logs / "reward-learner.stderr")
-        _say(f"session {session}: starting {', '.join(procs)} (logs in {logs})")
+        _say(f"session {session}: zenoh on {endpoint} (this process listens, services connect); "
+             f"starting {', '.join(procs)} (logs in {logs})")
         wait_up(bus, procs, config.start_timeout)
         url = bus.status("bridge").get("info", {}).get("url")
         _say(f"{', '.join(procs)} are up")

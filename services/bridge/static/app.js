@@ -41,7 +41,7 @@ function connect() {
   ws.onclose = () => { $("conn").textContent = "offline: reconnecting"; $("conn").className = "conn"; setTimeout(connect, 1000); };
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
-    if (m.type === "state") { S = m; render(); }
+    if (m.type === "state") { S = m; scheduleRender(); }
     else if (m.type === "reply") onReply(m);
   };
 }
@@ -121,20 +121,30 @@ function drawScene(id) {
   }
 }
 
+const fieldCache = {};  // canvas id -> {key, canvas}: the scatter is drawn once per field version
+
 function drawField(id, which) {
   const c = $(id), ctx = c.getContext("2d"), view = VIEW.top;
-  grid(ctx, c, view);
   const f = S && fields[S.feature];
-  if (f && f[which]) {
-    const order = f.points.map((p, i) => i).sort((i, j) => f.points[i][2] - f.points[j][2]);
-    for (const i of order) {
-      const [x, y] = toCanvas(c, view, f.points[i]);
-      ctx.fillStyle = viridis(f[which][i]); ctx.fillRect(x - 2, y - 2, 4, 4);
+  const key = `${S && S.feature}:${f ? f.version : -1}:${f && f[which] ? 1 : 0}`;
+  if (!fieldCache[id] || fieldCache[id].key !== key) {
+    const off = document.createElement("canvas"); off.width = c.width; off.height = c.height;
+    const o = off.getContext("2d");
+    grid(o, off, view);
+    if (f && f[which]) {
+      const order = f.points.map((p, i) => i).sort((i, j) => f.points[i][2] - f.points[j][2]);
+      for (const i of order) {
+        const [x, y] = toCanvas(off, view, f.points[i]);
+        o.fillStyle = viridis(f[which][i]); o.fillRect(x - 2, y - 2, 4, 4);
+      }
+    } else {
+      o.fillStyle = "#777"; o.font = "13px sans-serif";
+      o.fillText(which === "learned" ? "not trained yet: record traces, then Train" : "no ground truth for this feature", 20, 30);
     }
-  } else {
-    ctx.fillStyle = "#777"; ctx.font = "13px sans-serif";
-    ctx.fillText(which === "learned" ? "not trained yet: record traces, then Train" : "no ground truth for this feature", 20, 30);
+    fieldCache[id] = {key, canvas: off};
   }
+  ctx.clearRect(0, 0, c.width, c.height);
+  ctx.drawImage(fieldCache[id].canvas, 0, 0);
   drawObjects(ctx, c, view); drawTraces(ctx, c, view);
   c.dataset.drawn = f && f[which] ? String(f.points.length) : "0";
 }
@@ -148,6 +158,13 @@ function target3(d) {
 }
 
 // --- rendering the state ---------------------------------------------------------------------------
+let renderQueued = false;
+function scheduleRender() {  // at most once per animation frame, however fast states arrive
+  if (renderQueued) return;
+  renderQueued = true;
+  requestAnimationFrame(() => { renderQueued = false; render(); });
+}
+
 function render() {
   if (!S) return;
   const cfg = S.config || {};
@@ -199,7 +216,7 @@ function loadField() {
   if (fieldLoading === f + ":" + want || (have && have.version === want)) return;
   fieldLoading = f + ":" + want;
   fetch(`api/field?feature=${encodeURIComponent(f)}` + (TOKEN ? "&token=" + encodeURIComponent(TOKEN) : ""))
-    .then((r) => r.json()).then((d) => { if (!d.error) { fields[f] = d; render(); } fieldLoading = null; })
+    .then((r) => r.json()).then((d) => { if (!d.error) { fields[f] = d; scheduleRender(); } fieldLoading = null; })
     .catch(() => { fieldLoading = null; });
 }
 
@@ -305,7 +322,7 @@ for (const id of ["top", "side"]) {
     drag = {canvas: id, start: at(ev), at: at(ev), origin: S.arm.ee.slice(), axis: ev.shiftKey};
     c.setPointerCapture(ev.pointerId);
   });
-  c.addEventListener("pointermove", (ev) => { if (drag && drag.canvas === id) { drag.at = at(ev); drag.axis = ev.shiftKey; render(); } });
+  c.addEventListener("pointermove", (ev) => { if (drag && drag.canvas === id) { drag.at = at(ev); drag.axis = ev.shiftKey; scheduleRender(); } });
   c.addEventListener("pointerup", () => {
     if (!drag || drag.canvas !== id) return;
     const p = target3(drag); drag = null;

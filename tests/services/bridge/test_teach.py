@@ -1,0 +1,228 @@
+"""``ferl teach`` as a person uses it: a real browser (Debian's chromium, driven by Playwright) on the page
+of a real ``ferl teach`` (sim, capture, feature-learner, bridge as processes on zenoh).
+
+The person jogs the arm with the keyboard, records, saves, discards and deletes traces and trains;
+the test checks on the session's bus that capture stored and announced each trace with the labels
+set on the page's sliders, that a discarded one was never stored, and that the learned field is
+drawn. Each step leaves a screenshot in ``docs/figures/teach_*.png`` (the README shows them).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ferl.state import EE_POSITION
+from services.common.bus import Bus, BusConfig
+from services.common.supervisor import Collector, wait_until
+
+ROOT = Path(__file__).resolve().parents[3]
+FIGURES = ROOT / "docs" / "figures"
+
+
+def chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+def _skip_reason() -> str | None:
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "playwright is not installed (pip install -e '.[dev]')"
+    if chromium() is None:
+        return "no chromium on this machine (apt-get install -y chromium; .ci/run tries it)"
+    return None
+
+
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(_skip_reason() is not None, reason=_skip_reason() or "")]
+
+
+class Teach:
+    """One ``ferl teach`` process, its page's URL and a bus peer on its session."""
+
+    def __init__(self, recordings: Path, *args: str):
+        self.session = f"teach{uuid.uuid4().hex[:6]}"
+        self.session_dir = recordings / self.session
+        self.err_path = recordings / f"{self.session}.stderr"
+        env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "ferl.cli.main", "teach", "--session", self.session, "--recordings", str(recordings),
+             "--port", "0", "--rerun", "off", "--quick", "--epochs", "40", *args],
+            stdout=subprocess.PIPE, stderr=open(self.err_path, "wb"), text=True, env=env, cwd=ROOT)
+        self.lines: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+        assert wait_until(lambda: self.url is not None or self.proc.poll() is not None, 120), self.stderr()
+        assert self.url is not None, self.stderr()
+        endpoint = re.search(r"zenoh on (\S+)", self.stderr()).group(1)
+        self.bus = Bus(BusConfig(connect=(endpoint,)), self.session, "person")
+        self.traces = Collector()
+        self.acks = Collector()
+        self.bus.subscribe(self.bus.keys.traces_pattern, "trace", self.traces)
+        self.bus.subscribe(self.bus.keys.capture_ack, "trace-ack", self.acks)
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    @property
+    def url(self) -> str | None:
+        for line in self.lines:
+            m = re.match(r"ferl teach: open (\S+)", line)
+            if m:
+                return m.group(1)
+        return None
+
+    def stderr(self) -> str:
+        return self.err_path.read_text(errors="replace")
+
+    def events(self, event: str) -> list[dict]:
+        return [a.fields for a in self.acks.messages if a.fields["event"] == event]
+
+    def stop(self) -> int:
+        self.bus.close()
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            return self.proc.wait(60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return -9
+
+
+@pytest.fixture
+def teach(tmp_path):
+    t = Teach(tmp_path)
+    yield t
+    if t.proc.poll() is None:
+        t.stop()
+
+
+@pytest.fixture
+def page():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=chromium(), args=["--no-sandbox", "--use-angle=swiftshader",
+                                                                     "--enable-unsafe-swiftshader"])
+        pg = browser.new_page(viewport={"width": 1320, "height": 1000})
+        yield pg
+        browser.close()
+
+
+def shoot(page, name: str) -> None:
+    FIGURES.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(FIGURES / f"teach_{name}.png"), full_page=True)
+
+
+def hold(page, key: str, seconds: float) -> None:
+    """Hold a jog key as a person does (the page jogs every 100 ms while it is down)."""
+    page.keyboard.down(key)
+    time.sleep(seconds)
+    page.keyboard.up(key)
+
+
+def state(page) -> dict:
+    return page.evaluate("S")
+
+
+def settle(page, seconds: float = 0.8) -> None:
+    """Wait until the arm has stopped (the last jog moves it for 0.2 s) and the servos settled."""
+    time.sleep(seconds)
+
+
+def test_a_person_teaches_laptop_in_the_browser(teach, page):
+    page.goto(teach.url)
+    page.wait_for_function("S && S.arm && document.getElementById('conn').textContent === 'connected'", timeout=30_000)
+    page.wait_for_function("document.getElementById('truth').dataset.drawn > 0", timeout=60_000)  # familiarisation
+    shoot(page, "1_open")
+
+    # record a trace by jogging with the keyboard, with the labels set on the sliders
+    page.locator("#v0").fill("0.9")
+    page.locator("#vn").fill("0.1")
+    page.wait_for_function("S.v0 === 0.9 && S.vn === 0.1", timeout=10_000)
+    page.locator("body").click(position={"x": 5, "y": 5})  # the keys go to the page, not the slider
+    page.keyboard.press("r")
+    page.wait_for_function("S.recording", timeout=10_000)
+    start = np.array(state(page)["arm"]["ee"])
+    hold(page, "w", 1.5)   # +x: away from the laptop
+    hold(page, "a", 1.0)   # +y
+    settle(page)
+    page.wait_for_function("S.live.length > 10", timeout=10_000)
+    shoot(page, "2_recording")
+    page.keyboard.press("Enter")
+    assert teach.traces.wait(1, timeout=30), teach.stderr()
+    t = teach.traces.messages[0]
+    f = t.fields
+    assert (f["feature"], f["source"], f["v0"], f["vn"]) == ("laptop", "explicit", 0.9, 0.1)
+    assert (teach.session_dir / f["path"]).is_file()
+    ee = t.arrays["states"][:, EE_POSITION]
+    assert ee[-1][0] - ee[0][0] > 0.08 and ee[-1][1] - ee[0][1] > 0.04  # the path the keys drove
+    assert np.linalg.norm(ee[0] - start) < 0.03
+    stored = teach.events("stored")
+    assert [a["id"] for a in stored] == [f["id"]]
+    page.wait_for_function(f"[...document.querySelectorAll('#traces li')].some(li => li.dataset.id === '{f['id']}')",
+                           timeout=10_000)
+    shoot(page, "3_saved")
+
+    # undo the move, then take one and discard it: nothing is stored
+    page.keyboard.press("z")
+    page.keyboard.press("z")
+    settle(page, 2.5)
+    assert np.linalg.norm(np.array(state(page)["arm"]["ee"]) - start) < 0.03
+    page.keyboard.press("r")
+    page.wait_for_function("S.recording", timeout=10_000)
+    hold(page, "d", 1.0)
+    page.keyboard.press("Escape")
+    assert wait_until(lambda: teach.events("discarded"), 10)
+    page.wait_for_function("!S.recording", timeout=10_000)
+    time.sleep(1.0)
+    assert len(teach.traces) == 1 and len(list((teach.session_dir / "traces").glob("*.npz"))) == 1
+
+    # two more traces from the laptop outwards, each from the start (undo brings the hand back)
+    for key in ("d", "q"):  # -y, +z
+        page.keyboard.press("z")
+        settle(page, 2.0)
+        page.keyboard.press("r")
+        page.wait_for_function("S.recording", timeout=10_000)
+        hold(page, key, 1.5)
+        settle(page)
+        page.keyboard.press("Enter")
+        page.wait_for_function("!S.recording", timeout=10_000)
+    assert teach.traces.wait(3, timeout=30)
+
+    # one more, deleted from the list
+    page.keyboard.press("r")
+    page.wait_for_function("S.recording", timeout=10_000)
+    hold(page, "w", 0.8)
+    page.keyboard.press("Enter")
+    assert teach.traces.wait(4, timeout=30)
+    extra = teach.traces.messages[3].fields["id"]
+    page.locator(f"[data-delete='{extra}']").click()
+    assert wait_until(lambda: teach.events("deleted"), 10)
+    assert teach.events("deleted")[0]["id"] == extra
+    page.wait_for_function(f"!S.traces.some(t => t.id === '{extra}')", timeout=10_000)
+    assert sorted(p.stem for p in (teach.session_dir / "traces").glob("*.npz")) == \
+        sorted(m.fields["id"] for m in teach.traces.messages[:3])
+
+    # train: the learned field appears beside the ground truth, trained on the three kept traces
+    page.keyboard.press("t")
+    page.wait_for_function("document.getElementById('learned').dataset.drawn > 0", timeout=240_000)
+    model = state(page)["models"]["laptop"]
+    assert sorted(model["trace_ids"]) == sorted(m.fields["id"] for m in teach.traces.messages[:3])
+    assert "MSE_norm" in page.inner_text("#model")
+    shoot(page, "4_field")
+    assert teach.stop() == 0, teach.stderr()
