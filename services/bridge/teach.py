@@ -162,7 +162,8 @@ def run_teach(config: TeachConfig) -> int:
         procs = {
             "recorder": group.start("recorder", *common, "--rerun", "off", "--scenario", "online" if online else "default",
                                     stderr_path=logs / "recorder.stderr"),
-            "sim": group.start("sim", *common, "--viewer", config.viewer, "--wait-for", "recorder",
+            "sim": group.start("sim", *common, "--viewer", config.viewer, "--viewer-features", ",".join(features),
+                               "--wait-for", "recorder",
                                stderr_path=logs / "sim.stderr"),
             "capture": group.start("capture", *common, "--no-auto", stderr_path=logs / "capture.stderr"),
             "feature-learner": group.start("feature-learner", *common, "--n-traces", "0", "--epochs", str(epochs),

@@ -6,7 +6,8 @@ Steps physics at ``--physics-rate`` (500 Hz), publishes the full raw state on
 as possible), and applies commands from ``ferl/<session>/sim/cmd`` between steps (invalid ones are
 rejected and counted). With a display (``DISPLAY``) and ``--viewer auto|on`` it opens the MuJoCo
 passive viewer, where a double-click selects a link and Ctrl + right-drag pushes it (the arm yields
-and stays where it is left). Logs the arm, objects and EE path to Rerun at ``--rerun-rate``.
+and stays where it is left), with teaching keys for capture (record, save, discard, feature: see
+:mod:`.keyboard`) and a status line over the scene. Logs the arm, objects and EE path to Rerun at ``--rerun-rate``.
 
 Pushes are detected here, where the torques are (:mod:`ferl.sim.interaction`): an interaction
 begins when any joint's external torque exceeds its threshold (``--interaction-thresholds``) and
@@ -79,6 +80,8 @@ class SimServiceConfig:
     ``ee_path`` points), so at the arm's 30 Hz the path was 90 % of sim.rrd (15 MB per 150 s)."""
     interactions: InteractionConfig | None = field(default=InteractionConfig(), metadata=option(cli=False))
     """Push detection (None: off; options ``--interaction-*``, ``--no-interactions``)."""
+    viewer_features: tuple[str, ...] = field(default=("laptop", "table"), metadata=option(metavar="F1,F2"))
+    """Features the desktop viewer's teaching keys step through (:mod:`.keyboard`)."""
     state_congestion: Literal["drop", "block"] = "drop"
     """State stream under congestion: ``drop`` (states lost for a stalled subscriber, the real-time
     loop goes on) or ``block`` (the naive policy, only for the back-pressure benchmark: a stalled
@@ -142,6 +145,7 @@ class SimService:
         self.viz = ctx.viz
         if self.viz is not None:
             self.viz.log_static_scene(self.sim.scene)
+        self.teach_keys = None
         self.viewer = self.open_viewer()
         self.k = cfg.steps_per_state
         self.detector = InteractionDetector(cfg.interactions) if cfg.interactions is not None else None
@@ -176,7 +180,12 @@ class SimService:
         try:
             import mujoco.viewer  # only with a display: it loads GLFW
 
-            v = mujoco.viewer.launch_passive(self.sim.model, self.sim.data, show_left_ui=False, show_right_ui=False)
+            from .keyboard import ViewerKeys
+
+            self.teach_keys = ViewerKeys(cfg.viewer_features, lambda f: self.bus.put(self.keys.capture_cmd, "capture-command", f))
+            self.bus.subscribe(self.keys.capture_ack, "trace-ack", lambda msg, key: self.teach_keys.on_ack(msg.fields))
+            v = mujoco.viewer.launch_passive(self.sim.model, self.sim.data, show_left_ui=False, show_right_ui=False,
+                                             key_callback=self.on_key)
             self.ctx.log.info("viewer", status="open")
             return v
         except Exception as exc:  # no GL, no GLFW: keep simulating without it
@@ -184,6 +193,13 @@ class SimService:
             if cfg.viewer == "on":
                 raise ConfigError(f"on, but the MuJoCo viewer cannot open ({exc})", field="--viewer") from None
             return None
+
+    def on_key(self, keycode: int) -> None:
+        """The viewer's key callback (its thread): teaching keys; an error is counted, never raised into GLFW."""
+        try:
+            self.teach_keys.press(keycode)
+        except Exception as exc:
+            self.bus.error("viewer-key", exc)
 
     # --- commands ---------------------------------------------------------------------------------
     def on_command(self, msg, key: str) -> None:
@@ -284,6 +300,12 @@ class SimService:
             self.ctx.log.info("viewer", status="closed")
             self.viewer = None
         else:
+            if self.teach_keys is not None:
+                import mujoco
+                from .keyboard import HELP
+
+                self.viewer.set_texts([(None, mujoco.mjtGridPos.mjGRID_TOPLEFT, self.teach_keys.status, ""),
+                                       (None, mujoco.mjtGridPos.mjGRID_BOTTOMLEFT, HELP, "")])
             self.viewer.sync()
         self.next_view = now + 1 / 60
 
