@@ -139,7 +139,8 @@ function drawField(id, which) {
       }
     } else {
       o.fillStyle = "#777"; o.font = "13px sans-serif";
-      o.fillText(which === "learned" ? "not trained yet: record traces, then Train" : "no ground truth for this feature", 20, 30);
+      o.fillText(!f ? "loading the field…" : which === "learned" ? "not trained yet: record traces, then Train"
+                 : "no ground truth for this feature", 20, 30);
     }
     fieldCache[id] = {key, canvas: off};
   }

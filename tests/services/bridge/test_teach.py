@@ -226,3 +226,54 @@ def test_a_person_teaches_laptop_in_the_browser(teach, page):
     assert "MSE_norm" in page.inner_text("#model")
     shoot(page, "4_field")
     assert teach.stop() == 0, teach.stderr()
+
+
+@pytest.fixture
+def online(tmp_path):
+    t = Teach(tmp_path, "--scenario", "online")
+    yield t
+    if t.proc.poll() is None:
+        t.stop()
+
+
+PUSH_AWAY = """() => {  // the push button that points most directly away from the laptop
+  const e = S.arm.ee, l = S.arm.objects.laptop, d = [e[0] - l[0], e[1] - l[1]];
+  let best = null, score = -1e9;
+  for (const b of document.querySelectorAll('[data-push]')) {
+    const v = b.dataset.push.split(',').map(Number), s = v[0] * d[0] + v[1] * d[1];
+    if (s > score) { score = s; best = b.dataset.push; }
+  }
+  return best;
+}"""
+
+
+def test_a_person_pushes_the_robot_and_answers_its_query_on_the_page(online, page):
+    page.goto(online.url)
+    page.wait_for_function("S && S.arm && S.online && document.getElementById('conn').textContent === 'connected'",
+                           timeout=30_000)
+    page.locator("#start-task").click()
+    page.wait_for_function("S.reward && S.reward.phase === 'executing'", timeout=240_000)
+    page.wait_for_function("Math.hypot(S.arm.ee[0] - S.arm.objects.laptop[0], S.arm.ee[1] - S.arm.objects.laptop[1]) < 0.15",
+                           timeout=120_000, polling=50)
+    page.locator(f"[data-push='{page.evaluate(PUSH_AWAY)}']").click()
+    page.wait_for_selector("#query:not([hidden])", timeout=120_000)
+    text = page.inner_text("#query-text")
+    assert "Please teach me the feature you meant" in text
+    shoot(page, "5_query")
+    n = state(page)["query"]["n_traces"]
+    page.locator("body").click(position={"x": 5, "y": 5})
+    for i in range(n):
+        page.keyboard.press("r")
+        page.wait_for_function("S.recording", timeout=10_000)
+        hold(page, "wasd"[i % 4], 1.2)
+        settle(page)
+        page.keyboard.press("Enter")
+        page.wait_for_function("!S.recording", timeout=10_000)
+        page.keyboard.press("z")
+        settle(page, 2.0)
+    assert online.traces.wait(n, timeout=30)
+    page.wait_for_function("S.query && !S.query.open && S.reward.features.includes('laptop')", timeout=300_000)
+    page.wait_for_function("document.getElementById('learned').dataset.drawn > 0", timeout=120_000)
+    assert [m.fields["feature"] for m in online.traces.messages] == ["laptop"] * n
+    shoot(page, "6_answered")
+    assert online.stop() == 0, online.stderr()
