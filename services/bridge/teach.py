@@ -133,10 +133,10 @@ def run_teach(config: TeachConfig) -> int:
             rerun_mode, viewer = "off", None
         else:
             rerun_mode, rerun_args, viewer_url = "connect", ["--rerun-url", viewer[1]], viewer[2]
-    common = ["--session", session, "--connect", endpoint, "--recordings", str(recordings), "--rerun", rerun_mode,
-              *rerun_args]
+    base = ["--session", session, "--connect", endpoint, "--recordings", str(recordings)]
     if config.zenoh_config is not None:
-        common += ["--zenoh-config", str(config.zenoh_config)]
+        base += ["--zenoh-config", str(config.zenoh_config)]
+    common = [*base, "--rerun", rerun_mode, *rerun_args]
     quick = ["--field-points", "2000", "--test-states", "2000"] if config.quick else []
     epochs = 30 if config.quick and config.epochs == 100 else config.epochs
     online = config.scenario == "online"
@@ -160,7 +160,7 @@ def run_teach(config: TeachConfig) -> int:
     rc = 0
     try:
         procs = {
-            "recorder": group.start("recorder", *common, "--rerun", "off", "--scenario", "online" if online else "default",
+            "recorder": group.start("recorder", *base, "--rerun", "off", "--scenario", "online" if online else "default",
                                     stderr_path=logs / "recorder.stderr"),
             "sim": group.start("sim", *common, "--viewer", config.viewer, "--viewer-features", ",".join(features),
                                "--wait-for", "recorder",
@@ -169,7 +169,7 @@ def run_teach(config: TeachConfig) -> int:
             "feature-learner": group.start("feature-learner", *common, "--n-traces", "0", "--epochs", str(epochs),
                                            "--seed", str(config.seed), *(["--space", "27d"] if online else []), *quick,
                                            stderr_path=logs / "feature-learner.stderr"),
-            "bridge": group.start("bridge", *common, *bridge_args, stderr_path=logs / "bridge.stderr"),
+            "bridge": group.start("bridge", *base, "--rerun", "off", *bridge_args, stderr_path=logs / "bridge.stderr"),
         }
         if online:
             oc = OnlineScenarioConfig.quick_config() if config.quick else OnlineScenarioConfig()

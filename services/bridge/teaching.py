@@ -199,7 +199,8 @@ class Teaching:
                     self.deleted_since_train.add(gone["feature"])
                 self.event(f"deleted trace {f['id']}")
             elif ev == "rejected":
-                self.recording = self.recording and "no recording" not in f.get("reason", "")
+                # a refused stop ends the recording too (capture drops it); only a second record leaves it running
+                self.recording = self.recording and "already running" in f.get("reason", "")
                 self.event(f"capture refused: {f.get('reason', '')}", "error")
             elif ev == "configured":
                 self._changed()

@@ -331,4 +331,12 @@ for (const id of ["top", "side"]) {
   });
 }
 
+// The keys reach this page only while it has the focus: not while the embedded 3D viewer has it.
+setInterval(() => {
+  const ok = document.hasFocus() && document.activeElement !== $("viewer");
+  $("keys").textContent = ok ? "keys: on" : "keys: off (click outside the 3D viewer)";
+  $("keys").className = "conn" + (ok ? " ok" : "");
+  if (!ok) held.clear();
+}, 300);
+
 connect();

@@ -49,20 +49,58 @@ def _skip_reason() -> str | None:
     return None
 
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(_skip_reason() is not None, reason=_skip_reason() or "")]
+browser = pytest.mark.skipif(_skip_reason() is not None, reason=_skip_reason() or "")
+
+
+@pytest.mark.parametrize("kw, field", [
+    ({"host": "0.0.0.0"}, "host"), ({"host": "0.0.0.0", "allow_remote": True}, "token"),
+    ({"scenario": "offline"}, "--scenario"), ({"rerun": "connect"}, "--rerun"), ({"features": ("a b",)}, "--feature"),
+])
+def test_ferl_teach_checks_its_options_before_starting_anything(kw, field):
+    from services.bridge.teach import TeachConfig
+    from ferl.errors import FerlError
+
+    with pytest.raises(FerlError) as e:
+        TeachConfig(**kw)
+    assert e.value.field == field
+
+
+@pytest.mark.slow
+def test_ferl_teach_refuses_a_public_address_without_the_flag_and_a_token(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "ferl.cli.main", "teach", "--host", "0.0.0.0", "--recordings", str(tmp_path)],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2 and "host: '0.0.0.0' is not loopback" in r.stderr
+    assert not any(tmp_path.iterdir())  # nothing started, nothing written
+
+
+@pytest.mark.slow
+def test_ferl_teach_embeds_a_local_rerun_web_viewer(tmp_path):
+    from urllib.request import urlopen
+    import json
+
+    t = Teach(tmp_path, rerun="viewer")
+    try:
+        with urlopen(t.url + "api/state", timeout=20) as r:
+            viewer = json.loads(r.read())["config"]["viewer_url"]
+        assert viewer.startswith("http://127.0.0.1:") and "url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A" in viewer
+        with urlopen(viewer, timeout=20) as r:
+            assert r.status == 200 and b"<html" in r.read(2000).lower()
+    finally:
+        assert t.stop() == 0, t.stderr()
+    assert (tmp_path / t.session / "logs" / "rerun-viewer.stderr").exists()
 
 
 class Teach:
     """One ``ferl teach`` process, its page's URL and a bus peer on its session."""
 
-    def __init__(self, recordings: Path, *args: str):
+    def __init__(self, recordings: Path, *args: str, rerun: str = "off"):
         self.session = f"teach{uuid.uuid4().hex[:6]}"
         self.session_dir = recordings / self.session
         self.err_path = recordings / f"{self.session}.stderr"
         env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "ferl.cli.main", "teach", "--session", self.session, "--recordings", str(recordings),
-             "--port", "0", "--rerun", "off", "--quick", "--epochs", "40", *args],
+             "--port", "0", "--rerun", rerun, "--quick", "--epochs", "40", *args],
             stdout=subprocess.PIPE, stderr=open(self.err_path, "wb"), text=True, env=env, cwd=ROOT)
         self.lines: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
@@ -144,6 +182,8 @@ def settle(page, seconds: float = 0.8) -> None:
     time.sleep(seconds)
 
 
+@pytest.mark.slow
+@browser
 def test_a_person_teaches_laptop_in_the_browser(teach, page):
     page.goto(teach.url)
     page.wait_for_function("S && S.arm && document.getElementById('conn').textContent === 'connected'", timeout=30_000)
@@ -247,6 +287,8 @@ PUSH_AWAY = """() => {  // the push button that points most directly away from t
 }"""
 
 
+@pytest.mark.slow
+@browser
 def test_a_person_pushes_the_robot_and_answers_its_query_on_the_page(online, page):
     page.goto(online.url)
     page.wait_for_function("S && S.arm && S.online && document.getElementById('conn').textContent === 'connected'",
