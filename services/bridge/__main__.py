@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import secrets
+import socket
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -79,8 +80,6 @@ class BridgeConfig:
         """What a request's Host header may name."""
         hosts = {self.host, "127.0.0.1", "localhost", "::1"} if _is_loopback(self.host) else {self.host}
         if self.host in ("0.0.0.0", "::"):
-            import socket
-
             hosts |= {socket.gethostname(), socket.getfqdn()}
             try:
                 hosts |= set(socket.gethostbyname_ex(socket.gethostname())[2])
@@ -129,7 +128,8 @@ class BridgeService:
             await runner.cleanup()
             raise ConfigError(f"cannot listen on {cfg.host}:{cfg.port}: {exc.strerror or exc}", field="--port") from None
         port = site._server.sockets[0].getsockname()[1]  # the real one when --port 0
-        url = page_url("127.0.0.1" if cfg.host in ("localhost",) else cfg.host, port, cfg.token)
+        shown = {"localhost": "127.0.0.1", "0.0.0.0": socket.gethostname(), "::": socket.gethostname()}.get(cfg.host, cfg.host)
+        url = page_url(shown, port, cfg.token)
         ctx.info.update({"url": url, "host": cfg.host, "port": port, "remote": not _is_loopback(cfg.host)})
         ctx.log.info("serving", url=url.split("?")[0], token=bool(cfg.token))
         print(f"ferl bridge: open {url}", flush=True)
