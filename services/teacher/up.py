@@ -230,6 +230,8 @@ def _quality(m: dict[str, Any]) -> dict[str, Any]:
 
 
 def _num(v: Any, fmt: str = ".2f") -> str:
+    if fmt == "mse" and isinstance(v, (int, float)):
+        fmt = ".3f" if abs(v) >= 0.01 else ".5f"  # 0.0004 is not 0.000
     return format(v, fmt) if isinstance(v, (int, float)) else "n/a"
 
 
@@ -240,7 +242,7 @@ def short_quality(m: dict[str, Any]) -> str:
     if q.get("held_out_ranking") is not None:
         parts.append(f"held-out ranking {_num(q['held_out_ranking'])} (untrained {_num(q.get('untrained_ranking'))})")
     if m.get("mse_norm") is not None:
-        parts.append(f"MSE_norm {_num(m['mse_norm'], '.3f')} (untrained 1, all-zero {_num(q.get('mse_norm_zero'), '.3f')})")
+        parts.append(f"MSE_norm {_num(m['mse_norm'], 'mse')} (untrained 1, all-zero {_num(q.get('mse_norm_zero'), 'mse')})")
     return ", ".join(parts) or "trained"
 
 
@@ -264,9 +266,9 @@ def quality_lines(m: dict[str, Any]) -> list[str]:
                        else "; no better than") + " predicting 0 everywhere"
             if mse >= zero and zero < 0.2:
                 verdict += " (the truth is 0 on most of these states: judge it by the held-out ranking)"
-        lines.append(f"MSE_norm {_num(mse, '.3f')} vs ground truth on 10,000 paper test states (joints uniform, "
+        lines.append(f"MSE_norm {_num(mse, 'mse')} vs ground truth on 10,000 paper test states (joints uniform, "
                      f"most far from any trace): 0 perfect, untrained network 1.000, all-zero predictor "
-                     f"{_num(zero, '.3f')}{verdict}")
+                     f"{_num(zero, 'mse')}{verdict}")
     else:
         lines.append("no ground truth for this feature: judge it by the held-out ranking accuracy")
     return lines
