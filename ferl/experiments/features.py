@@ -15,11 +15,15 @@ Study ``generalisation``: at N = 10 (``study_subsets`` subsets), input spaces co
 paper's 36d, its heuristic (``auto``), the hand-picked small subspace of each feature
 (``oracle``: 27d table, 9d coffee, 6d-laptop, 6d-human, 9d-objects), object-relative spaces of
 :mod:`ferl.features.spaces` (``rel-objects``, ``ee-rel``, ``36d+rel``) and ``cv``: a space chosen
-by cross-validation over held-out traces (train each candidate ``heuristic_epochs`` epochs on half
-the traces, pick the best held-out ranking accuracy, retrain on all). Measured: MSE_norm on the
+by cross-validation over held-out traces (:mod:`ferl.features.selection`, the library's default). Measured: MSE_norm on the
 test states, ranking accuracy on the pool's held-out traces (against trace order and against the
 ground truth) and, for test laptop location, MSE_norm at laptop positions seen in training vs
 positions no trace used.
+
+Study ``default``: the generalisation study's jobs on 36d, 27d and ``cv`` only (``cv`` is what
+``ferl feature learn`` uses by default, :mod:`ferl.features.selection`), with the all-zero
+predictor's MSE_norm beside them: mean, s.e. and held-out ranking accuracy per feature and source,
+and MSE_norm at laptop positions never seen in training.
 
 Everything stochastic derives from ``--seed``: trace pools, subsets, network seeds, test states.
 Output (``--out``, default ``results/features/<UTC time>``): ``results.json`` (config with seed,
@@ -753,7 +757,8 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="output directory (default: results/features/<UTC time>)")
     p.add_argument("--seed", type=int, default=0, help="base seed of everything stochastic (default 0)")
     p.add_argument("--source", choices=("sim", "real", "both"), help="trace source (default: both; quick: sim)")
-    p.add_argument("--study", choices=STUDIES, help="mse (Fig. 7/B.3, default), generalisation or all")
+    p.add_argument("--study", choices=STUDIES, help="mse (Fig. 7/B.3, default), generalisation, default (the default "
+                   "input space cv against 36d and 27d on every feature) or all")
     p.add_argument("--features", help=f"comma-separated subset of {','.join(FEATURES)}")
     p.add_argument("--jobs", type=int, help="worker processes (default 2; quick: 1)")
     p.add_argument("--workers", type=int, dest="jobs", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --jobs
