@@ -25,7 +25,7 @@ for f in feats:
     truth = {k: ground_truth(canonical_name(f), s) for k, s in tests.items()}
     rand = {k: random_predictions("36d", s, n=5) for k, s in tests.items()}
     rng = np.random.default_rng(0)
-    for sub in range(3):
+    for sub in range(int(sys.argv[2]) if len(sys.argv) > 2 else 3):
         tr = [pool[i] for i in rng.choice(len(pool), 10, replace=False)]
         for v in variants:
             use = tr if v == "none" else [respace(t, v) for t in tr]
@@ -35,5 +35,5 @@ for f in feats:
             out.setdefault((f, "n", v), []).append(np.mean([len(t) for t in use]))
 for f in feats:
     for k in kinds:
-        print(f, k, " | ".join(f"{v} {np.mean(out[(f,k,v)]):.3f}±{np.std(out[(f,k,v)])/np.sqrt(3):.3f}" for v in variants))
+        print(f, k, " | ".join(f"{v} {np.mean(out[(f,k,v)]):.3f}±{np.std(out[(f,k,v)])/np.sqrt(len(out[(f,k,v)])):.3f}" for v in variants))
     print(f, "states/trace", {v: round(np.mean(out[(f,'n',v)]),1) for v in variants})
