@@ -166,11 +166,19 @@ def shoot(page, name: str) -> None:
     page.screenshot(path=str(FIGURES / f"teach_{name}.png"), full_page=True)
 
 
-def hold(page, key: str, seconds: float) -> None:
-    """Hold a jog key as a person does (the page jogs every 100 ms while it is down)."""
-    page.keyboard.down(key)
+def hold(page, keys: str, seconds: float) -> None:
+    """Hold jog keys together as a person does (the page jogs every 100 ms while they are down)."""
+    for k in keys:
+        page.keyboard.down(k)
     time.sleep(seconds)
-    page.keyboard.up(key)
+    for k in keys:
+        page.keyboard.up(k)
+
+
+N_TRACES = 10
+"""Traces of laptop the person keeps (the paper's 10); one more is taken and deleted."""
+MOTIONS = ("d", "q", "wq", "aq", "dq", "wd", "wa", "a", "w")
+"""Keys held for traces 2-10, each from the start above the laptop outwards (W +x, A +y, D -y, Q +z)."""
 
 
 def state(page) -> dict:
@@ -232,37 +240,39 @@ def test_a_person_teaches_laptop_in_the_browser(teach, page):
     time.sleep(1.0)
     assert len(teach.traces) == 1 and len(list((teach.session_dir / "traces").glob("*.npz"))) == 1
 
-    # two more traces from the laptop outwards, each from the start (undo brings the hand back)
-    for key in ("d", "q"):  # -y, +z
+    # nine more from the laptop outwards, each from the start (undo brings the hand back): ten in all
+    for keys in MOTIONS:
         page.keyboard.press("z")
         settle(page, 2.0)
         page.keyboard.press("r")
         page.wait_for_function("S.recording", timeout=10_000)
-        hold(page, key, 1.5)
+        hold(page, keys, 1.2)
         settle(page)
         page.keyboard.press("Enter")
         page.wait_for_function("!S.recording", timeout=10_000)
-    assert teach.traces.wait(3, timeout=30)
+    assert teach.traces.wait(N_TRACES, timeout=30)
+    assert {m.fields["v0"] for m in teach.traces.messages} == {0.9}
 
     # one more, deleted from the list
     page.keyboard.press("r")
     page.wait_for_function("S.recording", timeout=10_000)
     hold(page, "w", 0.8)
     page.keyboard.press("Enter")
-    assert teach.traces.wait(4, timeout=30)
-    extra = teach.traces.messages[3].fields["id"]
+    assert teach.traces.wait(N_TRACES + 1, timeout=30)
+    extra = teach.traces.messages[N_TRACES].fields["id"]
     page.locator(f"[data-delete='{extra}']").click()
     assert wait_until(lambda: teach.events("deleted"), 10)
     assert teach.events("deleted")[0]["id"] == extra
     page.wait_for_function(f"!S.traces.some(t => t.id === '{extra}')", timeout=10_000)
     assert sorted(p.stem for p in (teach.session_dir / "traces").glob("*.npz")) == \
-        sorted(m.fields["id"] for m in teach.traces.messages[:3])
+        sorted(m.fields["id"] for m in teach.traces.messages[:N_TRACES])
 
-    # train: the learned field appears beside the ground truth, trained on the three kept traces
+    # train: the learned field appears beside the ground truth, trained on the ten kept traces
     page.keyboard.press("t")
     page.wait_for_function("document.getElementById('learned').dataset.drawn > 0", timeout=240_000)
     model = state(page)["models"]["laptop"]
-    assert sorted(model["trace_ids"]) == sorted(m.fields["id"] for m in teach.traces.messages[:3])
+    assert sorted(model["trace_ids"]) == sorted(m.fields["id"] for m in teach.traces.messages[:N_TRACES])
+    print(f"laptop from {N_TRACES} traces taught in the browser: MSE_norm {model['mse_norm']:.3f}")
     assert "MSE_norm" in page.inner_text("#model")
     shoot(page, "4_field")
     assert teach.stop() == 0, teach.stderr()
