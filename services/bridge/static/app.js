@@ -48,7 +48,6 @@ function connect() {
 
 // --- drawing -----------------------------------------------------------------------------------
 const VIEW = {top: {a: 0, b: 1, lo: [-0.9, -0.9], hi: [0.9, 0.9]}, side: {a: 0, b: 2, lo: [-0.9, -0.3], hi: [0.9, 1.3]}};
-const VIEW_OF = {top: VIEW.top, side: VIEW.side, learned: VIEW.top, truth: VIEW.top};
 
 function toCanvas(c, view, p) {
   return [(p[view.a] - view.lo[0]) / (view.hi[0] - view.lo[0]) * c.width,

@@ -267,6 +267,25 @@ def test_a_person_teaches_laptop_in_the_browser(teach, page):
     assert sorted(p.stem for p in (teach.session_dir / "traces").glob("*.npz")) == \
         sorted(m.fields["id"] for m in teach.traces.messages[:N_TRACES])
 
+    # drag the hand up in the side view (a move_to through the IK), then a gamepad's stick pushes it along +x
+    before = np.array(state(page)["arm"]["ee"])
+    box = page.locator("#side").bounding_box()
+    x, y = page.evaluate("toCanvas($('side'), VIEW.side, S.arm.ee)")
+    page.mouse.move(box["x"] + x, box["y"] + y)
+    page.mouse.down()
+    page.mouse.move(box["x"] + x, box["y"] + y - 25, steps=5)  # 25 px = 0.1 m up
+    page.mouse.up()
+    settle(page, 2.5)
+    moved = np.array(state(page)["arm"]["ee"])
+    assert moved[2] - before[2] == pytest.approx(0.1, abs=0.02) and np.linalg.norm(moved[:2] - before[:2]) < 0.02
+    page.evaluate("""() => { const pad = {axes: [0, -1, 0, 0], buttons: Array(16).fill({pressed: false})};
+                              navigator.getGamepads = () => [pad]; }""")
+    time.sleep(1.0)
+    page.evaluate("() => { navigator.getGamepads = () => []; }")
+    settle(page)
+    pushed = np.array(state(page)["arm"]["ee"])
+    assert pushed[0] - moved[0] > 0.05  # left stick forward: +x
+
     # train: the learned field appears beside the ground truth, trained on the ten kept traces
     page.keyboard.press("t")
     page.wait_for_function("document.getElementById('learned').dataset.drawn > 0", timeout=240_000)
