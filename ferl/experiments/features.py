@@ -483,9 +483,12 @@ def _run_batch(batch: list[Job]) -> list[dict[str, Any]]:
 
 def batches(jobs: list[Job], size: int) -> list[list[int]]:
     """Job indices cut into lockstep batches of up to ``size``, jobs of similar size (source, feature,
-    N) together, so that few networks wait for the others."""
+    N) together, so that few networks wait for the others; the batches in decreasing order of work."""
     order = sorted(range(len(jobs)), key=lambda i: (jobs[i].source, jobs[i].feature, jobs[i].n, jobs[i].kind, i))
-    return [order[k : k + size] for k in range(0, len(order), size)]
+    groups = [order[k : k + size] for k in range(0, len(order), size)]
+    # the largest first (work grows about as N^2: tuples within and between traces), so that the
+    # workers finish together
+    return sorted(groups, key=lambda g: -sum(jobs[i].n ** 2 for i in g))
 
 
 def run_jobs(jobs: list[Job], config: FeatureExperimentConfig, pools, progress: Progress,
