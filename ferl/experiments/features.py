@@ -117,9 +117,11 @@ class FeatureExperimentConfig:
     rank_margin: float = 0.05
     """Ground-truth ranking accuracy counts pairs whose normalised truth differs by more than this."""
     workers: int = 2
-    lockstep: int = 64
+    lockstep: int = 1
     """Trainings run together by the lockstep trainer (:mod:`ferl.features.lockstep`) per batch of
-    jobs (same steps as one at a time, up to float rounding); 1: one at a time."""
+    jobs (same steps as one at a time, up to float rounding); 1: one at a time (default: on the 2-core
+    CPU, ``--lockstep 64`` measured 1.34x slower than one at a time in this experiment, docs/results.md;
+    use it with ``--device cuda``)."""
     device: str = "cpu"
     """Device of the lockstep trainer (``cpu``, ``cuda``)."""
     quick: bool = False
@@ -792,7 +794,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--jobs", type=int, help="worker processes (default 2; quick: 1)")
     p.add_argument("--workers", type=int, dest="jobs", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --jobs
     add_executor_options(p)
-    p.add_argument("--lockstep", type=int, help="trainings run together by the lockstep trainer (default 64; 1: one at a time)")
+    p.add_argument("--lockstep", type=int, help="trainings run together by the lockstep trainer (default 1: one at a time; 64 with --device cuda)")
     p.add_argument("--device", choices=("cpu", "cuda"), help="device of the lockstep trainer (default cpu)")
     common.add_cache_option(p)
     p.add_argument("--dataset", help="folder of the published traces_*.p (default: $FERL_SHARED/data/ferl-dataset)")

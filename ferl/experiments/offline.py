@@ -43,7 +43,6 @@ import numpy as np
 import torch
 
 from ferl.experiments import common
-from ferl.features.lockstep import FeatureJob, learn_features_lockstep
 from ferl.experiments.executor import ExecutorConfig, add_executor_options, executor_from_args, make_executor
 from ferl.experiments.common import TEACHERS
 from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, save_tagged_reward
@@ -214,22 +213,20 @@ def make_features(config: OfflineConfig, progress: Progress, out: Path | None, c
         names = [f for f in FEATURE_ORDER if any(f in TASKS[t] for t in config.tasks)]
     learned: dict[tuple[str, int, int], Any] = {}
     spaces = dict(config.feature_spaces)
-    for name in names:  # every (seed, N) network of a feature trained together (lockstep: the same steps)
+    for name in names:
         f_idx = FEATURE_ORDER.index(name)
         pool = trace_pool(name, config, progress, cache)
-        keys, jobs = [], []
-        t0 = time.perf_counter()
         for s in config.seeds:
             order = np.random.default_rng(config.seed(Seed.TRACE_ORDER, f_idx, s)).permutation(len(pool))
+            t0 = time.perf_counter()
             for n in config.n_values:
-                keys.append((name, s, n))
-                jobs.append(FeatureJob([pool[i] for i in order[:n]], name, config.features,
-                                       seed=config.seed(Seed.FEATURE_TRAINING, f_idx, s, n), space=spaces.get(name)))
-        for key, lf in zip(keys, learn_features_lockstep(jobs, max_networks=64)):
-            learned[key] = lf
-            if out is not None and key[2] == config.n_full:
-                lf.save(out / "features" / f"{name}_seed{key[1]}_N{key[2]}.safetensors")
-        progress(f"features: {name}: {len(jobs)} networks in lockstep in {time.perf_counter() - t0:.1f} s")
+                traces = [pool[i] for i in order[:n]]
+                lf = learn_feature(traces, name, config.features, seed=config.seed(Seed.FEATURE_TRAINING, f_idx, s, n),
+                                   space=spaces.get(name))
+                learned[(name, s, n)] = lf
+                if out is not None and n == config.n_full:
+                    lf.save(out / "features" / f"{name}_seed{s}_N{n}.safetensors")
+            progress(f"features: {name} seed {s}: {len(config.n_values)} networks in {time.perf_counter() - t0:.1f} s")
     return learned
 
 
