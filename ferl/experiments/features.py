@@ -130,9 +130,11 @@ class FeatureExperimentConfig:
     rank_margin: float = 0.05
     """Ground-truth ranking accuracy counts pairs whose normalised truth differs by more than this."""
     workers: int = 2
-    lockstep: int = 64
+    lockstep: int = 1
     """Trainings run together by the lockstep trainer (:mod:`ferl.features.lockstep`) per batch of
-    jobs (same steps as one at a time, up to float rounding); 1: one at a time."""
+    jobs (same steps as one at a time, up to float rounding); 1: one at a time (default: on the 2-core
+    CPU, ``--lockstep 64`` measured 1.34x slower than one at a time in this experiment, docs/results.md;
+    use it with ``--device cuda``)."""
     device: str = "cpu"
     """Device of the lockstep trainer (``cpu``, ``cuda``)."""
     quick: bool = False
@@ -486,9 +488,12 @@ def _run_batch(batch: list[Job]) -> list[dict[str, Any]]:
 
 def batches(jobs: list[Job], size: int) -> list[list[int]]:
     """Job indices cut into lockstep batches of up to ``size``, jobs of similar size (source, feature,
-    N) together, so that few networks wait for the others."""
+    N) together, so that few networks wait for the others; the batches in decreasing order of work."""
     order = sorted(range(len(jobs)), key=lambda i: (jobs[i].source, jobs[i].feature, jobs[i].n, jobs[i].kind, i))
-    return [order[k : k + size] for k in range(0, len(order), size)]
+    groups = [order[k : k + size] for k in range(0, len(order), size)]
+    # the largest first (work grows about as N^2: tuples within and between traces), so that the
+    # workers finish together
+    return sorted(groups, key=lambda g: -sum(jobs[i].n ** 2 for i in g))
 
 
 def run_jobs(jobs: list[Job], config: FeatureExperimentConfig, pools, progress: Progress,
@@ -866,7 +871,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--jobs", type=int, help="worker processes (default 2; quick: 1)")
     p.add_argument("--workers", type=int, dest="jobs", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --jobs
     add_executor_options(p)
-    p.add_argument("--lockstep", type=int, help="trainings run together by the lockstep trainer (default 64; 1: one at a time)")
+    p.add_argument("--lockstep", type=int, help="trainings run together by the lockstep trainer (default 1: one at a time; 64 with --device cuda)")
     p.add_argument("--device", choices=("cpu", "cuda"), help="device of the lockstep trainer (default cpu)")
     common.add_cache_option(p)
     p.add_argument("--dataset", help="folder of the published traces_*.p (default: $FERL_SHARED/data/ferl-dataset)")
