@@ -64,20 +64,21 @@ def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
     converged too (each problem on its own, so a result does not depend on the batch).
     """
     n, d = x0.shape
+    dev = x0.device
     x = _project(x0.detach().clone(), lo, hi)
-    everyone = torch.arange(n)
+    everyone = torch.arange(n, device=dev)
     f, g = _value_and_grad(fun, x, everyone)
     evaluations = n
     initial = f.clone()
-    history = torch.empty((n, iterations), dtype=f.dtype)
+    history = torch.empty((n, iterations), dtype=f.dtype, device=dev)
     s_hist: list[torch.Tensor] = []
     y_hist: list[torch.Tensor] = []
     rho_hist: list[torch.Tensor] = []
-    gamma = torch.zeros(n, dtype=x.dtype)
-    pairs = torch.zeros(n, dtype=torch.long)
-    failures = torch.zeros(n, dtype=torch.long)
+    gamma = torch.zeros(n, dtype=x.dtype, device=dev)
+    pairs = torch.zeros(n, dtype=torch.long, device=dev)
+    failures = torch.zeros(n, dtype=torch.long, device=dev)
     running = torch.isfinite(f)
-    radius = torch.full((n,), float(max_step), dtype=x.dtype)  # largest joint change of the next step
+    radius = torch.full((n,), float(max_step), dtype=x.dtype, device=dev)  # largest joint change of the next step
     for it in range(iterations):
         idx = running.nonzero().flatten()
         if len(idx) == 0:
@@ -140,7 +141,7 @@ def lbfgs(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, 
         sy = (s_new * y_new).sum(1)
         valid = ok & (sy > 1e-12 * (s_new * s_new).sum(1).clamp(min=1e-300).sqrt())
         def full(v: torch.Tensor) -> torch.Tensor:  # (len(idx), ...) -> (n, ...), zeros elsewhere
-            return torch.zeros((n,) + v.shape[1:], dtype=v.dtype).index_copy(0, idx, v)
+            return torch.zeros((n,) + v.shape[1:], dtype=v.dtype, device=dev).index_copy(0, idx, v)
 
         s_hist.append(full(s_new))
         y_hist.append(full(y_new))
@@ -175,12 +176,12 @@ def adam(fun: Objective, x0: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, i
          lr: float = 0.1, lr_final: float = 0.02) -> OptimResult:
     """Projected Adam with a cosine step-size decay, keeping the best iterate per problem."""
     n = x0.shape[0]
-    everyone = torch.arange(n)
+    everyone = torch.arange(n, device=x0.device)
     x = _project(x0.detach().clone(), lo, hi).requires_grad_(True)
     f, g = _value_and_grad(fun, x.detach(), everyone)
     best_f, best_x = f.clone(), x.detach().clone()
     initial = f.clone()
-    history = torch.empty((n, iterations), dtype=f.dtype)
+    history = torch.empty((n, iterations), dtype=f.dtype, device=x0.device)
     opt = torch.optim.Adam([x], lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(iterations, 1), eta_min=lr * lr_final)
     for it in range(iterations):

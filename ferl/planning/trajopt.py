@@ -29,6 +29,7 @@ right-endpoint samples), and the table constraint is imposed at all 41 states.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field, replace
 from typing import Callable, Literal
 
@@ -129,6 +130,10 @@ class PlannerConfig:
     limit_tolerance: float = math.radians(1.0)
     """Start/goal may exceed the hardware limits of joints 2, 4, 6 by this much (rad); some recorded
     demonstrations end up to 0.33 deg outside. Free waypoints are always projected into the limits."""
+    device: str = "cpu"
+    """Torch device of the optimisation (``cpu``, ``cuda``, ``cuda:1``); the state cost is called
+    on states of that device (ground-truth costs run anywhere; a learned reward's networks must be
+    on it). Results are numpy either way."""
     dtype: Literal["float64", "float32"] = "float32"
     """Precision of the optimisation (FK, features, gradients); returned costs are float64."""
     seed: int = 0
@@ -170,6 +175,10 @@ class PlannerConfig:
             raise bad("table", f"expected one of {TABLE_MODES}")
         if self.dtype not in ("float64", "float32"):
             raise bad("dtype", "expected 'float64' or 'float32'")
+        if not isinstance(self.device, str) or not (self.device == "cpu" or re.fullmatch(r"cuda(:\d+)?", self.device)):
+            raise bad("device", "expected 'cpu', 'cuda' or 'cuda:N'")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise bad("device", "CUDA is not available on this machine (torch.cuda.is_available() is False)")
 
     @property
     def dt(self) -> float:
@@ -184,6 +193,10 @@ class PlannerConfig:
     @property
     def torch_dtype(self) -> torch.dtype:
         return torch.float64 if self.dtype == "float64" else torch.float32
+
+    @property
+    def torch_device(self) -> torch.device:
+        return torch.device(self.device)
 
 
 @dataclass(frozen=True)
@@ -438,28 +451,28 @@ def detour_offsets(config: PlannerConfig) -> np.ndarray:
     return np.concatenate([np.zeros((1, config.n_waypoints, N_JOINTS)), offsets])
 
 
-def _limits(dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+def _limits(dtype: torch.dtype, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
     """(7,) lower and upper bounds: hardware limits of joints 2, 4, 6, infinite for the others."""
     lo = np.where(LIMITED, LOWER, -np.inf)
     hi = np.where(LIMITED, UPPER, np.inf)
-    return torch.as_tensor(lo, dtype=dtype), torch.as_tensor(hi, dtype=dtype)
+    return torch.as_tensor(lo, dtype=dtype, device=device), torch.as_tensor(hi, dtype=dtype, device=device)
 
 
 class _Evaluator:
     """J of the free variables (n, D) of problems ``idx`` of the flattened (B * n_inits) batch."""
 
     def __init__(self, problem: _Problem, n_inits: int, state_cost: StateCost, config: PlannerConfig):
-        dt = config.torch_dtype
+        dt, dev = config.torch_dtype, config.torch_device
         self.config, self.state_cost = config, state_cost
         k = config.n_waypoints
         self.free_goal = problem.goal_xyz is not None
-        rep = lambda a: torch.as_tensor(np.repeat(a, n_inits, axis=0), dtype=dt)  # noqa: E731
+        rep = lambda a: torch.as_tensor(np.repeat(a, n_inits, axis=0), dtype=dt, device=dev)  # noqa: E731
         self.start = rep(problem.start)[:, None, :]
         self.goal = rep(problem.goal)[:, None, :]
         self.objects = rep(problem.objects)[:, None, :]
         self.goal_xyz = None if problem.goal_xyz is None else rep(problem.goal_xyz)
         self.n_free = k - 1 if self.free_goal else k - 2
-        self.upsample = _Upsample(k, config.n_upsampled, dt)
+        self.upsample = _Upsample(k, config.n_upsampled, dt, dev)
 
     def waypoints(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """(n, K, 7) waypoints of free variables x (n, n_free * 7)."""
@@ -481,11 +494,12 @@ def _finish(problem: _Problem, waypoints: np.ndarray, history: np.ndarray, initi
     q = upsample(waypoints, config.n_upsampled)
     states = make_states(q, problem.objects[:, None, :])
     c64 = replace(config, dtype="float64")
+    dev = config.torch_device
     with torch.no_grad():
-        qt, st = torch.as_tensor(q), torch.as_tensor(states)
-        heights = link_heights(st[:, 1:-1]).numpy()
-        gx = None if problem.goal_xyz is None else torch.as_tensor(problem.goal_xyz)
-        cost = sum(cost_terms(qt, st, state_cost, c64, gx).values()).numpy()
+        qt, st = torch.as_tensor(q, device=dev), torch.as_tensor(states, device=dev)
+        heights = link_heights(st[:, 1:-1]).cpu().numpy()
+        gx = None if problem.goal_xyz is None else torch.as_tensor(problem.goal_xyz, device=dev)
+        cost = sum(cost_terms(qt, st, state_cost, c64, gx).values()).cpu().numpy()
     feasible = np.all(heights >= config.z_min - config.feasibility_tol, axis=(-1, -2))
     if config.table == "none":
         feasible = np.ones(len(q), bool)
@@ -550,8 +564,8 @@ def plan(start, goal, state_cost: StateCost, objects, config: PlannerConfig = Pl
     n_i = init_w.shape[1]
     evaluate = _Evaluator(problem, n_i, state_cost, config)
     free = slice(1, 1 + evaluate.n_free)
-    x0 = torch.as_tensor(init_w[:, :, free].reshape(b * n_i, -1), dtype=dt)
-    lo, hi = (v.repeat(evaluate.n_free) for v in _limits(dt))
+    x0 = torch.as_tensor(init_w[:, :, free].reshape(b * n_i, -1), dtype=dt, device=config.torch_device)
+    lo, hi = (v.repeat(evaluate.n_free) for v in _limits(dt, config.torch_device))
     if config.optimizer == "lbfgs":
         res = lbfgs(evaluate, x0, lo, hi, config.iterations, memory=config.memory, max_step=config.max_step,
                     tol=config.tol, stall_window=config.stall_window, stall_tol=config.stall_tol,
@@ -564,11 +578,11 @@ def plan(start, goal, state_cost: StateCost, objects, config: PlannerConfig = Pl
         first = int(broken.nonzero()[0])
         raise PlannerInputError(f"state_cost: non-finite cost of every trajectory of problem {first}")
     pick = torch.nan_to_num(best, nan=math.inf).argmin(1)
-    flat = torch.arange(b) * n_i + pick
+    flat = torch.arange(b, device=pick.device) * n_i + pick
     with torch.no_grad():
-        chosen = evaluate.waypoints(res.x[flat], flat).numpy().astype(np.float64)
-    history = res.history.reshape(b, n_i, -1).amin(1).numpy().astype(np.float64)
-    initial = res.initial.reshape(b, n_i).amin(1).numpy().astype(np.float64)
+        chosen = evaluate.waypoints(res.x[flat], flat).cpu().numpy().astype(np.float64)
+    history = res.history.reshape(b, n_i, -1).amin(1).cpu().numpy().astype(np.float64)
+    initial = res.initial.reshape(b, n_i).amin(1).cpu().numpy().astype(np.float64)
     return _finish(problem, chosen, history, initial, state_cost, config)
 
 
@@ -592,17 +606,18 @@ def random_shooting(start, goal, state_cost: StateCost, objects, config: Planner
     free = slice(1, 1 + evaluate.n_free)
     noise = np.random.default_rng(seed).normal(0.0, std, size=(n_samples, evaluate.n_free, N_JOINTS))
     base = straight_line(problem.start, problem.goal, config)[:, None, free]
-    x = torch.as_tensor((base + noise[None]).reshape(b * n_samples, -1), dtype=dt)
-    lo, hi = (v.repeat(evaluate.n_free) for v in _limits(dt))
+    dev = config.torch_device
+    x = torch.as_tensor((base + noise[None]).reshape(b * n_samples, -1), dtype=dt, device=dev)
+    lo, hi = (v.repeat(evaluate.n_free) for v in _limits(dt, dev))
     x = torch.maximum(torch.minimum(x, hi), lo)
-    cost = torch.empty(b * n_samples, dtype=dt)
+    cost = torch.empty(b * n_samples, dtype=dt, device=dev)
     chunk = 2048
     with torch.no_grad():
         for i in range(0, b * n_samples, chunk):
-            idx = torch.arange(i, min(i + chunk, b * n_samples))
+            idx = torch.arange(i, min(i + chunk, b * n_samples), device=dev)
             cost[idx] = evaluate(x[idx], idx)
     cost = cost.reshape(b, n_samples)
-    history = np.minimum.accumulate(cost.numpy().astype(np.float64), axis=1)
-    flat = torch.arange(b) * n_samples + cost.argmin(1)
-    chosen = evaluate.waypoints(x[flat], flat).numpy().astype(np.float64)
+    history = np.minimum.accumulate(cost.cpu().numpy().astype(np.float64), axis=1)
+    flat = torch.arange(b, device=dev) * n_samples + cost.argmin(1)
+    chosen = evaluate.waypoints(x[flat], flat).cpu().numpy().astype(np.float64)
     return _finish(problem, chosen, history, history[:, 0].copy(), state_cost, config)

@@ -531,14 +531,15 @@ class OnlineFERL:
         ``warm``: also start the optimiser from the last plan (from where it is closest to
         ``start`` on; see :func:`warm_waypoints`): the straight line is still tried, and the best
         is kept, so a warm plan is never worse than either. ``quick``: only
-        ``config.replan_iterations`` iterations (the replans during a push).
+        ``config.replan_iterations`` iterations, from the straight line and the warm start only
+        (no detours; the replans during and right after a push).
         """
         s = self.start if start is None else np.asarray(start, dtype=np.float64)
         g = self.goal if goal is None else np.asarray(goal, dtype=np.float64)
         init = None
         if warm and self.trajectory is not None:
             init = warm_waypoints(self.trajectory, s, self.planner.n_waypoints)[None]
-        cfg = replace(self.planner, iterations=self.config.replan_iterations) if quick else self.planner
+        cfg = replace(self.planner, iterations=self.config.replan_iterations, n_inits=1) if quick else self.planner
         p: Plan = plan(s, g, self._cost(), self.objects, cfg, init=init)
         self.trajectory = p.q[0].copy()
         self._log("plan", q=self.trajectory.copy(), weights=self.weights.copy(), names=list(self.names),

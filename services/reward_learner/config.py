@@ -162,11 +162,14 @@ class RewardLearnerConfig:
 ONLINE_OPTIONS = {"epsilon": option("confidence threshold of a missing feature"),
                   "mu": option("deformation magnitude (Eq. 10)"), "alpha": option("weight update step (Eq. 11)"),
                   "n": option("waypoints a push deforms", flag="--window"),
-                  "solver_iters": option("L-BFGS iterations for u* (Eq. 12)")}
+                  "solver_iters": option("L-BFGS iterations for u* (Eq. 12)"),
+                  "confidence": option("joint (the known feature set, Bobu et al. 2020) or per_feature (the reference's)"),
+                  "replan_iterations": option("planner iterations of the warm replan right after an explained push")}
 """The fields of :class:`OnlineConfig` that are options."""
 PLANNER_OPTIONS = {"iterations": option("trajectory optimiser iterations", flag="--planner-iterations"),
                    "n_inits": option("trajectory optimiser initialisations", flag="--planner-inits"),
-                   "table_margin": option("height of the wrist above the table the planner keeps (m)")}
+                   "table_margin": option("height of the wrist above the table the planner keeps (m)"),
+                   "device": option("torch device of the trajectory optimiser (cpu, cuda, cuda:N)", flag="--planner-device")}
 """The fields of :class:`PlannerConfig` that are options (its seed is ``--seed``)."""
 
 

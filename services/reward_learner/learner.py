@@ -184,12 +184,17 @@ class RewardLearner:
         self.traj_cmd = -1
         self.start_time: float | None = None
         self.task_plan: np.ndarray | None = None
+        self.task_plan_of = 0
+        """plan_id under whose weights ``task_plan`` (the whole task from its start) was planned; it
+        is replanned after each replanned rest of the task has started executing."""
         self.deformed: np.ndarray | None = None
         self.confidence: dict[str, float] = {}
         self.missing = False
         self.interactions = 0
         self.queries = 0
         self.query: Query | None = None
+        self._early: dict[int, tuple[Any, float]] = {}
+        """Interaction id -> (Decision, seconds) estimated from the first sample, at the push's start."""
         self.records: list[dict[str, Any]] = []
         """One entry per step (plans, pushes, queries, updates): what online.json holds."""
         self._cmd_ids = iter(range(1_000_000 * (1 + os.getpid() % 2000), 1 << 52))
@@ -230,7 +235,7 @@ class RewardLearner:
             "weights": [float(w) for w in (d.weights if d else self.cfg.weights)],
             "confidence": self.confidence or None, "missing": self.missing if self.confidence else None,
             "epsilon": float(self.cfg.online.epsilon), "plan_id": self.plan_id, "cmd_id": self.traj_cmd,
-            "start_time": self.start_time, "interactions": self.interactions,
+            "start_time": self.start_time, "interactions": self.interactions, "task_plan_of": self.task_plan_of,
             "query": self.query.id if self.query is not None else None, "message": self.message or None,
             "sim_time": self.sim_time, "wall_time": time.time(), "info": info,
         }
@@ -272,6 +277,7 @@ class RewardLearner:
         t0 = time.perf_counter()
         q = self.driver.plan()
         self.task_plan = q.copy()
+        self.task_plan_of = self.plan_id + 1  # the plan about to be executed
         self.log.info("planned", start="task", seconds=round(time.perf_counter() - t0, 3))
         self._applied(self.send(Reset(q=np.asarray(self.cfg.start))), "the sim to place the arm at the start")
         V.log_weights(self.viz, self.driver.names, self.driver.weights, sim_time=self.sim_time)
@@ -318,6 +324,7 @@ class RewardLearner:
         if phase == "start":
             if ours:
                 self.set_phase("interacting", f"being pushed (interaction {it.id})")
+                self._early_confidence(it)
             return
         if not ours:
             self.ctx.counters.inc("interactions.ignored")
@@ -341,8 +348,13 @@ class RewardLearner:
         t0 = time.perf_counter()
         d = self.driver
         indices = np.clip(it.index, 0, T - 1)
-        decision = d.observe_correction(self.plan, indices, it.tau)
-        seconds = time.perf_counter() - t0
+        early = self._early.pop(it.id, None) if self._early else None
+        if early is not None:  # the confidence of the first sample, estimated while the push went on
+            decision, seconds = early
+            d.observe_correction(self.plan, indices, it.tau, estimate=False)
+        else:
+            decision = d.observe_correction(self.plan, indices, it.tau)
+            seconds = time.perf_counter() - t0
         self.confidence = {n: _beta(b) for n, b in zip(decision.names, decision.confidence)}
         self.missing = bool(decision.missing)
         self.deformed = deform(self.plan, int(indices[0]), it.tau[0], self.cfg.online)
@@ -361,6 +373,21 @@ class RewardLearner:
             self.ask(it.id, q_now, int(indices[0]))
         else:
             self.finish(q_now, int(indices[0]), reset=False)
+
+    def _early_confidence(self, it: Any) -> None:
+        """Estimate the confidence (Eq. 12) from the push's first sample while the push goes on (App.
+        C.2: the first recorded deviation is the one the confidence uses), so that its end only
+        needs the update and the replan."""
+        T = len(self.plan)
+        if it.first_index < 0 or it.first_index >= T - 2:
+            return
+        t0 = time.perf_counter()
+        try:
+            decision = self.driver.observe_correction(self.plan, np.clip(it.index[:1], 0, T - 1), it.tau[:1])
+        except InvalidCorrection as exc:
+            self.log.info("early-confidence-skipped", id=it.id, reason=str(exc))
+            return
+        self._early = {it.id: (decision, time.perf_counter() - t0)}
 
     def _resume(self, q_from: np.ndarray, index: int) -> None:
         """After an unusable push: replan the rest of the task from where the arm is (weights unchanged)."""
@@ -387,18 +414,42 @@ class RewardLearner:
                     sim_time=self.sim_time)
         if reset:
             self._applied(self.send(Reset(q=q_from)), "the sim to put the arm back where it paused")
-        self._replan(q_from, index)
+        self._replan(q_from, index, quick=not reset)
 
-    def _replan(self, q_from: np.ndarray, index: int) -> None:
+    def _replan(self, q_from: np.ndarray, index: int, quick: bool = False) -> None:
+        """Replan the rest of the task from ``q_from``, warm-started from the plan being replaced, and
+        execute it; then (for the viewer and the record, after the arm is moving again) the whole
+        task under the new weights, warm-started from the last such plan.
+
+        ``quick`` (right after a push the known features explained, while the person waits for the
+        arm to go on): ``online.replan_iterations`` iterations from the warm start, which is the
+        optimum under weights that one push changed a little."""
         d = self.driver
         self.set_phase("planning", "replanning")
         t0 = time.perf_counter()
-        q = d.plan(start=q_from)
-        cost = d.reward.cost if np.any(d.weights) else (lambda states: states.new_zeros(states.shape[:-1]))
-        self.task_plan = plan_trajectories(d.start, d.goal, cost, d.objects, d.planner).q[0].copy()
+        q = d.plan(start=q_from, warm=True, quick=quick)
         T = len(self.plan)
         fraction = max(self.cfg.min_fraction, (T - 1 - index) / (T - 1))
         self.execute(q, self.cfg.duration * fraction, plan_seconds=time.perf_counter() - t0)
+        cost = d.reward.cost if np.any(d.weights) else (lambda states: states.new_zeros(states.shape[:-1]))
+        init = None
+        if self.task_plan is not None:
+            from ferl.reward.online import warm_waypoints
+
+            init = warm_waypoints(self.task_plan, d.start, d.planner.n_waypoints)[None]
+        t1 = time.perf_counter()
+        cfg = d.planner
+        if quick:  # as quick as the replan (the whole task is for the viewer and the record)
+            from dataclasses import replace
+
+            cfg = replace(cfg, iterations=d.config.replan_iterations, n_inits=1)
+        self.task_plan = plan_trajectories(d.start, d.goal, cost, d.objects, cfg, init=init).q[0].copy()
+        self.task_plan_of = self.plan_id
+        labels = tuple(self.states.latest.fields["object_labels"]) if self.states.latest is not None else ("human", "laptop")
+        self.record("task_plan", plan_id=self.plan_id, seconds=time.perf_counter() - t1,
+                    task_plan_distance=xy_distances(ee_path(self.task_plan, d.objects), d.objects, labels))
+        V.log_task_plan(self.viz, ee_path(self.task_plan, d.objects), sim_time=self.sim_time)
+        self.publish()
 
     # --- the query --------------------------------------------------------------------------------
     def ask(self, interaction: int, q_pause: np.ndarray, index: int) -> None:
@@ -508,6 +559,7 @@ class RewardLearner:
             self.driver = None
             self.query = None
             self.plan = self.times = self.task_plan = self.deformed = None
+            self.task_plan_of = 0
             self.confidence, self.missing = {}, False
             self.set_phase("idle", "reset to the initial features and weights")
 

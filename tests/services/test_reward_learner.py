@@ -73,6 +73,14 @@ class Live:
         assert wait_until(lambda: found() is not None, timeout), (what, self.reward.messages[-1].fields, self.learner.stderr()[-3000:])
         return found()
 
+    def reached(self, condition, timeout: float = 60.0, what: str = ""):
+        """The first reward-state message so far or to come that satisfies ``condition``."""
+        def found():
+            return next((m for m in self.reward.messages if condition(m.fields)), None)
+
+        assert wait_until(lambda: found() is not None, timeout), (what, self.reward.messages[-1].fields, self.learner.stderr()[-3000:])
+        return found()
+
     def latest_state(self):
         return self.states.messages[-1]
 
@@ -129,8 +137,10 @@ def test_a_push_a_known_feature_explains_updates_it_and_replans_without_a_query(
     assert len(live.queries) == queries_before  # nothing to ask
     assert f["features"] == ["coffee", "table"] and f["weights"][0] == 0.0
     assert f["weights"][1] < 10.0  # lifting the hand lowers the cost of being high above the table
-    # under the new weights the task's plan flies higher than the first one
-    assert _ee(nxt.arrays["task_plan"])[:, 2].mean() > _ee(first.arrays["plan"])[:, 2].mean() + 0.01
+    # under the new weights the task's plan (replanned once the rest of the task executes) flies higher
+    new_id = f["plan_id"]
+    task = live.reached(lambda x: x["task_plan_of"] >= new_id, 30, "the whole task replanned under the new weights")
+    assert _ee(task.arrays["task_plan"])[:, 2].mean() > _ee(first.arrays["plan"])[:, 2].mean() + 0.01
     # the replan starts where the push left the arm (held there meanwhile), and runs to the goal
     left = live.arm_after_push()
     np.testing.assert_allclose(nxt.arrays["plan"][0], left, atol=1e-6)
@@ -198,12 +208,14 @@ def test_an_unexplained_push_raises_a_query_and_the_taught_feature_is_added_and_
     # machine: local optima that the laptop weight moves by different amounts). The claim held on
     # any machine: both keep at least 5 cm farther than before, 3 cm below the smallest measured.
     assert f["info"]["plan_distance"]["laptop"] > d0 + 0.05
-    assert f["info"]["task_plan_distance"]["laptop"] > d0 + 0.05
+    new_id = f["plan_id"]
+    task = live.reached(lambda x: x["task_plan_of"] >= new_id, 30, "the whole task replanned under the new weights")
+    assert task.fields["info"]["task_plan_distance"]["laptop"] > d0 + 0.05
     live.phase(lambda x: x["phase"] == "done", 30, "the task to finish")
 
     history = json.loads((live.session_dir / "reward-learner" / "online.json").read_text())
     events = [r["event"] for r in history["records"]]
-    assert {"plan", "interaction", "query", "feature", "update", "done"} <= set(events)
+    assert {"plan", "interaction", "query", "feature", "update", "task_plan", "done"} <= set(events)
     assert history["config"]["n_traces"] == 2
 
     # Rerun: plans, executed paths, pushes, deformations, confidence, weights, the query, the new field
