@@ -423,3 +423,35 @@ def test_a_learned_feature_plugs_in_like_a_ground_truth_one(dtype):
     line = trajectory_cost(torch.tensor(upsample(straight_line(start, goal), 41)), cost, OBJECTS, config)
     assert np.all(result.cost <= line.detach().numpy() + 1e-6)
     assert all(p.grad is None for p in feature.net.parameters()), "planning must not touch the network's gradients"
+
+
+# --- devices ---------------------------------------------------------------------------------
+
+
+def test_a_cuda_device_is_refused_by_name_where_there_is_none():
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    with pytest.raises(PlannerInputError, match="PlannerConfig.device.*CUDA is not available"):
+        PlannerConfig(device="cuda")
+    with pytest.raises(PlannerInputError, match="PlannerConfig.device"):
+        PlannerConfig(device="gpu0")
+
+
+def test_the_cpu_device_given_explicitly_plans_the_same_bits(four):
+    start, goal = four
+    a = plan(start, goal, TABLE_LAPTOP, OBJECTS, QUICK)
+    b = plan(start, goal, TABLE_LAPTOP, OBJECTS, PlannerConfig(iterations=30, n_inits=2, device="cpu"))
+    np.testing.assert_array_equal(a.waypoints, b.waypoints)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+def test_plans_on_cuda_match_the_cpu_plans_within_float64_rounding(four):
+    """The same problems on the GPU (float64, so that kernels' rounding stays far below the
+    tolerance): the same optimum, the same cost, numpy results."""
+    start, goal = four
+    cpu = PlannerConfig(iterations=30, n_inits=2, dtype="float64")
+    a = plan(start, goal, TABLE_LAPTOP, OBJECTS, cpu)
+    b = plan(start, goal, TABLE_LAPTOP, OBJECTS, PlannerConfig(iterations=30, n_inits=2, dtype="float64", device="cuda"))
+    assert isinstance(b.q, np.ndarray) and b.q.shape == a.q.shape
+    np.testing.assert_allclose(b.cost, a.cost, rtol=1e-6)
+    np.testing.assert_allclose(b.waypoints, a.waypoints, atol=1e-5)

@@ -16,7 +16,10 @@ from ferl.reward.linear import GroundTruthFeature, LinearReward
 from ferl.reward.online import (
     OnlineConfig,
     OnlineFERL,
+    beta_hat,
     confidence,
+    joint_confidence,
+    warm_waypoints,
     deform,
     deformation_shape,
     ee_push,
@@ -84,6 +87,39 @@ class _Coordinate:
 
 def _joint_feature(j: int) -> _Coordinate:
     return _Coordinate(j)
+
+
+def test_joint_confidence_needs_the_whole_push_explained_by_the_feature_set():
+    """Bobu et al. 2020's joint form: one u* must reproduce every known feature's change at once.
+    A push along joints 0 and 3 is explained by the set {phi_0, phi_3} (beta large) though each
+    feature alone sees only part of it; a push along joint 5 changes neither (beta 0)."""
+    q = np.tile(np.linspace(0, 1, 15)[:, None], (1, 7))
+    feats = [_joint_feature(0), _joint_feature(3)]
+    config = OnlineConfig(mu=0.1)
+    both = np.array([2.0, 0, 0, 2.0, 0, 0, 0])
+    joint, per = joint_confidence(q, 3, both, feats, OBJECTS, config)
+    assert joint > 10 and np.all(per < 1.5)  # each alone: about half of the push
+    np.testing.assert_allclose(per, confidence(q, 3, both, feats, OBJECTS, config), rtol=1e-6)
+    other, _ = joint_confidence(q, 3, np.array([0, 0, 0, 0, 0, 3.0, 0]), feats, OBJECTS, config)
+    assert other < 1e-3
+
+
+def test_beta_hat_is_the_references_ratio_for_one_feature_and_dof_scaled_for_a_set():
+    assert beta_hat(5.0, 1.0) == pytest.approx(1.0 / 4.0)  # ||u*||^2 / (||u_H||^2 - ||u*||^2)
+    # a push about none of k features keeps k/7 of its square norm in their span on average: scaled,
+    # such a push has the same beta for any k
+    for k in (1, 2, 3):
+        assert beta_hat(7.0, float(k), k) == pytest.approx(beta_hat(7.0, 1.0, 1))
+
+
+def test_warm_waypoints_continue_the_old_plan_from_the_new_start():
+    q = np.tile(np.linspace(0, 1, 41)[:, None], (1, 7))
+    start = q[20] + 0.01
+    w = warm_waypoints(q, start, 5)
+    assert w.shape == (5, 7)
+    np.testing.assert_array_equal(w[0], start)
+    np.testing.assert_allclose(w[-1], q[-1])
+    np.testing.assert_allclose(w[1:, 0], np.linspace(q[20, 0], 1.0, 5)[1:])
 
 
 def test_confidence_is_high_for_an_explained_push_and_low_otherwise():
