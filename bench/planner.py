@@ -24,7 +24,10 @@ Measured in one run, side by side:
 Wall and CPU (process) time are reported, with the load average (the machine may be shared).
 Writes ``results/bench_planner.json`` with its config.
 
-    python bench/planner.py [--dataset DIR] [--epochs 20] [--problems 100] [--quick]
+* ``devices`` (``--device cuda``): the 100 problems with ground-truth features on the CPU and on
+  each named device, in the same run (skipped, and said so, where the device is absent).
+
+    python bench/planner.py [--dataset DIR] [--epochs 20] [--problems 100] [--quick] [--device cuda] [--skip-loop]
 """
 
 from __future__ import annotations
@@ -150,6 +153,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--problems", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="tiny settings (smoke test)")
+    ap.add_argument("--device", action="append", default=[],
+                    help="also plan the batch on this torch device (e.g. cuda), beside the CPU, with ground-truth "
+                         "features (device-agnostic; repeatable)")
+    ap.add_argument("--skip-loop", action="store_true", help="leave out the Python-loop baseline (about 10x the batch)")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "bench_planner.json")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -174,9 +181,27 @@ def main(argv: list[str] | None = None) -> int:
     def loop():
         return [plan(start[i], goal[i], cost, objects, config) for i in range(n)]
 
-    looped, loop_wall, loop_cpu = timed(loop)
-    loop_cost = np.array([p.cost[0] for p in looped])
+    if args.skip_loop:
+        looped, loop_wall, loop_cpu = [batch], float("nan"), float("nan")
+        loop_cost = batch.cost
+    else:
+        looped, loop_wall, loop_cpu = timed(loop)
+        loop_cost = np.array([p.cost[0] for p in looped])
     log(f"{n} problems in a loop: {loop_wall:.3f} s wall, mean cost {loop_cost.mean():.4f}")
+
+    devices = {}
+    if args.device:
+        gt_cost = Reward(_gt_features("device comparison")[0])
+        for dev in ["cpu", *args.device]:
+            if dev != "cpu" and not (dev.startswith("cuda") and torch.cuda.is_available()):
+                devices[dev] = {"skipped": "not available on this machine"}
+                log(f"device {dev}: not available, skipped")
+                continue
+            cfg = dataclasses.replace(config, device=dev)
+            plan(start[:2], goal[:2], gt_cost, objects, cfg)  # warm-up (CUDA context, kernels)
+            p, wall, cpu = timed(lambda: plan(start, goal, gt_cost, objects, cfg), repeat=1 if args.quick else 3)
+            devices[dev] = {"wall_s": round(wall, 4), "cpu_s": round(cpu, 4), "mean_cost": float(p.cost.mean())}
+            log(f"device {dev}: {n} problems, GT features, {wall:.3f} s wall, mean cost {p.cost.mean():.4f}")
 
     m = min(30, n)
     maxent = {}
@@ -225,8 +250,8 @@ def main(argv: list[str] | None = None) -> int:
         "batch": {"wall_s": round(batch_wall, 4), "cpu_s": round(batch_cpu, 4), "mean_cost": float(batch.cost.mean()),
                   "feasible": int(batch.feasible.sum())},
         "loop": {"wall_s": round(loop_wall, 4), "cpu_s": round(loop_cpu, 4), "mean_cost": float(loop_cost.mean())},
-        "speedup_batch_vs_loop": round(loop_wall / batch_wall, 2),
-        "speedup_batch_vs_loop_cpu": round(loop_cpu / batch_cpu, 2),
+        "speedup_batch_vs_loop": round(loop_wall / batch_wall, 2) if loop_wall == loop_wall else None,
+        "speedup_batch_vs_loop_cpu": round(loop_cpu / batch_cpu, 2) if loop_cpu == loop_cpu else None,
         "batch_vs_loop_max_cost_difference": float(np.abs(batch.cost - loop_cost).max()),
         "maxent_batch_30": maxent,
         "maxent_warm_start_30": warm_start,
@@ -240,6 +265,7 @@ def main(argv: list[str] | None = None) -> int:
                        "adam": int(np.sum(batch.cost <= adam.cost + 1e-9))},
         "relative_gap_to_long_run": float(np.mean((batch.cost - best.cost) / np.abs(best.cost))),
         "states": micro,
+        "devices_ground_truth_features": devices,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
