@@ -374,6 +374,10 @@ def _result(session: str, session_dir: Path, person: OnlinePerson) -> ScenarioRe
                                         "distance": info.get("plan_distance", {}),
                                         "task_plan_distance": info.get("task_plan_distance", {}),
                                         "duration": float(m.arrays["times"][-1]) if "times" in m.arrays else None}
+        # the whole task is replanned under a plan's weights after that plan started executing
+        tp = f.get("task_plan_of")
+        if tp is not None and int(tp) in plans and int(tp) == int(f["plan_id"]):
+            plans[int(tp)]["task_plan_distance"] = f.get("info", {}).get("task_plan_distance", {})
     executed: dict[int, float] = {}
     confidence: list[dict[str, Any]] = []
     online = session_dir / "reward-learner" / "online.json"
