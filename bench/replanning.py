@@ -79,7 +79,7 @@ def run_session(recordings: Path, pushes: int, force: float, push_s: float, dura
             "recorder": group.start("recorder", *common, "--scenario", "online", stderr_path=logs / "recorder.stderr"),
             "sim": group.start("sim", *common, "--viewer", "off", "--wait-for", "recorder", stderr_path=logs / "sim.stderr"),
             "reward-learner": group.start("reward-learner", *common, "--wait-for", "sim", "--duration", str(duration),
-                                          "--weights", f"0,{table_weight}", "--confidence", confidence, "--solver-iters", "60", "--planner-iterations", "50", "--field-points", "500",
+                                          "--weights", f"0,{table_weight}", *(["--confidence", confidence] if confidence else []), "--solver-iters", "60", "--planner-iterations", "50", "--field-points", "500",
                                           stderr_path=logs / "reward-learner.stderr"),
         }
         wait_up(bus, procs, 90.0)
@@ -171,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
                          "higher keeps every push explained)")
     ap.add_argument("--confidence", default="per_feature",
                     help="the reward learner's --confidence: per_feature (default here) explains every lift by the "
-                         "table; with joint some later lifts (beta_table about 0.2) are queried, ending the run")
+                         "table; with joint some later lifts (beta_table about 0.2) are queried, ending the run; "
+                         "'' passes none, for a checkout without the option, whose confidence is per feature)")
     ap.add_argument("--recordings", type=Path, help="where the session goes (default: a temporary folder)")
     ap.add_argument("--keep", action="store_true", help="keep the temporary session folder")
     ap.add_argument("--label", default="", help="a name for this run in the output (e.g. before / after)")

@@ -93,7 +93,7 @@ class PlannerConfig:
     planner benchmark, such problems would have gained about 1e-6 (relative) in the remaining
     iterations."""
     stall_tol: float = 1e-5
-    prune_at: float = 0.3
+    prune_at: float = 0.2
     """After this fraction of the iterations only the better half of each problem's initialisations
     is optimised further (1.0: never prune)."""
     max_step: float = 0.5
