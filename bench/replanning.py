@@ -54,7 +54,7 @@ def log(msg: str) -> None:
 
 
 def run_session(recordings: Path, pushes: int, force: float, push_s: float, duration: float, table_weight: float,
-                confidence: str) -> str:
+                confidence: str, extra: list[str] = ()) -> str:
     """Start recorder + sim + reward-learner, push ``pushes`` times, stop; returns the session name."""
     from ferl.sim import Push
     from services.common.bus import Bus, BusConfig, loopback_endpoint
@@ -79,7 +79,7 @@ def run_session(recordings: Path, pushes: int, force: float, push_s: float, dura
             "recorder": group.start("recorder", *common, "--scenario", "online", stderr_path=logs / "recorder.stderr"),
             "sim": group.start("sim", *common, "--viewer", "off", "--wait-for", "recorder", stderr_path=logs / "sim.stderr"),
             "reward-learner": group.start("reward-learner", *common, "--wait-for", "sim", "--duration", str(duration),
-                                          "--weights", f"0,{table_weight}", *(["--confidence", confidence] if confidence else []), "--solver-iters", "60", "--planner-iterations", "50", "--field-points", "500",
+                                          "--weights", f"0,{table_weight}", *(["--confidence", confidence] if confidence else []), *extra, "--solver-iters", "60", "--planner-iterations", "50", "--field-points", "500",
                                           stderr_path=logs / "reward-learner.stderr"),
         }
         wait_up(bus, procs, 90.0)
@@ -173,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="the reward learner's --confidence: per_feature (default here) explains every lift by the "
                          "table; with joint some later lifts (beta_table about 0.2) are queried, ending the run; "
                          "'' passes none, for a checkout without the option, whose confidence is per feature)")
+    ap.add_argument("--replan-iterations", type=int, help="the reward learner's --replan-iterations (default: its own)")
     ap.add_argument("--recordings", type=Path, help="where the session goes (default: a temporary folder)")
     ap.add_argument("--keep", action="store_true", help="keep the temporary session folder")
     ap.add_argument("--label", default="", help="a name for this run in the output (e.g. before / after)")
@@ -186,8 +187,9 @@ def main(argv: list[str] | None = None) -> int:
         tmp = recordings = Path(tempfile.mkdtemp(prefix="bench-replanning-"))
     load_before = os.getloadavg()
     t0 = time.perf_counter()
+    extra = ["--replan-iterations", str(args.replan_iterations)] if args.replan_iterations else []
     session = run_session(recordings, args.pushes, args.force, args.push_s, args.duration, args.table_weight,
-                          args.confidence)
+                          args.confidence, extra)
     wall = time.perf_counter() - t0
     result = latencies(recordings / session)
     lat = np.array([r["latency_s"] for r in result["pushes"]])
@@ -204,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
         summary.update({"p50_s": round(float(np.percentile(lat, 50)), 4), "p95_s": round(float(np.percentile(lat, 95)), 4),
                         "max_s": round(float(lat.max()), 4), "mean_s": round(float(lat.mean()), 4)})
     out = {"benchmark": "replanning", "label": args.label, "services": str(Path(services.__file__).parent),
-           "config": {"pushes": args.pushes, "table_weight": args.table_weight, "confidence": args.confidence, "force_n": args.force, "push_s": args.push_s, "duration_s": args.duration,
+           "config": {"pushes": args.pushes, "table_weight": args.table_weight, "confidence": args.confidence,
+                      "replan_iterations": args.replan_iterations, "force_n": args.force, "push_s": args.push_s, "duration_s": args.duration,
                       "reward_learner": {"planner_iterations": 50, "solver_iters": 60}},
            "machine": {"cpus": os.cpu_count(), "load_average_before": [round(x, 2) for x in load_before],
                        "load_average_after": [round(x, 2) for x in os.getloadavg()]},

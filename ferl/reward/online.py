@@ -29,17 +29,23 @@ The method:
 
 * Deformation (Eq. 10): tau_H = tau + mu A^-1 u_H over the ``n`` waypoints after the push, A from
   the second-difference (acceleration) operator, shape scaled to norm sqrt(n) as in the reference.
-* Confidence (Eq. 12), per known feature i: u*_i = argmin_u ||u||^2 + penalty (Phi_i(tau_u) -
-  Phi_i(tau_H))^2 (the most efficient push achieving the same change of feature i; L-BFGS with
-  autograd gradients through the forward kinematics), and beta_i = ||u*_i||^2 / | ||u_H||^2 -
-  ||u*_i||^2 |. A feature is missing when max_i beta_i < epsilon. (The reference multiplies by
-  F / 2, F the number of features: 1 for the two features the robot starts with.)
+* Confidence (Eq. 12), by default jointly over the known features (Bobu et al. 2020, Eq. 21, the
+  joint form; :func:`joint_confidence`): u* = argmin_u ||u||^2 + penalty ||Phi(tau_u) - Phi(tau_H)||^2
+  (the most efficient push achieving the same change of every known feature; L-BFGS with autograd
+  gradients through the forward kinematics) and beta = c_F ||u*||^2 / | ||u_H||^2 - ||u*||^2 |
+  with c_F = (7 - F) / (6 F) the degrees-of-freedom scaling of :func:`beta_hat` (1 for one
+  feature); a feature is missing when beta < epsilon. The reference's per-feature form (u*_i and
+  beta_i for each feature alone, missing when max_i beta_i < epsilon; :func:`confidence`) is
+  computed in the same batched solve, recorded, and used with ``OnlineConfig.confidence =
+  "per_feature"``.
 * Update (Eq. 11): theta_i -= alpha (Phi_i(tau_H) - Phi_i(tau)) only for the feature that changed
   most - or, right after a feature was learned for this push, for the new feature - clipped >= 0.
   Phi(tau) = sum of the feature over the trajectory's waypoints. A push recorded as several
   samples (100 Hz) is used as in App. C.2 and the reference: the first sample for the
   confidence, then one Eq. 11 step per sample, each against the trajectory that was being
-  tracked (so a longer or stronger push moves the weights further), then one replan.
+  tracked. The reference replans after every sample; a driver that receives the samples as the
+  push goes on replans between them (``replan(quick=True)``: warm-started, ``replan_iterations``)
+  so that the push limits itself (the experiment: every 5 samples), and fully once it is over.
 
 Calibration (``OnlineConfig`` defaults): on pushes of 10-40 N at the end effector (u_H = J^T F)
 along plans of the Laptop Missing task, with mu = 0.01 and the reference's penalty 5000 about half
