@@ -49,19 +49,20 @@ import numpy as np
 import torch
 
 from ferl.experiments import common
-from ferl.experiments.common import TEACHERS
+from ferl.experiments.common import DEMONSTRATORS, TEACHERS
 from ferl.experiments.evaluation import TestSet, evaluate_probability, full_metrics, mean_se, save_tagged_reward
 from ferl.experiments.plotting import (
     BLUE, GREY, ORANGE, YELLOW, method_bars_figure, panel_grid, reward_accuracy_figure, save_figure, style_panel,
 )
 from ferl.features.traces import FeatureTrace
 from ferl.features.training import TrainConfig, learn_feature
+from ferl.fileio import write_atomic
 from ferl.jsonable import jsonable
 from ferl.metrics import reward_accuracy, sample_trajectories
 from ferl.planning import PlannerConfig, plan, trajectory_cost
 from ferl.progress import Progress, progress_printer
 from ferl.reward.deep_maxent import DeepMaxEntConfig, DeepMaxEntProblem, deep_maxent_many
-from ferl.reward.demos import sample_start_goal
+from ferl.reward.demos import HumanDemoConfig, sample_start_goal
 from ferl.reward.linear import GroundTruthFeature, LinearReward
 from ferl.reward.online import Decision, OnlineConfig, OnlineFERL, ee_push
 from ferl.seeding import seed32
@@ -140,6 +141,12 @@ class OnlineExperimentConfig:
     configurations in decreasing order of the true feature (perfect labels, no motion; tests)."""
     trace_pool: int = 20
     """Traces per unknown feature that the runs draw from."""
+    demonstrator: str = "exact"
+    """ME-IRL's demonstrations: ``exact`` (planner optima under the true reward), ``human`` (the
+    human-like demonstrator of :func:`ferl.reward.demos.human_demos`, a person on the physical robot as
+    in the paper) or ``both`` (ME-IRL once with each; the human-demo one is ``meirl_human``).
+    Online FERL learns from corrections and traces, not demonstrations."""
+    human_demo: HumanDemoConfig = field(default_factory=HumanDemoConfig)
     pair_candidates: int = 12
     """Start/goal candidates per (task, seed) for the online task."""
     n_test_states: int = 10000
@@ -172,6 +179,9 @@ class OnlineExperimentConfig:
             raise ValueError("OnlineExperimentConfig.seeds: expected at least one seed")
         if self.teacher not in TEACHERS:
             raise ValueError(f"OnlineExperimentConfig.teacher: expected one of {TEACHERS}, got {self.teacher!r}")
+        if self.demonstrator not in DEMONSTRATORS + ("both",):
+            raise ValueError(f"OnlineExperimentConfig.demonstrator: expected one of {DEMONSTRATORS + ('both',)}, "
+                             f"got {self.demonstrator!r}")
         for name in ("n_test_states", "n_test_pairs", "n_test_samples", "pair_candidates"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"OnlineExperimentConfig.{name}: expected a positive integer, got {getattr(self, name)!r}")
@@ -473,13 +483,23 @@ def make_test_set(config: OnlineExperimentConfig, progress: Progress) -> TestSet
     return TestSet(states, starts, goals, samples)
 
 
-def make_demos(task: str, config: OnlineExperimentConfig, progress: Progress) -> dict[tuple[int, int], np.ndarray]:
-    """(seed, N) -> N demonstrations optimal under the true reward (pairs focused on the three
-    features in turn); one planner call for all."""
+def make_demos(task: str, config: OnlineExperimentConfig, progress: Progress,
+               demonstrator: str = "exact") -> dict[tuple[int, int], np.ndarray]:
+    """(seed, N) -> N demonstrations under the true reward, optimal (``exact``) or human-like
+    (``human``), for pairs focused on the three features in turn; one planner call for all."""
     truth = true_reward(task, config)
     t_idx = list(TASKS).index(task)
     requests = [((s, n), n, config.seed(Seed.DEMO_PAIRS, t_idx, s, n)) for s in config.seeds for n in config.n_values]
-    return common.make_demos(truth, requests, truth.features[::-1], config.planner, TITLES[task], progress)
+    return common.make_demos(truth, requests, truth.features[::-1], config.planner, TITLES[task], progress,
+                             noise_seed=config.seed(Seed.DEMO_PAIRS, t_idx, 999_999), demonstrator=demonstrator,
+                             human=config.human_demo)
+
+
+def meirl_methods(config: OnlineExperimentConfig) -> tuple[tuple[str, str], ...]:
+    """(method, demonstrator) of the ME-IRL runs: ``meirl`` (exact demos) and/or ``meirl_human``."""
+    names = {"exact": "meirl", "human": "meirl_human"}
+    chosen = DEMONSTRATORS if config.demonstrator == "both" else (config.demonstrator,)
+    return tuple((names[d], d) for d in chosen)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -530,26 +550,30 @@ def run(config: OnlineExperimentConfig = OnlineExperimentConfig(), out: str | Pa
                 ferl[(s, n)] = res
         timed("online_ferl", t0)
 
-        # deep ME-IRL with the known features
-        t0 = time.perf_counter()
-        demos = make_demos(task, config, progress)
+        # deep ME-IRL with the known features (from each demonstrator asked for)
         keys = [(s, n) for s in config.seeds for n in config.n_values]
-        problems = [DeepMaxEntProblem(demos[k], config.seed(Seed.MEIRL, t_idx, *k), truth.features[:2],
-                                      f"meirl {task} s{k[0]} N{k[1]}") for k in keys]
-        meirl = dict(zip(keys, deep_maxent_many(problems, config.deep, progress, label=f"{TITLES[task]} ME-IRL")))
-        timed("meirl", t0)
+        meirl: dict[str, dict[tuple[int, int], Any]] = {}
+        for method, demonstrator in meirl_methods(config):
+            t0 = time.perf_counter()
+            demos = make_demos(task, config, progress, demonstrator)
+            problems = [DeepMaxEntProblem(demos[k], config.seed(Seed.MEIRL, t_idx, *k), truth.features[:2],
+                                          f"{method} {task} s{k[0]} N{k[1]}") for k in keys]
+            meirl[method] = dict(zip(keys, deep_maxent_many(problems, config.deep, progress,
+                                                            label=f"{TITLES[task]} {method}")))
+            timed("meirl", t0)
 
         t0 = time.perf_counter()
         for s, n in keys:
-            for method in METHODS:
-                model = ferl[(s, n)]["reward"] if method == "ferl" else meirl[(s, n)].reward
+            for method in ("ferl",) + tuple(meirl):
+                model = ferl[(s, n)]["reward"] if method == "ferl" else meirl[method][(s, n)].reward
                 row: dict[str, Any] = {"task": task, "method": method, "seed": s, "N": n,
                                        "reward_accuracy": reward_accuracy(model.predict_cost(test.states), gt_test_cost)}
                 if method == "ferl":
                     row.update(ferl[(s, n)]["record"])
                 else:
                     row["n_demos"] = n
-                    row["loss_history"] = meirl[(s, n)].losses.tolist()
+                    row["demonstrator"] = dict(meirl_methods(config))[method]
+                    row["loss_history"] = meirl[method][(s, n)].losses.tolist()
                 if n == config.n_full:
                     row.update(full_metrics(model, truth, test, gt_plan, config.planner))
                     if out is not None:
@@ -571,6 +595,7 @@ def run(config: OnlineExperimentConfig = OnlineExperimentConfig(), out: str | Pa
     })
     if out is not None:
         common.write_results(out, results, lambda r: make_figures(r, out))
+        write_atomic(out / "results.md", (format_table(results) + "\n\n" + "\n".join(hypotheses(results)) + "\n").encode())
         progress(f"wrote {out / 'results.json'} and {len(results['figures'])} figures")
     return results
 
@@ -580,7 +605,7 @@ def summarise(runs: list[dict[str, Any]], config: OnlineExperimentConfig) -> dic
     out: dict[str, Any] = {}
     for task in config.tasks:
         out[task] = {}
-        for m in METHODS:
+        for m in [m for m in METHODS + ("meirl_human",) if any(r["method"] == m for r in runs)]:
             mine = [r for r in runs if r["task"] == task and r["method"] == m]
             entry = common.metric_summary(mine, config.n_values)
             if m == "ferl":
@@ -612,7 +637,9 @@ def _values(runs: list[dict[str, Any]], task: str, method: str, metric: str, n: 
 def make_figures(results: dict[str, Any], out: Path) -> list[str]:
     config = results["config"]
     tasks, runs, n_full = config["tasks"], results["runs"], config["n_full"]
-    main = (("ferl", "online FERL", ORANGE), ("meirl", "ME-IRL", GREY))
+    main = tuple(m for m in (("ferl", "online FERL", ORANGE), ("meirl", "ME-IRL", GREY),
+                             ("meirl_human", "ME-IRL, human-like demos", BLUE))
+                 if any(r["method"] == m[0] for r in runs))
     files: list[str] = []
 
     def values(task: str, method: str, metric: str, n: int) -> list[float]:
@@ -661,6 +688,15 @@ def make_figures(results: dict[str, Any], out: Path) -> list[str]:
     return files
 
 
+def hypotheses(results: dict[str, Any]) -> list[str]:
+    """H6 (expert or oracle traces) or H8 (simulated novice traces) on these runs: online FERL vs deep
+    ME-IRL from exact and/or human-like demonstrations."""
+    teacher = results["config"]["teacher"]
+    h, who = ("H8", "non-expert (simulated novice)") if teacher == "novice" else ("H6", teacher)
+    return common.comparison_lines(results, h, f"online FERL with {who} features vs deep ME-IRL", TITLES,
+                                   (("ferl", "meirl", "exact demos"), ("ferl", "meirl_human", "human-like demos")))
+
+
 def format_table(results: dict[str, Any]) -> str:
     """A plain-text table of the summary (means over seeds), with the online-FERL statistics."""
     def online_line(methods: dict[str, Any]) -> list[str]:
@@ -671,7 +707,7 @@ def format_table(results: dict[str, Any]) -> str:
                 f"{o['learned_feature']:.0%}, pushes {o['pushes']['mean']:.1f}, satisfied {o['satisfied']:.0%}, "
                 f"excess {o['initial_excess']['mean']:.3f} -> {o['final_excess']['mean']:.3f}"]
 
-    return common.summary_table(results, TITLES, (19, 8, 60), online_line)
+    return common.summary_table(results, TITLES, (19, 12, 60), online_line)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -686,7 +722,10 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     common.add_cache_option(p)
     p.add_argument("--seeds", type=int, help="number of seeds (default: 10, quick: 2)")
     p.add_argument("--tasks", help="comma-separated subset of laptop,table,proxemics")
-    p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle)")
+    p.add_argument("--teacher", choices=TEACHERS, help="trace teacher (default: expert, quick: oracle; novice: the "
+                   "user study's non-experts, H8)")
+    p.add_argument("--demonstrator", choices=DEMONSTRATORS + ("both",),
+                   help="ME-IRL's demonstrations: exact planner optima (default), human-like, or both side by side")
     p.add_argument("--n-values", help="comma-separated N of the sweep (default: 1,2,4,6,8,10; the last is n_full)")
     p.set_defaults(func=_cli)
 
@@ -701,6 +740,8 @@ def _cli(args: argparse.Namespace) -> int:
         changes["tasks"] = common.comma_names(args.tasks)
     if args.teacher:
         changes["teacher"] = args.teacher
+    if args.demonstrator:
+        changes["demonstrator"] = args.demonstrator
     if args.n_values:
         ns = tuple(sorted(set(common.comma_ints(args.n_values, "--n-values"))))
         changes["n_values"], changes["n_full"] = ns, ns[-1]
@@ -708,6 +749,7 @@ def _cli(args: argparse.Namespace) -> int:
         config = dataclasses.replace(config, **changes)
     results = run(config, args.out, cache=common.cache_option(args.cache))
     print(format_table(results))
+    print("\n".join(hypotheses(results)))
     return 0
 
 

@@ -134,3 +134,24 @@ def test_the_oracle_pools_of_the_offline_and_online_experiments_do_not_share_a_c
     b = online.trace_pool("laptop", on, lambda line: None, tmp_path)
     assert not np.array_equal(a[0].states, b[0].states)
     np.testing.assert_array_equal(b[0].states, online.oracle_traces("laptop", 1, seed=b[0].provenance["seed"])[0].states)
+
+
+@pytest.mark.slow
+def test_novice_teacher_and_both_demonstrators_give_meirl_twice_and_an_h8_table(tmp_path):
+    parser = argparse.ArgumentParser(prog="ferl experiment")
+    online.register_experiment(parser.add_subparsers(dest="experiment", required=True))
+    out = tmp_path / "run"
+    args = parser.parse_args(["online", "--quick", "--seeds", "1", "--teacher", "novice", "--demonstrator", "both",
+                              "--out", str(out), "--cache", str(tmp_path / "cache")])
+    assert args.func(args) == 0
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["config"]["teacher"] == "novice" and saved["config"]["demonstrator"] == "both"
+    methods = {r["method"] for r in saved["runs"]}
+    assert methods == {"ferl", "meirl", "meirl_human"}
+    assert {r["demonstrator"] for r in saved["runs"] if r["method"] == "meirl_human"} == {"human"}
+    ra = {(r["method"], r["N"]): r["reward_accuracy"] for r in saved["runs"]}
+    assert ra[("meirl", 3)] != ra[("meirl_human", 3)]  # same pairs and seeds, other demonstrations
+    md = (out / "results.md").read_text()
+    assert "## H8" in md and "| Laptop Missing | exact demos |" in md and "| Laptop Missing | human-like demos |" in md
+    with pytest.raises(ValueError, match="OnlineExperimentConfig.demonstrator"):
+        dataclasses.replace(OnlineExperimentConfig.quick_config(), demonstrator="robot")
