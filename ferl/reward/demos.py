@@ -386,5 +386,6 @@ def load_demos(path: str | Path, n: int = 41) -> list[Trajectory]:
     return [resample(t, n) for t in load_trajectories(path)]
 
 
-__all__ = ["DemoSet", "HumanDemoConfig", "PUBLISHED_PROGRESS", "pace_statistics", "MIN_EE_DISTANCE", "expert_demos", "human_demos", "human_pace", "load_demos", "load_real_demos", "resample",
+__all__ = ["DemoSet", "HumanDemoConfig", "MIN_EE_DISTANCE", "PUBLISHED_PROGRESS", "expert_demos", "human_demos",
+           "human_pace", "load_demos", "load_real_demos", "pace_statistics", "resample",
            "sample_start_goal", "simulated_demos"]

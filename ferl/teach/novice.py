@@ -8,9 +8,10 @@ this module turns each into a parameter of :class:`NoviceConfig` (the docstring 
 where its value comes from):
 
 * **Imprecise starts and ends.** "There is no easy way to approximate distances and traces in 3D
-  space with a 2D interface" (Sec. 7.2, offline FERL with non-expert users): a novice starts only roughly above the object (the depth
-  of a mouse drag is ambiguous) and misjudges where the feature's contour is (stops short of it or
-  overshoots it), and starts table traces not as high and ends them not as low as an expert. The
+  space with a 2D interface" (Sec. 7.2, offline FERL with non-expert users): a novice starts only
+  roughly above the object (the depth of a mouse drag is ambiguous) and misjudges where the feature's
+  contour is (stops short of it or overshoots it), and starts table traces not as high and ends them
+  not as low as an expert. The
   default labels (v0 = 1, vn = 0) are kept: the study's features need no others (Sec. 5.1.1), so a
   start that is not at the feature's maximum is mislabelled, as a real novice's is.
 * **Wiggles that break monotonicity.** "I know what it wants, but the interface makes it difficult
