@@ -129,6 +129,8 @@ class _Request:
     space: str
     progress: Progress | None
     rows: np.ndarray | None
+    order: tuple[int, int] = (0, 0)
+    """(function index, its call number): the stack order, so that results do not depend on thread timing."""
     done: bool = False
     error: BaseException | None = None
 
@@ -142,10 +144,13 @@ class _Coordinator:
         self.pending: list[_Request] = []
         self.alive = len(fns)
         self.results: list[Any] = [None] * len(fns)
+        self.calls = [0] * len(fns)
 
     def _submit(self, run: Run, data: TupleDataset, epochs: int, phase: str, space: str,
                 progress: Progress | None, rows: np.ndarray | None) -> None:
-        req = _Request(run, data, epochs, phase, space, progress, rows)
+        i = TRAIN_HOOK.index
+        self.calls[i] += 1
+        req = _Request(run, data, epochs, phase, space, progress, rows, (i, self.calls[i]))
         with self.cv:
             self.pending.append(req)
             self.cv.notify_all()
@@ -156,6 +161,7 @@ class _Coordinator:
 
     def _thread(self, i: int) -> None:
         TRAIN_HOOK.submit = self._submit
+        TRAIN_HOOK.index = i
         try:
             self.results[i] = self.fns[i]()
         except BaseException as exc:  # noqa: BLE001 - handed to the caller
@@ -201,7 +207,7 @@ class _Coordinator:
 def train_together(requests: Sequence[_Request], device: torch.device, dtype: torch.dtype) -> None:
     """Train every request (its ``Run.train`` call) in lockstep groups of one architecture and batch size."""
     groups: dict[tuple, list[_Request]] = {}
-    for r in requests:
+    for r in sorted(requests, key=lambda r: r.order):  # the order of the functions, not of the threads
         if r.epochs < 1:
             continue
         groups.setdefault((tuple(r.run.net.hidden), r.run.config.batch_size), []).append(r)
@@ -232,7 +238,7 @@ class _Group:
     def __init__(self, requests: list[_Request], hidden: tuple[int, ...], batch_size: int,
                  device: torch.device, dtype: torch.dtype) -> None:
         # networks with equal Adam step counts next to each other: one fused Adam call per such run
-        requests = sorted(requests, key=lambda r: r.run.adam.step)
+        requests = sorted(requests, key=lambda r: (r.run.adam.step, r.order))
         self.reqs = requests
         self.device, self.dtype, self.B = device, dtype, batch_size
         K = len(requests)
