@@ -609,6 +609,7 @@ def summarise(runs: list[dict[str, Any]], config: OnlineExperimentConfig) -> dic
                     "satisfied": float(np.mean([r["satisfied"] for r in full])) if full else None,
                     "pushes": mean_se([r["n_pushes"] for r in full]),
                     "first_push_max_confidence": mean_se([max(p["confidence"].values()) for p in first]),
+                    "first_push_joint_confidence": mean_se([p["joint_confidence"] for p in first if "joint_confidence" in p]),
                     "initial_excess": mean_se([r["initial_excess"] for r in full]),
                     "final_excess": mean_se([r["final_excess"] for r in full]),
                     "unknown_weight": mean_se([r["weights"][-1] for r in full if r["learned_feature"]]),

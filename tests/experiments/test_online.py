@@ -45,7 +45,7 @@ def test_quick_run_writes_config_results_and_figures(quick):
         assert len(r["weights"]) == len(r["names"]) and min(r["weights"]) >= 0
         for p in r["pushes"]:
             assert set(p["confidence"]) <= {"coffee", "table", "laptop (learned)"} and p["forces_n"]
-            assert p["missing"] == (max(p["confidence"].values()) < 0.1)
+            assert p["confidence_mode"] == "joint" and p["missing"] == (p["joint_confidence"] < 0.1)
         assert r["pushes"], f"seed {r['seed']}: the simulated person never corrected the robot"
         assert r["detected_first_push"] == r["pushes"][0]["missing"]
         assert r["learned_feature"] == any(p["missing"] for p in r["pushes"])
