@@ -64,7 +64,7 @@ from ferl.teach.protocols import (
 )
 from ferl.world.scene import TABLE_CENTER, TABLE_HALF, TABLE_Z, Scene
 
-NOVICE_VERSION = "1"
+NOVICE_VERSION = "2"
 """Bumped whenever the generated traces change for a given seed (keys of trace caches)."""
 
 NOVICE_FEATURES = ("human", "table", "laptop", "proxemics")
@@ -95,22 +95,25 @@ class NoviceConfig:
     states: tuple[int, int] = (22, 40)
     """Range (inclusive) of the number of states a trace is resampled to (expert: 26-34): more
     spread, as the pace is."""
-    start_error: float = 0.06
+    start_error: float = 0.045
     """Standard deviation (m, per horizontal axis) of where a novice starts "right above" the object
-    (expert: 0.012). A mouse drag moves the EE in the screen plane, so its depth is a guess: 6 cm,
-    a fifth of the 0.3 m radius, puts the start value of *laptop* at 0.6-0.9 of its maximum in most
-    traces, while labelled 1."""
-    end_scale: tuple[float, float] = (0.7, 1.4)
+    (expert: 0.012). A mouse drag moves the EE in the screen plane, so its depth is a guess: 4.5 cm,
+    about a seventh of the 0.3 m radius, puts the start value of *laptop* at 0.7-0.95 of its maximum
+    in most traces, while labelled 1. (Calibrated, with :attr:`end_scale` and the table ranges,
+    against the study's finding that user features were much closer to the expert's than to random:
+    a first version with 6 cm, 0.7-1.4, starts 0.25-0.6 m and ends 0.06-0.3 m gave table and
+    proxemics features no better than random.)"""
+    end_scale: tuple[float, float] = (0.8, 1.3)
     """Range of the distance a novice moves away as a multiple of the contour's distance (expert
     0.97-1.12): stops short of it (the end, labelled 0, is still above zero) or goes well past it;
     "no easy way to approximate distances ... with a 2D interface" (Sec. 7.2, offline FERL with non-expert users)."""
     coverage: float = 0.25
     """Fraction of the expert's range of directions (all 360 degrees) and heights a novice's traces
     of one feature span, around their favourite side and height: "limited coverage" (Sec. 5.1.2)."""
-    table_start: tuple[float, float] = (0.25, 0.6)
+    table_start: tuple[float, float] = (0.35, 0.65)
     """Height range (m, EE z) of a table trace's start (expert 0.45-0.72: starting "up at a height",
     App. B.1); novices often start lower, so the start labelled 1 is not the highest state."""
-    table_end: tuple[float, float] = (0.06, 0.3)
+    table_end: tuple[float, float] = (0.06, 0.2)
     """Height above the table (m) of a table trace's end (expert 0.07-0.12): stopping short, as it is
     hard to see from a 2-D view how close the hand is to the table."""
     correction_prob: float = 0.6

@@ -62,7 +62,7 @@ def test_labels_are_the_defaults_but_starts_and_ends_miss_them(pools, feature):
     e = _truth(pools[("expert", feature)], feature)
     starts, ends = np.array([v[0] for v in g]), np.array([v[-1] for v in g])
     # imprecise: on average further from the labelled 1 and 0 than the expert, and more spread
-    assert np.mean(1 - starts) > np.mean([1 - v[0] for v in e]) + 0.05
+    assert np.mean(1 - starts) > np.mean([1 - v[0] for v in e]) + 0.02
     assert np.mean(ends) > np.mean([v[-1] for v in e])
     if feature != "table":  # radial features: the start's value spreads more (table: see below)
         assert np.std(starts) > np.std([v[0] for v in e])
