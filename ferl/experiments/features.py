@@ -734,28 +734,35 @@ def hypotheses(results: dict[str, Any]) -> list[str]:
 
 def novice_hypothesis(results: dict[str, Any]) -> list[str]:
     """Markdown lines on H4 (Sec. 5.1.2: FERL learns good features from non-expert data): per feature
-    and variant at the largest N, the simulated novices' MSE_norm beside the simulated expert's and the
-    random networks'. The paper's test: novice better than random (here: mean + 2 s.e. below the random
-    mean) and closer to the expert than to random (the study found no significant expert-user difference)."""
-    s = results["summary"]["mse"]
-    if "novice" not in s:
+    and variant (the mse study's 36d/auto at the largest N, the other studies' input spaces at their N),
+    the simulated novices' MSE_norm beside the simulated expert's and the random networks'. The paper's
+    test: novice better than random (here: mean + 2 s.e. below the random mean) and closer to the expert
+    than to random (the study found no significant expert-user difference)."""
+    mse, gen = results["summary"]["mse"], results["summary"].get("generalisation", {})
+    rows = []  # (variant, feature, N, novice, expert)
+    for var, feats in mse.get("novice", {}).items():
+        for f in ORDER:
+            if f in feats:
+                n = str(max(int(k) for k in feats[f]))
+                rows.append((var, f, n, feats[f][n], mse.get("sim", {}).get(var, {}).get(f, {}).get(n)))
+    n_gen = str(results.get("config", {}).get("study_n", "-"))
+    for f in ORDER:
+        for space, e in gen.get("novice", {}).get(f, {}).items():
+            rows.append((space, f, n_gen, e.get("mse_norm"), gen.get("sim", {}).get(f, {}).get(space, {}).get("mse_norm")))
+    if not rows:
         return []
     lines = ["## H4 (Sec. 5.1.2): features from simulated non-experts (novice) beside the expert (sim)", "",
              "| variant | feature | N | expert | novice | random | novice < random? | closer to expert than random? | H4 |",
              "|---|---|---|---|---|---|---|---|---|"]
-    for var, feats in s["novice"].items():
-        for f in ORDER:
-            if f not in feats:
-                continue
-            n = str(max(int(k) for k in feats[f]))
-            nov = feats[f][n]
-            exp = s.get("sim", {}).get(var, {}).get(f, {}).get(n)
-            rnd = results["random_baseline"].get(f, {}).get("mean", 1.0)
-            better = nov["mean"] + 2 * nov["se"] < rnd
-            closer = exp is not None and (nov["mean"] - exp["mean"]) < (rnd - nov["mean"])
-            verdict = "yes" if better and closer else ("partly" if better else "no")
-            lines.append(f"| {var} | {TITLES[f]} | {n} | {_fmt(exp)} | {_fmt(nov)} | {rnd:.3f} | "
-                         f"{'yes' if better else 'no'} | {'-' if exp is None else ('yes' if closer else 'no')} | {verdict} |")
+    for var, f, n, nov, exp in rows:
+        if not nov:
+            continue
+        rnd = results["random_baseline"].get(f, {}).get("mean", 1.0)
+        better = nov["mean"] + 2 * nov["se"] < rnd
+        closer = exp is not None and (nov["mean"] - exp["mean"]) < (rnd - nov["mean"])
+        verdict = "yes" if better and closer else ("partly" if better else "no")
+        lines.append(f"| {var} | {TITLES[f]} | {n} | {_fmt(exp)} | {_fmt(nov)} | {rnd:.3f} | "
+                     f"{'yes' if better else 'no'} | {'-' if exp is None else ('yes' if closer else 'no')} | {verdict} |")
     pools = results.get("pools", {})
     mono = {k: v.get("monotone_fraction") for k, v in pools.items() if k.split("/")[0] in ("sim", "novice", "real")}
     if mono:
