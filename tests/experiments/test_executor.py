@@ -49,9 +49,18 @@ def test_bad_executor_settings_are_rejected_by_name(kw, field):
         ExecutorConfig(**kw)
 
 
+def _untimed(value):
+    """``value`` without its timings (``*_s`` and ``seconds`` keys, at any depth)."""
+    if isinstance(value, dict):
+        return {k: _untimed(v) for k, v in value.items() if not k.endswith("_s") and k != "seconds"}
+    if isinstance(value, list):
+        return [_untimed(v) for v in value]
+    return value
+
+
 def _comparable(results: dict) -> list[dict]:
     """Every run's numbers without its timings (wall-clock seconds differ from run to run)."""
-    return [{k: v for k, v in r.items() if not k.endswith("_s")} for r in results["runs"]]
+    return _untimed(results["runs"])
 
 
 @pytest.mark.slow
