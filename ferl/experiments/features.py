@@ -747,8 +747,9 @@ def novice_hypothesis(results: dict[str, Any]) -> list[str]:
                 rows.append((var, f, n, feats[f][n], mse.get("sim", {}).get(var, {}).get(f, {}).get(n)))
     n_gen = str(results.get("config", {}).get("study_n", "-"))
     for f in ORDER:
-        for space, e in gen.get("novice", {}).get(f, {}).items():
-            rows.append((space, f, n_gen, e.get("mse_norm"), gen.get("sim", {}).get(f, {}).get(space, {}).get("mse_norm")))
+        for space, e in gen.get("novice", {}).get(f, {}).items():  # vs the 36d random nets, as the mse study
+            m = "mse_norm_36d" if "mse_norm_36d" in e else "mse_norm"
+            rows.append((space, f, n_gen, e.get(m), gen.get("sim", {}).get(f, {}).get(space, {}).get(m)))
     if not rows:
         return []
     lines = ["## H4 (Sec. 5.1.2): features from simulated non-experts (novice) beside the expert (sim)", "",
