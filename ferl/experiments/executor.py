@@ -23,6 +23,7 @@ its first job (Ray: the arguments go to the object store once, and each worker p
 from __future__ import annotations
 
 import argparse
+import builtins
 import multiprocessing as mp
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -162,6 +163,7 @@ class RayExecutor(Executor):
             raise ValueError('executor: "ray" needs Ray: pip install "ferl[ray]"') from exc
         self.ray = ray
         self.started = False
+        self._print = builtins.print  # ray.init replaces builtins.print process-wide; shutdown puts it back
         if not ray.is_initialized():
             if address is None:
                 ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
@@ -192,6 +194,7 @@ class RayExecutor(Executor):
     def shutdown(self, cancel: bool = False) -> None:
         if self.started:
             self.ray.shutdown()
+            builtins.print = self._print
 
 
 def make_executor(config: ExecutorConfig, init: tuple[Callable[..., Any], tuple] | None = None) -> Executor:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import builtins
 import os
 
 import pytest
@@ -71,12 +72,14 @@ def test_an_experiment_on_ray_gives_the_results_of_a_local_run(tmp_path):
     cache = tmp_path / "cache"
     local = features_experiment.run(config, tmp_path / "local", cache=cache, progress=lambda m: None,
                                     executor=ExecutorConfig(workers=2))
+    own_print = builtins.print
     ray.init(num_cpus=2, include_dashboard=False)
     try:
         on_ray = features_experiment.run(config, tmp_path / "ray", cache=cache, progress=lambda m: None,
                                          executor=ExecutorConfig(kind="ray", workers=2))
     finally:
         ray.shutdown()
+        builtins.print = own_print  # ray.init replaces it process-wide (the later tests pickle print)
     assert on_ray["executor"]["kind"] == "ray"
     assert len(local["runs"]) > 8
     assert _comparable(on_ray) == _comparable(local)

@@ -220,6 +220,7 @@ def test_a_person_teaches_laptop_in_the_browser(teach, page):
     ee = t.arrays["states"][:, EE_POSITION]
     assert ee[-1][0] - ee[0][0] > 0.08 and ee[-1][1] - ee[0][1] > 0.04  # the path the keys drove
     assert np.linalg.norm(ee[0] - start) < 0.03
+    assert wait_until(lambda: teach.events("stored"), 10)  # the ack may come after the trace
     stored = teach.events("stored")
     assert [a["id"] for a in stored] == [f["id"]]
     page.wait_for_function(f"[...document.querySelectorAll('#traces li')].some(li => li.dataset.id === '{f['id']}')",

@@ -271,7 +271,7 @@ def test_connect_mode_streams_to_a_running_rerun_server(tmp_path):
             time.sleep(0.1)
     finally:
         server.send_signal(signal.SIGINT)
-        server.wait(10)
+        server.wait(60)  # it flushes the file first: seconds on a loaded machine
     s = read_rrd(out)
     assert s.recording_ids == {V.recording_id("live")}
     assert s.points("features/table/learned") == 500
