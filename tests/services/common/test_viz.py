@@ -246,6 +246,19 @@ def _points_so_far(path: Path, entity: str) -> int:
         return 0
 
 
+def _stop(server: subprocess.Popen) -> None:
+    """SIGINT (the server flushes its file), then SIGTERM, then SIGKILL: in the whole suite the rerun
+    server has been seen to outlive a SIGINT by more than 60 s; the test reads the file only after
+    the points were seen in it."""
+    for sig, wait in ((signal.SIGINT, 20), (signal.SIGTERM, 10), (signal.SIGKILL, 10)):
+        server.send_signal(sig)
+        try:
+            server.wait(wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
 def test_connect_mode_streams_to_a_running_rerun_server(tmp_path):
     """Start the rerun binary itself (not the Python wrapper) as a gRPC server that saves what it gets."""
     import rerun_cli
@@ -266,12 +279,11 @@ def test_connect_mode_streams_to_a_running_rerun_server(tmp_path):
                 time.sleep(0.05)
         with V.init_rerun("feature-learner", "live", "connect", url=f"rerun+http://127.0.0.1:{port}/proxy") as v:
             v.log_feature_field("table", np.random.default_rng(0).random((500, 3)), np.arange(500.0))
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30
         while time.monotonic() < deadline and not _points_so_far(out, "features/table/learned"):
             time.sleep(0.1)
     finally:
-        server.send_signal(signal.SIGINT)
-        server.wait(60)  # it flushes the file first: seconds on a loaded machine
+        _stop(server)
     s = read_rrd(out)
     assert s.recording_ids == {V.recording_id("live")}
     assert s.points("features/table/learned") == 500
