@@ -9,6 +9,7 @@ parameters; the functions here take them as arguments.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -21,6 +22,7 @@ from typing import Any, Callable, Hashable, Sequence
 import numpy as np
 
 from ferl.experiments.evaluation import mean_se
+from ferl.features.engine import SPACES
 from ferl.features.ground_truth import ground_truth
 from ferl.features.traces import FeatureTrace
 from ferl.fileio import fsync_dir, write_atomic
@@ -310,3 +312,29 @@ def cache_option(value: str | None) -> str | None:
 def add_cache_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", default="results/cache/traces",
                    help="trace cache directory (default: results/cache/traces; 'none' to disable)")
+
+
+def add_method_options(p: argparse.ArgumentParser) -> None:
+    """``--space`` (FERL's learned features) and ``--warm-iterations`` (the IRL loops' planner)."""
+    p.add_argument("--space", choices=SPACES,
+                   help="input space of FERL's learned features (default: cv, chosen per feature by held-out "
+                        "traces as `ferl feature learn` does; the paper's runs used 27d)")
+    p.add_argument("--warm-iterations", type=int,
+                   help="planner iterations of every ME-IRL / FERL iteration after the first, warm-started from "
+                        "the previous iteration's plans (default 15; 0: plan cold at every iteration, as the "
+                        "reference's TrajOpt calls did)")
+
+
+def method_changes(args: argparse.Namespace, config: Any) -> dict[str, Any]:
+    """Config changes of :func:`add_method_options` for a config with ``features`` and ``deep`` (and
+    optionally ``maxent``)."""
+    changes: dict[str, Any] = {}
+    if args.space:
+        changes["features"] = dataclasses.replace(config.features, space=args.space)
+    if args.warm_iterations is not None:
+        if args.warm_iterations < 0:
+            raise ValueError(f"--warm-iterations: expected a non-negative integer, got {args.warm_iterations}")
+        changes["deep"] = dataclasses.replace(config.deep, warm_iterations=args.warm_iterations)
+        if hasattr(config, "maxent"):
+            changes["maxent"] = dataclasses.replace(config.maxent, warm_iterations=args.warm_iterations)
+    return changes

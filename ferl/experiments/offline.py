@@ -123,11 +123,12 @@ class OfflineConfig:
     """Offline FERL (and shallow) settings; its planner is replaced by ``planner``."""
     deep: DeepMaxEntConfig = field(default_factory=DeepMaxEntConfig)
     """Deep ME-IRL settings; its planner is replaced by ``planner``."""
-    features: TrainConfig = field(default_factory=lambda: TrainConfig(space="27d"))
-    """Feature learning (App. C.1 defaults) on the 27-D position subspace, where the App. B.3 subspace
-    heuristic puts table, laptop and proxemics (9 of 10 times in the features experiment). On the full
-    36-D raw state the planner exploits the learned features' dependence on the EE orientation and
-    FERL's behaviour gets much worse (README: 36-D variant)."""
+    features: TrainConfig = field(default_factory=TrainConfig)
+    """Feature learning (App. C.1 defaults); input space chosen per feature and run by held-out traces
+    (``cv``, the library's default). The paper's runs used the 27-D position subspace (``--space
+    27d``), where the App. B.3 heuristic puts table, laptop and proxemics (9 of 10 times in the
+    features experiment); on the full 36-D raw state the planner exploits the learned features'
+    dependence on the EE orientation and FERL's behaviour gets much worse (README: 36-D variant)."""
     feature_spaces: tuple[tuple[str, str], ...] = ()
     """Per-feature input space overriding ``features.space``, e.g. ``(("laptop", "rel-objects"),)``:
     the object-relative spaces of :mod:`ferl.features.spaces` (beyond the paper). Empty: the paper's."""
@@ -718,7 +719,8 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     common.add_cache_option(p)
     p.add_argument("--feature-spaces", metavar="F=SPACE,...",
                    help="per-feature input spaces of FERL's features, e.g. laptop=rel-objects,proxemics=rel-objects "
-                        "(default: the 27-D subspace for all)")
+                        "(default: --space for all)")
+    common.add_method_options(p)
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1; 2 on a 2-core machine)")
     add_executor_options(p)
     p.add_argument("--resume", action="store_true", help="reuse finished tasks in --out/tasks of the same config")
@@ -766,6 +768,7 @@ def _cli(args: argparse.Namespace) -> int:
         if any(len(p) != 2 for p in pairs):
             raise ValueError(f"--feature-spaces: expected F=SPACE,..., got {args.feature_spaces!r}")
         changes["feature_spaces"] = tuple((f.strip(), s.strip()) for f, s in pairs)
+    changes.update(common.method_changes(args, config))
     if changes:
         config = dataclasses.replace(config, **changes)
     results = run(config, args.out, cache=common.cache_option(args.cache), jobs=args.jobs, resume=args.resume,

@@ -170,8 +170,9 @@ class OnlineExperimentConfig:
     human: HumanConfig = field(default_factory=HumanConfig)
     deep: DeepMaxEntConfig = field(default_factory=DeepMaxEntConfig)
     """Deep ME-IRL settings; its planner is replaced by ``planner``."""
-    features: TrainConfig = field(default_factory=lambda: TrainConfig(space="27d"))
-    """Feature learning (App. C.1) on the 27-D Euclidean subspace."""
+    features: TrainConfig = field(default_factory=TrainConfig)
+    """Feature learning (App. C.1); its input space chosen per feature by held-out traces (``cv``, the
+    library's default; the paper's runs: ``27d``, ``--space 27d``)."""
     quick: bool = False
 
     def __post_init__(self) -> None:
@@ -845,6 +846,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--demonstrator", choices=DEMONSTRATORS + ("both",),
                    help="ME-IRL's demonstrations: exact planner optima (default), human-like, or both side by side")
     p.add_argument("--n-values", help="comma-separated N of the sweep (default: 1,2,4,6,8,10; the last is n_full)")
+    common.add_method_options(p)
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default 2; 1: in this process)")
     add_executor_options(p)
     p.set_defaults(func=_cli)
@@ -865,6 +867,7 @@ def _cli(args: argparse.Namespace) -> int:
     if args.n_values:
         ns = tuple(sorted(set(common.comma_ints(args.n_values, "--n-values"))))
         changes["n_values"], changes["n_full"] = ns, ns[-1]
+    changes.update(common.method_changes(args, config))
     if changes:
         config = dataclasses.replace(config, **changes)
     results = run(config, args.out, cache=common.cache_option(args.cache),

@@ -40,9 +40,8 @@ from ferl.reward.maxent import (
     planner_calls,
     Progress,
     StackedMLP,
+    WarmPlanner,
     demo_array,
-    plan_many,
-    plan_with,
     start_goal,
     trajectory_integral,
 )
@@ -70,8 +69,13 @@ class DeepMaxEntConfig:
     counts: str = "states"
     """How C_w sums over a trajectory (as :class:`ferl.reward.maxent.MaxEntConfig`)."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
+    warm_iterations: int = 15
+    """Planner iterations of every iteration after the first, warm-started from the previous
+    iteration's plans (:class:`ferl.reward.maxent.WarmPlanner`); 0: every iteration plans cold."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.warm_iterations, int) or self.warm_iterations < 0:
+            raise InvalidReward(f"DeepMaxEntConfig.warm_iterations: expected a non-negative integer, got {self.warm_iterations!r}")
         if not self.hidden or not all(isinstance(h, int) and h > 0 for h in self.hidden):
             raise InvalidReward(f"DeepMaxEntConfig.hidden: expected positive layer sizes, got {self.hidden!r}")
         subspace(self.space)
@@ -173,17 +177,23 @@ def frozen(net: nn.Module) -> Iterator[None]:
 
 
 class StackedDeepCost:
-    """The state costs of many runs' reward networks (no known features) in one evaluation (planning only).
+    """The state costs of many runs' reward networks in one evaluation (planning only).
 
     Problem i belongs to run ``group[i]``; trajectories are routed as in
     :class:`ferl.reward.maxent.SegmentedCost`. The weights are a snapshot (no gradients to them).
+    Known features (the same for every run) are evaluated once per state and combined with each
+    run's own last layer.
     """
 
     def __init__(self, rewards: Sequence[DeepReward], starts: Sequence[np.ndarray], goals: Sequence[np.ndarray]):
         nets = [r.net for r in rewards]
         layers = [(torch.stack([n.layers[i].weight for n in nets]), torch.stack([n.layers[i].bias for n in nets]))
                   for i in range(len(nets[0].layers))]
-        self.mlp = StackedMLP(layers, F.relu, rewards[0].indices.tolist())
+        self.known = rewards[0].known
+        self.mlp = StackedMLP(layers, F.relu, rewards[0].indices.tolist(), output=None if self.known else F.softplus)
+        if self.known:
+            self.combine_w = torch.stack([n.combine.weight[0] for n in nets]).detach()  # (R, 1 + K)
+            self.combine_b = torch.stack([n.combine.bias[0] for n in nets]).detach()  # (R,)
         self.group = np.concatenate([np.full(len(s), i) for i, s in enumerate(starts)])
         self.index = ProblemIndex(np.concatenate(starts), np.concatenate(goals))
         if np.any(self.group[self.index.first_of()] != self.group):
@@ -192,14 +202,21 @@ class StackedDeepCost:
     @staticmethod
     def possible(rewards: Sequence[DeepReward]) -> bool:
         first = rewards[0]
-        return len(rewards) > 1 and all(r.net.n_known == 0 and r.net.hidden == first.net.hidden and
-                                        r.space == first.space for r in rewards)
+        return len(rewards) > 1 and all(r.net.n_known == first.net.n_known and r.net.hidden == first.net.hidden and
+                                        r.space == first.space and len(r.known) == len(first.known) and
+                                        all(a is b or a == b for a, b in zip(r.known, first.known)) for r in rewards)
 
     def __call__(self, states: torch.Tensor) -> torch.Tensor:
         lead, tail = states.shape[:-2], states.shape[-2:]
         flat = states.reshape((-1,) + tuple(tail))
         model = self.group[self.index.lookup(flat)]
-        return self.mlp(flat, model).to(states.dtype).reshape(tuple(lead) + (tail[0],))
+        h = self.mlp(flat, model)  # (N, T)
+        if self.known:
+            m = torch.as_tensor(model)
+            w, b = self.combine_w.index_select(0, m), self.combine_b.index_select(0, m)
+            known = feature_values(self.known, flat).to(h.dtype)  # (N, T, K)
+            h = F.softplus(w[:, None, 0] * h + (known * w[:, None, 1:]).sum(-1) + b[:, None])
+        return h.to(states.dtype).reshape(tuple(lead) + (tail[0],))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -258,20 +275,21 @@ def deep_maxent_many(problems: Sequence[DeepMaxEntProblem], config: DeepMaxEntCo
     starts, goals, objs = [s for s, _, _ in pairs], [g for _, g, _ in pairs], [o for _, _, o in pairs]
     calls = planner_calls(starts, goals)  # runs sharing a start/goal pair need separate calls
     n_plans = sum(len(s) for s in starts)
+    planner = WarmPlanner(config.planner, config.warm_iterations)
     for k in range(config.iterations):
         # D^w: the optimum under the current reward for every demonstration's start/goal pair
         samples: list[torch.Tensor] = [torch.empty(0)] * len(problems)
-        for call in calls:
+        for c, call in enumerate(calls):
             rs, st, gl, ob = ([x[i] for i in call] for x in (rewards, starts, goals, objs))
             if StackedDeepCost.possible(rs):
                 with torch.no_grad():
                     stacked = StackedDeepCost(rs, st, gl)
-                result, sizes = plan_with(stacked, st, gl, ob, config.planner), [len(v) for v in st]
+                result, sizes = planner(c, stacked, st, gl, ob)
             else:
                 with contextlib.ExitStack() as stack:
                     for r in rs:
                         stack.enter_context(frozen(r.net))
-                    result, sizes = plan_many([r.cost for r in rs], st, gl, ob, config.planner)
+                    result, sizes = planner(c, [r.cost for r in rs], st, gl, ob)
             offsets = np.concatenate([[0], np.cumsum(sizes)])
             for j, i in enumerate(call):
                 samples[i] = torch.as_tensor(result.states[offsets[j]:offsets[j + 1]])

@@ -25,13 +25,13 @@ Many independent runs (seeds, data sizes) can be learned in lockstep by
 :func:`offline_ferl_many`: every iteration plans the pairs of all runs in one call, each run's
 trajectories costed by its own reward: a trajectory's run is found from its fixed start and goal
 (:class:`ProblemIndex`, as the planner evaluates any subset of its problems), and the runs'
-learned features are evaluated together (:class:`StackedLinearCost`, :class:`StackedMLP`; a
+learned features are evaluated together (:class:`StackedLinearCost`, :class:`StackedMLP`, one per input space; a
 per-run loop, :class:`SegmentedCost`, when the features differ in structure).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
@@ -254,7 +254,7 @@ class StackedMLP:
     """R small MLPs of one shape evaluated together on rows assigned to them, in a constant number of ops.
 
     ``layers``: per layer (W (R, out, in), b (R, out)); hidden layers use ``activation``, the last
-    layer's single output ``softplus``. Rows of a call are grouped by model and padded to the largest
+    layer's single output ``output`` (softplus; None: none). Rows of a call are grouped by model and padded to the largest
     group, so one batched matmul per layer serves every model (the planner evaluates many runs'
     trajectories together; a loop over runs would cost a few torch calls per run per evaluation).
     ``inputs``: the raw-state indices every model reads, or a function states -> inputs (e.g. an
@@ -263,9 +263,9 @@ class StackedMLP:
 
     def __init__(self, layers: Sequence[tuple[torch.Tensor, torch.Tensor]], activation: Callable,
                  inputs: Sequence[int] | Callable[[torch.Tensor], torch.Tensor], mean: torch.Tensor | None = None,
-                 std: torch.Tensor | None = None) -> None:
+                 std: torch.Tensor | None = None, output: Callable | None = torch.nn.functional.softplus) -> None:
         self.layers = [(w.detach().transpose(1, 2).contiguous(), b.detach()[:, None, :]) for w, b in layers]
-        self.activation = activation
+        self.activation, self.output = activation, output
         if callable(inputs):
             self.inputs = inputs
         else:
@@ -292,27 +292,66 @@ class StackedMLP:
         h = padded
         for i, (w, b) in enumerate(self.layers):
             h = torch.baddbmm(b, h, w)
-            h = self.activation(h) if i < len(self.layers) - 1 else torch.nn.functional.softplus(h)
+            if i < len(self.layers) - 1:
+                h = self.activation(h)
+            elif self.output is not None:
+                h = self.output(h)
         return h.reshape(r * m, t).index_select(0, flat)
 
 
-def stack_learned_features(features: Sequence[Any]) -> tuple[StackedMLP, np.ndarray] | None:
-    """A StackedMLP of learned features of one architecture and subspace, and their (R, 2) normalisers;
-    None when the features are not all such (callers fall back to one call per run)."""
+class PartitionedMLP:
+    """R models in several :class:`StackedMLP` (one per architecture and input space, e.g. learned
+    features whose space cross-validation chose per run): each part evaluates its own models' rows."""
+
+    def __init__(self, parts: Sequence[tuple[StackedMLP, np.ndarray]], n_models: int) -> None:
+        self.parts = [(mlp, np.asarray(members, dtype=np.int64)) for mlp, members in parts]
+        self.part_of = np.empty(n_models, dtype=np.int64)
+        self.local = np.empty(n_models, dtype=np.int64)
+        for p, (_, members) in enumerate(self.parts):
+            self.part_of[members] = p
+            self.local[members] = np.arange(len(members))
+
+    def __call__(self, states: torch.Tensor, model: np.ndarray) -> torch.Tensor:
+        """states (N, T, 97), model (N,) in [0, R) -> (N, T) outputs (before any normalisation)."""
+        if len(self.parts) == 1:
+            return self.parts[0][0](states, self.local[model])
+        part = self.part_of[model]
+        out = None
+        for p, (mlp, _) in enumerate(self.parts):
+            rows = np.flatnonzero(part == p)
+            if len(rows) == 0:
+                continue
+            index = torch.as_tensor(rows)
+            y = mlp(states.index_select(0, index), self.local[model[rows]])
+            if out is None:
+                out = y.new_zeros((len(model), states.shape[1]))
+            out = out.index_copy(0, index, y)
+        return out
+
+
+def stack_learned_features(features: Sequence[Any]) -> tuple[PartitionedMLP, np.ndarray] | None:
+    """The learned features of R runs evaluated together: one StackedMLP per architecture and input
+    space (:class:`PartitionedMLP`), and their (R, 2) normalisers; None when they are not all
+    :class:`LearnedFeature` of a :class:`FeatureNet` (callers fall back to one call per run)."""
     if not all(isinstance(f, LearnedFeature) and type(f.net) is FeatureNet for f in features):
         return None
-    first = features[0]
-    if any(f.space != first.space or f.indices != first.indices or f.net.hidden != first.net.hidden
-           or f.net.standardise != first.net.standardise for f in features):
-        return None
-    layers = [(torch.stack([f.net.layers[i].weight for f in features]), torch.stack([f.net.layers[i].bias for f in features]))
-              for i in range(len(first.net.layers))]
-    mean = std = None
-    if first.net.standardise:
-        mean = torch.stack([f.net.input_mean for f in features])
-        std = torch.stack([f.net.input_std for f in features])
+    groups: dict[tuple, list[int]] = {}
+    for i, f in enumerate(features):
+        key = (f.space, tuple(f.indices), tuple(f.net.hidden), bool(f.net.standardise))
+        groups.setdefault(key, []).append(i)
     act = lambda h: torch.nn.functional.leaky_relu(h, LEAKY_SLOPE)  # noqa: E731
-    return StackedMLP(layers, act, first.inputs, mean, std), np.array([f.normaliser for f in features])
+    parts = []
+    for members in groups.values():
+        column = [features[i] for i in members]
+        first = column[0]
+        layers = [(torch.stack([f.net.layers[i].weight for f in column]),
+                   torch.stack([f.net.layers[i].bias for f in column])) for i in range(len(first.net.layers))]
+        mean = std = None
+        if first.net.standardise:
+            mean = torch.stack([f.net.input_mean for f in column])
+            std = torch.stack([f.net.input_std for f in column])
+        parts.append((StackedMLP(layers, act, first.inputs, mean, std), np.array(members)))
+    return PartitionedMLP(parts, len(features)), np.array([f.normaliser for f in features])
 
 
 class StackedLinearCost:
@@ -320,7 +359,7 @@ class StackedLinearCost:
 
     Problem groups are as in :class:`SegmentedCost` (group i costed by ``rewards[i]``). Feature slot j
     of every reward must be either the same ground-truth feature (evaluated once for all rows) or a
-    learned feature of one common architecture (a :class:`StackedMLP`); :meth:`build` returns None
+    learned feature (stacked per architecture and space, :func:`stack_learned_features`); :meth:`build` returns None
     otherwise.
     """
 
@@ -371,14 +410,14 @@ class StackedLinearCost:
 
 
 def plan_many(costs: Sequence[Callable], starts: Sequence[np.ndarray], goals: Sequence[np.ndarray],
-              objects: Sequence[np.ndarray], config: PlannerConfig):
+              objects: Sequence[np.ndarray], config: PlannerConfig, init: np.ndarray | None = None):
     """One planner call for several groups of problems, group i planned under ``costs[i]``.
 
     Returns the Plan of all problems (groups in order) and the group sizes.
     """
     sizes = [len(s) for s in starts]
     cost = costs[0] if len(costs) == 1 else SegmentedCost.of(costs, starts, goals)
-    return plan_with(cost, starts, goals, objects, config), sizes
+    return plan_with(cost, starts, goals, objects, config, init), sizes
 
 
 def planner_calls(starts: Sequence[np.ndarray], goals: Sequence[np.ndarray]) -> list[list[int]]:
@@ -403,9 +442,37 @@ def planner_calls(starts: Sequence[np.ndarray], goals: Sequence[np.ndarray]) -> 
 
 
 def plan_with(cost: Callable, starts: Sequence[np.ndarray], goals: Sequence[np.ndarray],
-              objects: Sequence[np.ndarray], config: PlannerConfig):
-    """One planner call for the concatenated groups under one (multi-run) state cost."""
-    return plan(np.concatenate(starts), np.concatenate(goals), cost, np.concatenate(objects), config)
+              objects: Sequence[np.ndarray], config: PlannerConfig, init: np.ndarray | None = None):
+    """One planner call for the concatenated groups under one (multi-run) state cost
+    (``init``: optional extra initial waypoints of every problem, :func:`ferl.planning.plan`)."""
+    return plan(np.concatenate(starts), np.concatenate(goals), cost, np.concatenate(objects), config, init=init)
+
+
+class WarmPlanner:
+    """The planner of an IRL loop, which plans the same start/goal pairs at every iteration under a
+    reward that changed by one gradient step: the first iteration plans cold with ``config``, each
+    later one also starts from the previous iteration's plan of the same call and runs only
+    ``warm_iterations`` iterations (0: every iteration cold, as the reference's TrajOpt calls).
+    The straight-line initialisation stays in every call, so a plan is never worse than a cold
+    ``warm_iterations``-iteration plan nor than the previous plan under the new reward."""
+
+    def __init__(self, config: PlannerConfig, warm_iterations: int) -> None:
+        self.cold = config
+        self.warm = replace(config, iterations=min(warm_iterations, config.iterations)) if warm_iterations else None
+        self.previous: dict[int, np.ndarray] = {}
+
+    def __call__(self, call: int, cost: Callable | Sequence[Callable], starts: Sequence[np.ndarray],
+                 goals: Sequence[np.ndarray], objects: Sequence[np.ndarray]):
+        """Plan of the concatenated groups of planner call ``call`` (``cost``: one state cost, or one
+        per group) and the group sizes."""
+        init = self.previous.get(call) if self.warm is not None else None
+        config = self.cold if init is None else self.warm
+        if callable(cost):
+            result, sizes = plan_with(cost, starts, goals, objects, config, init), [len(v) for v in starts]
+        else:
+            result, sizes = plan_many(cost, starts, goals, objects, config, init)
+        self.previous[call] = result.waypoints
+        return result, sizes
 
 
 # ---------------------------------------------------------------------------------------------
@@ -432,8 +499,13 @@ class MaxEntConfig:
     """If > 0, the learned theta is the mean of the last ``average_last`` iterates (Polyak averaging,
     for an SGD that ends in a cycle); 0: the final iterate (Alg. 2 as written)."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
+    warm_iterations: int = 15
+    """Planner iterations of every IRL iteration after the first, warm-started from the previous
+    iteration's plans (:class:`WarmPlanner`); 0: every iteration plans cold (``planner.iterations``)."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.warm_iterations, int) or self.warm_iterations < 0:
+            raise InvalidReward(f"MaxEntConfig.warm_iterations: expected a non-negative integer, got {self.warm_iterations!r}")
         if not isinstance(self.iterations, int) or self.iterations < 0:
             raise InvalidReward(f"MaxEntConfig.iterations: expected a non-negative integer, got {self.iterations!r}")
         if not np.isfinite(self.lr) or self.lr <= 0:
@@ -509,17 +581,15 @@ def offline_ferl_many(problems: Sequence[MaxEntProblem], config: MaxEntConfig = 
     starts, goals, objs = [s for s, _, _ in pairs], [g for _, g, _ in pairs], [o for _, _, o in pairs]
     calls = planner_calls(starts, goals)
     n_plans = sum(len(s) for s in starts)
+    planner = WarmPlanner(config.planner, config.warm_iterations)
     for k in range(config.iterations):
         rewards = [LinearReward(p.features, t, o) for p, t, o in zip(problems, theta, scenes)]
         # D^theta: one optimal trajectory per demonstration start/goal pair, every run in one call
         d_thetas: list[np.ndarray] = [np.empty(0)] * len(problems)
-        for call in calls:
+        for c, call in enumerate(calls):
             rs, st, gl, ob = ([x[i] for i in call] for x in (rewards, starts, goals, objs))
             stacked = StackedLinearCost.build(rs, st, gl) if len(rs) > 1 else None
-            if stacked is not None:
-                result, sizes = plan_with(stacked, st, gl, ob, config.planner), [len(v) for v in st]
-            else:
-                result, sizes = plan_many([r.cost for r in rs], st, gl, ob, config.planner)
+            result, sizes = planner(c, stacked if stacked is not None else [r.cost for r in rs], st, gl, ob)
             offsets = np.concatenate([[0], np.cumsum(sizes)])
             for j, i in enumerate(call):
                 d_thetas[i] = result.states[offsets[j]:offsets[j + 1]]

@@ -72,3 +72,25 @@ def test_command_line_lists_are_parsed_or_named():
     with pytest.raises(ValueError, match="--n-values: expected comma-separated integers, got '1,x'"):
         common.comma_ints("1,x", "--n-values")
     assert common.cache_option("none") is None and common.cache_option("c") == "c"
+
+
+def test_space_and_warm_iterations_options_change_the_method_configs():
+    import argparse
+
+    from ferl.experiments.offline import OfflineConfig
+    from ferl.experiments.online import OnlineExperimentConfig
+
+    p = argparse.ArgumentParser()
+    common.add_method_options(p)
+    offline, online = OfflineConfig(), OnlineExperimentConfig()
+    assert offline.features.space == online.features.space == "cv"  # the library's default
+    assert offline.maxent.warm_iterations == offline.deep.warm_iterations == online.deep.warm_iterations == 15
+    assert common.method_changes(p.parse_args([]), offline) == {}
+    changes = common.method_changes(p.parse_args(["--space", "27d", "--warm-iterations", "0"]), offline)
+    assert changes["features"].space == "27d" and changes["features"].epochs == offline.features.epochs
+    assert changes["maxent"].warm_iterations == changes["deep"].warm_iterations == 0
+    assert set(common.method_changes(p.parse_args(["--warm-iterations", "5"]), online)) == {"deep"}
+    with pytest.raises(ValueError, match="--warm-iterations"):
+        common.method_changes(p.parse_args(["--warm-iterations", "-1"]), online)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--space", "37d"])

@@ -158,7 +158,9 @@ def test_both_demonstrators_side_by_side_with_novice_features_and_an_h10_table(t
     ra = {r["method"]: r["reward_accuracy"] for r in both["runs"]}
     for r in exact["runs"]:
         assert r["reward_accuracy"] == ra[r["method"]], r["method"]
-    assert ra["meirl_human"] != ra["meirl"] and ra["ferl_human"] != ra["ferl"]
+    # (One Feature's Reward Accuracy is the same for every positive weight: compare the weights)
+    weights = {r["method"]: r["weights"] for r in both["runs"] if "weights" in r}
+    assert ra["meirl_human"] != ra["meirl"] and weights["ferl_human"] != weights["ferl"]
     md = (tmp_path / "both" / "results.md").read_text()
     assert "## H10" in md and "| One Feature | exact demos |" in md and "| One Feature | human-like demos |" in md
     with pytest.raises(ValueError, match="OfflineConfig.demonstrator"):

@@ -102,11 +102,22 @@ def test_shallow_maxent_learns_weights_over_random_features(task):
     assert not np.allclose(res[0].weights[0], res[0].weights[-1])
 
 
-def test_stacked_reward_networks_equal_each_network(task):
+@pytest.mark.parametrize("n_known", [0, 2])
+def test_stacked_reward_networks_equal_each_network(task, n_known):
+    """Many runs' networks evaluated together give each run's own costs and gradients, also with
+    known features (the online experiment's ME-IRL: coffee and the known feature)."""
     from ferl.reward.deep_maxent import DeepReward, StackedDeepCost
 
     _, demos, _, _ = task
-    rewards = [DeepReward(RewardNet(27).init_weights(i)) for i in range(3)]
+    known = (GroundTruthFeature("coffee"), GroundTruthFeature("table"))[:n_known]
+    rewards = []
+    for i in range(3):
+        net = RewardNet(27, n_known=n_known).init_weights(i)
+        if n_known:
+            with torch.no_grad():
+                net.combine.bias.fill_(0.1 * i)
+        rewards.append(DeepReward(net, known=tuple(GroundTruthFeature(f.name) for f in known)))
+    assert StackedDeepCost.possible(rewards)
     s, g = demos.starts, demos.goals
     stacked = StackedDeepCost(rewards, [s[:1], s[1:3], s[3:]], [g[:1], g[1:3], g[3:]])
     traj = torch.as_tensor(demos.states[[3, 1, 0, 2]]).requires_grad_(True)
@@ -117,6 +128,8 @@ def test_stacked_reward_networks_equal_each_network(task):
     (g1,) = torch.autograd.grad(c.sum(), traj)
     (g2,) = torch.autograd.grad(expected.sum(), traj)
     torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-6)
+    other = DeepReward(RewardNet(27, n_known=1).init_weights(0), known=(GroundTruthFeature("laptop"),))
+    assert not StackedDeepCost.possible(rewards + [other])
 
 
 def test_lockstep_runs_sharing_demonstrations_equal_separate_runs(task):

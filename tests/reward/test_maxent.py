@@ -15,6 +15,7 @@ from ferl.reward.maxent import (
     ProblemIndex,
     RowLinearCost,
     SegmentedCost,
+    WarmPlanner,
     maxent_gradient,
     offline_ferl,
     offline_ferl_many,
@@ -152,9 +153,10 @@ def test_resampled_demonstration_keeps_its_ends_and_gets_41_states():
     np.testing.assert_allclose(t.timestamps[[0, -1]], [0.0, 20.0])
 
 
-@pytest.mark.parametrize("space", ["27d", "rel-objects"])
-def test_stacked_cost_of_many_learned_rewards_equals_each_reward(space):
-    """Many runs' rewards over learned features evaluated together give each run's own costs and gradients."""
+@pytest.mark.parametrize("spaces", [("27d",) * 3, ("rel-objects",) * 3, ("27d", "rel-objects", "9d")])
+def test_stacked_cost_of_many_learned_rewards_equals_each_reward(spaces):
+    """Many runs' rewards over learned features evaluated together give each run's own costs and
+    gradients, also when each run's feature has its own input space (as cross-validation picks them)."""
     from ferl.features.traces import FeatureTrace
     from ferl.features.training import TrainConfig, learn_feature
     from ferl.reward.linear import GroundTruthFeature
@@ -167,7 +169,7 @@ def test_stacked_cost_of_many_learned_rewards_equals_each_reward(space):
     rewards = []
     for seed in range(3):
         traces = [FeatureTrace(states[order[i::3][:15]], feature="table", name=f"t{i}") for i in range(2)]
-        lf = learn_feature(traces, "table", TrainConfig(epochs=1 + seed, space=space), seed=seed)
+        lf = learn_feature(traces, "table", TrainConfig(epochs=1 + seed, space=spaces[seed]), seed=seed)
         rewards.append(LinearReward((lf, GroundTruthFeature("coffee")), np.array([1.0 + seed, 2.0])))
     s, g = sample_start_goal(5, 9)
     groups = ([s[:2], s[2:3], s[3:]], [g[:2], g[2:3], g[3:]])
@@ -225,3 +227,30 @@ def test_runs_sharing_a_start_and_goal_are_planned_in_separate_calls():
     # runs 0 and 1 share both pairs, run 2 shares none
     assert planner_calls([a, a, c], [b, b, c]) == [[0, 2], [1]]
     assert planner_calls([a, c], [b, c]) == [[0, 1]]
+
+
+def test_warm_planner_plans_cold_first_then_from_the_previous_plan():
+    """The IRL loops' planner: call 0 is the cold plan; later calls start (also) from the call's last
+    plan with ``warm_iterations`` iterations, so under the same reward they are never worse."""
+    from dataclasses import replace
+
+    gt = LinearReward.ground_truth(("table", "coffee"), (10.0, 5.0))
+    s, g = sample_start_goal(3, 4)
+    cfg = PlannerConfig(n_inits=1, iterations=20, dtype="float64")
+    planner = WarmPlanner(cfg, 6)
+    objs = [np.tile(DEFAULT_SCENE.objects, (1, 1)), np.tile(DEFAULT_SCENE.objects, (2, 1))]
+    first, sizes = planner(0, gt.cost, [s[:1], s[1:]], [g[:1], g[1:]], objs)
+    assert sizes == [1, 2]
+    np.testing.assert_array_equal(first.q, plan(s, g, gt.cost, DEFAULT_SCENE.objects, cfg).q)
+    second, _ = planner(0, gt.cost, [s[:1], s[1:]], [g[:1], g[1:]], objs)
+    expected = plan(s, g, gt.cost, DEFAULT_SCENE.objects, replace(cfg, iterations=6), init=first.waypoints)
+    np.testing.assert_array_equal(second.q, expected.q)
+    assert np.all(second.cost <= first.cost + 1e-9)
+    other, _ = planner(1, gt.cost, [s], [g], [np.tile(DEFAULT_SCENE.objects, (3, 1))])  # another call: cold
+    np.testing.assert_array_equal(other.q, first.q)
+    cold = WarmPlanner(cfg, 0)
+    for _ in range(2):
+        again, _ = cold(0, [gt.cost], [s], [g], [np.tile(DEFAULT_SCENE.objects, (3, 1))])
+        np.testing.assert_array_equal(again.q, first.q)
+    with pytest.raises(InvalidReward, match="warm_iterations"):
+        MaxEntConfig(warm_iterations=-1)
