@@ -201,6 +201,23 @@ def tuple_losses(d: np.ndarray, is_eq: np.ndarray, lam: float) -> np.ndarray:
 _F32 = np.float32
 
 
+_ADAM_FACTORS: dict[tuple[float, float, float, float], list[tuple[float, float]]] = {}
+"""Per (lr, betas, eps): the folded (lr, eps) of :class:`FusedAdam` for step 1, 2, ... (index = step),
+computed once per process instead of at every step (the same floats: the same expressions)."""
+
+
+def _adam_factors(lr: float, betas: tuple[float, float], eps: float) -> list[tuple[float, float]]:
+    return _ADAM_FACTORS.setdefault((float(lr), float(betas[0]), float(betas[1]), float(eps)), [(math.nan, math.nan)])
+
+
+def _extend_adam_factors(factors: list[tuple[float, float]], lr: float, betas: tuple[float, float], eps: float,
+                         step: int) -> None:
+    b1, b2 = betas
+    for t in range(len(factors), max(step + 1, 2 * len(factors))):
+        bc1, bc2_sqrt = 1 - b1**t, math.sqrt(1 - b2**t)
+        factors.append((lr * bc2_sqrt / bc1, eps * bc2_sqrt))
+
+
 class FusedAdam:
     """torch.optim.Adam (L2 weight decay, bias-corrected) on one flat float32 vector, in place.
 
@@ -222,16 +239,21 @@ class FusedAdam:
         self._t = [[torch.from_numpy(a)] for a in (theta, grad, self.m, self.v)]
         self._fused = getattr(torch, "_fused_adam_", None)
         self._step_t = [torch.tensor(self._NO_CORRECTION)]
+        self._factors = _adam_factors(lr, betas, eps)
 
     def __call__(self) -> None:
         self.step += 1
         b1, b2 = self.betas
-        bc1, bc2_sqrt = 1 - b1**self.step, math.sqrt(1 - b2**self.step)
         if self._fused is not None:
+            factors = self._factors
+            if self.step >= len(factors):
+                _extend_adam_factors(factors, self.lr, self.betas, self.eps, self.step)
+            lr_t, eps_t = factors[self.step]
             p, g, m, v = self._t
-            self._fused(p, g, m, v, [], self._step_t, lr=self.lr * bc2_sqrt / bc1, beta1=b1, beta2=b2,
-                        weight_decay=self.wd, eps=self.eps * bc2_sqrt, amsgrad=False, maximize=False)
+            self._fused(p, g, m, v, [], self._step_t, lr=lr_t, beta1=b1, beta2=b2,
+                        weight_decay=self.wd, eps=eps_t, amsgrad=False, maximize=False)
             return
+        bc1, bc2_sqrt = 1 - b1**self.step, math.sqrt(1 - b2**self.step)
         g = self.grad  # NumPy fallback, the formula of torch's single-tensor Adam
         g += _F32(self.wd) * self.theta
         self.m *= _F32(b1)
@@ -445,7 +467,7 @@ class Run:
                 g *= slopes[layer]
                 dot(acts[layer].T, g, out=gW[layer])
                 dot(ones[:nu], g, out=gb[layer])
-                g = g @ W[layer].T.copy()  # a contiguous copy multiplies faster than the transposed view
+                g = g @ W[layer].T  # the transposed view: BLAS's own transposed operand, same bits as a copy and ~1.5 us less
             g *= slopes[0]
             dot(x.T, g, out=gW0)  # weights and bias of layer 1
             adam()

@@ -50,16 +50,18 @@ def test_fast_trainer_takes_the_same_steps_as_autograd_with_torch_adam():
     np.testing.assert_allclose(fast.normaliser, ref.normaliser, rtol=1e-5)
 
 
-@pytest.mark.parametrize("kernel", ["fused", "numpy"])
-def test_flat_adam_equals_torch_adam(kernel):
+@pytest.mark.parametrize("kernel, lr", [("fused", 1e-3), ("fused", 3e-2), ("numpy", 1e-3)])
+def test_flat_adam_equals_torch_adam(kernel, lr):
+    # (the fused kernel's per-step bias corrections are tabulated per (lr, betas, eps) and process:
+    # a second learning rate must get its own)
     rng = np.random.default_rng(0)
     theta = rng.normal(size=300).astype(np.float32)
     grad = np.zeros_like(theta)
-    ours = FusedAdam(theta, grad, lr=1e-3, weight_decay=1e-3)
+    ours = FusedAdam(theta, grad, lr=lr, weight_decay=1e-3)
     if kernel == "numpy":
         ours._fused = None  # the fallback for a torch without the fused kernel
     p = torch.nn.Parameter(torch.from_numpy(theta.copy()))
-    ref = torch.optim.Adam([p], lr=1e-3, weight_decay=1e-3)
+    ref = torch.optim.Adam([p], lr=lr, weight_decay=1e-3)
     for _ in range(50):
         g = rng.normal(size=300).astype(np.float32)
         grad[:] = g
