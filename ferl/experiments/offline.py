@@ -285,6 +285,14 @@ def fingerprint(config: OfflineConfig, part: str | None = None, task: str | None
     return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
+def samples_key(config: OfflineConfig) -> str:
+    """A hash of the config fields the test samples depend on (their cache file name): not the seeds,
+    N or methods of the runs, so every run of the same test set reuses them."""
+    d = config.to_dict()
+    keep = {k: d[k] for k in ("seed_base", "n_test_states", "n_test_pairs", "n_test_samples", "planner")}
+    return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:16]
+
+
 def part_file(out: Path, task: str, part: str) -> Path:
     return out / "tasks" / f"{task}_{part}.json"
 
@@ -500,8 +508,7 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
         states, starts, goals = make_test_states_and_pairs(config)
         test = TestSet(states, starts, goals, np.zeros((len(starts), 0, 2, 97), dtype=np.float32))
         names = [f for f in FEATURE_ORDER if any(f in TASKS[t] for t in need_features)]
-        exact = dataclasses.replace(config, demonstrator="exact")  # the test set does not depend on the demonstrations
-        cached = None if cache is None else cache / f"offline_test_samples_{fingerprint(exact, 'ground_truth')}.npy"
+        cached = None if cache is None else cache / f"offline_test_samples_{samples_key(config)}.npy"
         have_samples = cached is not None and cached.exists()
         if todo and have_samples:
             test.samples = np.load(cached)

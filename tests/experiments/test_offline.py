@@ -165,3 +165,12 @@ def test_both_demonstrators_side_by_side_with_novice_features_and_an_h10_table(t
     assert "## H10" in md and "| One Feature | exact demos |" in md and "| One Feature | human-like demos |" in md
     with pytest.raises(ValueError, match="OfflineConfig.demonstrator"):
         dataclasses.replace(config, demonstrator="robot")
+
+
+def test_cached_test_samples_are_shared_by_runs_of_other_seeds_n_and_methods():
+    base = OfflineConfig()
+    other = dataclasses.replace(base, seeds=(0, 1, 2), n_values=(2, 10), teacher="novice", demonstrator="human",
+                                features=dataclasses.replace(base.features, space="27d"))
+    assert offline.samples_key(other) == offline.samples_key(base)
+    assert offline.samples_key(dataclasses.replace(base, n_test_samples=50)) != offline.samples_key(base)
+    assert offline.samples_key(dataclasses.replace(base, seed_base=1)) != offline.samples_key(base)
