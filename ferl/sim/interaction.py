@@ -205,6 +205,15 @@ class InteractionDetector:
     def active(self) -> bool:
         return bool(self._samples)
 
+    @property
+    def recorded(self) -> int:
+        """Samples of the interaction in progress so far (0: none)."""
+        return len(self._samples)
+
+    def current(self) -> Interaction | None:
+        """The interaction in progress, with its samples so far (no ``end_time``); None without one."""
+        return Interaction.from_samples(self.count, *self._cmd, self._samples) if self._samples else None
+
     def update(self, t: float, tau: np.ndarray, q: np.ndarray, ee: np.ndarray,
                tracking: Tracking | Callable[[], Tracking | None] | None = None,
                jacobian: Callable[[np.ndarray], np.ndarray] | np.ndarray | None = None) -> list[InteractionEvent]:

@@ -112,6 +112,12 @@ class RewardLearnerConfig:
     """Reachable EE positions of the new feature's field logged to Rerun (0: none)."""
     seed: int = 0
     """Planner seed."""
+    plan_during_push: bool = field(default=True, metadata=option(
+        "do not update and replan while a push goes on (only once it is over)", flag="--no-plan-during-push"))
+    """While an explained push goes on (the sim's ``progress`` messages, 20 Hz), update the weights
+    with its samples so far and warm-replan from where the arm is, so that the replan once it is over
+    starts from a plan under nearly its weights (the weights and the final plan's meaning are
+    unchanged: it is still the warm-started optimum under the weights of the whole push)."""
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:

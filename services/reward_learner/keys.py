@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..common.keys import Keys
-from ..sim.interaction import interaction_key
+from ..sim.interaction import interaction_key, progress_key
 
 
 @dataclass(frozen=True)
@@ -22,6 +22,11 @@ class OnlineKeys:
     def interaction(self) -> str:
         """``sim/interaction``: pushes detected by the sim (schema ``interaction``)."""
         return interaction_key(self.keys)
+
+    @property
+    def progress(self) -> str:
+        """``sim/interaction/progress``: a push in progress, its samples so far (schema ``interaction``)."""
+        return progress_key(self.keys)
 
     @property
     def cmd(self) -> str:

@@ -195,6 +195,12 @@ class RewardLearner:
         self.query: Query | None = None
         self._early: dict[int, tuple[Any, float]] = {}
         """Interaction id -> (Decision, seconds) estimated from the first sample, at the push's start."""
+        self._progress: dict[int, Message] = {}
+        """Interaction id -> its latest ``progress`` message (set on the bus's thread; older ones are skipped)."""
+        self._ended: set[int] = set()
+        """Interactions whose ``end`` has arrived (their progress messages still queued are skipped)."""
+        self._planned_with: dict[int, int] = {}
+        """Interaction id -> samples of the last update and replan made while it went on."""
         self.records: list[dict[str, Any]] = []
         """One entry per step (plans, pushes, queries, updates): what online.json holds."""
         self._cmd_ids = iter(range(1_000_000 * (1 + os.getpid() % 2000), 1 << 52))
@@ -247,9 +253,12 @@ class RewardLearner:
         self.ctx.info.update({"phase": self.phase, "features": fields["features"], "weights": fields["weights"],
                               "plan_id": self.plan_id, "interactions": self.interactions, "queries": self.queries})
 
-    def record(self, event: str, **data: Any) -> None:
-        """Append a step to the history and rewrite ``online.json`` (config + history, atomic)."""
+    def record(self, event: str, flush: bool = True, **data: Any) -> None:
+        """Append a step to the history and rewrite ``online.json`` (config + history, atomic); ``flush=False``
+        (between a push's end and the new trajectory): the file is rewritten with the next record."""
         self.records.append({"event": event, "sim_time": self.sim_time, "wall_time": time.time(), **jsonable(data)})
+        if not flush:
+            return
         self.out_dir.mkdir(parents=True, exist_ok=True)
         doc = {"service": SERVICE, "session": self.ctx.options.session, "config": jsonable(self.cfg.to_dict()),
                "records": self.records}
@@ -326,6 +335,7 @@ class RewardLearner:
                 self.set_phase("interacting", f"being pushed (interaction {it.id})")
                 self._early_confidence(it)
             return
+        self._progress.pop(it.id, None)
         if not ours:
             self.ctx.counters.inc("interactions.ignored")
             self.log.info("interaction-ignored", id=it.id, cmd_id=it.cmd_id, phase=self.phase, reason="not on the current plan")
@@ -337,8 +347,9 @@ class RewardLearner:
         V.log_executed(self.viz, self.plan_id, self.states.executed(), sim_time=self.sim_time)
         # Hold the arm where the push left it (its last sample) while the push is interpreted and the
         # rest replanned: after a spring push the trajectory would otherwise run on meanwhile.
+        # Not waited for: the sim applies commands in order, so the trajectory sent next replaces it.
         q_now = np.array(it.q[-1])
-        self._applied(self.send(JointTarget(q=q_now)), "the sim to hold the arm after the push")
+        self.send(JointTarget(q=q_now))
         if it.first_index < 0 or it.first_index >= T - 2:
             self.log.info("interaction-ignored", id=it.id, index=it.first_index, reason="no waypoint left to deform")
             self.record("interaction", id=it.id, index=it.first_index, samples=len(it.t), ignored="too late")
@@ -360,9 +371,10 @@ class RewardLearner:
         self.deformed = deform(self.plan, int(indices[0]), it.tau[0], self.cfg.online)
         V.log_confidence(self.viz, self.confidence, self.cfg.online.epsilon, sim_time=it.start_time)
         V.log_deformed(self.viz, it.id, ee_path(self.deformed, d.objects), sim_time=it.start_time)
-        self.record("interaction", id=it.id, index=int(indices[0]), samples=len(it.t), duration=it.duration,
+        self.record("interaction", flush=False, id=it.id, index=int(indices[0]), samples=len(it.t), duration=it.duration,
                     peak_torque=it.peak_torque, mean_force=it.force.mean(0), confidence=self.confidence,
-                    missing=self.missing, confidence_seconds=seconds, known=list(decision.names))
+                    missing=self.missing, confidence_seconds=seconds, known=list(decision.names),
+                    planned_during_push=self._planned_with.pop(it.id, 0))
         self.log.info("confidence", id=it.id, index=int(indices[0]), samples=len(it.t),
                       confidence={k: round(v, 4) for k, v in self.confidence.items()}, missing=self.missing,
                       seconds=round(seconds, 3))
@@ -373,6 +385,33 @@ class RewardLearner:
             self.ask(it.id, q_now, int(indices[0]))
         else:
             self.finish(q_now, int(indices[0]), reset=False)
+
+    def on_progress(self, iid: int) -> None:
+        """A push the known features explain, still going on: update the weights with its samples so
+        far (Eq. 10-11, from the weights before the push) and warm-replan the rest of the task from
+        where the arm is (``replan_iterations``), not executed: the arm yields to the person. The
+        plan is the warm start of the replan once the push is over; the weights go back to those
+        before the push, which is then applied whole, as without this step."""
+        msg = self._progress.get(iid)
+        early = self._early.get(iid)
+        if (msg is None or iid in self._ended or early is None or early[0].missing or self.phase != "interacting"
+                or self.plan is None or self.driver is None):
+            return
+        it = interaction_of(msg)
+        if it.cmd_id != self.traj_cmd or len(it.t) <= self._planned_with.get(iid, 1):
+            return
+        d = self.driver
+        indices = np.clip(it.index, 0, len(self.plan) - 1)
+        before = d.weights.copy()
+        t0 = time.perf_counter()
+        try:
+            d.observe_correction(self.plan, indices, it.tau, estimate=False)
+            w = d.apply_correction()
+            d.plan(start=np.array(it.q[-1]), warm=True, quick=True)
+        finally:
+            d.weights = before
+        self._planned_with[iid] = len(it.t)
+        self.record("push-plan", flush=False, id=iid, samples=len(it.t), weights=w, seconds=time.perf_counter() - t0)
 
     def _early_confidence(self, it: Any) -> None:
         """Estimate the confidence (Eq. 12) from the push's first sample while the push goes on (App.
@@ -405,7 +444,7 @@ class RewardLearner:
         w = d.apply_correction()
         seconds = time.perf_counter() - t0
         update = next((h for h in reversed(d.history) if h.get("event") == "update"), {})
-        self.record("update", names=list(d.names), weights_before=before, weights=w, feature=update.get("feature"),
+        self.record("update", flush=False, names=list(d.names), weights_before=before, weights=w, feature=update.get("feature"),
                     delta_phi=update.get("delta_phi"), seconds=seconds)
         self.log.info("update", names=list(d.names), weights_before=[round(float(x), 4) for x in before],
                       weights=[round(float(x), 4) for x in w], feature=update.get("feature"))
@@ -593,6 +632,8 @@ class RewardLearner:
                 self.on_command(msg)
             elif kind == "interaction":
                 self.on_interaction(msg)
+            elif kind == "progress":
+                self.on_progress(msg)
             elif kind == "trace":
                 self.on_trace(msg)
             elif kind == "model":
@@ -603,12 +644,24 @@ class RewardLearner:
         except Exception as exc:  # any other failure of one message: counted, logged, survived
             self.bus.error(kind, exc)
 
+    def _on_interaction_msg(self, msg: Message, key: str) -> None:
+        if msg.fields["phase"] == "end":
+            self._ended.add(int(msg.fields["id"]))
+        self.inbox.put(("interaction", msg))
+
+    def _on_progress_msg(self, msg: Message, key: str) -> None:
+        iid = int(msg.fields["id"])
+        self._progress[iid] = msg
+        self.inbox.put(("progress", iid))
+
     def run(self) -> int:
         torch.set_num_threads(1)
         k, ok = self.keys, self.ok
         self.bus.subscribe(k.sim_state, "state", self.states)
         self.bus.subscribe(ok.cmd, "reward-command", lambda msg, key: self.inbox.put(("cmd", msg)))
-        self.bus.subscribe(ok.interaction, "interaction", lambda msg, key: self.inbox.put(("interaction", msg)))
+        self.bus.subscribe(ok.interaction, "interaction", self._on_interaction_msg)
+        if self.cfg.plan_during_push:
+            self.bus.subscribe(ok.progress, "interaction", self._on_progress_msg)
         self.bus.subscribe(k.traces_pattern, "trace", lambda msg, key: self.inbox.put(("trace", msg)))
         self.bus.subscribe(ok.models, "learned-feature", lambda msg, key: self.inbox.put(("model", msg)))
         self.bus.serve(ok.state, lambda key, params: [self._state_payload] if self._state_payload else [])

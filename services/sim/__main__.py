@@ -15,7 +15,8 @@ is recorded at ``--interaction-rate`` (100 Hz of sim time, also when the state r
 until the torques have stayed below the thresholds for ``--interaction-release`` s; each sample
 holds the torques, the configuration, the tracked trajectory's reference configuration and
 waypoint, the EE position and force. Published on ``ferl/<session>/sim/interaction``
-(``phase: start`` at once, ``phase: end`` with the whole record).
+(``phase: start`` at once, ``phase: end`` with the whole record); while it lasts, its samples so
+far on ``.../sim/interaction/progress`` (``phase: progress``, ``--interaction-progress`` Hz, 20).
 
 Stream identity: every start draws a fresh ``boot`` id; ``(instance, boot)`` names the stream and
 its ``seq`` starts at 0, so a restart with the same ``--instance`` is a new stream. A sim refuses to
@@ -39,12 +40,12 @@ from typing import Any, Literal
 import numpy as np
 
 from ferl.sim import Command, CommandError, SimConfig, Simulator
-from ferl.sim.interaction import InteractionConfig, InteractionDetector
+from ferl.sim.interaction import InteractionConfig, InteractionDetector, InteractionEvent
 from ferl.world.scene import BETWEEN_OBJECTS_SCENE, DEFAULT_SCENE
 from ..common import messages
 from ..common.options import ConfigError, add_options, from_args, option
 from ..common.service import ServiceContext, run_service
-from .interaction import encode_interaction, interaction_key
+from .interaction import encode_interaction, interaction_key, progress_key
 
 SCENES = {"default": DEFAULT_SCENE, "between-objects": BETWEEN_OBJECTS_SCENE}
 MAX_RATE = 1000.0
@@ -80,6 +81,10 @@ class SimServiceConfig:
     ``ee_path`` points), so at the arm's 30 Hz the path was 90 % of sim.rrd (15 MB per 150 s)."""
     interactions: InteractionConfig | None = field(default=InteractionConfig(), metadata=option(cli=False))
     """Push detection (None: off; options ``--interaction-*``, ``--no-interactions``)."""
+    interaction_progress: float = 20.0
+    """An interaction in progress is published (its samples so far, phase ``progress``, on
+    ``sim/interaction/progress``) this many times per simulated second while it lasts, so that
+    the reward learner updates and replans while the push goes on (0: never)."""
     viewer_features: tuple[str, ...] = field(default=("laptop", "table"), metadata=option(metavar="F1,F2"))
     """Features the desktop viewer's teaching keys step through (:mod:`.keyboard`)."""
     state_congestion: Literal["drop", "block"] = "drop"
@@ -103,6 +108,9 @@ class SimServiceConfig:
             raise ConfigError(f"expected a positive rate, got {self.rerun_rate}", field="rerun_rate")
         if self.max_time < 0:
             raise ConfigError(f"expected seconds >= 0, got {self.max_time}", field="max_time")
+        if not (isinstance(self.interaction_progress, (int, float)) and np.isfinite(self.interaction_progress)
+                and self.interaction_progress >= 0):
+            raise ConfigError(f"expected a rate >= 0 Hz, got {self.interaction_progress!r}", field="interaction_progress")
 
     @property
     def steps_per_state(self) -> int:
@@ -150,6 +158,12 @@ class SimService:
         self.k = cfg.steps_per_state
         self.detector = InteractionDetector(cfg.interactions) if cfg.interactions is not None else None
         self.inter_pub = self.bus.publisher(interaction_key(self.keys), "interaction") if self.detector else None
+        self.progress_pub = self.bus.publisher(progress_key(self.keys), "interaction") \
+            if self.detector is not None and cfg.interaction_progress > 0 else None
+        self.progress_every = max(1, int(round(cfg.interactions.rate / cfg.interaction_progress))) \
+            if self.progress_pub is not None else 0
+        """Samples between two progress messages of an interaction in progress."""
+        self.progress_sent = 0
         self.sub = self.k
         """Physics steps between detector updates: every state, or more often when states are rarer
         than the recording rate (the chunks must divide the steps per state)."""
@@ -262,6 +276,19 @@ class SimService:
                 self.viz.log_event(f"interaction {it.id}: {it.duration:.2f} s, {len(it.t)} samples, peak "
                                    f"{it.peak_torque:.1f} N m, waypoint {it.first_index} of trajectory {it.cmd_id}",
                                    sim_time=sim.time)
+        if self.progress_pub is not None:
+            self.publish_progress()
+
+    def publish_progress(self) -> None:
+        """The interaction in progress, every ``progress_every`` samples (its first is the ``start`` message)."""
+        n = self.detector.recorded
+        if n == 0:
+            self.progress_sent = 0
+        elif n - max(self.progress_sent, 1) >= self.progress_every:
+            self.progress_sent = n
+            event = InteractionEvent("progress", self.detector.current())
+            self.progress_pub.put_bytes(encode_interaction(event, self.bus.instance, self.cfg.interactions))
+            self.ctx.counters.inc("interactions.progress")
 
     # --- outputs ----------------------------------------------------------------------------------
     def publish_state(self, st) -> None:

@@ -3,7 +3,9 @@
 Key ``ferl/<session>/sim/interaction`` (:func:`interaction_key`). The sim publishes each
 interaction twice: ``phase: start`` with its first sample as soon as a joint torque exceeds its
 threshold, and ``phase: end`` with every sample (100 Hz) once all torques have stayed below the
-thresholds for the release time.
+thresholds for the release time. While it lasts, its samples so far are also published on
+``.../sim/interaction/progress`` (:func:`progress_key`, phase ``progress``) at the sim's
+``interaction_progress`` rate (20 Hz of sim time by default).
 """
 
 from __future__ import annotations
@@ -18,6 +20,13 @@ from ..common.keys import Keys
 def interaction_key(keys: Keys) -> str:
     """``ferl/<session>/sim/interaction``."""
     return f"{keys.prefix}/sim/interaction"
+
+
+def progress_key(keys: Keys) -> str:
+    """``ferl/<session>/sim/interaction/progress``: an interaction in progress, its samples so far
+    (phase ``progress``, every ``1 / interaction_progress`` s of sim time while it lasts), so that a
+    listener can start on it before it ends."""
+    return f"{interaction_key(keys)}/progress"
 
 
 def encode_interaction(event: InteractionEvent, instance: str, config: InteractionConfig) -> bytes:
