@@ -15,6 +15,10 @@ It pushes ``--pushes`` times, then stops the services and reads ``recordings/<se
   instant every joint torque fell below its threshold; the detector confirms 50 ms later);
 * trajectory start: the next reward-learner ``reward-state`` with phase ``executing`` and a new
   ``plan_id``, its ``start_time`` (sim clock: the sim state in which the new trajectory began);
+  when that plan is ``provisional`` (the plan made during the push, executed at once), the plan
+  under the updated weights that follows is also reported: when it was sent (``final_sent_s``) and
+  when it takes over (``final_takes_over_s``, its ``info.takes_over_at``: the arm reaches its first
+  waypoint, ahead on the provisional plan);
 
 latency = start - end per push (both the sim's clock, which runs at wall speed), with p50 / p95 /
 max, the load average, and the reward learner's own split (confidence, update, planning seconds,
@@ -96,6 +100,11 @@ def run_session(recordings: Path, pushes: int, force: float, push_s: float, dura
         m = latest(lambda f: f["phase"] == "executing", 120, "the first plan")
         n = 0
         for k in range(pushes):
+            # after a push the robot first executes the plan made during it (provisional), then the plan
+            # under the updated weights takes over: aim at the one that will be executed
+            wait_until(lambda: not reward.messages[-1].fields.get("info", {}).get("provisional"), 5.0)
+            last = next((x for x in reversed(reward.messages) if x.fields["phase"] == "executing"), m)
+            m = last if last.fields["plan_id"] >= m.fields["plan_id"] else m
             plan_id = int(m.fields["plan_id"])
             # push where the plan hugs the table: wait for the hand to come within 3 cm of the plan's
             # lowest point still ahead (as tests/services/test_reward_learner.py lifts it there)
@@ -118,6 +127,7 @@ def run_session(recordings: Path, pushes: int, force: float, push_s: float, dura
                                            10_000 + n))
             m = latest(lambda f: f["phase"] in ("querying", "failed", "done")
                        or (f["phase"] == "executing" and f["plan_id"] > plan_id), 60, f"the answer to push {n}")
+            plan_id = int(m.fields["plan_id"])
             log(f"push {n}: {m.fields['phase']} plan {m.fields['plan_id']}, weights {m.fields['weights']}")
             if m.fields["phase"] != "executing":
                 break
@@ -145,18 +155,26 @@ def latencies(session_dir: Path) -> dict:
         elif e.schema == "reward-state":
             f = R.parse(e.data)["fields"]
             if f["phase"] == "executing" and f.get("start_time") is not None:
-                plans.append((int(f["plan_id"]), float(f["start_time"]), e.log_time))
-    first_of: dict[int, tuple[float, int]] = {}
-    for pid, start, lt in plans:
-        first_of.setdefault(pid, (start, lt))
+                info = f.get("info") or {}
+                over = info.get("takes_over_at")
+                plans.append((int(f["plan_id"]), float(f["start_time"]), e.log_time, bool(info.get("provisional")),
+                              float(over) if over is not None else float(f["start_time"])))
+    first_of: dict[int, tuple] = {}
+    for pid, start, lt, provisional, over in plans:
+        first_of.setdefault(pid, (start, lt, provisional, over))
     starts = sorted(first_of.values())
     rows = []
     for end, iid, lt_end in sorted(ends):
-        nxt = next(((s, lt) for s, lt in starts if s > end), None)
+        nxt = next((p for p in starts if p[0] > end), None)
         if nxt is None:
             continue
-        rows.append({"interaction": iid, "push_end_sim_s": end, "trajectory_start_sim_s": nxt[0],
-                     "latency_s": nxt[0] - end, "log_latency_s": (nxt[1] - lt_end) / 1e9})
+        row = {"interaction": iid, "push_end_sim_s": end, "trajectory_start_sim_s": nxt[0],
+               "latency_s": nxt[0] - end, "log_latency_s": (nxt[1] - lt_end) / 1e9, "provisional": nxt[2]}
+        if nxt[2]:  # the plan under the updated weights: sent when it was planned, taking over later
+            final = next((p for p in starts if p[0] > nxt[0] and not p[2]), None)
+            if final is not None:
+                row.update({"final_sent_s": final[0] - end, "final_takes_over_s": final[3] - end})
+        rows.append(row)
     return {"pushes": rows}
 
 
@@ -198,13 +216,19 @@ def main(argv: list[str] | None = None) -> int:
     if online.exists():
         recs = json.loads(online.read_text())["records"]
         for key, event, field in (("confidence_s", "interaction", "confidence_seconds"), ("update_s", "update", "seconds"),
-                                  ("plan_s", "plan", "plan_seconds")):
+                                  ("plan_s", "plan", "plan_seconds"), ("push_plan_s", "push-plan", "seconds")):
             v = [r[field] for r in recs if r["event"] == event and r.get(field) is not None]
             split[key] = [round(x, 4) for x in (v[1:] if key == "plan_s" else v)]  # plan 1 is the task's
+        split["provisional"] = [bool(r.get("provisional")) for r in recs if r["event"] == "plan"][1:]
     summary = {"n": int(len(lat))}
     if len(lat):
         summary.update({"p50_s": round(float(np.percentile(lat, 50)), 4), "p95_s": round(float(np.percentile(lat, 95)), 4),
                         "max_s": round(float(lat.max()), 4), "mean_s": round(float(lat.mean()), 4)})
+    for key in ("final_sent_s", "final_takes_over_s"):  # after a provisional plan: the final one
+        v = np.array([r[key] for r in result["pushes"] if key in r])
+        if len(v):
+            summary[key] = {"n": int(len(v)), "p50": round(float(np.percentile(v, 50)), 4),
+                            "p95": round(float(np.percentile(v, 95)), 4), "max": round(float(v.max()), 4)}
     out = {"benchmark": "replanning", "label": args.label, "services": str(Path(services.__file__).parent),
            "config": {"pushes": args.pushes, "table_weight": args.table_weight, "confidence": args.confidence,
                       "replan_iterations": args.replan_iterations, "force_n": args.force, "push_s": args.push_s, "duration_s": args.duration,

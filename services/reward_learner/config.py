@@ -118,8 +118,20 @@ class RewardLearnerConfig:
     with its samples so far and warm-replan from where the arm is, so that the replan once it is over
     starts from a plan under nearly its weights (the weights and the final plan's meaning are
     unchanged: it is still the warm-started optimum under the weights of the whole push)."""
+    provisional: bool = field(default=True, metadata=option(
+        "after a push, plan under the updated weights before moving (do not execute the plan made during the push first)",
+        flag="--no-provisional"))
+    """Once a push planned during it is over: update the weights and execute at once the last plan
+    made during the push (from where the arm is; weights nearly the updated ones), then plan the rest
+    of the task under the updated weights from the point ``switch_lead`` s ahead on it, which takes
+    over there (the arm moves on along the provisional plan until it reaches that point: no jump)."""
+    switch_lead: float = 0.3
+    """Seconds ahead on the provisional plan where the plan under the updated weights takes over
+    (longer, up to twice, when planning took longer than that)."""
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.switch_lead, (int, float)) and 0 < self.switch_lead <= 5):
+            raise ConfigError(f"expected 0 < seconds <= 5, got {self.switch_lead!r}", field="switch_lead")
         if self.task not in TASKS:
             raise ConfigError(f"expected one of {sorted(TASKS)}, got {self.task!r}", field="task")
         start, goal, _ = TASKS[self.task]

@@ -28,7 +28,7 @@ import os
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -38,7 +38,7 @@ import torch
 from ferl.errors import FerlError
 from ferl.fileio import write_atomic
 from ferl.planning import plan as plan_trajectories
-from ferl.reward.online import InvalidCorrection, OnlineFERL, deform, jsonable
+from ferl.reward.online import InvalidCorrection, OnlineFERL, deform, jsonable, warm_waypoints
 from ferl.sim.commands import Command, ExecuteTrajectory, JointTarget, Reset, Stop
 from ferl.state import make_states
 from ..common import codec
@@ -58,6 +58,10 @@ BETA_CAP = 1e12
 
 class RewardLearnerError(FerlError, RuntimeError):
     """The sim did not answer in time or refused a command."""
+
+
+class _PushOver(Exception):
+    """Raised inside a plan made during a push once the push has ended (the plan is dropped)."""
 
 
 def ee_path(q: np.ndarray, objects: np.ndarray) -> np.ndarray:
@@ -201,6 +205,18 @@ class RewardLearner:
         """Interactions whose ``end`` has arrived (their progress messages still queued are skipped)."""
         self._planned_with: dict[int, int] = {}
         """Interaction id -> samples of the last update and replan made while it went on."""
+        self._push_planned = False
+        """The push being handled was planned during (the driver's last plan is from then)."""
+        self._prefix: tuple[int, int, np.ndarray] | None = None
+        """(interaction id, k, weights after Eq. 11 with its first k samples) from the last update during it."""
+        self._from_prefix: tuple[int, np.ndarray] | None = None
+        """(k, weights) the update of the push being finished starts from (its samples after k are pending)."""
+        self._take_over_seconds = 0.0
+        """Planning seconds of the last plan that took over from a provisional one (sets the next lead)."""
+        self.provisional = False
+        """The executing plan is a push's provisional plan (the one under its updated weights takes over)."""
+        self.takes_over_at: float | None = None
+        """Sim time the executing plan reaches its first waypoint (later than ``start_time`` when it takes over)."""
         self.records: list[dict[str, Any]] = []
         """One entry per step (plans, pushes, queries, updates): what online.json holds."""
         self._cmd_ids = iter(range(1_000_000 * (1 + os.getpid() % 2000), 1 << 52))
@@ -230,7 +246,8 @@ class RewardLearner:
 
     def publish(self) -> None:
         d = self.driver
-        info: dict[str, Any] = {"task": self.cfg.task, "records": len(self.records)}
+        info: dict[str, Any] = {"task": self.cfg.task, "records": len(self.records), "provisional": self.provisional,
+                                "takes_over_at": self.takes_over_at}
         if d is not None and self.plan is not None:
             labels = tuple(self.states.latest.fields["object_labels"]) if self.states.latest is not None else ("human", "laptop")
             info["plan_distance"] = xy_distances(ee_path(self.plan, d.objects), d.objects, labels)
@@ -292,18 +309,21 @@ class RewardLearner:
         V.log_weights(self.viz, self.driver.names, self.driver.weights, sim_time=self.sim_time)
         self.execute(q, self.cfg.duration, plan_seconds=time.perf_counter() - t0)
 
-    def execute(self, q: np.ndarray, duration: float, plan_seconds: float | None = None) -> None:
+    def execute(self, q: np.ndarray, duration: float, plan_seconds: float | None = None, delay: float = 0.0,
+                provisional: bool = False) -> None:
         """Send plan ``q`` to the sim as a trajectory lasting ``duration`` s (longer if a joint would exceed
-        ``max_joint_speed``)."""
+        ``max_joint_speed``), reaching its first waypoint ``delay`` s after the sim starts it (the arm moves
+        there from its current target first: a plan taking over ahead on the one executing)."""
         steps = np.abs(np.diff(np.asarray(q), axis=0)).max() if len(q) > 1 else 0.0
         duration = max(float(duration), float(steps) * (len(q) - 1) / self.cfg.max_joint_speed)
-        times = np.linspace(0.0, duration, len(q))
+        times = float(delay) + np.linspace(0.0, duration, len(q))
         self.states.record(True)
         cmd_id = self.send(ExecuteTrajectory(waypoints=q, times=times))
         msg = self._applied(cmd_id, "the sim to start the trajectory")
         self.plan_id += 1
         self.plan, self.times, self.traj_cmd = np.array(q), times, cmd_id
         self.start_time = float(msg.fields["sim_time"])
+        self.provisional, self.takes_over_at = provisional, self.start_time + float(times[0])
         d = self.driver
         ee = ee_path(q, d.objects)
         labels = tuple(msg.fields["object_labels"])
@@ -316,8 +336,9 @@ class RewardLearner:
         V.log_plan(self.viz, self.plan_id, ee, sim_time=self.start_time, values=values)
         if self.task_plan is not None:
             V.log_task_plan(self.viz, ee_path(self.task_plan, d.objects), sim_time=self.start_time)
-        self.record("plan", plan_id=self.plan_id, cmd_id=cmd_id, duration=float(duration), features=list(d.names),
-                    weights=d.weights, distance=dist, plan_seconds=plan_seconds, q=q,
+        self.record("plan", flush=not provisional, plan_id=self.plan_id, cmd_id=cmd_id, duration=float(duration),
+                    features=list(d.names), weights=d.weights, distance=dist, plan_seconds=plan_seconds, q=q,
+                    provisional=provisional, delay=float(delay),
                     task_plan_distance=xy_distances(ee_path(self.task_plan, d.objects), d.objects, labels)
                     if self.task_plan is not None else None)
         self.log.info("executing", plan_id=self.plan_id, cmd_id=cmd_id, duration=round(float(duration), 3),
@@ -360,9 +381,15 @@ class RewardLearner:
         d = self.driver
         indices = np.clip(it.index, 0, T - 1)
         early = self._early.pop(it.id, None) if self._early else None
+        prefix, self._prefix, self._from_prefix = self._prefix, None, None
         if early is not None:  # the confidence of the first sample, estimated while the push went on
             decision, seconds = early
-            d.observe_correction(self.plan, indices, it.tau, estimate=False)
+            k = prefix[1] if prefix is not None and prefix[0] == it.id and not decision.missing else 0
+            if 0 < k < len(it.t):  # Eq. 11 went through its first k samples during the push: the rest
+                d.observe_correction(self.plan, indices[k:], it.tau[k:], estimate=False)
+                self._from_prefix = (k, prefix[2])
+            else:
+                d.observe_correction(self.plan, indices, it.tau, estimate=False)
         else:
             decision = d.observe_correction(self.plan, indices, it.tau)
             seconds = time.perf_counter() - t0
@@ -374,7 +401,8 @@ class RewardLearner:
         self.record("interaction", flush=False, id=it.id, index=int(indices[0]), samples=len(it.t), duration=it.duration,
                     peak_torque=it.peak_torque, mean_force=it.force.mean(0), confidence=self.confidence,
                     missing=self.missing, confidence_seconds=seconds, known=list(decision.names),
-                    planned_during_push=self._planned_with.pop(it.id, 0))
+                    planned_during_push=self._planned_with.get(it.id, 0))
+        self._push_planned = self._planned_with.pop(it.id, 0) > 0
         self.log.info("confidence", id=it.id, index=int(indices[0]), samples=len(it.t),
                       confidence={k: round(v, 4) for k, v in self.confidence.items()}, missing=self.missing,
                       seconds=round(seconds, 3))
@@ -407,7 +435,22 @@ class RewardLearner:
         try:
             d.observe_correction(self.plan, indices, it.tau, estimate=False)
             w = d.apply_correction()
-            d.plan(start=np.array(it.q[-1]), warm=True, quick=True)
+            self._prefix = (iid, len(it.t), w.copy())
+            base = d.reward.cost if np.any(w) else (lambda states: states.new_zeros(states.shape[:-1]))
+
+            def cost(states: torch.Tensor) -> torch.Tensor:
+                if iid in self._ended:  # the push is over: its end goes first (this plan is dropped)
+                    raise _PushOver
+                return base(states)
+
+            # as d.plan(start, warm=True, quick=True), with a cost that stops when the push ends
+            start = np.array(it.q[-1], dtype=np.float64)
+            init = warm_waypoints(d.trajectory, start, d.planner.n_waypoints)[None] if d.trajectory is not None else None
+            cfg = replace(d.planner, iterations=d.config.replan_iterations, n_inits=1)
+            d.trajectory = plan_trajectories(start, d.goal, cost, d.objects, cfg, init=init).q[0].copy()
+        except _PushOver:
+            self.log.info("push-plan-dropped", id=iid, samples=len(it.t), seconds=round(time.perf_counter() - t0, 3))
+            return
         finally:
             d.weights = before
         self._planned_with[iid] = len(it.t)
@@ -441,11 +484,15 @@ class RewardLearner:
         self.set_phase("updating", "updating the weights")
         before = d.weights.copy()
         t0 = time.perf_counter()
+        k, prefix = self._from_prefix or (0, None)
+        self._from_prefix = None
+        if prefix is not None and not reset:  # one Eq. 11 step per sample, in order: the first k were taken
+            d.weights = prefix.copy()
         w = d.apply_correction()
         seconds = time.perf_counter() - t0
         update = next((h for h in reversed(d.history) if h.get("event") == "update"), {})
         self.record("update", flush=False, names=list(d.names), weights_before=before, weights=w, feature=update.get("feature"),
-                    delta_phi=update.get("delta_phi"), seconds=seconds)
+                    delta_phi=update.get("delta_phi"), seconds=seconds, samples_during_push=k)
         self.log.info("update", names=list(d.names), weights_before=[round(float(x), 4) for x in before],
                       weights=[round(float(x), 4) for x in w], feature=update.get("feature"))
         V.log_weights(self.viz, d.names, w, sim_time=self.sim_time)
@@ -464,23 +511,27 @@ class RewardLearner:
         arm to go on): ``online.replan_iterations`` iterations from the warm start, which is the
         optimum under weights that one push changed a little."""
         d = self.driver
-        self.set_phase("planning", "replanning")
-        t0 = time.perf_counter()
-        q = d.plan(start=q_from, warm=True, quick=quick)
         T = len(self.plan)
         fraction = max(self.cfg.min_fraction, (T - 1 - index) / (T - 1))
-        self.execute(q, self.cfg.duration * fraction, plan_seconds=time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        if quick and self.cfg.provisional and self._push_planned and d.trajectory is not None:
+            # the last plan made during the push, from where the arm is, at once; then the plan under
+            # the updated weights, taking over ahead on it
+            q0 = warm_waypoints(d.trajectory, q_from, d.planner.n_waypoints)
+            self.execute(q0, self.cfg.duration * fraction, plan_seconds=time.perf_counter() - t0, provisional=True)
+            self._take_over(q0)
+        else:
+            self.set_phase("planning", "replanning")
+            q = d.plan(start=q_from, warm=True, quick=quick)
+            self.execute(q, self.cfg.duration * fraction, plan_seconds=time.perf_counter() - t0)
+        self._push_planned = False
         cost = d.reward.cost if np.any(d.weights) else (lambda states: states.new_zeros(states.shape[:-1]))
         init = None
         if self.task_plan is not None:
-            from ferl.reward.online import warm_waypoints
-
             init = warm_waypoints(self.task_plan, d.start, d.planner.n_waypoints)[None]
         t1 = time.perf_counter()
         cfg = d.planner
         if quick:  # as quick as the replan (the whole task is for the viewer and the record)
-            from dataclasses import replace
-
             cfg = replace(cfg, iterations=d.config.replan_iterations, n_inits=1)
         self.task_plan = plan_trajectories(d.start, d.goal, cost, d.objects, cfg, init=init).q[0].copy()
         self.task_plan_of = self.plan_id
@@ -489,6 +540,35 @@ class RewardLearner:
                     task_plan_distance=xy_distances(ee_path(self.task_plan, d.objects), d.objects, labels))
         V.log_task_plan(self.viz, ee_path(self.task_plan, d.objects), sim_time=self.sim_time)
         self.publish()
+
+    def _take_over(self, q0: np.ndarray) -> None:
+        """Plan the rest of the task under the current weights (warm-started, ``replan_iterations``) from
+        the point ``switch_lead`` s ahead on the executing provisional plan ``q0``, and send it to take
+        over there; when planning took longer than the lead, again from further ahead (twice the
+        planning time); near the provisional plan's end, it finishes the task."""
+        d = self.driver
+        times, begun, cmd = self.times.copy(), float(self.start_time), self.traj_cmd
+        lead = max(float(self.cfg.switch_lead), 1.5 * self._take_over_seconds + 0.05)
+        for attempt in range(3):
+            at = self.sim_time - begun + lead
+            if at >= times[-1] - lead:
+                break
+            q_at = np.array([np.interp(at, times, q0[:, k]) for k in range(q0.shape[1])])
+            t1 = time.perf_counter()
+            q = d.plan(start=q_at, warm=True, quick=True)
+            seconds = time.perf_counter() - t1
+            self._take_over_seconds = seconds
+            m = self.states.latest
+            if int(m.fields["cmd_id"]) != cmd or not m.fields["cmd_active"]:
+                self.log.info("take-over-skipped", reason="the provisional plan is no longer executing")
+                return
+            now = float(m.fields["sim_time"]) - begun
+            if now < at - 0.02:  # ahead of the arm, with room for the command's way to the sim
+                self.execute(q, times[-1] - at, plan_seconds=seconds, delay=at - now)
+                return
+            self.log.info("take-over-late", attempt=attempt + 1, lead=round(lead, 3), seconds=round(seconds, 3))
+            lead = 2 * seconds + 0.05
+        self.log.info("take-over-skipped", reason="near the end of the provisional plan")
 
     # --- the query --------------------------------------------------------------------------------
     def ask(self, interaction: int, q_pause: np.ndarray, index: int) -> None:
