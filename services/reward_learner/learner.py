@@ -217,6 +217,8 @@ class RewardLearner:
         """The executing plan is a push's provisional plan (the one under its updated weights takes over)."""
         self.takes_over_at: float | None = None
         """Sim time the executing plan reaches its first waypoint (later than ``start_time`` when it takes over)."""
+        self.ahead_at: float | None = None
+        """A plan that took over: the sim time at which the provisional plan was at its first waypoint."""
         self.records: list[dict[str, Any]] = []
         """One entry per step (plans, pushes, queries, updates): what online.json holds."""
         self._cmd_ids = iter(range(1_000_000 * (1 + os.getpid() % 2000), 1 << 52))
@@ -247,7 +249,7 @@ class RewardLearner:
     def publish(self) -> None:
         d = self.driver
         info: dict[str, Any] = {"task": self.cfg.task, "records": len(self.records), "provisional": self.provisional,
-                                "takes_over_at": self.takes_over_at}
+                                "takes_over_at": self.takes_over_at, "ahead_at": self.ahead_at}
         if d is not None and self.plan is not None:
             labels = tuple(self.states.latest.fields["object_labels"]) if self.states.latest is not None else ("human", "laptop")
             info["plan_distance"] = xy_distances(ee_path(self.plan, d.objects), d.objects, labels)
@@ -310,7 +312,7 @@ class RewardLearner:
         self.execute(q, self.cfg.duration, plan_seconds=time.perf_counter() - t0)
 
     def execute(self, q: np.ndarray, duration: float, plan_seconds: float | None = None, delay: float = 0.0,
-                provisional: bool = False) -> None:
+                provisional: bool = False, ahead_at: float | None = None) -> None:
         """Send plan ``q`` to the sim as a trajectory lasting ``duration`` s (longer if a joint would exceed
         ``max_joint_speed``), reaching its first waypoint ``delay`` s after the sim starts it (the arm moves
         there from its current target first: a plan taking over ahead on the one executing)."""
@@ -323,7 +325,7 @@ class RewardLearner:
         self.plan_id += 1
         self.plan, self.times, self.traj_cmd = np.array(q), times, cmd_id
         self.start_time = float(msg.fields["sim_time"])
-        self.provisional, self.takes_over_at = provisional, self.start_time + float(times[0])
+        self.provisional, self.takes_over_at, self.ahead_at = provisional, self.start_time + float(times[0]), ahead_at
         d = self.driver
         ee = ee_path(q, d.objects)
         labels = tuple(msg.fields["object_labels"])
@@ -564,7 +566,7 @@ class RewardLearner:
                 return
             now = float(m.fields["sim_time"]) - begun
             if now < at - 0.02:  # ahead of the arm, with room for the command's way to the sim
-                self.execute(q, times[-1] - at, plan_seconds=seconds, delay=at - now)
+                self.execute(q, times[-1] - at, plan_seconds=seconds, delay=at - now, ahead_at=begun + at)
                 return
             self.log.info("take-over-late", attempt=attempt + 1, lead=round(lead, 3), seconds=round(seconds, 3))
             lead = 2 * seconds + 0.05

@@ -154,6 +154,47 @@ def test_a_push_a_known_feature_explains_updates_it_and_replans_without_a_query(
     assert replies and replies[0].fields["phase"] == "done"
 
 
+def test_a_push_is_planned_while_it_goes_on_and_its_plan_runs_at_once_until_the_updated_one_takes_over(live):
+    first = _start(live)
+    plan_id, t0 = first.fields["plan_id"], first.fields["start_time"]
+    assert wait_until(lambda: live.latest_state().fields["sim_time"] >= t0 + 0.35 * DURATION, 20)
+    seen = len(live.states)
+    live.push((0.0, 0.0, 15.0), duration=1.0)  # a long lift: plans made during it have time to finish
+    nxt = live.phase(lambda f: f["phase"] == "executing" and f["plan_id"] > plan_id, 60, "the provisional plan")
+    over = live.phase(lambda f: f["phase"] == "executing" and f["plan_id"] > nxt.fields["plan_id"], 30,
+                      "the plan under the updated weights")
+    # executed at once: the last plan made during the push, from where the push left the arm, to the goal
+    assert nxt.fields["info"]["provisional"] and not over.fields["info"]["provisional"]
+    np.testing.assert_allclose(nxt.arrays["plan"][0], live.arm_after_push(), atol=1e-6)
+    np.testing.assert_allclose(nxt.arrays["plan"][-1], first.arrays["plan"][-1], atol=1e-6)
+    # the weights are those of the whole push, as if it had been read only once it was over (Eq. 11 per sample)
+    end = [m for m in live.interactions.messages if m.fields["phase"] == "end"][-1]
+    from ferl.reward.linear import GroundTruthFeature
+    from ferl.reward.online import OnlineFERL
+
+    objects = live.latest_state().arrays["objects"]
+    whole = OnlineFERL([(n, GroundTruthFeature(n)) for n in ("coffee", "table")], [0.0, 10.0], objects,
+                       first.arrays["plan"][0], first.arrays["plan"][-1])
+    T = len(first.arrays["plan"])
+    whole.observe_correction(first.arrays["plan"], np.clip(end.arrays["index"], 0, T - 1), end.arrays["tau"])
+    np.testing.assert_allclose(nxt.fields["weights"], whole.apply_correction(), rtol=1e-9, atol=1e-9)
+    assert over.fields["weights"] == nxt.fields["weights"]
+    # the updated plan takes over ahead on the provisional one, where the arm will be then (no jump)
+    at, ahead = over.fields["info"]["takes_over_at"], over.fields["info"]["ahead_at"]
+    assert at > over.fields["start_time"] and ahead > over.fields["start_time"]
+    q_at = [np.interp(ahead - nxt.fields["start_time"], nxt.arrays["times"], nxt.arrays["plan"][:, j]) for j in range(7)]
+    np.testing.assert_allclose(over.arrays["plan"][0], q_at, atol=1e-6)
+    np.testing.assert_allclose(over.arrays["plan"][-1], first.arrays["plan"][-1], atol=1e-6)
+    assert wait_until(lambda: live.latest_state().fields["sim_time"] >= at + 0.5, 20)
+    q = np.array([m.arrays["q"] for m in live.states.messages[seen:]
+                  if nxt.fields["start_time"] <= m.fields["sim_time"] <= at + 0.5])
+    assert len(q) > 20 and np.abs(np.diff(q, axis=0)).max() < 0.02  # rad per 10 ms state
+    history = json.loads((live.session_dir / "reward-learner" / "online.json").read_text())["records"]
+    assert any(r["event"] == "push-plan" for r in history)
+    assert [r for r in history if r["event"] == "update"][-1]["samples_during_push"] > 0
+    live.phase(lambda x: x["phase"] == "done", 30, "the task to finish")
+
+
 def test_an_unexplained_push_raises_a_query_and_the_taught_feature_is_added_and_used(live, tmp_path):
     first = _start(live)
     plan_id = first.fields["plan_id"]

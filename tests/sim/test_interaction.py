@@ -20,7 +20,7 @@ from ferl.sim.interaction import (
 from services.common.bus import Bus, BusConfig, loopback_endpoint
 from services.common.messages import encode_command
 from services.common.supervisor import Collector, ServiceGroup, wait_until
-from services.sim.interaction import interaction, interaction_key
+from services.sim.interaction import interaction, interaction_key, progress_key
 
 THR = np.array(InteractionConfig().thresholds)
 
@@ -55,6 +55,22 @@ def test_a_push_above_threshold_is_recorded_at_100_hz_until_it_is_released():
     assert end.duration == pytest.approx(0.5, abs=0.003) and end.end_time == pytest.approx(1.0, abs=0.003)
     assert np.allclose(end.tau[:, 1], 3.0 * THR[1]) and np.all(end.index == -1) and end.cmd_id == -1
     assert not det.active and det.count == 1
+
+
+def test_the_interaction_in_progress_holds_its_samples_so_far_and_they_begin_its_record():
+    det = InteractionDetector(InteractionConfig(rate=100.0, release=0.05))
+    t = np.arange(0, 2.0, 0.002)
+    tau = np.zeros((len(t), 7))
+    tau[(t >= 0.5) & (t < 1.0), 1] = 3.0 * THR[1]
+    assert det.current() is None and det.recorded == 0
+    events = feed(det, t[t < 0.8], tau[t < 0.8])
+    now = det.current()
+    assert [e.phase for e in events] == ["start"] and det.recorded == len(now.t) == 30 and now.end_time is None
+    end = feed(det, t[t >= 0.8], tau[t >= 0.8])[0].interaction
+    assert end.id == now.id and end.cmd_id == now.cmd_id
+    np.testing.assert_array_equal(end.t[:30], now.t)
+    np.testing.assert_array_equal(end.tau[:30], now.tau)
+    assert det.current() is None and det.recorded == 0
 
 
 def test_torques_below_every_threshold_are_no_interaction():
@@ -160,14 +176,15 @@ def live(tmp_path_factory):
     rec = tmp_path_factory.mktemp("interaction")
     states = Collector()
     bus.subscribe(bus.keys.sim_state, "state", states)
-    events = Collector()
+    events, progress = Collector(), Collector()
     bus.subscribe(interaction_key(bus.keys), "interaction", events)
+    bus.subscribe(progress_key(bus.keys), "interaction", progress)
     group = ServiceGroup()
     group.start("sim", "--session", session, "--connect", ep, "--rerun", "off", "--recordings", str(rec),
                 "--viewer", "off", "--wait-for", "tester")
     assert bus.wait_for("sim", 60)
     assert states.wait(1, 30)
-    yield bus, states, events
+    yield bus, states, events, progress
     group.close()
     bus.close()
 
@@ -193,8 +210,8 @@ def _run_trajectory(bus, states, cmd_id: int, push=None, push_after: float = 0.8
 
 @pytest.mark.slow
 def test_the_sim_service_reports_a_push_during_a_trajectory_but_not_a_quiet_execution(live):
-    bus, states, events = live
-    before = len(events)
+    bus, states, events, progress = live
+    before, seen = len(events), len(progress)
     _run_trajectory(bus, states, 11)  # quiet: no one touches the arm
     _send(bus, Stop(), 13)
     time.sleep(0.2)
@@ -212,12 +229,19 @@ def test_the_sim_service_reports_a_push_during_a_trajectory_but_not_a_quiet_exec
     np.testing.assert_allclose(it.force, np.tile([0.0, -8.0, 0.0], (len(it.t), 1)), atol=1e-6)
     assert np.all(np.abs(it.tau).max(1) > 0) and np.abs(it.deviation).max() > 0.01
     np.testing.assert_allclose(it.ee[0], fk(it.q[0])[1][-1], atol=1e-6)
+    # while it lasted: its samples so far every 5 samples (20 Hz), each the beginning of the whole record
+    during = [interaction(m) for m in progress.messages[seen:]]
+    assert 8 <= len(during) <= 10 and all(m.fields["phase"] == "progress" for m in progress.messages[seen:])
+    assert [len(p.t) for p in during] == [6 + 5 * i for i in range(len(during))]
+    for p in during:
+        assert p.id == it.id and p.end_time is None
+        np.testing.assert_array_equal(p.tau, it.tau[:len(p.t)])
 
 
 @pytest.mark.slow
 def test_a_touch_below_the_thresholds_is_not_an_interaction(live):
-    bus, states, events = live
-    before = len(events)
+    bus, states, events, progress = live
+    before, seen = len(events), len(progress)
     _run_trajectory(bus, states, 31, push=Push(force=(0.0, 0.0, 0.3), duration=0.5, mode="spring"), push_after=0.5)
     time.sleep(0.2)
-    assert len(events) == before
+    assert len(events) == before and len(progress) == seen
