@@ -211,6 +211,8 @@ class RewardLearner:
         """(interaction id, k, weights after Eq. 11 with its first k samples) from the last update during it."""
         self._from_prefix: tuple[int, np.ndarray] | None = None
         """(k, weights) the update of the push being finished starts from (its samples after k are pending)."""
+        self._pushes_begun = 0
+        """Pushes the sim has reported beginning (counted on the bus's thread: a plan for the viewer stops)."""
         self._take_over_seconds = 0.0
         """Planning seconds of the last plan that took over from a provisional one (sets the next lead)."""
         self.provisional = False
@@ -535,7 +537,20 @@ class RewardLearner:
         cfg = d.planner
         if quick:  # as quick as the replan (the whole task is for the viewer and the record)
             cfg = replace(cfg, iterations=d.config.replan_iterations, n_inits=1)
-        self.task_plan = plan_trajectories(d.start, d.goal, cost, d.objects, cfg, init=init).q[0].copy()
+        pushes = self._pushes_begun
+        base = cost
+
+        def cost(states: torch.Tensor) -> torch.Tensor:
+            if self._pushes_begun != pushes:  # a push began: it goes first (this plan is for the viewer)
+                raise _PushOver
+            return base(states)
+
+        try:
+            self.task_plan = plan_trajectories(d.start, d.goal, cost, d.objects, cfg, init=init).q[0].copy()
+        except _PushOver:
+            self.log.info("task-plan-dropped", plan_id=self.plan_id, reason="a push began")
+            self.publish()
+            return
         self.task_plan_of = self.plan_id
         labels = tuple(self.states.latest.fields["object_labels"]) if self.states.latest is not None else ("human", "laptop")
         self.record("task_plan", plan_id=self.plan_id, seconds=time.perf_counter() - t1,
@@ -729,6 +744,8 @@ class RewardLearner:
     def _on_interaction_msg(self, msg: Message, key: str) -> None:
         if msg.fields["phase"] == "end":
             self._ended.add(int(msg.fields["id"]))
+        elif msg.fields["phase"] == "start":
+            self._pushes_begun += 1
         self.inbox.put(("interaction", msg))
 
     def _on_progress_msg(self, msg: Message, key: str) -> None:
