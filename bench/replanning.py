@@ -192,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
                          "table; with joint some later lifts (beta_table about 0.2) are queried, ending the run; "
                          "'' passes none, for a checkout without the option, whose confidence is per feature)")
     ap.add_argument("--replan-iterations", type=int, help="the reward learner's --replan-iterations (default: its own)")
+    ap.add_argument("--learner-option", action="append", default=[], metavar="OPT",
+                    help="an extra reward-learner option (repeatable), e.g. --learner-option=--no-provisional")
     ap.add_argument("--recordings", type=Path, help="where the session goes (default: a temporary folder)")
     ap.add_argument("--keep", action="store_true", help="keep the temporary session folder")
     ap.add_argument("--label", default="", help="a name for this run in the output (e.g. before / after)")
@@ -205,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         tmp = recordings = Path(tempfile.mkdtemp(prefix="bench-replanning-"))
     load_before = os.getloadavg()
     t0 = time.perf_counter()
-    extra = ["--replan-iterations", str(args.replan_iterations)] if args.replan_iterations else []
+    extra = (["--replan-iterations", str(args.replan_iterations)] if args.replan_iterations else []) + args.learner_option
     session = run_session(recordings, args.pushes, args.force, args.push_s, args.duration, args.table_weight,
                           args.confidence, extra)
     wall = time.perf_counter() - t0
@@ -231,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
                             "p95": round(float(np.percentile(v, 95)), 4), "max": round(float(v.max()), 4)}
     out = {"benchmark": "replanning", "label": args.label, "services": str(Path(services.__file__).parent),
            "config": {"pushes": args.pushes, "table_weight": args.table_weight, "confidence": args.confidence,
-                      "replan_iterations": args.replan_iterations, "force_n": args.force, "push_s": args.push_s, "duration_s": args.duration,
+                      "replan_iterations": args.replan_iterations,
+                      "learner_options": args.learner_option, "force_n": args.force, "push_s": args.push_s, "duration_s": args.duration,
                       "reward_learner": {"planner_iterations": 50, "solver_iters": 60}},
            "machine": {"cpus": os.cpu_count(), "load_average_before": [round(x, 2) for x in load_before],
                        "load_average_after": [round(x, 2) for x in os.getloadavg()]},
