@@ -28,7 +28,7 @@ import os
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -38,7 +38,7 @@ import torch
 from ferl.errors import FerlError
 from ferl.fileio import write_atomic
 from ferl.planning import plan as plan_trajectories
-from ferl.reward.online import InvalidCorrection, OnlineFERL, deform, jsonable
+from ferl.reward.online import InvalidCorrection, OnlineFERL, deform, jsonable, warm_waypoints
 from ferl.sim.commands import Command, ExecuteTrajectory, JointTarget, Reset, Stop
 from ferl.state import make_states
 from ..common import codec
@@ -58,6 +58,10 @@ BETA_CAP = 1e12
 
 class RewardLearnerError(FerlError, RuntimeError):
     """The sim did not answer in time or refused a command."""
+
+
+class _PushOver(Exception):
+    """Raised inside a plan made during a push once the push has ended (the plan is dropped)."""
 
 
 def ee_path(q: np.ndarray, objects: np.ndarray) -> np.ndarray:
@@ -195,6 +199,28 @@ class RewardLearner:
         self.query: Query | None = None
         self._early: dict[int, tuple[Any, float]] = {}
         """Interaction id -> (Decision, seconds) estimated from the first sample, at the push's start."""
+        self._progress: dict[int, Message] = {}
+        """Interaction id -> its latest ``progress`` message (set on the bus's thread; older ones are skipped)."""
+        self._ended: set[int] = set()
+        """Interactions whose ``end`` has arrived (their progress messages still queued are skipped)."""
+        self._planned_with: dict[int, int] = {}
+        """Interaction id -> samples of the last update and replan made while it went on."""
+        self._push_planned = False
+        """The push being handled was planned during (the driver's last plan is from then)."""
+        self._prefix: tuple[int, int, np.ndarray] | None = None
+        """(interaction id, k, weights after Eq. 11 with its first k samples) from the last update during it."""
+        self._from_prefix: tuple[int, np.ndarray] | None = None
+        """(k, weights) the update of the push being finished starts from (its samples after k are pending)."""
+        self._pushes_begun = 0
+        """Pushes the sim has reported beginning (counted on the bus's thread: a plan for the viewer stops)."""
+        self._take_over_seconds = 0.0
+        """Planning seconds of the last plan that took over from a provisional one (sets the next lead)."""
+        self.provisional = False
+        """The executing plan is a push's provisional plan (the one under its updated weights takes over)."""
+        self.takes_over_at: float | None = None
+        """Sim time the executing plan reaches its first waypoint (later than ``start_time`` when it takes over)."""
+        self.ahead_at: float | None = None
+        """A plan that took over: the sim time at which the provisional plan was at its first waypoint."""
         self.records: list[dict[str, Any]] = []
         """One entry per step (plans, pushes, queries, updates): what online.json holds."""
         self._cmd_ids = iter(range(1_000_000 * (1 + os.getpid() % 2000), 1 << 52))
@@ -224,7 +250,8 @@ class RewardLearner:
 
     def publish(self) -> None:
         d = self.driver
-        info: dict[str, Any] = {"task": self.cfg.task, "records": len(self.records)}
+        info: dict[str, Any] = {"task": self.cfg.task, "records": len(self.records), "provisional": self.provisional,
+                                "takes_over_at": self.takes_over_at, "ahead_at": self.ahead_at}
         if d is not None and self.plan is not None:
             labels = tuple(self.states.latest.fields["object_labels"]) if self.states.latest is not None else ("human", "laptop")
             info["plan_distance"] = xy_distances(ee_path(self.plan, d.objects), d.objects, labels)
@@ -247,9 +274,12 @@ class RewardLearner:
         self.ctx.info.update({"phase": self.phase, "features": fields["features"], "weights": fields["weights"],
                               "plan_id": self.plan_id, "interactions": self.interactions, "queries": self.queries})
 
-    def record(self, event: str, **data: Any) -> None:
-        """Append a step to the history and rewrite ``online.json`` (config + history, atomic)."""
+    def record(self, event: str, flush: bool = True, **data: Any) -> None:
+        """Append a step to the history and rewrite ``online.json`` (config + history, atomic); ``flush=False``
+        (between a push's end and the new trajectory): the file is rewritten with the next record."""
         self.records.append({"event": event, "sim_time": self.sim_time, "wall_time": time.time(), **jsonable(data)})
+        if not flush:
+            return
         self.out_dir.mkdir(parents=True, exist_ok=True)
         doc = {"service": SERVICE, "session": self.ctx.options.session, "config": jsonable(self.cfg.to_dict()),
                "records": self.records}
@@ -283,18 +313,21 @@ class RewardLearner:
         V.log_weights(self.viz, self.driver.names, self.driver.weights, sim_time=self.sim_time)
         self.execute(q, self.cfg.duration, plan_seconds=time.perf_counter() - t0)
 
-    def execute(self, q: np.ndarray, duration: float, plan_seconds: float | None = None) -> None:
+    def execute(self, q: np.ndarray, duration: float, plan_seconds: float | None = None, delay: float = 0.0,
+                provisional: bool = False, ahead_at: float | None = None) -> None:
         """Send plan ``q`` to the sim as a trajectory lasting ``duration`` s (longer if a joint would exceed
-        ``max_joint_speed``)."""
+        ``max_joint_speed``), reaching its first waypoint ``delay`` s after the sim starts it (the arm moves
+        there from its current target first: a plan taking over ahead on the one executing)."""
         steps = np.abs(np.diff(np.asarray(q), axis=0)).max() if len(q) > 1 else 0.0
         duration = max(float(duration), float(steps) * (len(q) - 1) / self.cfg.max_joint_speed)
-        times = np.linspace(0.0, duration, len(q))
+        times = float(delay) + np.linspace(0.0, duration, len(q))
         self.states.record(True)
         cmd_id = self.send(ExecuteTrajectory(waypoints=q, times=times))
         msg = self._applied(cmd_id, "the sim to start the trajectory")
         self.plan_id += 1
         self.plan, self.times, self.traj_cmd = np.array(q), times, cmd_id
         self.start_time = float(msg.fields["sim_time"])
+        self.provisional, self.takes_over_at, self.ahead_at = provisional, self.start_time + float(times[0]), ahead_at
         d = self.driver
         ee = ee_path(q, d.objects)
         labels = tuple(msg.fields["object_labels"])
@@ -307,8 +340,9 @@ class RewardLearner:
         V.log_plan(self.viz, self.plan_id, ee, sim_time=self.start_time, values=values)
         if self.task_plan is not None:
             V.log_task_plan(self.viz, ee_path(self.task_plan, d.objects), sim_time=self.start_time)
-        self.record("plan", plan_id=self.plan_id, cmd_id=cmd_id, duration=float(duration), features=list(d.names),
-                    weights=d.weights, distance=dist, plan_seconds=plan_seconds, q=q,
+        self.record("plan", flush=not provisional, plan_id=self.plan_id, cmd_id=cmd_id, duration=float(duration),
+                    features=list(d.names), weights=d.weights, distance=dist, plan_seconds=plan_seconds, q=q,
+                    provisional=provisional, delay=float(delay),
                     task_plan_distance=xy_distances(ee_path(self.task_plan, d.objects), d.objects, labels)
                     if self.task_plan is not None else None)
         self.log.info("executing", plan_id=self.plan_id, cmd_id=cmd_id, duration=round(float(duration), 3),
@@ -326,6 +360,7 @@ class RewardLearner:
                 self.set_phase("interacting", f"being pushed (interaction {it.id})")
                 self._early_confidence(it)
             return
+        self._progress.pop(it.id, None)
         if not ours:
             self.ctx.counters.inc("interactions.ignored")
             self.log.info("interaction-ignored", id=it.id, cmd_id=it.cmd_id, phase=self.phase, reason="not on the current plan")
@@ -337,8 +372,9 @@ class RewardLearner:
         V.log_executed(self.viz, self.plan_id, self.states.executed(), sim_time=self.sim_time)
         # Hold the arm where the push left it (its last sample) while the push is interpreted and the
         # rest replanned: after a spring push the trajectory would otherwise run on meanwhile.
+        # Not waited for: the sim applies commands in order, so the trajectory sent next replaces it.
         q_now = np.array(it.q[-1])
-        self._applied(self.send(JointTarget(q=q_now)), "the sim to hold the arm after the push")
+        self.send(JointTarget(q=q_now))
         if it.first_index < 0 or it.first_index >= T - 2:
             self.log.info("interaction-ignored", id=it.id, index=it.first_index, reason="no waypoint left to deform")
             self.record("interaction", id=it.id, index=it.first_index, samples=len(it.t), ignored="too late")
@@ -349,9 +385,15 @@ class RewardLearner:
         d = self.driver
         indices = np.clip(it.index, 0, T - 1)
         early = self._early.pop(it.id, None) if self._early else None
+        prefix, self._prefix, self._from_prefix = self._prefix, None, None
         if early is not None:  # the confidence of the first sample, estimated while the push went on
             decision, seconds = early
-            d.observe_correction(self.plan, indices, it.tau, estimate=False)
+            k = prefix[1] if prefix is not None and prefix[0] == it.id and not decision.missing else 0
+            if 0 < k < len(it.t):  # Eq. 11 went through its first k samples during the push: the rest
+                d.observe_correction(self.plan, indices[k:], it.tau[k:], estimate=False)
+                self._from_prefix = (k, prefix[2])
+            else:
+                d.observe_correction(self.plan, indices, it.tau, estimate=False)
         else:
             decision = d.observe_correction(self.plan, indices, it.tau)
             seconds = time.perf_counter() - t0
@@ -360,9 +402,11 @@ class RewardLearner:
         self.deformed = deform(self.plan, int(indices[0]), it.tau[0], self.cfg.online)
         V.log_confidence(self.viz, self.confidence, self.cfg.online.epsilon, sim_time=it.start_time)
         V.log_deformed(self.viz, it.id, ee_path(self.deformed, d.objects), sim_time=it.start_time)
-        self.record("interaction", id=it.id, index=int(indices[0]), samples=len(it.t), duration=it.duration,
+        self.record("interaction", flush=False, id=it.id, index=int(indices[0]), samples=len(it.t), duration=it.duration,
                     peak_torque=it.peak_torque, mean_force=it.force.mean(0), confidence=self.confidence,
-                    missing=self.missing, confidence_seconds=seconds, known=list(decision.names))
+                    missing=self.missing, confidence_seconds=seconds, known=list(decision.names),
+                    planned_during_push=self._planned_with.get(it.id, 0))
+        self._push_planned = self._planned_with.pop(it.id, 0) > 0
         self.log.info("confidence", id=it.id, index=int(indices[0]), samples=len(it.t),
                       confidence={k: round(v, 4) for k, v in self.confidence.items()}, missing=self.missing,
                       seconds=round(seconds, 3))
@@ -373,6 +417,48 @@ class RewardLearner:
             self.ask(it.id, q_now, int(indices[0]))
         else:
             self.finish(q_now, int(indices[0]), reset=False)
+
+    def on_progress(self, iid: int) -> None:
+        """A push the known features explain, still going on: update the weights with its samples so
+        far (Eq. 10-11, from the weights before the push) and warm-replan the rest of the task from
+        where the arm is (``replan_iterations``), not executed: the arm yields to the person. The
+        plan is the warm start of the replan once the push is over; the weights go back to those
+        before the push, which is then applied whole, as without this step."""
+        msg = self._progress.get(iid)
+        early = self._early.get(iid)
+        if (msg is None or iid in self._ended or early is None or early[0].missing or self.phase != "interacting"
+                or self.plan is None or self.driver is None):
+            return
+        it = interaction_of(msg)
+        if it.cmd_id != self.traj_cmd or len(it.t) <= self._planned_with.get(iid, 1):
+            return
+        d = self.driver
+        indices = np.clip(it.index, 0, len(self.plan) - 1)
+        before = d.weights.copy()
+        t0 = time.perf_counter()
+        try:
+            d.observe_correction(self.plan, indices, it.tau, estimate=False)
+            w = d.apply_correction()
+            self._prefix = (iid, len(it.t), w.copy())
+            base = d.reward.cost if np.any(w) else (lambda states: states.new_zeros(states.shape[:-1]))
+
+            def cost(states: torch.Tensor) -> torch.Tensor:
+                if iid in self._ended:  # the push is over: its end goes first (this plan is dropped)
+                    raise _PushOver
+                return base(states)
+
+            # as d.plan(start, warm=True, quick=True), with a cost that stops when the push ends
+            start = np.array(it.q[-1], dtype=np.float64)
+            init = warm_waypoints(d.trajectory, start, d.planner.n_waypoints)[None] if d.trajectory is not None else None
+            cfg = replace(d.planner, iterations=d.config.replan_iterations, n_inits=1)
+            d.trajectory = plan_trajectories(start, d.goal, cost, d.objects, cfg, init=init).q[0].copy()
+        except _PushOver:
+            self.log.info("push-plan-dropped", id=iid, samples=len(it.t), seconds=round(time.perf_counter() - t0, 3))
+            return
+        finally:
+            d.weights = before
+        self._planned_with[iid] = len(it.t)
+        self.record("push-plan", flush=False, id=iid, samples=len(it.t), weights=w, seconds=time.perf_counter() - t0)
 
     def _early_confidence(self, it: Any) -> None:
         """Estimate the confidence (Eq. 12) from the push's first sample while the push goes on (App.
@@ -402,11 +488,15 @@ class RewardLearner:
         self.set_phase("updating", "updating the weights")
         before = d.weights.copy()
         t0 = time.perf_counter()
+        k, prefix = self._from_prefix or (0, None)
+        self._from_prefix = None
+        if prefix is not None and not reset:  # one Eq. 11 step per sample, in order: the first k were taken
+            d.weights = prefix.copy()
         w = d.apply_correction()
         seconds = time.perf_counter() - t0
         update = next((h for h in reversed(d.history) if h.get("event") == "update"), {})
-        self.record("update", names=list(d.names), weights_before=before, weights=w, feature=update.get("feature"),
-                    delta_phi=update.get("delta_phi"), seconds=seconds)
+        self.record("update", flush=False, names=list(d.names), weights_before=before, weights=w, feature=update.get("feature"),
+                    delta_phi=update.get("delta_phi"), seconds=seconds, samples_during_push=k)
         self.log.info("update", names=list(d.names), weights_before=[round(float(x), 4) for x in before],
                       weights=[round(float(x), 4) for x in w], feature=update.get("feature"))
         V.log_weights(self.viz, d.names, w, sim_time=self.sim_time)
@@ -425,31 +515,77 @@ class RewardLearner:
         arm to go on): ``online.replan_iterations`` iterations from the warm start, which is the
         optimum under weights that one push changed a little."""
         d = self.driver
-        self.set_phase("planning", "replanning")
-        t0 = time.perf_counter()
-        q = d.plan(start=q_from, warm=True, quick=quick)
         T = len(self.plan)
         fraction = max(self.cfg.min_fraction, (T - 1 - index) / (T - 1))
-        self.execute(q, self.cfg.duration * fraction, plan_seconds=time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        if quick and self.cfg.provisional and self._push_planned and d.trajectory is not None:
+            # the last plan made during the push, from where the arm is, at once; then the plan under
+            # the updated weights, taking over ahead on it
+            q0 = warm_waypoints(d.trajectory, q_from, d.planner.n_waypoints)
+            self.execute(q0, self.cfg.duration * fraction, plan_seconds=time.perf_counter() - t0, provisional=True)
+            self._take_over(q0)
+        else:
+            self.set_phase("planning", "replanning")
+            q = d.plan(start=q_from, warm=True, quick=quick)
+            self.execute(q, self.cfg.duration * fraction, plan_seconds=time.perf_counter() - t0)
+        self._push_planned = False
         cost = d.reward.cost if np.any(d.weights) else (lambda states: states.new_zeros(states.shape[:-1]))
         init = None
         if self.task_plan is not None:
-            from ferl.reward.online import warm_waypoints
-
             init = warm_waypoints(self.task_plan, d.start, d.planner.n_waypoints)[None]
         t1 = time.perf_counter()
         cfg = d.planner
         if quick:  # as quick as the replan (the whole task is for the viewer and the record)
-            from dataclasses import replace
-
             cfg = replace(cfg, iterations=d.config.replan_iterations, n_inits=1)
-        self.task_plan = plan_trajectories(d.start, d.goal, cost, d.objects, cfg, init=init).q[0].copy()
+        pushes = self._pushes_begun
+        base = cost
+
+        def cost(states: torch.Tensor) -> torch.Tensor:
+            if self._pushes_begun != pushes:  # a push began: it goes first (this plan is for the viewer)
+                raise _PushOver
+            return base(states)
+
+        try:
+            self.task_plan = plan_trajectories(d.start, d.goal, cost, d.objects, cfg, init=init).q[0].copy()
+        except _PushOver:
+            self.log.info("task-plan-dropped", plan_id=self.plan_id, reason="a push began")
+            self.publish()
+            return
         self.task_plan_of = self.plan_id
         labels = tuple(self.states.latest.fields["object_labels"]) if self.states.latest is not None else ("human", "laptop")
         self.record("task_plan", plan_id=self.plan_id, seconds=time.perf_counter() - t1,
                     task_plan_distance=xy_distances(ee_path(self.task_plan, d.objects), d.objects, labels))
         V.log_task_plan(self.viz, ee_path(self.task_plan, d.objects), sim_time=self.sim_time)
         self.publish()
+
+    def _take_over(self, q0: np.ndarray) -> None:
+        """Plan the rest of the task under the current weights (warm-started, ``replan_iterations``) from
+        the point ``switch_lead`` s ahead on the executing provisional plan ``q0``, and send it to take
+        over there; when planning took longer than the lead, again from further ahead (twice the
+        planning time); near the provisional plan's end, it finishes the task."""
+        d = self.driver
+        times, begun, cmd = self.times.copy(), float(self.start_time), self.traj_cmd
+        lead = max(float(self.cfg.switch_lead), 1.5 * self._take_over_seconds + 0.05)
+        for attempt in range(3):
+            at = self.sim_time - begun + lead
+            if at >= times[-1] - lead:
+                break
+            q_at = np.array([np.interp(at, times, q0[:, k]) for k in range(q0.shape[1])])
+            t1 = time.perf_counter()
+            q = d.plan(start=q_at, warm=True, quick=True)
+            seconds = time.perf_counter() - t1
+            self._take_over_seconds = seconds
+            m = self.states.latest
+            if int(m.fields["cmd_id"]) != cmd or not m.fields["cmd_active"]:
+                self.log.info("take-over-skipped", reason="the provisional plan is no longer executing")
+                return
+            now = float(m.fields["sim_time"]) - begun
+            if now < at - 0.02:  # ahead of the arm, with room for the command's way to the sim
+                self.execute(q, times[-1] - at, plan_seconds=seconds, delay=at - now, ahead_at=begun + at)
+                return
+            self.log.info("take-over-late", attempt=attempt + 1, lead=round(lead, 3), seconds=round(seconds, 3))
+            lead = 2 * seconds + 0.05
+        self.log.info("take-over-skipped", reason="near the end of the provisional plan")
 
     # --- the query --------------------------------------------------------------------------------
     def ask(self, interaction: int, q_pause: np.ndarray, index: int) -> None:
@@ -593,6 +729,8 @@ class RewardLearner:
                 self.on_command(msg)
             elif kind == "interaction":
                 self.on_interaction(msg)
+            elif kind == "progress":
+                self.on_progress(msg)
             elif kind == "trace":
                 self.on_trace(msg)
             elif kind == "model":
@@ -603,12 +741,26 @@ class RewardLearner:
         except Exception as exc:  # any other failure of one message: counted, logged, survived
             self.bus.error(kind, exc)
 
+    def _on_interaction_msg(self, msg: Message, key: str) -> None:
+        if msg.fields["phase"] == "end":
+            self._ended.add(int(msg.fields["id"]))
+        elif msg.fields["phase"] == "start":
+            self._pushes_begun += 1
+        self.inbox.put(("interaction", msg))
+
+    def _on_progress_msg(self, msg: Message, key: str) -> None:
+        iid = int(msg.fields["id"])
+        self._progress[iid] = msg
+        self.inbox.put(("progress", iid))
+
     def run(self) -> int:
         torch.set_num_threads(1)
         k, ok = self.keys, self.ok
         self.bus.subscribe(k.sim_state, "state", self.states)
         self.bus.subscribe(ok.cmd, "reward-command", lambda msg, key: self.inbox.put(("cmd", msg)))
-        self.bus.subscribe(ok.interaction, "interaction", lambda msg, key: self.inbox.put(("interaction", msg)))
+        self.bus.subscribe(ok.interaction, "interaction", self._on_interaction_msg)
+        if self.cfg.plan_during_push:
+            self.bus.subscribe(ok.progress, "interaction", self._on_progress_msg)
         self.bus.subscribe(k.traces_pattern, "trace", lambda msg, key: self.inbox.put(("trace", msg)))
         self.bus.subscribe(ok.models, "learned-feature", lambda msg, key: self.inbox.put(("model", msg)))
         self.bus.serve(ok.state, lambda key, params: [self._state_payload] if self._state_payload else [])
