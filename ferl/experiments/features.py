@@ -85,7 +85,10 @@ REAL_FEATURES = ("laptop", "coffee", "proxemics")
 SOURCES = ("sim", "real")
 """The default sources; ``novice`` is added by ``--teacher novice``."""
 ALL_SOURCES = SOURCES + ("novice",)
-VARIANTS = ("36d", "auto")
+VARIANTS = ("36d", "auto", "cv")
+"""Input spaces the mse study can sweep N with: the paper's 36d and App. B.3 heuristic, and the
+library's default cv (``--variants 36d,auto,cv``)."""
+PAPER_VARIANTS = ("36d", "auto")
 STUDIES = ("mse", "generalisation", "default", "all")
 ORACLE = {"table": "27d", "coffee": "9d", "laptop": "6d-laptop", "test_laptop_location": "6d-laptop",
           "proxemics": "6d-human", "human": "6d-human", "between_objects": "9d-objects"}
@@ -112,7 +115,7 @@ class FeatureExperimentConfig:
     n_values: tuple[int, ...] = tuple(range(1, 11))
     subsets: int = 10
     """Random trace subsets per N (the paper's 10 'seeds')."""
-    variants: tuple[str, ...] = VARIANTS
+    variants: tuple[str, ...] = PAPER_VARIANTS
     pool: int = 20
     pool_large: int = 40
     """Pool size of between objects and test laptop location."""
@@ -811,16 +814,19 @@ def format_tables(results: dict[str, Any]) -> str:
     if s["mse"]:
         ns = sorted({int(n) for src in s["mse"].values() for v in src.values() for f in v.values() for n in f})
         show = sorted({n for n in (4, ns[-1]) if n in ns}) or ns[-1:]
-        head = "| source | feature | " + " | ".join(f"36D N={n} | heuristic N={n}" for n in show) + " | heuristic chose (N=max) |"
+        present = [v for v in VARIANTS if any(v in src for src in s["mse"].values())]
+        label = {"36d": "36D", "auto": "heuristic", "cv": "cv"}
+        head = ("| source | feature | " + " | ".join(f"{label[v]} N={n}" for n in show for v in present)
+                + " | heuristic chose (N=max) |")
         lines += ["## MSE_norm (mean ± s.e. over subsets; 1 = random)", "", head,
-                  "|" + "---|" * (3 + 2 * len(show))]
+                  "|" + "---|" * (3 + len(present) * len(show))]
         for source, variants in s["mse"].items():
             for f in ORDER:
                 if not any(f in v for v in variants.values()):
                     continue
                 cells = []
                 for n in show:
-                    for var in VARIANTS:
+                    for var in present:
                         cells.append(_fmt(variants.get(var, {}).get(f, {}).get(str(n))))
                 chose = variants.get("auto", {}).get(f, {}).get(str(ns[-1]), {}).get("chosen", {})
                 lines.append(f"| {source} | {TITLES[f]} | " + " | ".join(cells) + f" | {chose or '-'} |")
@@ -876,6 +882,9 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--study", choices=STUDIES, help="mse (Fig. 7/B.3, default), generalisation, default (the default "
                    "input space cv against 36d and 27d on every feature) or all")
     p.add_argument("--features", help=f"comma-separated subset of {','.join(FEATURES)}")
+    p.add_argument("--variants", help=f"comma-separated input spaces of the mse study, from {','.join(VARIANTS)} "
+                                      "(default: 36d,auto, the paper's)")
+    p.add_argument("--subsets", type=int, help="trace subsets per N of the mse study (default 10)")
     p.add_argument("--jobs", type=int, help="worker processes (default 2; quick: 1)")
     p.add_argument("--workers", type=int, dest="jobs", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old spelling of --jobs
     add_executor_options(p)
@@ -919,6 +928,10 @@ def _cli(args: argparse.Namespace) -> int:
         changes["sources"] = tuple(dict.fromkeys(base + ("sim", "novice")))
     if args.features:
         changes["features"] = common.comma_names(args.features)
+    if args.variants:
+        changes["variants"] = common.comma_names(args.variants)
+    if args.subsets is not None:
+        changes["subsets"] = args.subsets
     if args.jobs is not None:
         changes["workers"] = args.jobs
     if args.lockstep is not None:

@@ -88,6 +88,11 @@ def test_same_subsets_for_every_variant_and_deterministic_jobs():
     assert all(len(v) == 1 for v in by_key.values())  # 36d and auto see the same traces
     other = make_jobs(FeatureExperimentConfig.quick_config(seed=1), pools)
     assert [j.traces for j in other] != [j.traces for j in jobs]
+    # the default cv can be swept over N beside the paper's variants, on the same subsets and seeds
+    with_cv = make_jobs(FeatureExperimentConfig.quick_config(variants=("36d", "auto", "cv")), pools)
+    cv = [j for j in with_cv if j.space == "cv"]
+    assert [(j.n, j.subset, j.traces, j.seed) for j in cv] == [(j.n, j.subset, j.traces, j.seed) for j in jobs
+                                                               if j.kind == "mse" and j.space == "36d"]
 
 
 def test_ranking_accuracies():
@@ -102,6 +107,9 @@ def test_bad_config_is_a_clear_error():
         FeatureExperimentConfig(features=("teapot",))
     with pytest.raises(ValueError, match="pool"):
         FeatureExperimentConfig(pool=5)
+    with pytest.raises(ValueError, match="variants"):
+        FeatureExperimentConfig(variants=("rel-objects",))
+    assert FeatureExperimentConfig().variants == ("36d", "auto")  # the paper's Fig. 7 by default
 
 
 @pytest.mark.slow
