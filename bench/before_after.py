@@ -7,8 +7,8 @@ from the JSON files the scripts write (their format is the same in both):
 
 * one feature, 10 real laptop traces, 100 epochs, batch 32 (``bench/feature_learning.py``: ``ours``,
   best of 3);
-* 100 cold start/goal pairs with a learned reward, wall, and their mean cost (``bench/planner.py
-  --skip-loop``: ``batch``); one problem cold (``one``, median of 3); 30 problems after a small reward
+* 100 cold start/goal pairs with a learned reward, wall, and their mean cost (``bench/planner.py``:
+  ``batch``; ``loop``: the naive Python loop of one-problem calls); one problem cold (``one``, median of 3); 30 problems after a small reward
   change, warm-started vs cold (``maxent_warm_start_30``, CPU seconds).
 
 Writes ``results/bench_before_after.json`` (both JSON outputs, the commands, the load average) and
@@ -62,6 +62,7 @@ def rows_of(features: dict[str, Any], planner: dict[str, Any]) -> dict[str, floa
         "feature_s": features["results"]["ours"]["seconds"],
         "planner_100_wall_s": planner["batch"]["wall_s"],
         "planner_100_mean_cost": planner["batch"]["mean_cost"],
+        "planner_100_loop_wall_s": planner["loop"]["wall_s"],
         "planner_one_wall_s": planner["one"]["wall_s"],
         "planner_30_warm_cpu_s": warm["warm"]["cpu_s"],
         "planner_30_cold_cpu_s": warm["cold"]["cpu_s"],
@@ -73,6 +74,7 @@ def table(before: dict[str, float], after: dict[str, float], ref: str, head: str
     spec = [("one feature, 10 real traces, 100 epochs, batch 32", "feature_s", "s"),
             ("100 start/goal pairs, learned reward (wall)", "planner_100_wall_s", "s"),
             ("  their mean cost", "planner_100_mean_cost", ""),
+            ("  the same 100 in a Python loop of one-problem calls (naive)", "planner_100_loop_wall_s", "s"),
             ("one problem, cold", "planner_one_wall_s", "s"),
             ("30 problems after a small reward change, warm (CPU)", "planner_30_warm_cpu_s", "s"),
             ("  the same, cold (CPU)", "planner_30_cold_cpu_s", "s")]
@@ -104,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             features, tf = run_bench(checkout, "feature_learning.py",
                                      ["--dataset", str(args.dataset), "--naive-epochs", "2", *no_lockstep, *quick],
                                      Path(tmp) / f"{name}_features.json")
-            planner, tp = run_bench(checkout, "planner.py", ["--dataset", str(args.dataset), "--skip-loop", *quick],
+            planner, tp = run_bench(checkout, "planner.py", ["--dataset", str(args.dataset), *quick],
                                     Path(tmp) / f"{name}_planner.json")
             runs[name] = {"rows": rows_of(features, planner), "feature_learning": features, "planner": planner,
                           "load_average_1m_before": round(load, 2), "script_seconds": [round(tf, 1), round(tp, 1)]}
