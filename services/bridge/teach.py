@@ -17,13 +17,12 @@ import socket
 import subprocess
 import sys
 import time
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote
 
-from ..common.bus import Bus, BusConfig, loopback_endpoint
-from ..common.supervisor import ServiceFailed, ServiceGroup, wait_up
+from ..common.bus import Bus, BusConfig
+from ..common.supervisor import LocalSession, ServiceFailed, ServiceGroup, wait_up
 
 RERUN_MODES = ("viewer", "save", "off")
 
@@ -116,12 +115,8 @@ def run_teach(config: TeachConfig) -> int:
     """Run ``ferl teach`` until Ctrl-C, SIGTERM or ``max_time``; returns the exit code."""
     from ..scenarios.online import OnlineScenarioConfig
 
-    session = config.session or time.strftime("teach-%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:4]
-    recordings = Path(config.recordings)
-    session_dir = recordings / session
-    logs = session_dir / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    endpoint = loopback_endpoint()
+    local = LocalSession.create("teach", config.session, config.recordings)
+    session, recordings, session_dir, logs, endpoint = local.name, local.recordings, local.dir, local.logs, local.endpoint
     bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "teach")
     group = ServiceGroup()
     viewer = None
@@ -133,9 +128,7 @@ def run_teach(config: TeachConfig) -> int:
             rerun_mode, viewer = "off", None
         else:
             rerun_mode, rerun_args, viewer_url = "connect", ["--rerun-url", viewer[1]], viewer[2]
-    base = ["--session", session, "--connect", endpoint, "--recordings", str(recordings)]
-    if config.zenoh_config is not None:
-        base += ["--zenoh-config", str(config.zenoh_config)]
+    base = local.service_args(zenoh_config=config.zenoh_config)
     common = [*base, "--rerun", rerun_mode, *rerun_args]
     quick = ["--field-points", "2000", "--test-states", "2000"] if config.quick else []
     epochs = 30 if config.quick and config.epochs == 100 else config.epochs

@@ -19,6 +19,8 @@ import sys
 import tempfile
 import threading
 import time
+import uuid
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
@@ -142,6 +144,48 @@ class ServiceGroup:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+@dataclass(frozen=True)
+class LocalSession:
+    """The session of a stack launched on this machine (``ferl up``, the online scenario, ``ferl
+    teach``): its name, folder ``recordings/<name>`` with ``logs/`` (made by :meth:`create`), and
+    the loopback endpoint the launcher listens on and its services connect to."""
+
+    name: str
+    recordings: Path
+    endpoint: str
+
+    @classmethod
+    def create(cls, prefix: str, name: str | None, recordings: str | Path) -> "LocalSession":
+        """``name``, or ``<prefix>-<UTC time>-<4 hex>``; makes ``<recordings>/<name>/logs``."""
+        name = name or time.strftime(f"{prefix}-%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:4]
+        from .bus import loopback_endpoint
+
+        session = cls(name, Path(recordings), loopback_endpoint())
+        session.logs.mkdir(parents=True, exist_ok=True)
+        return session
+
+    @property
+    def dir(self) -> Path:
+        return self.recordings / self.name
+
+    @property
+    def logs(self) -> Path:
+        return self.dir / "logs"
+
+    def service_args(self, rerun: str | None = None, rerun_url: str | None = None,
+                     zenoh_config: str | Path | None = None) -> list[str]:
+        """The options every service of the session gets: session, endpoint, recordings, and where
+        given its Rerun mode and URL and a Zenoh config file."""
+        args = ["--session", self.name, "--connect", self.endpoint, "--recordings", str(self.recordings)]
+        if rerun is not None:
+            args += ["--rerun", rerun]
+        if rerun_url:
+            args += ["--rerun-url", rerun_url]
+        if zenoh_config is not None:
+            args += ["--zenoh-config", str(zenoh_config)]
+        return args
 
 
 class ServiceFailed(FerlError, RuntimeError):

@@ -28,7 +28,6 @@ import json
 import sys
 import threading
 import time
-import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -39,9 +38,9 @@ from ferl.features.spaces import DEFAULT_SPACE
 
 from ferl.errors import FerlError
 from ferl.sim.commands import Push
-from ..common.bus import Bus, BusConfig, loopback_endpoint
+from ..common.bus import Bus, BusConfig
 from ..common.codec import Message
-from ..common.supervisor import Collector, ServiceFailed, ServiceGroup, wait_up
+from ..common.supervisor import Collector, LocalSession, ServiceFailed, ServiceGroup, wait_up
 from ..reward_learner.keys import OnlineKeys
 
 
@@ -407,23 +406,15 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
     from ..teacher.up import up_logger
 
     t_start = time.perf_counter()
-    session = config.session or time.strftime("online-%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:4]
-    recordings = Path(config.recordings)
-    session_dir = recordings / session
-    logs = session_dir / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    endpoint = loopback_endpoint()
+    local = LocalSession.create("online", config.session, config.recordings)
+    session, recordings, session_dir, logs, endpoint = local.name, local.recordings, local.dir, local.logs, local.endpoint
     log(f"session {session}: the robot knows coffee and table; the person cares about the {config.person.feature}; "
         f"zenoh on {endpoint}")
     bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "teacher",
               log=up_logger("teacher", session, logs / "teacher.jsonl", log_format))
     viz = V.init_rerun("teacher", session, config.rerun, recordings,
                        **({"url": config.rerun_url} if config.rerun_url else {}), features=(config.person.feature,))
-    common = ["--session", session, "--connect", endpoint, "--recordings", str(recordings), "--rerun", config.rerun]
-    if config.zenoh_config is not None:
-        common += ["--zenoh-config", str(config.zenoh_config)]
-    if config.rerun_url:
-        common += ["--rerun-url", config.rerun_url]
+    common = local.service_args(config.rerun, config.rerun_url, config.zenoh_config)
     group = ServiceGroup()
 
     def check() -> None:

@@ -15,15 +15,14 @@ from __future__ import annotations
 
 import sys
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from ferl.features.spaces import DEFAULT_SPACE
 
-from ..common.bus import Bus, BusConfig, loopback_endpoint
-from ..common.supervisor import Collector, ServiceGroup, wait_up
+from ..common.bus import Bus, BusConfig
+from ..common.supervisor import Collector, LocalSession, ServiceGroup, wait_up
 
 
 @dataclass(frozen=True)
@@ -135,14 +134,10 @@ def run_up(config: UpConfig) -> int:
     from .teleop import Teacher, TeleopConfig
 
     t_start = time.perf_counter()
-    session = config.session or time.strftime("up-%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:4]
+    local = LocalSession.create("up", config.session, config.recordings)
+    session, recordings, session_dir, logs, endpoint = local.name, local.recordings, local.dir, local.logs, local.endpoint
     scenario = SCENARIOS[config.scenario]
     features = config.feature_list
-    recordings = Path(config.recordings)
-    session_dir = recordings / session
-    logs = session_dir / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    endpoint = loopback_endpoint()
     say = terminal("ferl up", config.log_format, config.quiet)
     log = up_logger("up", session, logs / "up.jsonl", config.log_format)
     say.__enter__()
@@ -150,11 +145,7 @@ def run_up(config: UpConfig) -> int:
     bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "up", log=log)
     viz = V.init_rerun("teacher", session, config.rerun, recordings,
                        **({"url": config.rerun_url} if config.rerun_url else {}), features=features)
-    common = ["--session", session, "--connect", endpoint, "--recordings", str(recordings), "--rerun", config.rerun]
-    if config.rerun_url:
-        common += ["--rerun-url", config.rerun_url]
-    if config.zenoh_config is not None:
-        common += ["--zenoh-config", str(config.zenoh_config)]
+    common = local.service_args(config.rerun, config.rerun_url, config.zenoh_config)
     group = ServiceGroup()
     teacher = Teacher(bus, TeleopConfig(pace=config.pace), viz=viz)
     queued = {f: teacher.motions(f, config.traces, config.seed) for f in features}  # computed meanwhile

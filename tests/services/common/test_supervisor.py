@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from services.common.bus import Bus, BusConfig, loopback_endpoint
-from services.common.supervisor import ServiceFailed, ServiceGroup, wait_up
+from services.common.supervisor import LocalSession, ServiceFailed, ServiceGroup, wait_up
 
 
 @pytest.fixture()
@@ -40,3 +40,15 @@ def test_services_that_come_up_pass_and_a_silent_one_times_out(bus, tmp_path):
                                     "--recordings", str(tmp_path))  # alive, but in another session
         with pytest.raises(ServiceFailed, match="capture did not come up within 3 s"):
             wait_up(b, {"capture": other_session}, timeout=3)
+
+
+def test_a_local_session_names_its_folder_and_gives_every_service_the_same_options(tmp_path):
+    s = LocalSession.create("up", None, tmp_path)
+    assert s.name.startswith("up-") and s.logs.is_dir() and s.dir == tmp_path / s.name
+    assert s.endpoint.startswith("tcp/127.0.0.1:")
+    assert LocalSession.create("up", None, tmp_path).name != s.name
+    named = LocalSession.create("teach", "mine", tmp_path)
+    assert named.name == "mine" and (tmp_path / "mine" / "logs").is_dir()
+    assert named.service_args() == ["--session", "mine", "--connect", named.endpoint, "--recordings", str(tmp_path)]
+    assert named.service_args("off", "rerun+http://x", "z.json")[-6:] == [
+        "--rerun", "off", "--rerun-url", "rerun+http://x", "--zenoh-config", "z.json"]
