@@ -522,7 +522,12 @@ def _run(config: OfflineConfig, out: str | Path | None, progress: Progress, cach
         else:
             chunks = [list(c) for c in np.array_split(np.arange(config.n_test_samples), jobs) if len(c)]
             sample_jobs = [] if have_samples else [pool.submit(_worker, "samples", (config, c)) for c in chunks]
-            feature_jobs = [pool.submit(_worker, "features", (config, [n], out, cache)) for n in names]
+            # with a trace cache, one job per (feature, seed): 30 even pieces keep both workers busy
+            # to the end (three per-feature jobs left one idle for a third of the time); without
+            # one, per feature (every job would make its feature's trace pool again)
+            pieces = [(dataclasses.replace(config, seeds=(s,)), n) for s in config.seeds for n in names] \
+                if cache is not None else [(config, n) for n in names]
+            feature_jobs = [pool.submit(_worker, "features", (c, [n], out, cache)) for c, n in pieces]
             if sample_jobs:
                 test.samples = np.concatenate([j.result() for j in sample_jobs], axis=1)
             for j in feature_jobs:
