@@ -733,7 +733,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
                    help="per-feature input spaces of FERL's features, e.g. laptop=rel-objects,proxemics=rel-objects "
                         "(default: --space for all)")
     common.add_method_options(p)
-    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1; 2 on a 2-core machine)")
+    p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2, as features and online; 1: in this process)")
     add_executor_options(p)
     p.add_argument("--resume", action="store_true", help="reuse finished tasks in --out/tasks of the same config")
     p.add_argument("--replot", action="store_true", help="only redraw the figures of --out from its results.json")
