@@ -30,6 +30,7 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/feature_learning.py
 	$(PY) bench/planner.py
+	$(PY) bench/irl_planning.py
 	$(PY) bench/stream.py
 	$(PY) bench/codec.py
 
