@@ -453,8 +453,8 @@ class WarmPlanner:
     reward that changed by one gradient step: the first iteration plans cold with ``config``, each
     later one also starts from the previous iteration's plan of the same call and runs only
     ``warm_iterations`` iterations (0: every iteration cold, as the reference's TrajOpt calls).
-    The straight-line initialisation stays in every call, so a plan is never worse than a cold
-    ``warm_iterations``-iteration plan nor than the previous plan under the new reward."""
+    The straight-line initialisation stays in every call, and the planner returns the best iterate,
+    so a plan is never worse than the previous plan under the new reward."""
 
     def __init__(self, config: PlannerConfig, warm_iterations: int) -> None:
         self.cold = config
