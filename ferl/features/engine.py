@@ -3,8 +3,10 @@
 :class:`Run` is the training state of one network: its inputs, the optimiser, the shuffle
 generator and the loss history; :meth:`Run.train` runs epochs over a :class:`TupleDataset`. Each
 epoch's batches are planned vectorised (:func:`plan_epoch`) and stepped either by the hand-written
-float32 NumPy kernel (:class:`MLPKernel` + :class:`FusedAdam`, ``trainer="fast"``) or by autograd and
-``torch.optim.Adam`` (``trainer="torch"``, the specification the fast path is tested against).
+float32 NumPy kernel (:class:`MLPKernel` + :class:`FusedAdam`, ``trainer="fast"``), by the same step
+compiled with numba, a whole chunk of batches per call (:mod:`ferl.features.compiled`,
+``trainer="compiled"``, the default), or by autograd and ``torch.optim.Adam`` (``trainer="torch"``, the
+specification the other two are tested against).
 See :mod:`ferl.features.training` for the training recipe and its reasons.
 """
 
@@ -13,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 import threading
+import warnings
 from dataclasses import dataclass
 from typing import Callable
 
@@ -30,7 +33,9 @@ SPACES = space_names() + SELECTORS
 :mod:`ferl.features.spaces`, and the :data:`SELECTORS`."""
 CV_CANDIDATES = ("rel-objects", "ee-rel", "27d", "9d")
 """Candidates of ``cv``, most object-relative first (the earliest within ``cv_tolerance`` of the best wins)."""
-TRAINERS = ("fast", "torch")
+TRAINERS = ("compiled", "fast", "torch")
+KERNEL_TRAINERS = ("compiled", "fast")
+"""Trainers that step :class:`MLPKernel`'s flat weights (the same steps up to float rounding)."""
 CHUNK_BATCHES = 1024
 """Batches planned at a time (memory of a plan ~ CHUNK_BATCHES x (unique states + 8 kB))."""
 Progress = Callable[[dict], None]
@@ -86,8 +91,10 @@ class TrainConfig:
     """Standardise network inputs with the training states' mean / std (not in the paper). Measured on
     10 real traces (36d, 3 seeds): MSE_norm laptop 0.018 -> 0.009, proxemics 0.40 -> 0.32, coffee
     0.05 -> 0.40; hence off by default."""
-    trainer: str = "fast"
-    """``"fast"`` (NumPy kernel + fused Adam) or ``"torch"`` (autograd; same steps)."""
+    trainer: str = "compiled"
+    """``"compiled"`` (the step compiled by numba, :mod:`ferl.features.compiled`; where it cannot run,
+    ``"fast"`` with a warning), ``"fast"`` (NumPy kernel + fused Adam) or ``"torch"`` (autograd). All
+    three take the same steps up to float rounding."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(self.hidden))
@@ -311,13 +318,26 @@ class MLPKernel:
         return np.logaddexp(_F32(0), x @ self.w_last + self.b[-1][0])
 
 
+def _compiled_available() -> bool:
+    """Whether ``trainer="compiled"`` runs here; warns once, naming the reason, where it falls back to ``fast``."""
+    from ferl.features import compiled
+
+    reason = compiled.unavailable_reason()
+    if reason is not None and not getattr(_compiled_available, "warned", False):
+        _compiled_available.warned = True  # type: ignore[attr-defined]
+        warnings.warn(f"trainer 'compiled' falls back to 'fast' (same steps up to float rounding): {reason}",
+                      RuntimeWarning, stacklevel=3)
+    return reason is None
+
+
 class Run:
     """Training state of one network: net, kernel / optimiser, shuffle RNG, normaliser."""
 
     def __init__(self, net: FeatureNet, X: np.ndarray, config: TrainConfig, rng: np.random.Generator) -> None:
         self.net, self.config, self.rng = net, config, rng
         self.X = np.ascontiguousarray(X, dtype=_F32)
-        if config.trainer == "fast":
+        self.compiled = config.trainer == "compiled" and _compiled_available()
+        if config.trainer in KERNEL_TRAINERS:
             self.kernel = MLPKernel(net)
             self.adam = FusedAdam(self.kernel.theta, self.kernel.grad, config.lr, config.weight_decay)
         else:
@@ -329,17 +349,17 @@ class Run:
     # values of all given rows (no grad), float64
     def values(self, X: np.ndarray | None = None) -> np.ndarray:
         X = self.X if X is None else np.ascontiguousarray(X, dtype=_F32)
-        if self.config.trainer == "fast":
+        if self.config.trainer in KERNEL_TRAINERS:
             return self.kernel.values(X).astype(np.float64)
         with torch.no_grad():
-            return self.net(torch.from_numpy(X)).double().numpy()
+            return self.net.forward_standardised(torch.from_numpy(X)).double().numpy()
 
     def normaliser(self, rows: np.ndarray | None = None) -> tuple[float, float]:
         v = self.values(None if rows is None else self.X[rows])
         return float(v.min()), float(v.max())
 
     def sync(self) -> FeatureNet:
-        if self.config.trainer == "fast":
+        if self.config.trainer in KERNEL_TRAINERS:
             self.kernel.store_to(self.net)
         self.net.eval()
         return self.net
@@ -349,12 +369,12 @@ class Run:
         """``epochs`` epochs over ``data`` (whose state indices are rows of ``self.X`` via ``state_rows``)."""
         cfg = self.config
         submit = getattr(TRAIN_HOOK, "submit", None)
-        if submit is not None and cfg.trainer == "fast":
+        if submit is not None and cfg.trainer in KERNEL_TRAINERS:
             submit(self, data, epochs, phase, space, progress, state_rows)
             return
         rows = np.arange(len(data.states)) if state_rows is None else state_rows
         X = self.X[rows]
-        if cfg.trainer == "fast":
+        if cfg.trainer in KERNEL_TRAINERS:
             X_aug = np.concatenate([X, np.ones((len(X), 1), _F32)], axis=1)
         value_range = None
         for epoch in range(epochs):
@@ -366,7 +386,9 @@ class Run:
             batch_means = []
             for c0 in range(0, len(perm), chunk):
                 plan = plan_epoch(data, perm[c0 : c0 + chunk], cfg.batch_size)
-                if cfg.trainer == "fast":
+                if self.compiled:
+                    d = self._steps_compiled(X_aug, plan, value_range)
+                elif cfg.trainer == "fast":
                     with np.errstate(over="ignore"):  # exp(-d) = inf for d << 0 gives sigmoid(d) = 0, as it should
                         d = self._steps_fast(X_aug, plan, value_range)
                 else:
@@ -406,12 +428,7 @@ class Run:
         """
         cfg, k = self.config, self.kernel
         nb, B = plan.ia.shape
-        lam = cfg.lam
-        # dL/dd = A * sigmoid(d) + C per tuple (batch mean): ordered (s - 1)/n, equiv lam (2s - 1)/n
-        scale = (1.0 / plan.count)[:, None] * plan.valid
-        A = (np.where(plan.is_eq, 2 * lam, 1.0) * scale).astype(_F32)
-        C = (np.where(plan.is_eq, -lam, -1.0) * scale).astype(_F32)
-        shift = (plan.offdiff * value_range).astype(_F32)
+        A, C, shift = self._loss_coefficients(plan, value_range)
         use_shift = bool(np.any(shift))
         M = self._incidence(plan)
         Xall = X[plan.unique]
@@ -473,6 +490,29 @@ class Run:
             adam()
         return D
 
+    def _loss_coefficients(self, plan: EpochPlan, value_range: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(nb, B) float32 A, C, shift of a plan: dL/dd = A * sigmoid(d) + C per tuple (the batch mean:
+        ordered (s - 1)/n, equivalence lam (2s - 1)/n), and the relative values' logit shift."""
+        lam = self.config.lam
+        scale = (1.0 / plan.count)[:, None] * plan.valid
+        A = (np.where(plan.is_eq, 2 * lam, 1.0) * scale).astype(_F32)
+        C = (np.where(plan.is_eq, -lam, -1.0) * scale).astype(_F32)
+        return A, C, (plan.offdiff * value_range).astype(_F32)
+
+    def _steps_compiled(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
+        """The Adam steps of ``plan``'s batches in one call of the compiled kernel (same steps as
+        :meth:`_steps_fast` up to float rounding); returns the (nb, B) logits seen."""
+        from ferl.features import compiled
+
+        k, adam = self.kernel, self.adam
+        A, C, shift = self._loss_coefficients(plan, value_range)
+        D = np.zeros(plan.ia.shape, _F32)
+        dims = np.array([self.net.input_dim, *self.net.hidden, 1], np.int64)
+        compiled.steps(np.ascontiguousarray(X[plan.unique]), plan.starts, plan.ia, plan.ib, plan.count, A, C, shift,
+                       k.theta, k.grad, adam.m, adam.v, dims, adam.step, adam.lr, adam.betas, adam.eps, adam.wd, D)
+        adam.step += plan.n_batches
+        return D
+
     def _steps_torch(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
         """The same steps with autograd and torch.optim.Adam (the specification of the fast path)."""
         cfg, net, opt = self.config, self.net, self.opt
@@ -482,7 +522,7 @@ class Run:
         for j in range(nb):
             n = int(plan.count[j])
             u = torch.from_numpy(plan.unique[plan.starts[j] : plan.starts[j + 1]])
-            phi = net(Xt[u])
+            phi = net.forward_standardised(Xt[u])  # X is standardised already
             ia = torch.from_numpy(plan.ia[j, :n])
             ib = torch.from_numpy(plan.ib[j, :n])
             d = phi[ia] - phi[ib] + torch.from_numpy(plan.offdiff[j, :n] * value_range).float()

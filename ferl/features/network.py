@@ -62,6 +62,10 @@ class FeatureNet(nn.Module):
         """(..., input_dim) -> (...) un-normalised feature values (> 0)."""
         if self.standardise:
             x = (x - self.input_mean) / self.input_std
+        return self.forward_standardised(x)
+
+    def forward_standardised(self, x: torch.Tensor) -> torch.Tensor:
+        """The network on inputs already standardised (what the trainers train on)."""
         for layer in self.layers[:-1]:
             x = F.leaky_relu(layer(x), LEAKY_SLOPE)
         return F.softplus(self.layers[-1](x)).squeeze(-1)

@@ -39,9 +39,10 @@ def _weights(model):
     return {k: v.clone() for k, v in model.net.state_dict().items()}
 
 
-def test_fast_trainer_takes_the_same_steps_as_autograd_with_torch_adam():
+@pytest.mark.parametrize("trainer", ["compiled", "fast"])
+def test_kernel_trainers_take_the_same_steps_as_autograd_with_torch_adam(trainer):
     traces = synthetic_traces(3, relative=True)
-    cfg = dataclasses.replace(TINY, hidden=(32, 32), epochs=4)
+    cfg = dataclasses.replace(TINY, hidden=(32, 32), epochs=4, trainer=trainer)
     fast = learn_feature(traces, "table", cfg, seed=3)
     ref = learn_feature(traces, "table", dataclasses.replace(cfg, trainer="torch"), seed=3)
     for k, v in _weights(ref).items():
