@@ -1,17 +1,17 @@
-"""The compiled training step (``TrainConfig(trainer="compiled")``, the default): a whole chunk of Adam
+"""The compiled training step (``TrainConfig(trainer="compiled")``, the default): a whole epoch of Adam
 steps of :class:`ferl.features.engine.Run` in one call, with no Python per step.
 
-The same steps as the NumPy kernel (``trainer="fast"``): per batch, :class:`FeatureNet`'s forward on
-the batch's unique states, the logits of Eq. 6's tuples gathered from them, the backward and one
-Adam step (torch's semantics: L2 weight decay in the gradient, bias corrections), all in float32.
-Only the float rounding differs (sums in another order, libm's exp / log), as between ``fast`` and
-``torch``.
+The same steps as the NumPy kernel (``trainer="fast"``): per batch of the epoch's shuffled tuples, its
+unique states (ascending), :class:`FeatureNet`'s forward on them, the logits and losses of Eq. 6's
+tuples gathered from them, the backward and one Adam step (torch's semantics: L2 weight decay in the
+gradient, bias corrections), all in float32. Only the float rounding differs (sums in another order,
+libm's exp / log), as between ``fast`` and ``torch``.
 
 Where the time goes: the matrix products call the same OpenBLAS ``sgemm`` NumPy uses (the one in
-NumPy's wheel, ``scipy_openblas64_``), and the rest (leaky ReLU, softplus, the tuple gather and
-scatter, Adam) are loops compiled by numba. On the 2-core AMD EPYC this is ~49 us per step against
-~110 us for the NumPy kernel (docs/results.md). The machine code is cached on disk by numba (first
-use in a fresh checkout: ~2 s of compilation).
+NumPy's wheel, ``scipy_openblas64_``, linked by name), and the rest (batch planning, leaky ReLU,
+softplus, the tuple gather and scatter, Adam) are loops compiled by numba. On the 2-core AMD EPYC a
+step takes ~45 us against ~110 us for the NumPy kernel (docs/results.md), 5 sgemm calls ~32 us of it.
+numba caches the machine code on disk (first use in a fresh checkout: a few seconds of compilation).
 
 :func:`available` says whether this machine can run it (numba installed and NumPy's OpenBLAS found);
 where not, ``Run`` falls back to the NumPy kernel with a warning, which changes results only by
@@ -70,7 +70,7 @@ def _kernel():
     import llvmlite.binding as ll
 
     ll.add_symbol(_SGEMM, address)
-    return _kernel_steps
+    return _epoch_kernel
 
 
 def available() -> bool:
@@ -84,24 +84,25 @@ def unavailable_reason() -> str | None:
     return k if isinstance(k, str) else None
 
 
-def steps(X: np.ndarray, starts: np.ndarray, ia: np.ndarray, ib: np.ndarray, count: np.ndarray, A: np.ndarray,
-          C: np.ndarray, shift: np.ndarray, theta: np.ndarray, grad: np.ndarray, m: np.ndarray, v: np.ndarray,
-          dims: np.ndarray, step0: int, lr: float, betas: tuple[float, float], eps: float, weight_decay: float,
-          D: np.ndarray) -> None:
-    """Adam steps ``step0 + 1 .. step0 + nb`` for the ``nb`` batches of a plan, in place on ``theta``, ``m``, ``v``.
+def epoch(X: np.ndarray, tuples: np.ndarray, is_eq: np.ndarray, offdiff: np.ndarray, value_range: float,
+          batch_size: int, lam: float, theta: np.ndarray, grad: np.ndarray, m: np.ndarray, v: np.ndarray,
+          dims: np.ndarray, step0: int, lr: float, betas: tuple[float, float], eps: float, weight_decay: float) -> np.ndarray:
+    """One epoch: Adam steps ``step0 + 1, ...`` over ``tuples`` (already in the epoch's shuffled order) cut
+    into batches of ``batch_size``, in place on ``theta``, ``m``, ``v``; returns each batch's mean loss (Eq. 6).
 
-    ``X``: (unique states of all batches, d + 1) float32 inputs with a trailing column of ones, batch b's
-    rows ``starts[b]:starts[b+1]``; ``ia`` / ``ib`` (nb, B): each tuple's two states as local row indices;
-    ``count`` (nb,): tuples per batch; ``A``, ``C`` (nb, B): dL/dd = A sigmoid(d) + C per tuple; ``shift``
-    (nb, B): the relative values' logit shift; ``theta`` / ``grad`` / ``m`` / ``v``: the flat float32
-    layout of :class:`ferl.features.engine.MLPKernel`; ``dims``: (d, h_1, ..., h_k, 1). Writes each
-    tuple's logit into ``D`` (nb, B) float32.
+    ``X``: (states, d + 1) float32 network inputs with a trailing column of ones; ``tuples`` (n, 2) int64
+    rows of ``X`` (the first should be higher), ``is_eq`` (n,) equivalence tuples, ``offdiff`` (n,)
+    ``c_a - c_b`` of the relative values (times ``value_range``: the logit shift); ``theta`` / ``grad`` /
+    ``m`` / ``v``: the flat float32 layout of :class:`ferl.features.engine.MLPKernel`; ``dims``:
+    (d, h_1, ..., h_k, 1).
     """
     kernel = _kernel()
     if isinstance(kernel, str):
         raise RuntimeError(f"the compiled trainer is not available: {kernel}")
-    kernel(X, starts, ia, ib, count, A, C, shift, theta, grad, m, v, dims, step0, lr, betas[0], betas[1], eps,
-           weight_decay, D)
+    losses = np.zeros(-(-len(tuples) // batch_size), np.float64)
+    kernel(X, tuples, is_eq, offdiff, value_range, batch_size, lam, theta, grad, m, v, dims, step0, lr, betas[0],
+           betas[1], eps, weight_decay, losses)
+    return losses
 
 
 if numba is not None:
@@ -116,33 +117,58 @@ else:  # pragma: no cover - numba is a dependency; _kernel() then says why there
 
 
 @_jit
-def _kernel_steps(X, starts, ia, ib, count, A, C, shift, theta, grad, m, v, dims, step0, lr, beta1, beta2, eps, wd, D):
-    nb, B = ia.shape
+def _epoch_kernel(X, tuples, is_eq, offdiff, value_range, batch_size, lam, theta, grad, m, v, dims, step0, lr, beta1,
+                  beta2, eps, wd, losses):
+    n, u, d1 = tuples.shape[0], X.shape[0], X.shape[1]
+    B = batch_size
     nh = dims.shape[0] - 2  # hidden layers
-    d1 = dims[0] + 1  # inputs with the column of ones: layer 1's bias is its matrix's last row
     maxh = 1
     for layer in range(1, nh + 1):
         maxh = max(maxh, dims[layer])
     maxu = 2 * B
-    # offsets of each layer's matrix (in, out) and bias in theta / grad
+    # offsets of each layer's matrix (in, out) and bias in theta / grad; layer 1's bias is the last
+    # row of its matrix (the inputs' column of ones)
     woff = np.zeros(nh + 1, np.int64)
     o = 0
     for layer in range(nh + 1):
         woff[layer] = o
         o += dims[layer] * dims[layer + 1] + dims[layer + 1]
+    x = np.empty((maxu, d1), np.float32)  # the batch's unique states
     acts = np.empty((nh, maxu, maxh), np.float32)  # hidden layer outputs (after the leaky ReLU)
     slopes = np.empty((nh, maxu, maxh), np.float32)  # the leaky ReLU's derivative
     G = np.empty((maxu, maxh), np.float32)
     Gp = np.empty((maxu, maxh), np.float32)
     phi = np.empty(maxu, np.float32)
     gz = np.empty(maxu, np.float32)
+    ids = np.empty(maxu, np.int64)
+    local = np.full(u, -1, np.int64)  # a state's row in the batch (-1: not in it)
+    ia = np.empty(B, np.int64)
+    ib = np.empty(B, np.int64)
     n_theta = theta.shape[0]
     b1f, b2f, wdf = np.float32(beta1), np.float32(beta2), np.float32(wd)
     c1, c2 = np.float32(1.0 - beta1), np.float32(1.0 - beta2)
-    for j in range(nb):
-        u0 = starts[j]
-        nu = starts[j + 1] - u0
-        x = X[u0 : u0 + nu]
+    lamf = np.float32(lam)
+    for j in range(losses.shape[0]):
+        t0 = j * B
+        cnt = min(B, n - t0)
+        # the batch's unique states, ascending (as the NumPy kernel's plan has them)
+        nu = 0
+        for t in range(cnt):
+            for e in range(2):
+                s_id = tuples[t0 + t, e]
+                if local[s_id] < 0:
+                    local[s_id] = 0
+                    ids[nu] = s_id
+                    nu += 1
+        ids[:nu].sort()
+        for i in range(nu):
+            local[ids[i]] = i
+            x[i] = X[ids[i]]
+        for t in range(cnt):
+            ia[t] = local[tuples[t0 + t, 0]]
+            ib[t] = local[tuples[t0 + t, 1]]
+        for i in range(nu):
+            local[ids[i]] = -1
         h1 = dims[1]
         # forward: layer 1 (bias folded), then the other hidden layers
         _sgemm(_RM, _NT, _NT, nu, h1, d1, _ONE, x.ctypes, d1, theta.ctypes, h1, _ZERO, acts[0].ctypes, maxh)
@@ -159,7 +185,7 @@ def _kernel_steps(X, starts, ia, ib, count, A, C, shift, theta, grad, m, v, dims
             w = theta[woff[layer] : woff[layer] + hin * hout]
             bias = theta[woff[layer] + hin * hout : woff[layer + 1]]
             _sgemm(_RM, _NT, _NT, nu, hout, hin, _ONE, acts[layer - 1].ctypes, maxh, w.ctypes, hout, _ZERO,
-                  acts[layer].ctypes, maxh)
+                   acts[layer].ctypes, maxh)
             a = acts[layer]
             s = slopes[layer]
             for i in range(nu):
@@ -178,14 +204,24 @@ def _kernel_steps(X, starts, ia, ib, count, A, C, shift, theta, grad, m, v, dims
                 z += a[i, c] * theta[ow + c]
             phi[i] = max(z, _ZERO) + np.float32(math.log1p(math.exp(-abs(z))))
             gz[i] = _ZERO
-        # the tuples' logits d = phi_a - phi_b + shift, and dL/dphi through the gather
-        for t in range(count[j]):
-            p, q = ia[j, t], ib[j, t]
-            dd = phi[p] - phi[q] + shift[j, t]
-            D[j, t] = dd
-            g = A[j, t] / (np.float32(math.exp(-dd)) + _ONE) + C[j, t]
+        # each tuple's logit d = phi_a - phi_b + shift, its loss (Eq. 6) and dL/dd = A sigmoid(d) + C
+        # (the batch mean: ordered (s - 1) / n, equivalence lam (2 s - 1) / n), gathered back per state
+        inv = np.float32(1.0 / cnt)
+        total = 0.0
+        for t in range(cnt):
+            p, q = ia[t], ib[t]
+            dd = phi[p] - phi[q] + np.float32(offdiff[t0 + t] * value_range)
+            sp_neg = max(-dd, _ZERO) + np.float32(math.log1p(math.exp(-abs(dd))))  # softplus(-d)
+            sig = _ONE / (np.float32(math.exp(-dd)) + _ONE)
+            if is_eq[t0 + t]:
+                total += lamf * (np.float32(2.0) * sp_neg + dd)  # lam (softplus(-d) + softplus(d))
+                g = (np.float32(2.0) * lamf * inv) * sig - lamf * inv
+            else:
+                total += sp_neg
+                g = inv * sig - inv
             gz[p] += g
             gz[q] -= g
+        losses[j] = total / cnt
         for i in range(nu):
             gz[i] *= -np.float32(math.expm1(-phi[i]))  # softplus' = sigmoid(z) = 1 - exp(-softplus(z))
         # backward: output layer
@@ -205,7 +241,7 @@ def _kernel_steps(X, starts, ia, ib, count, A, C, shift, theta, grad, m, v, dims
             hin, hout = dims[layer], dims[layer + 1]
             wo = woff[layer]
             _sgemm(_RM, _TR, _NT, hin, hout, nu, _ONE, acts[layer - 1].ctypes, maxh, G.ctypes, maxh, _ZERO,
-                  grad[wo:].ctypes, hout)
+                   grad[wo:].ctypes, hout)
             for c in range(hout):
                 grad[wo + hin * hout + c] = _ZERO
             for i in range(nu):

@@ -4,7 +4,7 @@
 generator and the loss history; :meth:`Run.train` runs epochs over a :class:`TupleDataset`. Each
 epoch's batches are planned vectorised (:func:`plan_epoch`) and stepped either by the hand-written
 float32 NumPy kernel (:class:`MLPKernel` + :class:`FusedAdam`, ``trainer="fast"``), by the same step
-compiled with numba, a whole chunk of batches per call (:mod:`ferl.features.compiled`,
+compiled with numba, a whole epoch per call (:mod:`ferl.features.compiled`,
 ``trainer="compiled"``, the default), or by autograd and ``torch.optim.Adam`` (``trainer="torch"``, the
 specification the other two are tested against).
 See :mod:`ferl.features.training` for the training recipe and its reasons.
@@ -382,13 +382,18 @@ class Run:
                 lo, hi = self.normaliser(rows)
                 value_range = hi - lo
             perm = self.rng.permutation(data.n_tuples)
+            if self.compiled:
+                loss = self._epoch_compiled(X_aug, data, perm, value_range)
+                self.history.append(loss)
+                if progress is not None:
+                    progress({"phase": phase, "space": space, "epoch": epoch + 1, "epochs": epochs, "loss": loss,
+                              "range": value_range})
+                continue
             chunk = CHUNK_BATCHES * cfg.batch_size  # plans are built per chunk of batches (bounded memory)
             batch_means = []
             for c0 in range(0, len(perm), chunk):
                 plan = plan_epoch(data, perm[c0 : c0 + chunk], cfg.batch_size)
-                if self.compiled:
-                    d = self._steps_compiled(X_aug, plan, value_range)
-                elif cfg.trainer == "fast":
+                if cfg.trainer == "fast":
                     with np.errstate(over="ignore"):  # exp(-d) = inf for d << 0 gives sigmoid(d) = 0, as it should
                         d = self._steps_fast(X_aug, plan, value_range)
                 else:
@@ -499,19 +504,21 @@ class Run:
         C = (np.where(plan.is_eq, -lam, -1.0) * scale).astype(_F32)
         return A, C, (plan.offdiff * value_range).astype(_F32)
 
-    def _steps_compiled(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
-        """The Adam steps of ``plan``'s batches in one call of the compiled kernel (same steps as
-        :meth:`_steps_fast` up to float rounding); returns the (nb, B) logits seen."""
+    def _epoch_compiled(self, X: np.ndarray, data: TupleDataset, perm: np.ndarray, value_range: float) -> float:
+        """One epoch of Adam steps in one call of the compiled kernel (the batches of ``perm``, the same steps as
+        :meth:`_steps_fast` up to float rounding); returns the epoch's loss (mean of the batch means)."""
         from ferl.features import compiled
 
-        k, adam = self.kernel, self.adam
-        A, C, shift = self._loss_coefficients(plan, value_range)
-        D = np.zeros(plan.ia.shape, _F32)
-        dims = np.array([self.net.input_dim, *self.net.hidden, 1], np.int64)
-        compiled.steps(np.ascontiguousarray(X[plan.unique]), plan.starts, plan.ia, plan.ib, plan.count, A, C, shift,
-                       k.theta, k.grad, adam.m, adam.v, dims, adam.step, adam.lr, adam.betas, adam.eps, adam.wd, D)
-        adam.step += plan.n_batches
-        return D
+        k, adam, cfg = self.kernel, self.adam, self.config
+        dims = getattr(self, "_dims", None)
+        if dims is None:
+            dims = self._dims = np.array([self.net.input_dim, *self.net.hidden, 1], np.int64)
+        offs = data.offsets[perm]
+        losses = compiled.epoch(X, data.tuples[perm], data.is_equivalence[perm], offs[:, 0] - offs[:, 1], value_range,
+                                cfg.batch_size, cfg.lam, k.theta, k.grad, adam.m, adam.v, dims, adam.step, adam.lr,
+                                adam.betas, adam.eps, adam.wd)
+        adam.step += len(losses)
+        return float(losses.mean())
 
     def _steps_torch(self, X: np.ndarray, plan: EpochPlan, value_range: float) -> np.ndarray:
         """The same steps with autograd and torch.optim.Adam (the specification of the fast path)."""
