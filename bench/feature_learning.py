@@ -4,7 +4,9 @@ Task: the laptop feature from the first 10 real laptop traces (36-D, 2 x 64, 100
 32; ~5,300 tuples, ~16,600 Adam steps). Trainers, all from the same initial network and the
 same shuffles (so they take the same steps up to float rounding):
 
-* ``ours``: ``ferl.features.training.learn_feature`` (NumPy kernel, one evaluation per unique state per step).
+* ``ours``: ``ferl.features.training.learn_feature`` (the compiled step, ``trainer="compiled"``: one evaluation
+  per unique state per step, a whole epoch per call of the numba kernel; :mod:`ferl.features.compiled`).
+* ``numpy``: the same trainer with the float32 NumPy kernel it replaced (``trainer="fast"``: ~40 NumPy calls per step).
 * ``torch``: the same trainer with autograd + ``torch.optim.Adam`` (``TrainConfig(trainer="torch")``).
 * ``reference``: the reference's pipeline without its DataLoader: per step the network is run on
   the 32 first and the 32 second states of the batch's tuples (each state evaluated once per
@@ -161,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"laptop, {len(traces)} traces, {len(data.states)} unique states, {data.n_tuples} tuples/epoch, "
           f"36d, {cfg.hidden}, {args.epochs} epochs", file=sys.stderr)
 
+    learn_feature(traces[:2], "laptop", dataclasses.replace(cfg, epochs=1))  # load the compiled kernel (numba) first
     lockstep = (bench_lockstep(traces, S, args.lockstep_models, args.lockstep_epochs, args.devices.split(","), args.seed)
                 if args.lockstep_models else None)
     rows = {} if args.only_lockstep else trainer_rows(args, traces, cfg, data, S, truth, rand, naive_epochs)
@@ -214,6 +217,16 @@ def trainer_rows(args, traces, cfg, data, S, truth, rand, naive_epochs) -> dict:
     steps = -(-data.n_tuples // cfg.batch_size) * args.epochs
     rows["ours"] = {"seconds": min(times), "cpu_seconds": min(cpu), "all_seconds": times, "epochs": args.epochs,
                     "steps": steps, "mse_norm": mse_norm(ours.predict(S), truth, rand)}
+
+    times, cpu = [], []
+    for r in range(args.repeats):  # the NumPy kernel the compiled step replaced (same steps to float rounding)
+        t0, c0 = time.perf_counter(), time.process_time()
+        m = learn_feature(traces, "laptop", dataclasses.replace(cfg, trainer="fast"), seed=args.seed)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    rows["numpy"] = {"seconds": min(times), "cpu_seconds": min(cpu), "all_seconds": times, "epochs": args.epochs,
+                     "steps": steps, "mse_norm": mse_norm(m.predict(S), truth, rand)}
+    print(f"numpy kernel: {rows['numpy']['seconds']:.2f} s", file=sys.stderr)
 
     t0, c0 = time.perf_counter(), time.process_time()
     m = learn_feature(traces, "laptop", dataclasses.replace(cfg, trainer="torch"), seed=args.seed)
