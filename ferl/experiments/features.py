@@ -136,8 +136,8 @@ class FeatureExperimentConfig:
     lockstep: int = 1
     """Trainings run together by the lockstep trainer (:mod:`ferl.features.lockstep`) per batch of
     jobs (same steps as one at a time, up to float rounding); 1: one at a time (default: on the 2-core
-    CPU, ``--lockstep 64`` measured 1.34x slower than one at a time in this experiment, docs/results.md;
-    use it with ``--device cuda``)."""
+    CPU the compiled single trainer is 2.2x the lockstep one, docs/results.md; use it with
+    ``--device cuda``)."""
     device: str = "cpu"
     """Device of the lockstep trainer (``cpu``, ``cuda``)."""
     quick: bool = False
