@@ -257,13 +257,20 @@ class StackedMLP:
     layer's single output ``output`` (softplus; None: none). Rows of a call are grouped by model and padded to the largest
     group, so one batched matmul per layer serves every model (the planner evaluates many runs'
     trajectories together; a loop over runs would cost a few torch calls per run per evaluation).
+    Models with very different row counts go into separate buckets (:meth:`bucket_models`), each one
+    padded batched matmul per layer, so that little of the work is spent on padding.
     ``inputs``: the raw-state indices every model reads, or a function states -> inputs (e.g. an
     object-relative input space, :meth:`ferl.features.learned.LearnedFeature.inputs`).
     """
 
+    BUCKET_RATIO = 0.8
+    """Models whose row count is below this fraction of the largest in their bucket start a new bucket."""
+    MAX_BUCKETS = 8
+
     def __init__(self, layers: Sequence[tuple[torch.Tensor, torch.Tensor]], activation: Callable,
                  inputs: Sequence[int] | Callable[[torch.Tensor], torch.Tensor], mean: torch.Tensor | None = None,
-                 std: torch.Tensor | None = None, output: Callable | None = torch.nn.functional.softplus) -> None:
+                 std: torch.Tensor | None = None, output: Callable | None = torch.nn.functional.softplus,
+                 buckets: bool = True) -> None:
         self.layers = [(w.detach().transpose(1, 2).contiguous(), b.detach()[:, None, :]) for w, b in layers]
         self.activation, self.output = activation, output
         if callable(inputs):
@@ -272,31 +279,77 @@ class StackedMLP:
             index = torch.as_tensor(list(inputs), dtype=torch.long)
             self.inputs = lambda states: states.index_select(-1, index)
         self.mean, self.std = mean, std  # (R, in) input standardisation, or None
+        self.buckets = buckets
 
-    def __call__(self, states: torch.Tensor, model: np.ndarray) -> torch.Tensor:
-        """states (N, T, 97), model (N,) in [0, R) -> (N, T) outputs (before any normalisation)."""
-        n, t = states.shape[0], states.shape[1]
+    def bucket_models(self, counts: np.ndarray) -> list[np.ndarray]:
+        """Models with rows (``counts`` (R,) > 0) in groups of similar counts, largest first.
+
+        One padded batched matmul per group: padding every model to the largest count costs up to
+        ~1.7x the work when runs of N = 2 .. 10 demonstrations are planned together (deep ME-IRL);
+        ``buckets=False``: one group of all R models (absent ones padded too), the original layout."""
+        r = len(counts)
+        if not self.buckets:
+            return [np.arange(r)]
+        order = np.argsort(-counts, kind="stable")
+        order = order[counts[order] > 0]
+        groups, begin, top = [], 0, counts[order[0]]
+        for i in range(1, len(order)):
+            c = counts[order[i]]
+            if c < self.BUCKET_RATIO * top and len(groups) < self.MAX_BUCKETS - 1:
+                groups.append(np.sort(order[begin:i]))
+                begin, top = i, c
+        groups.append(np.sort(order[begin:]))
+        return groups
+
+    def _group(self, x: torch.Tensor, model: np.ndarray, rows: np.ndarray, members: np.ndarray) -> torch.Tensor:
+        """Outputs (len(rows), T) of inputs x[rows] (model ids ``model[rows]`` among ``members``)."""
         r = self.layers[0][0].shape[0]
-        counts = np.bincount(model, minlength=r)
+        whole = len(members) == r
+        local = np.empty(r, dtype=np.int64)
+        local[members] = np.arange(len(members))
+        lm = local[model[rows]]
+        counts = np.bincount(lm, minlength=len(members))
         m = int(counts.max())
-        order = np.argsort(model, kind="stable")
+        t = x.shape[1]
+        order = np.argsort(lm, kind="stable")
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        slot = np.empty(n, dtype=np.int64)
-        slot[order] = np.arange(n) - np.repeat(starts, counts)
-        flat = torch.as_tensor(model * m + slot)  # position of each row in the padded (R, M) layout
-        dtype = self.layers[0][0].dtype
-        x = self.inputs(states).to(dtype)  # (N, T, d)
-        padded = x.new_zeros((r * m, t, x.shape[-1])).index_copy(0, flat, x).reshape(r, m * t, -1)
+        slot = np.empty(len(rows), dtype=np.int64)
+        slot[order] = np.arange(len(rows)) - np.repeat(starts, counts)
+        flat = torch.as_tensor(lm * m + slot)  # position of each row in the padded (G, M) layout
+        xr = x if len(rows) == x.shape[0] else x.index_select(0, torch.as_tensor(rows))
+        padded = xr.new_zeros((len(members) * m, t, x.shape[-1])).index_copy(0, flat, xr)
+        padded = padded.reshape(len(members), m * t, -1)
+        sel = None if whole else torch.as_tensor(members)
+        pick = (lambda v: v) if whole else (lambda v: v.index_select(0, sel))  # noqa: E731
         if self.mean is not None:
-            padded = (padded - self.mean[:, None, :]) / self.std[:, None, :]
+            padded = (padded - pick(self.mean)[:, None, :]) / pick(self.std)[:, None, :]
         h = padded
         for i, (w, b) in enumerate(self.layers):
-            h = torch.baddbmm(b, h, w)
+            h = torch.baddbmm(pick(b), h, pick(w))
             if i < len(self.layers) - 1:
                 h = self.activation(h)
             elif self.output is not None:
                 h = self.output(h)
-        return h.reshape(r * m, t).index_select(0, flat)
+        return h.reshape(len(members) * m, t).index_select(0, flat)
+
+    def __call__(self, states: torch.Tensor, model: np.ndarray) -> torch.Tensor:
+        """states (N, T, 97), model (N,) in [0, R) -> (N, T) outputs (before any normalisation)."""
+        model = np.asarray(model, dtype=np.int64)
+        r = self.layers[0][0].shape[0]
+        dtype = self.layers[0][0].dtype
+        x = self.inputs(states).to(dtype)  # (N, T, d)
+        groups = self.bucket_models(np.bincount(model, minlength=r))
+        if len(groups) == 1:
+            return self._group(x, model, np.arange(len(model)), groups[0])
+        group_of = np.empty(r, dtype=np.int64)
+        for g, members in enumerate(groups):
+            group_of[members] = g
+        gm = group_of[model]
+        order = np.argsort(gm, kind="stable")
+        bounds = np.searchsorted(gm[order], np.arange(len(groups) + 1))
+        parts = [self._group(x, model, order[bounds[g]:bounds[g + 1]], members) for g, members in enumerate(groups)]
+        inverse = torch.as_tensor(np.argsort(order, kind="stable"))
+        return torch.cat(parts, dim=0).index_select(0, inverse)
 
 
 class PartitionedMLP:
