@@ -72,6 +72,10 @@ class DeepMaxEntConfig:
     warm_iterations: int = 15
     """Planner iterations of every iteration after the first, warm-started from the previous
     iteration's plans (:class:`ferl.reward.maxent.WarmPlanner`); 0: every iteration plans cold."""
+    lockstep_updates: bool = True
+    """Take the Adam steps of all runs together (:class:`LockstepAdam`: run i's j-th pair step with
+    every other run's j-th, on stacked weights; the same update rule per run, equal up to float
+    rounding); False: one run and one pair at a time (``torch.optim.Adam`` per run)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.warm_iterations, int) or self.warm_iterations < 0:
@@ -258,6 +262,121 @@ def pair_loss(reward: DeepReward, demo: torch.Tensor, sample: torch.Tensor, coun
     return (c[0] - c[1]) / both.shape[1]
 
 
+def same_structure(rewards: Sequence[DeepReward]) -> bool:
+    """Whether the rewards' networks can be stacked: one architecture, input space and known features."""
+    first = rewards[0]
+    return all(r.net.n_known == first.net.n_known and r.net.hidden == first.net.hidden and r.space == first.space
+               and len(r.known) == len(first.known) and all(a is b or a == b for a, b in zip(r.known, first.known))
+               for r in rewards)
+
+
+class LockstepAdam:
+    """The per-pair Adam steps of R runs' reward networks, taken together (``lockstep_updates``).
+
+    Each run goes through its own pairs in its own random order, one ``torch.optim.Adam`` step
+    (L2 weight decay) per pair, as in the one-run loop; here step j of every run that has a j-th
+    pair is one batched forward/backward on stacked weights (R, ...) and one element-wise Adam
+    update of those runs' rows (per-run step counts and bias corrections), so 1620 pair steps of
+    90 runs cost about as many torch calls as 30 steps of one run. Runs never interact: a run's
+    rows get only its own loss's gradient, and the rows of runs without a j-th pair stay as they are.
+    """
+
+    def __init__(self, rewards: Sequence[DeepReward], config: DeepMaxEntConfig) -> None:
+        if not same_structure(rewards):
+            raise InvalidReward("LockstepAdam: the runs' networks differ in structure")
+        self.rewards = list(rewards)
+        self.nets = [r.net for r in rewards]
+        self.params = [torch.stack([p.detach() for p in ps]).clone().requires_grad_(True)
+                       for ps in zip(*(n.parameters() for n in self.nets))]
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        self.steps = np.zeros(len(rewards), dtype=np.int64)
+        self.lr, self.weight_decay = config.lr, config.weight_decay
+        self.betas, self.eps = (0.9, 0.999), 1e-8  # torch.optim.Adam's defaults
+        self.n_layers = len(self.nets[0].layers)
+        self.known = rewards[0].known
+        self.indices = rewards[0].indices
+
+    def _costs(self, params: list[torch.Tensor], x: torch.Tensor, known: torch.Tensor | None) -> torch.Tensor:
+        """c_w of inputs x (A, S, d) (known values (A, S, K)) under the A runs' ``params`` -> (A, S)."""
+        h = x
+        for i in range(self.n_layers):
+            w, b = params[2 * i], params[2 * i + 1]
+            h = torch.baddbmm(b[:, None, :], h, w.transpose(1, 2))
+            if i < self.n_layers - 1:
+                h = F.relu(h)
+        if known is not None:
+            cw, cb = params[-2][:, 0, :], params[-1]  # (A, 1 + K), (A, 1)
+            h = h * cw[:, None, :1] + (known * cw[:, None, 1:]).sum(-1, keepdim=True) + cb[:, None, :]
+        return F.softplus(h).squeeze(-1)
+
+    def epoch(self, demos: Sequence[torch.Tensor], samples: Sequence[torch.Tensor], orders: Sequence[np.ndarray],
+              counts: str) -> list[float]:
+        """One step per pair of every run (run i: pairs ``orders[i]`` of demos[i], samples[i] (n_i, T, 97));
+        returns each run's mean pair loss (before its steps)."""
+        r = len(self.nets)
+        lengths = np.array([len(o) for o in orders])
+        width = int(lengths.max())
+        dtype = self.params[0].dtype
+        t = demos[0].shape[1]
+        # inputs of every (run, step) pair, padded to the longest run: (R, width, 2, T, ...)
+        x = torch.zeros((r, width, 2, t, len(self.indices)), dtype=dtype)
+        kn = torch.zeros((r, width, 2, t, len(self.known)), dtype=dtype) if self.known else None
+        qs = torch.zeros((r, width, 2, t, 7), dtype=demos[0].dtype) if counts == "path" else None
+        for i, order in enumerate(orders):
+            idx = torch.as_tensor(np.asarray(order, dtype=np.int64))
+            both = torch.stack([demos[i].index_select(0, idx), samples[i].index_select(0, idx)], dim=1)
+            x[i, :len(order)] = both.index_select(-1, self.indices).to(dtype)
+            if kn is not None:
+                kn[i, :len(order)] = feature_values(self.known, both).to(dtype)
+            if qs is not None:
+                qs[i, :len(order)] = both[..., 0:7]
+        losses = np.zeros((r, width))
+        b1, b2 = self.betas
+        for j in range(width):
+            act = np.flatnonzero(lengths > j)
+            whole = len(act) == r
+            sel = None if whole else torch.as_tensor(act)
+            pick = (lambda v: v) if whole else (lambda v: v.index_select(0, sel))  # noqa: E731
+            params = [pick(p) for p in self.params]
+            xj = pick(x[:, j]).reshape(len(act), 2 * t, -1)
+            kj = None if kn is None else pick(kn[:, j]).reshape(len(act), 2 * t, -1)
+            c = self._costs(params, xj, kj).reshape(len(act), 2, t).to(demos[0].dtype)
+            total = trajectory_integral(None if qs is None else pick(qs[:, j]), c, counts)  # (A, 2) C_w
+            loss = (total[:, 0] - total[:, 1]) / t
+            grads = torch.autograd.grad(loss.sum(), self.params)
+            losses[act, j] = loss.detach().numpy()
+            # Adam (torch.optim.Adam's update, L2 weight decay) on the rows of the runs in this step
+            self.steps[act] += 1
+            step = self.steps[act].astype(np.float64)
+            shape = lambda v: torch.as_tensor(v, dtype=dtype)  # noqa: E731
+            step_size = (self.lr / (1.0 - b1 ** step))
+            bc2_sqrt = np.sqrt(1.0 - b2 ** step)
+            with torch.no_grad():
+                for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq):
+                    view = (len(act),) + (1,) * (p.ndim - 1)
+                    pa, ga = pick(p), pick(g)
+                    if self.weight_decay:
+                        ga = ga.add(pa, alpha=self.weight_decay)
+                    ma = pick(m).lerp_(ga, 1 - b1)
+                    va = pick(v).mul_(b2).addcmul_(ga, ga, value=1 - b2)
+                    denom = (va.sqrt() / shape(bc2_sqrt).reshape(view)).add_(self.eps)
+                    pa = pa + (shape(-step_size).reshape(view) * ma) / denom
+                    if whole:  # m and v were updated in place
+                        p.copy_(pa)
+                    else:
+                        p.index_copy_(0, sel, pa), m.index_copy_(0, sel, ma), v.index_copy_(0, sel, va)
+        self.write_back()
+        return [float(losses[i, :lengths[i]].mean()) for i in range(r)]
+
+    def write_back(self) -> None:
+        """Copy the stacked weights into each run's network."""
+        with torch.no_grad():
+            for i, net in enumerate(self.nets):
+                for p, stacked in zip(net.parameters(), self.params):
+                    p.copy_(stacked[i])
+
+
 def deep_maxent_many(problems: Sequence[DeepMaxEntProblem], config: DeepMaxEntConfig = DeepMaxEntConfig(),
                      progress: Progress | None = None, label: str = "deep ME-IRL") -> list[DeepMaxEntResult]:
     """Deep ME-IRL for several independent runs in lockstep (one planner call per iteration for all)."""
@@ -267,7 +386,9 @@ def deep_maxent_many(problems: Sequence[DeepMaxEntProblem], config: DeepMaxEntCo
     if not isinstance(config, DeepMaxEntConfig):
         raise InvalidReward(f"config: expected a DeepMaxEntConfig, got {type(config).__name__}")
     rewards = [new_reward(p, config) for p in problems]
-    optims = [torch.optim.Adam(r.net.parameters(), lr=config.lr, weight_decay=config.weight_decay) for r in rewards]
+    lockstep = LockstepAdam(rewards, config) if config.lockstep_updates and same_structure(rewards) else None
+    optims = [] if lockstep is not None else \
+        [torch.optim.Adam(r.net.parameters(), lr=config.lr, weight_decay=config.weight_decay) for r in rewards]
     rngs = [np.random.default_rng(p.seed) for p in problems]
     pairs = [start_goal(p.demos) for p in problems]
     demos = [torch.as_tensor(p.demos) for p in problems]
@@ -294,6 +415,10 @@ def deep_maxent_many(problems: Sequence[DeepMaxEntProblem], config: DeepMaxEntCo
             for j, i in enumerate(call):
                 samples[i] = torch.as_tensor(result.states[offsets[j]:offsets[j + 1]])
         # one Adam step per start/goal pair, pairs in random order
+        if lockstep is not None:
+            orders = [rng.permutation(len(mine)) for rng, mine in zip(rngs, samples)]
+            for i, loss in enumerate(lockstep.epoch(demos, samples, orders, config.counts)):
+                losses[i].append(loss)
         for i, (r, opt) in enumerate(zip(rewards, optims)):
             mine = samples[i]
             step_losses = []

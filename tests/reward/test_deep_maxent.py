@@ -143,3 +143,27 @@ def test_lockstep_runs_sharing_demonstrations_equal_separate_runs(task):
     for p, r in zip(problems, together):
         alone = deep_maxent_many([p], config)[0]
         np.testing.assert_allclose(r.losses, alone.losses, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("n_known,counts", [(0, "states"), (1, "path")])
+def test_lockstep_adam_steps_equal_one_run_and_pair_at_a_time(task, n_known, counts):
+    """``lockstep_updates``: the runs' per-pair Adam steps taken together on stacked weights give each
+    run the weights of torch.optim.Adam stepping through its pairs alone (up to float32 rounding),
+    for runs of different numbers of pairs."""
+    import dataclasses
+
+    _, demos, _, _ = task
+    known = (GroundTruthFeature("table"),)[:n_known]
+    problems = [DeepMaxEntProblem(demos.states[:1], seed=0, known=known),
+                DeepMaxEntProblem(demos.states[1:4], seed=1, known=known),
+                DeepMaxEntProblem(demos.states[1:3], seed=2, known=known)]
+    config = DeepMaxEntConfig(iterations=1, counts=counts, planner=PlannerConfig(n_inits=1, iterations=5))
+    assert config.lockstep_updates
+    together = deep_maxent_many(problems, config)
+    alone = deep_maxent_many(problems, dataclasses.replace(config, lockstep_updates=False))
+    for a, b in zip(together, alone):
+        np.testing.assert_allclose(a.losses, b.losses, rtol=1e-5, atol=1e-7)
+        for pa, pb in zip(a.reward.net.parameters(), b.reward.net.parameters()):
+            torch.testing.assert_close(pa, pb, rtol=0, atol=1e-5)
+    start = new_reward(problems[1], config).net  # the steps moved the weights
+    assert not torch.allclose(together[1].reward.net.layers[0].weight, start.layers[0].weight)

@@ -254,3 +254,33 @@ def test_warm_planner_plans_cold_first_then_from_the_previous_plan():
         np.testing.assert_array_equal(again.q, first.q)
     with pytest.raises(InvalidReward, match="warm_iterations"):
         MaxEntConfig(warm_iterations=-1)
+
+
+def test_stacked_mlp_buckets_models_of_different_row_counts_and_gives_each_model_its_own_output():
+    """Models with few rows are not padded to the largest model's rows (deep ME-IRL plans runs of
+    N = 2 .. 10 together): they go into buckets of similar counts; outputs and gradients are each
+    model's own, as with one padded batch and as with each network alone."""
+    import torch.nn.functional as F
+
+    from ferl.reward.maxent import StackedMLP
+
+    g = torch.Generator().manual_seed(0)
+    r = 6
+    layers = [(torch.randn(r, 16, 5, generator=g, dtype=torch.float64), torch.randn(r, 16, generator=g, dtype=torch.float64)),
+              (torch.randn(r, 1, 16, generator=g, dtype=torch.float64), torch.randn(r, 1, generator=g, dtype=torch.float64))]
+    inputs = [70, 71, 72, 91, 92]
+    bucketed = StackedMLP(layers, F.relu, inputs)
+    padded = StackedMLP(layers, F.relu, inputs, buckets=False)
+    counts = np.array([20, 18, 4, 0, 10, 2])  # model 3 has no rows
+    assert [list(m) for m in bucketed.bucket_models(counts)] == [[0, 1], [4], [2], [5]]
+    assert [list(m) for m in padded.bucket_models(counts)] == [list(range(r))]
+    model = np.random.default_rng(1).permutation(np.repeat(np.arange(r), counts))
+    states = torch.randn(len(model), 3, 97, generator=g, dtype=torch.float64, requires_grad=True)
+    y = bucketed(states, model)
+    alone = torch.stack([F.softplus(F.relu(states[i][:, inputs] @ layers[0][0][m].T + layers[0][1][m])
+                                    @ layers[1][0][m].T + layers[1][1][m])[:, 0] for i, m in enumerate(model)])
+    torch.testing.assert_close(y, alone, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(padded(states, model), alone, rtol=1e-12, atol=1e-12)
+    (g1,) = torch.autograd.grad(y.sum(), states)
+    (g2,) = torch.autograd.grad(alone.sum(), states)
+    torch.testing.assert_close(g1, g2, rtol=1e-12, atol=1e-12)
