@@ -72,6 +72,10 @@ class DeepMaxEntConfig:
     warm_iterations: int = 15
     """Planner iterations of every iteration after the first, warm-started from the previous
     iteration's plans (:class:`ferl.reward.maxent.WarmPlanner`); 0: every iteration plans cold."""
+    bucket_runs: bool = True
+    """Plan with the runs' networks in buckets of similar numbers of problems (runs of N = 2 .. 10 differ
+    five-fold; :meth:`ferl.reward.maxent.StackedMLP.bucket_models`); False: every run padded to the
+    largest (the same costs up to float rounding, up to ~1.7x the network work)."""
     lockstep_updates: bool = True
     """Take the Adam steps of all runs together (:class:`LockstepAdam`: run i's j-th pair step with
     every other run's j-th, on stacked weights; the same update rule per run, equal up to float
@@ -189,12 +193,14 @@ class StackedDeepCost:
     run's own last layer.
     """
 
-    def __init__(self, rewards: Sequence[DeepReward], starts: Sequence[np.ndarray], goals: Sequence[np.ndarray]):
+    def __init__(self, rewards: Sequence[DeepReward], starts: Sequence[np.ndarray], goals: Sequence[np.ndarray],
+                 buckets: bool = True):
         nets = [r.net for r in rewards]
         layers = [(torch.stack([n.layers[i].weight for n in nets]), torch.stack([n.layers[i].bias for n in nets]))
                   for i in range(len(nets[0].layers))]
         self.known = rewards[0].known
-        self.mlp = StackedMLP(layers, F.relu, rewards[0].indices.tolist(), output=None if self.known else F.softplus)
+        self.mlp = StackedMLP(layers, F.relu, rewards[0].indices.tolist(), output=None if self.known else F.softplus,
+                              buckets=buckets)
         if self.known:
             self.combine_w = torch.stack([n.combine.weight[0] for n in nets]).detach()  # (R, 1 + K)
             self.combine_b = torch.stack([n.combine.bias[0] for n in nets]).detach()  # (R,)
@@ -404,7 +410,7 @@ def deep_maxent_many(problems: Sequence[DeepMaxEntProblem], config: DeepMaxEntCo
             rs, st, gl, ob = ([x[i] for i in call] for x in (rewards, starts, goals, objs))
             if StackedDeepCost.possible(rs):
                 with torch.no_grad():
-                    stacked = StackedDeepCost(rs, st, gl)
+                    stacked = StackedDeepCost(rs, st, gl, buckets=config.bucket_runs)
                 result, sizes = planner(c, stacked, st, gl, ob)
             else:
                 with contextlib.ExitStack() as stack:
