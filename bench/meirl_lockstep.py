@@ -17,6 +17,7 @@ seeds, for both versions. The experiment's demonstrations, seeds and test states
 runs first, then the new one, in the same process. Writes ``results/bench_meirl_lockstep.json``.
 
     python bench/meirl_lockstep.py [--task table+laptop] [--seeds 5] [--n-values 2,6,10] [--iterations 50] [--quick]
+    python bench/meirl_lockstep.py --experiment online --n-values 1,2,4,6,8,10   # one online ME-IRL job
 """
 
 from __future__ import annotations
@@ -44,7 +45,10 @@ VERSIONS = {"naive": {"bucket_runs": False, "lockstep_updates": False}, "now": {
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--task", default="table+laptop", choices=list(TASKS))
+    ap.add_argument("--experiment", default="offline", choices=("offline", "online"),
+                    help="online: the online experiment's ME-IRL job (known features coffee and the known one, "
+                         "N = 1,2,4,6,8,10, 5 seeds; --task laptop|table|proxemics)")
+    ap.add_argument("--task", default=None, help="default: table+laptop (offline), laptop (online)")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--n-values", default="2,6,10")
     ap.add_argument("--iterations", type=int, default=50, help="IRL iterations (the experiment: 50)")
@@ -56,14 +60,27 @@ def main(argv: list[str] | None = None) -> int:
     seeds, ns, iters = args.seeds, tuple(int(v) for v in args.n_values.split(",")), args.iterations
     if args.quick:
         seeds, ns, iters = 2, (2, 4), 3
-    config = dataclasses.replace(OfflineConfig(), tasks=(args.task,), seeds=tuple(range(seeds)), n_values=ns,
-                                 n_full=max(ns))
-    t_idx = list(TASKS).index(args.task)
-    demos = make_demos(args.task, config, lambda line: None)
-    states, _, _ = make_test_states_and_pairs(config)
-    gt_cost = gt_reward(args.task, config).predict_cost(states)
+    if args.experiment == "offline":
+        args.task = args.task or "table+laptop"
+        config = dataclasses.replace(OfflineConfig(), tasks=(args.task,), seeds=tuple(range(seeds)), n_values=ns,
+                                     n_full=max(ns))
+        t_idx = list(TASKS).index(args.task)
+        demos = make_demos(args.task, config, lambda line: None)
+        gt, known, seed_of = gt_reward(args.task, config), (), Seed.MEIRL
+    else:  # the online experiment's _meirl_job
+        from ferl.experiments import online
+
+        args.task = args.task or "laptop"
+        config = dataclasses.replace(online.OnlineExperimentConfig(), seeds=tuple(range(seeds)), n_values=ns,
+                                     n_full=max(ns))
+        t_idx = list(online.TASKS).index(args.task)
+        demos = online.make_demos(args.task, config, lambda line: None)
+        gt = online.true_reward(args.task, config)
+        known, seed_of = gt.features[:2], online.Seed.MEIRL
+    states, _, _ = make_test_states_and_pairs(OfflineConfig())  # 10000 test states (the offline recipe)
+    gt_cost = gt.predict_cost(states)
     keys = [(s, n) for s in config.seeds for n in ns]
-    problems = [DeepMaxEntProblem(demos[(s, n)], config.seed(Seed.MEIRL, t_idx, s, n), name=f"s{s} N{n}")
+    problems = [DeepMaxEntProblem(demos[(s, n)], config.seed(seed_of, t_idx, s, n), known, name=f"s{s} N{n}")
                 for s, n in keys]
     deep_maxent_many(problems[:2], dataclasses.replace(config.deep, iterations=1))  # lazy imports, allocator
     rows: dict[str, dict] = {}
@@ -81,9 +98,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:6s} wall {wall:7.1f} s  cpu {cpu:7.1f} s  RA " +
               "  ".join(f"N={n}: {per_n[str(n)]['mean']:.3f} ± {per_n[str(n)]['se']:.3f}" for n in ns), flush=True)
     speedup = rows["naive"]["wall_s"] / rows["now"]["wall_s"]
-    print(f"speed-up {speedup:.2f}x ({args.task}, {len(keys)} runs, {sum(len(p.demos) for p in problems)} plans, "
+    print(f"speed-up {speedup:.2f}x ({args.experiment} {args.task}, {len(keys)} runs, {sum(len(p.demos) for p in problems)} plans, "
           f"{iters} iterations)")
-    out = {"task": args.task, "seeds": seeds, "n_values": list(ns), "iterations": iters, "runs": len(keys),
+    out = {"experiment": args.experiment, "task": args.task, "seeds": seeds, "n_values": list(ns), "iterations": iters, "runs": len(keys),
            "versions": rows, "speedup_wall": speedup, "load_average": list(__import__("os").getloadavg())}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")
