@@ -355,8 +355,8 @@ class LockstepAdam:
             # Adam (torch.optim.Adam's update, L2 weight decay) on the rows of the runs in this step
             self.steps[act] += 1
             step = self.steps[act].astype(np.float64)
-            shape = lambda v: torch.as_tensor(v, dtype=dtype)  # noqa: E731
-            step_size = (self.lr / (1.0 - b1 ** step))
+            per_run = lambda v: torch.as_tensor(v, dtype=dtype)  # noqa: E731  (A,) numbers as tensors
+            step_size = self.lr / (1.0 - b1 ** step)
             bc2_sqrt = np.sqrt(1.0 - b2 ** step)
             with torch.no_grad():
                 for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq):
@@ -366,12 +366,14 @@ class LockstepAdam:
                         ga = ga.add(pa, alpha=self.weight_decay)
                     ma = pick(m).lerp_(ga, 1 - b1)
                     va = pick(v).mul_(b2).addcmul_(ga, ga, value=1 - b2)
-                    denom = (va.sqrt() / shape(bc2_sqrt).reshape(view)).add_(self.eps)
-                    pa = pa + (shape(-step_size).reshape(view) * ma) / denom
+                    denom = (va.sqrt() / per_run(bc2_sqrt).reshape(view)).add_(self.eps)
+                    pa = pa + (per_run(-step_size).reshape(view) * ma) / denom
                     if whole:  # m and v were updated in place
                         p.copy_(pa)
                     else:
-                        p.index_copy_(0, sel, pa), m.index_copy_(0, sel, ma), v.index_copy_(0, sel, va)
+                        p.index_copy_(0, sel, pa)
+                        m.index_copy_(0, sel, ma)
+                        v.index_copy_(0, sel, va)
         self.write_back()
         return [float(losses[i, :lengths[i]].mean()) for i in range(r)]
 
