@@ -562,8 +562,10 @@ def meirl_methods(config: OnlineExperimentConfig) -> tuple[tuple[str, str], ...]
 
 
 # Jobs, each a function of its arguments only (run by any executor: ferl.experiments.executor).
-MEIRL_SEEDS_PER_JOB = 5
-"""Deep ME-IRL runs of a task go in lockstep (one planner call per iteration) in jobs of this many seeds."""
+MEIRL_SEEDS_PER_JOB = 10
+"""Deep ME-IRL runs of a task go in lockstep (one planner call per iteration) in jobs of this many seeds
+(10 seeds x 6 N in one job: 12.2-12.7 CPU s per 10 iterations against 13.6-14.5 s in two jobs of 5,
+measured back to back in one process; the 30 online FERL jobs keep the other worker busy)."""
 
 
 def _ground_truth_job(task: str, config: OnlineExperimentConfig, test: TestSet) -> dict[str, Any]:

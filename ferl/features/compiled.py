@@ -110,7 +110,7 @@ if numba is not None:
                                                  _t.voidptr, _t.int64, _t.voidptr, _t.int64, _t.float32, _t.voidptr,
                                                  _t.int64))
     """NumPy's sgemm, called by name (linked at load time, so numba can cache the machine code on disk)."""
-    _jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+    _jit = numba.njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc", "contract", "nsz"})
 else:  # pragma: no cover - numba is a dependency; _kernel() then says why there is no kernel
     def _jit(f):
         return f
@@ -139,6 +139,7 @@ def _epoch_kernel(X, tuples, is_eq, offdiff, value_range, batch_size, lam, theta
     G = np.empty((maxu, maxh), np.float32)
     Gp = np.empty((maxu, maxh), np.float32)
     phi = np.empty(maxu, np.float32)
+    dphi = np.empty(maxu, np.float32)
     gz = np.empty(maxu, np.float32)
     ids = np.empty(maxu, np.int64)
     local = np.full(u, -1, np.int64)  # a state's row in the batch (-1: not in it)
@@ -202,7 +203,9 @@ def _epoch_kernel(X, tuples, is_eq, offdiff, value_range, batch_size, lam, theta
             z = theta[ow + hl]
             for c in range(hl):
                 z += a[i, c] * theta[ow + c]
-            phi[i] = max(z, _ZERO) + np.float32(math.log1p(math.exp(-abs(z))))
+            e = np.float32(math.exp(-abs(z)))
+            phi[i] = max(z, _ZERO) + np.float32(math.log1p(e))
+            dphi[i] = _ONE / (_ONE + e) if z >= _ZERO else e / (_ONE + e)  # softplus' = sigmoid(z)
             gz[i] = _ZERO
         # each tuple's logit d = phi_a - phi_b + shift, its loss (Eq. 6) and dL/dd = A sigmoid(d) + C
         # (the batch mean: ordered (s - 1) / n, equivalence lam (2 s - 1) / n), gathered back per state
@@ -211,8 +214,9 @@ def _epoch_kernel(X, tuples, is_eq, offdiff, value_range, batch_size, lam, theta
         for t in range(cnt):
             p, q = ia[t], ib[t]
             dd = phi[p] - phi[q] + np.float32(offdiff[t0 + t] * value_range)
-            sp_neg = max(-dd, _ZERO) + np.float32(math.log1p(math.exp(-abs(dd))))  # softplus(-d)
-            sig = _ONE / (np.float32(math.exp(-dd)) + _ONE)
+            e = np.float32(math.exp(-abs(dd)))
+            sp_neg = max(-dd, _ZERO) + np.float32(math.log1p(e))  # softplus(-d)
+            sig = _ONE / (_ONE + e) if dd >= _ZERO else e / (_ONE + e)
             if is_eq[t0 + t]:
                 total += lamf * (np.float32(2.0) * sp_neg + dd)  # lam (softplus(-d) + softplus(d))
                 g = (np.float32(2.0) * lamf * inv) * sig - lamf * inv
@@ -223,7 +227,7 @@ def _epoch_kernel(X, tuples, is_eq, offdiff, value_range, batch_size, lam, theta
             gz[q] -= g
         losses[j] = total / cnt
         for i in range(nu):
-            gz[i] *= -np.float32(math.expm1(-phi[i]))  # softplus' = sigmoid(z) = 1 - exp(-softplus(z))
+            gz[i] *= dphi[i]
         # backward: output layer
         gsum = _ZERO
         for c in range(hl):

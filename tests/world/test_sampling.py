@@ -87,6 +87,23 @@ def test_realistic_configs_are_free_of_self_collision(realistic):
     assert not JacoModel.create().in_self_collision(realistic).any()
 
 
+@pytest.mark.parametrize("n, seed", [(1, 0), (64, 3), (700, 5), (2500, 1)])
+def test_realistic_configs_are_the_first_accepted_in_draw_order(n, seed):
+    # the definition: draw batches of 1,024, keep those clear of the furniture and of self-collision,
+    # in draw order; the sampler checks contacts only until it has n, which must not change the result
+    # nor what the generator draws next
+    jaco = JacoModel.create()
+    g_ref = np.random.default_rng(seed)
+    kept = []
+    while sum(map(len, kept)) < n:
+        q = sampling.sample_within_limits(1024, g_ref)
+        q = q[sampling.clear_of_furniture(q)]
+        kept.append(q[~jaco.in_self_collision(q)])
+    g = np.random.default_rng(seed)
+    np.testing.assert_array_equal(sampling.sample_realistic_configs(n, g), np.concatenate(kept)[:n])
+    assert g.random() == g_ref.random()
+
+
 def test_the_realistic_filter_rejects_something():
     q = sampling.sample_within_limits(3000, 0)
     assert within_limits(q).all()
