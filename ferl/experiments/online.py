@@ -356,7 +356,10 @@ class SimulatedHuman:
         if f < self.config.stop_force:
             return None
         force = min(f, self.config.force[1]) * push.direction
-        return indices, np.stack([ee_push(q[i], force) for i in indices]), float(min(f, self.config.force[1]))
+        # a chunk's samples mostly share a waypoint: one Jacobian per distinct waypoint
+        unique, where = np.unique(indices, return_inverse=True)
+        torques = np.stack([ee_push(q[i], force) for i in unique])[where]
+        return indices, torques, float(min(f, self.config.force[1]))
 
 
 # ---------------------------------------------------------------------------------------------
