@@ -1,12 +1,15 @@
 """The feature-learning engine behind :func:`ferl.features.training.learn_feature` (Alg. 1, App. C.1).
 
 :class:`Run` is the training state of one network: its inputs, the optimiser, the shuffle
-generator and the loss history; :meth:`Run.train` runs epochs over a :class:`TupleDataset`. Each
-epoch's batches are planned vectorised (:func:`plan_epoch`) and stepped either by the hand-written
-float32 NumPy kernel (:class:`MLPKernel` + :class:`FusedAdam`, ``trainer="fast"``), by the same step
-compiled with numba, a whole epoch per call (:mod:`ferl.features.compiled`,
-``trainer="compiled"``, the default), or by autograd and ``torch.optim.Adam`` (``trainer="torch"``, the
-specification the other two are tested against).
+generator and the loss history; :meth:`Run.train` runs epochs over a :class:`TupleDataset`. The
+steps are taken by one of three trainers, the same steps up to float rounding:
+
+* ``trainer="compiled"`` (the default): a whole epoch per call of the numba kernel of
+  :mod:`ferl.features.compiled` (batch planning included);
+* ``trainer="fast"``: the hand-written float32 NumPy kernel (:class:`MLPKernel` + :class:`FusedAdam`),
+  each epoch's batches planned vectorised by :func:`plan_epoch`;
+* ``trainer="torch"``: autograd and ``torch.optim.Adam``, the specification the others are tested against.
+
 See :mod:`ferl.features.training` for the training recipe and its reasons.
 """
 

@@ -12,11 +12,13 @@ batches of ``batch_size`` = 32 tuples (the last batch may be smaller); each batc
   epoch (paper; the reference does this only when relative values are used) and used as the
   feature range of the relative values (App. A); recomputed after the last epoch for the model.
 * Speed: per step the network is evaluated ONCE per unique state referenced by the batch (about
-  55 of the 64 states), and the tuples gather from it. The default ``trainer="fast"`` runs this
-  step as a hand-written float32 NumPy forward / backward of :class:`FeatureNet` plus one fused
-  Adam kernel, with every epoch's batch plan (unique states, +-1 incidence matrices, loss
-  coefficients) precomputed vectorised; ``trainer="torch"`` runs the same steps with autograd and
-  ``torch.optim.Adam`` (the specification the fast path is tested against). Evaluating all
+  55 of the 64 states), and the tuples gather from it. The default ``trainer="compiled"`` runs a
+  whole epoch of these steps in one call of a numba kernel (float32, NumPy's OpenBLAS for the
+  matrix products, :mod:`ferl.features.compiled`; 2.2x the NumPy kernel); ``trainer="fast"`` is
+  that NumPy kernel (a hand-written float32 forward / backward of :class:`FeatureNet` plus one
+  fused Adam kernel, every epoch's batch plan precomputed vectorised), the fallback where numba
+  cannot run; ``trainer="torch"`` runs the same steps with autograd and ``torch.optim.Adam`` (the
+  specification the other two are tested against). Evaluating all
   ~300 unique states per step instead was measured slower (4.5x the time in matrix products).
 * Determinism: all randomness comes from ``seed`` (network init via a local ``torch.Generator``,
   shuffles via NumPy generators); no global RNG state is read or changed. Same seed -> bit-identical
