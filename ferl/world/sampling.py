@@ -85,7 +85,7 @@ def _jaco():
 
 
 _CONTACT_CHUNK = 32
-"""Candidates checked for self-collision at a time (a few more than needed, at most this many)."""
+"""Candidates checked for self-collision at a time (so at most this many more are checked than needed)."""
 
 
 def sample_realistic_configs(n: int, rng: RngLike = 0, scene: Scene = DEFAULT_SCENE, *,
@@ -96,8 +96,8 @@ def sample_realistic_configs(n: int, rng: RngLike = 0, scene: Scene = DEFAULT_SC
     (fingers open) for the survivors, until ``n`` are accepted (in draw order, so seeded runs repeat).
     Contacts are checked in draw order only until ``n`` are accepted: the draws, and hence the result
     and the generator's state afterwards, are those of checking every survivor (one MuJoCo call per
-    configuration: checking a whole batch of 1,024 for 64 wanted was 93 % of the time of making a
-    task's demonstrations). ``scene`` is accepted for symmetry with :func:`test_states`; its objects
+    configuration; checking whole batches of 1,024 to keep 64 made 93 % of the checks needless, 13.9
+    of the 27.5 s of the Three Features task's demonstrations and ground truth). ``scene`` is accepted for symmetry with :func:`test_states`; its objects
     do not constrain the arm.
     """
     n, g = _check_n(n), _rng(rng)
