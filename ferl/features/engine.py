@@ -387,27 +387,28 @@ class Run:
             perm = self.rng.permutation(data.n_tuples)
             if self.compiled:
                 loss = self._epoch_compiled(X_aug, data, perm, value_range)
-                self.history.append(loss)
-                if progress is not None:
-                    progress({"phase": phase, "space": space, "epoch": epoch + 1, "epochs": epochs, "loss": loss,
-                              "range": value_range})
-                continue
-            chunk = CHUNK_BATCHES * cfg.batch_size  # plans are built per chunk of batches (bounded memory)
-            batch_means = []
-            for c0 in range(0, len(perm), chunk):
-                plan = plan_epoch(data, perm[c0 : c0 + chunk], cfg.batch_size)
-                if cfg.trainer == "fast":
-                    with np.errstate(over="ignore"):  # exp(-d) = inf for d << 0 gives sigmoid(d) = 0, as it should
-                        d = self._steps_fast(X_aug, plan, value_range)
-                else:
-                    d = self._steps_torch(X, plan, value_range)
-                losses = tuple_losses(d, plan.is_eq, cfg.lam)
-                batch_means.append(np.where(plan.valid, losses, 0.0).sum(1) / plan.count)
-            loss = float(np.concatenate(batch_means).mean())
+            else:
+                loss = self._epoch_planned(X_aug if cfg.trainer == "fast" else X, data, perm, value_range)
             self.history.append(loss)
             if progress is not None:
                 progress({"phase": phase, "space": space, "epoch": epoch + 1, "epochs": epochs, "loss": loss,
                           "range": value_range})
+
+    def _epoch_planned(self, X: np.ndarray, data: TupleDataset, perm: np.ndarray, value_range: float) -> float:
+        """One epoch of the NumPy or torch trainer over plans of :func:`plan_epoch`; returns its loss."""
+        cfg = self.config
+        chunk = CHUNK_BATCHES * cfg.batch_size  # plans are built per chunk of batches (bounded memory)
+        batch_means = []
+        for c0 in range(0, len(perm), chunk):
+            plan = plan_epoch(data, perm[c0 : c0 + chunk], cfg.batch_size)
+            if cfg.trainer == "fast":
+                with np.errstate(over="ignore"):  # exp(-d) = inf for d << 0 gives sigmoid(d) = 0, as it should
+                    d = self._steps_fast(X, plan, value_range)
+            else:
+                d = self._steps_torch(X, plan, value_range)
+            losses = tuple_losses(d, plan.is_eq, cfg.lam)
+            batch_means.append(np.where(plan.valid, losses, 0.0).sum(1) / plan.count)
+        return float(np.concatenate(batch_means).mean())
 
     def _incidence(self, plan: EpochPlan) -> np.ndarray:
         """(nb, 2B, B) +-1 incidence matrices M[b, u, t] (d = phi @ M, dphi = M @ dd), in a reused buffer."""
