@@ -60,6 +60,12 @@ class ServiceOptions:
     """Save to <recordings>/<session>/<service>.rrd, connect to a viewer, or off."""
     rerun_url: str | None = None
     """Viewer URL for --rerun connect (rerun+http://HOST:PORT/proxy)."""
+    rerun_split_bytes: int = field(default=512_000_000, metadata=option(metavar="BYTES"))
+    """--rerun save: continue in <service>-0001.rrd, -0002, ... once the file holds BYTES (0: never)."""
+    rerun_split_seconds: float = field(default=0.0, metadata=option(metavar="S"))
+    """--rerun save: continue in the next .rrd once the file is S seconds old (0: never)."""
+    rerun_budget_bytes: int = field(default=0, metadata=option(metavar="BYTES"))
+    """--rerun save: after a split, remove the service's oldest .rrd files until they total <= BYTES (0: keep all)."""
     recordings: Path = field(default=Path("recordings"), metadata=option(metavar="DIR"))
     """Root folder of session recordings."""
     instance: str = ""
@@ -84,6 +90,15 @@ class ServiceOptions:
             raise ConfigError(f"expected a positive number of seconds, got {self.wait_timeout}", field="wait_timeout")
         if self.rerun_url is not None and self.rerun != "connect":
             raise ConfigError("only used with --rerun connect", field="rerun_url")
+        for name in ("rerun_split_bytes", "rerun_budget_bytes"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"expected a number of bytes >= 0 (0: off), got {getattr(self, name)}", field=name)
+        if not (math.isfinite(self.rerun_split_seconds) and self.rerun_split_seconds >= 0):
+            raise ConfigError(f"expected seconds >= 0 (0: off), got {self.rerun_split_seconds}",
+                              field="rerun_split_seconds")
+        if self.rerun_budget_bytes and not (self.rerun_split_bytes or self.rerun_split_seconds):
+            raise ConfigError("needs --rerun-split-bytes or --rerun-split-seconds (it removes whole splits)",
+                              field="rerun_budget_bytes")
 
     @property
     def session_dir(self) -> Path:
@@ -211,7 +226,18 @@ def _open_viz(options: ServiceOptions, log: Logger) -> Any:
     from . import viz
 
     kw = {"url": options.rerun_url} if options.rerun_url else {}
-    handle = viz.init_rerun(options.service, options.session, options.rerun, options.recordings, **kw)
+    handle = viz.init_rerun(options.service, options.session, options.rerun, options.recordings,
+                            split_bytes=options.rerun_split_bytes, split_seconds=options.rerun_split_seconds,
+                            budget_bytes=options.rerun_budget_bytes, **kw)
+
+    def on_split(s: Any) -> None:
+        log.info("rerun-split", path=str(s.path), previous=str(s.previous), previous_bytes=s.previous_bytes,
+                 reason=s.reason)
+        if s.removed:
+            log.warning("rerun-budget", budget_bytes=options.rerun_budget_bytes, removed=[str(p) for p in s.removed],
+                        removed_bytes=s.removed_bytes, total_bytes=s.total_bytes)
+
+    handle.on_split = on_split
     log.info("rerun", mode=options.rerun, path=str(getattr(handle, "path", "") or ""), url=options.rerun_url)
     return handle
 

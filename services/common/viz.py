@@ -28,15 +28,24 @@ following its end, so every view shows the newest data as a recording opens.
 Times: every ``log_*`` method takes the times it is logged at as keywords; unspecified timelines
 are not set (the stream's time is reset per call, so one service's timelines never leak into
 another kind of data).
+
+Splits (like ``ros2 bag record --max-bag-size/--max-bag-duration``): with ``split_bytes`` /
+``split_seconds`` the service's file continues in ``<service>-0001.rrd``, ``-0002``, ... (checked on
+the logging path, one ``os.stat`` a second at most); each split re-sends the blueprint, the recording
+name and the static data, so it opens alone; ``budget_bytes`` then removes the oldest splits (an event).
 """
 
 from __future__ import annotations
 
+import math
+import os
 import re
+import threading
+import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -86,6 +95,8 @@ _VIRIDIS = np.array(
 
 SAVE_FLUSH_TICK_S = 1.0
 """Chunk batching period of saved recordings (s); a viewer connection keeps rerun's default."""
+SPLIT_CHECK_S = 1.0
+"""How often (s, at most) the logging path looks at the file's size and age (one ``os.stat``)."""
 
 
 class RerunConfigError(FerlError, ValueError):
@@ -109,6 +120,20 @@ def recording_path(recordings_dir: str | Path, session: str, service: str) -> Pa
     return Path(recordings_dir) / check_name("session", session) / f"{check_name('service', service)}.rrd"
 
 
+def split_path(first: Path, index: int) -> Path:
+    """The ``index``-th file of a service's recording: ``<service>.rrd`` (0), ``<service>-0001.rrd``, ..."""
+    first = Path(first)
+    return first if index == 0 else first.with_name(f"{first.stem}-{index:04d}.rrd")
+
+
+def split_paths(first: Path) -> list[Path]:
+    """The existing later splits (``<service>-NNNN.rrd``) next to ``first`` (``<service>.rrd``), in order."""
+    first = Path(first)
+    pattern = re.compile(rf"^{re.escape(first.stem)}-(\d{{4,}})\.rrd$")
+    found = [(int(m.group(1)), p) for p in first.parent.glob(f"{first.stem}-*.rrd") if (m := pattern.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
 @dataclass(frozen=True)
 class RerunConfig:
     """How a service logs to Rerun (the ``--rerun`` family of CLI options)."""
@@ -121,6 +146,15 @@ class RerunConfig:
     """gRPC URL of a running viewer (``connect`` mode), ``rerun+http://host:port/proxy``."""
     features: tuple[str, ...] = DEFAULT_FEATURES
     """Features that get field views in the blueprint from the start."""
+    split_bytes: int = 0
+    """``save`` mode: continue in the next split once the file holds this many bytes (0: never). A
+    finished split is larger: up to a second of data more, and rerun's footer, written as the file
+    is finished (about 1 kB per chunk: ~70 kB for the blueprint, ~15 kB per second of sim's data)."""
+    split_seconds: float = 0.0
+    """``save`` mode: continue in the next split once the file is this many seconds old (0: never)."""
+    budget_bytes: int = 0
+    """After a split, remove this service's oldest splits until its files total at most this (0: keep
+    all; the split being written is never removed)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -129,6 +163,20 @@ class RerunConfig:
         if not re.match(r"^rerun(\+https?)?://[^/]+/proxy$", str(self.url)):
             raise RerunConfigError(f"rerun url: expected rerun+http://HOST:PORT/proxy, got {self.url!r}")
         object.__setattr__(self, "features", tuple(check_name("feature", f) for f in self.features))
+        for name in ("split_bytes", "budget_bytes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise RerunConfigError(f"expected a whole number of bytes >= 0 (0: off), got {value!r}", field=name)
+            object.__setattr__(self, name, int(value))
+        seconds = self.split_seconds
+        if isinstance(seconds, bool) or not isinstance(seconds, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(seconds) or seconds < 0:
+            raise RerunConfigError(f"expected a finite number of seconds >= 0 (0: off), got {seconds!r}",
+                                   field="split_seconds")
+        object.__setattr__(self, "split_seconds", float(seconds))
+        if self.budget_bytes and not (self.split_bytes or self.split_seconds):
+            raise RerunConfigError("needs split_bytes or split_seconds: the budget removes whole splits, and "
+                                   "without them there is one file", field="budget_bytes")
 
 
 def colormap(values: np.ndarray, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
@@ -253,6 +301,89 @@ def blueprint(features: tuple[str, ...] = DEFAULT_FEATURES, active_tab: str | No
     )
 
 
+class SplittingStream:
+    """A ``rerun.RecordingStream`` (every other method is the stream's) that keeps what a new split
+    must send again and looks at its :class:`Viz`'s file on each ``log`` (``on_log``: a clock read,
+    an ``os.stat`` a second at most). Kept, bounded by the entities, not by the time logged: the last
+    default blueprint, the recording name, and per static entity the last batch of each component
+    (rerun's own rule for static data: the last write of a component wins)."""
+
+    def __init__(self, stream: Any, on_log: Callable[[], None] | None = None):
+        self.stream = stream
+        """The ``rerun.RecordingStream`` itself (what the splits are written through)."""
+        self.on_log = on_log
+        self.blueprint: Any = None
+        self.name: str | None = None
+        self.static: dict[Any, dict[str, Any]] = {}
+        """Entity path -> {component: its last static batch}, in the order the entities came."""
+        self.reset_time, self.set_time = stream.reset_time, stream.set_time  # the hot path, not __getattr__
+
+    def __getattr__(self, name: str) -> Any:
+        stream = self.__dict__.get("stream")
+        if stream is None:
+            raise AttributeError(name)
+        return getattr(stream, name)
+
+    def log(self, entity_path: Any, entity: Any, *extra: Any, static: bool = False, strict: bool | None = None) -> None:
+        if self.on_log is not None:
+            self.on_log()
+        if static:
+            key = entity_path if isinstance(entity_path, str) else tuple(entity_path)
+            kept = self.static.setdefault(key, {})
+            for part in (entity, *extra):
+                batches = part.as_component_batches() if hasattr(part, "as_component_batches") else list(part)
+                for batch in batches:
+                    kept[batch.component_descriptor().component] = batch
+        self.stream.log(entity_path, entity, *extra, static=static, strict=strict)
+
+    def send_blueprint(self, blueprint: Any, *, make_active: bool = True, make_default: bool = True) -> None:
+        if make_default:
+            self.blueprint = blueprint
+        self.stream.send_blueprint(blueprint, make_active=make_active, make_default=make_default)
+
+    def send_recording_name(self, name: str) -> None:
+        self.name = name
+        self.stream.send_recording_name(name)
+
+    def resend(self, start_ns: int | None = None) -> None:
+        """What is static, again (after ``save`` to a new file): the name, the start time, the static data."""
+        if self.name is not None:
+            self.stream.send_recording_name(self.name)
+        if start_ns is not None:
+            self.stream.send_recording_start_time_nanos(int(start_ns))
+        for entity, batches in self.static.items():
+            self.stream.log(entity if isinstance(entity, str) else list(entity), list(batches.values()), static=True)
+
+
+@dataclass(frozen=True)
+class Split:
+    """One switch of a service's recording to its next file (what :meth:`Viz.split` returns)."""
+
+    index: int
+    """Of the new file: 1 for ``<service>-0001.rrd``, ..."""
+    path: Path
+    previous: Path
+    previous_bytes: int
+    """Size of the finished file (complete, with its footer)."""
+    reason: str
+    removed: tuple[Path, ...] = ()
+    """The oldest splits removed for ``budget_bytes``."""
+    removed_bytes: int = 0
+    total_bytes: int = 0
+    """This service's files (of this run) on disk after the removal."""
+
+
+def _size(path: Path) -> int:
+    try:
+        return os.stat(path).st_size
+    except OSError:
+        return 0
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.3g} MB"
+
+
 @dataclass
 class Viz:
     """A service's handle on its Rerun recording (a no-op when ``recording`` is None, i.e. mode ``off``)."""
@@ -261,19 +392,110 @@ class Viz:
     session: str
     mode: str
     recording: object | None = None
-    """The ``rerun.RecordingStream`` (None when off)."""
+    """The ``rerun.RecordingStream`` (None when off; in ``save`` mode a :class:`SplittingStream`)."""
     path: Path | None = None
-    """The ``.rrd`` file in ``save`` mode."""
+    """The ``.rrd`` file being written in ``save`` mode (the newest split)."""
     features: list[str] = field(default_factory=list)
     _arm_geometry_logged: bool = False
     _arm_series_named: bool = False
     styled: set[str] = field(default_factory=set)
     """Entities whose series style (name, colour) was logged (once, static)."""
     _closed: bool = False
+    split_bytes: int = 0
+    """See :class:`RerunConfig` (``save`` mode)."""
+    split_seconds: float = 0.0
+    budget_bytes: int = 0
+    split_check_s: float = field(default_factory=lambda: SPLIT_CHECK_S)
+    """Least time between two looks at the file (``split_seconds`` when shorter)."""
+    on_split: Callable[[Split], None] | None = None
+    """Called with every :class:`Split` (the services log it)."""
+    files: list[Path] = field(default_factory=list)
+    """This run's splits still on disk, oldest first; the last is :attr:`path`."""
+    split_index: int = 0
+    """Index of :attr:`path` (0: ``<service>.rrd``)."""
+    last_split: Split | None = None
+    _opened: float = field(default_factory=time.monotonic)
+    _next_check: float = 0.0
+    _start_ns: int = field(default_factory=time.time_ns)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @property
     def enabled(self) -> bool:
         return self.recording is not None and not self._closed
+
+    # -- splits -----------------------------------------------------------------------------------
+    def _tick(self) -> None:
+        """On every log call: a clock read; once per :attr:`split_check_s` the file's size and age."""
+        now = time.monotonic()
+        if now < self._next_check or not self._lock.acquire(blocking=False):
+            return
+        try:
+            if now < self._next_check or self._closed:
+                return
+            period = min(self.split_check_s, self.split_seconds) if self.split_seconds else self.split_check_s
+            self._next_check = now + period
+            reason = None
+            if self.split_seconds and now - self._opened >= self.split_seconds:
+                reason = f"{now - self._opened:.3g} s >= split_seconds {self.split_seconds:g} s"
+            elif self.split_bytes and (size := _size(self.path)) >= self.split_bytes:
+                reason = f"{_mb(size)} >= split_bytes {_mb(self.split_bytes)}"
+            if reason is not None:
+                self._split(reason)
+        finally:
+            self._lock.release()
+
+    def split(self, reason: str = "requested") -> Split | None:
+        """Finish the file now and continue in the next split (``save`` mode; else None)."""
+        if not self.enabled or not isinstance(self.recording, SplittingStream):
+            return None
+        with self._lock:
+            return self._split(reason)
+
+    def _split(self, reason: str) -> Split:
+        import rerun as rr
+
+        stream: SplittingStream = self.recording
+        raw, events = stream.stream, f"events/{self.service}"
+        old, index = self.path, self.split_index + 1
+        new = split_path(old.with_name(f"{self.service}.rrd"), index)
+        raw.log(events, rr.TextLog(f"{self.service}'s recording continues in {new.name} ({reason})", level="INFO"))
+        raw.save(new, default_blueprint=stream.blueprint)  # flushes, writes the old file's footer, then switches
+        previous_bytes = _size(old)
+        self.path, self.split_index, self._opened = new, index, time.monotonic()
+        self.files.append(new)
+        stream.resend(self._start_ns)
+        removed, freed, total = self._apply_budget()
+        raw.log(events, rr.TextLog(f"split {index} of {self.service}: continued from {old.name} "
+                                   f"({_mb(previous_bytes)}; {reason})", level="INFO"))
+        if removed:
+            raw.log(events, rr.TextLog(
+                f"budget_bytes {_mb(self.budget_bytes)}: removed the oldest splits of {self.service} "
+                f"{', '.join(p.name for p in removed)} ({_mb(freed)}); its files now total {_mb(total)}",
+                level="WARN"))
+        info = Split(index, new, old, previous_bytes, reason, tuple(removed), freed, total)
+        self.last_split = info
+        if self.on_split is not None:
+            self.on_split(info)
+        return info
+
+    def _apply_budget(self) -> tuple[list[Path], int, int]:
+        """Remove the oldest splits (never the newest) until this run's files total <= budget_bytes."""
+        sizes = [(p, _size(p)) for p in self.files]
+        total = sum(n for _, n in sizes)
+        removed, freed = [], 0
+        if self.budget_bytes:
+            for p, n in sizes[:-1]:
+                if total <= self.budget_bytes:
+                    break
+                try:
+                    p.unlink(missing_ok=True)
+                except OSError:
+                    continue
+                removed.append(p)
+                total -= n
+                freed += n
+            self.files = [p for p in self.files if p not in removed]
+        return removed, freed, total
 
     # -- time -------------------------------------------------------------------------------------
     def _at(self, sim_time: float | None = None, step: int | None = None, train_iter: int | None = None) -> None:
@@ -479,11 +701,12 @@ class Viz:
         """Flush and close the file or connection (idempotent)."""
         if self.recording is None or self._closed:
             return
-        try:
-            self.recording.flush(timeout_sec=10.0)
-        finally:
-            self.recording.disconnect()
-            self._closed = True
+        with self._lock:  # not while a split switches files
+            try:
+                self.recording.flush(timeout_sec=10.0)
+            finally:
+                self.recording.disconnect()
+                self._closed = True
 
     def __enter__(self) -> "Viz":
         return self
@@ -524,9 +747,11 @@ def _points(points: np.ndarray, what: str) -> np.ndarray:
 
 
 def init_rerun(service: str, session: str, mode: str = "save", recordings_dir: str | Path = "recordings", *,
-               url: str = DEFAULT_URL, features: tuple[str, ...] = DEFAULT_FEATURES) -> Viz:
-    """Open ``service``'s Rerun stream for ``session`` (see the module docstring for the modes)."""
-    config = RerunConfig(mode=mode, recordings_dir=Path(recordings_dir), url=url, features=tuple(features))
+               url: str = DEFAULT_URL, features: tuple[str, ...] = DEFAULT_FEATURES, split_bytes: int = 0,
+               split_seconds: float = 0.0, budget_bytes: int = 0) -> Viz:
+    """Open ``service``'s Rerun stream for ``session`` (see the module docstring for the modes and splits)."""
+    config = RerunConfig(mode=mode, recordings_dir=Path(recordings_dir), url=url, features=tuple(features),
+                         split_bytes=split_bytes, split_seconds=split_seconds, budget_bytes=budget_bytes)
     return open_viz(service, session, config)
 
 
@@ -544,13 +769,25 @@ def open_viz(service: str, session: str, config: RerunConfig) -> Viz:
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid, batcher_config=batcher)
     bp = blueprint(config.features)
     path = None
+    stale: list[Path] = []
     if config.mode == "save":
         path = recording_path(config.recordings_dir, session, service)
         path.parent.mkdir(parents=True, exist_ok=True)
+        # save() rewrites <service>.rrd: the later splits of an earlier run would be a stray tail of it.
+        for p in (stale := split_paths(path)):
+            p.unlink(missing_ok=True)
         rec.save(path, default_blueprint=bp)
+        rec = SplittingStream(rec)
+        rec.blueprint = bp
     else:
         rec.connect_grpc(config.url, default_blueprint=bp)
     rec.send_recording_name(f"ferl {session}")
-    viz = Viz(service, session, config.mode, rec, path, list(config.features))
+    viz = Viz(service, session, config.mode, rec, path, list(config.features), split_bytes=config.split_bytes,
+              split_seconds=config.split_seconds, budget_bytes=config.budget_bytes, files=[path] if path else [])
+    if isinstance(rec, SplittingStream) and (config.split_bytes or config.split_seconds):
+        rec.on_log = viz._tick
     viz.log_event(f"{service} joined session {session} (recording {rid})")
+    if stale:
+        viz.log_event(f"removed {len(stale)} splits of an earlier run of {service} in this session "
+                      f"({', '.join(p.name for p in stale)}): {path.name} was rewritten", level="WARN")
     return viz

@@ -1,11 +1,19 @@
-"""The recorder's file: bus frames -> ``session.mcap`` (layout in :mod:`services.common.recording`).
+"""The recorder's files: bus frames -> ``session.mcap`` and its splits (layout in :mod:`services.common.recording`).
 
-:class:`SessionWriter` decodes each frame (an invalid one goes to the quarantine channel, bytes
-kept), registers a channel per (key, schema, version) with the schema record of that version,
-and closes the chunk in progress every ``chunk_seconds`` (or ``chunk_bytes``), flushing it to the
-file (and fsync), so a SIGKILL loses at most that chunk. :func:`open_session_file` starts the file
-and, when a previous ``session.mcap`` is there (a recorder restarted after a crash, or after a
-write error), first copies what of it is readable into the new file.
+:class:`SessionWriter` checks each frame as far as storing it needs and as a receiver would (the
+envelope, schema and version, size, nesting, the array layout, the fields against the schema,
+finite floats) and writes it as its kind's message; a frame that fails goes to the quarantine
+channel with the reason (its bytes while the quarantine budget lasts). Every check and encoding
+step that depends only on a frame's array layout is computed once per distinct layout, so a state
+costs one ``orjson`` parse, the field checks, a few slices and two MCAP writes.
+
+Bounded by construction: at most ``max_channels`` channels and ``max_schemas`` schemas per session
+(over the limit: dropped, counted, recorded once as an event). The chunk in progress is closed
+every ``chunk_seconds`` (or ``chunk_bytes``), flushed and fsynced, so a SIGKILL loses at most that
+chunk. The log is split by size (``split_bytes``) and duration (``split_seconds``) into complete,
+indexed files (``session.mcap``, ``session_1.mcap``, ...), and a disk budget (``budget_bytes``)
+removes the oldest splits, recording that it did. :func:`open_session_log` starts the log and,
+when the newest split was cut (a crash, a write error), first copies what of it is readable.
 """
 
 from __future__ import annotations
@@ -13,27 +21,23 @@ from __future__ import annotations
 import base64
 import json
 import os
+import struct
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
-from mcap.writer import CompressionType, Writer
+import numpy as np
+import orjson
 
 from ..common import codec
 from ..common import recording as R
+from ..common.keys import ROOT
+from .mcap_file import McapFile
 
-
-@dataclass(frozen=True)
-class PendingEntry:
-    """A message written to a chunk that was not yet flushed (the fields of a reader's Entry)."""
-
-    topic: str
-    schema: str
-    version: str
-    log_time: int
-    publish_time: int
-    data: bytes
+_PREFIX = struct.Struct("<4sB3xI")
+_MAGIC = codec.MAGIC + bytes([codec.FRAMING_VERSION])
+_ARRAYS = b'"arrays":'
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,18 @@ class WriterConfig:
     """zstd or lz4."""
     fsync: bool = True
     """fsync after every chunk (also survive a power cut, not only a killed process)."""
+    split_bytes: int = 1_000_000_000
+    """Start a new split once the file holds this many bytes (0: never; ``ros2 bag record --max-bag-size``)."""
+    split_seconds: float = 0.0
+    """... or once it is this old (0: never; ``--max-bag-duration``)."""
+    budget_bytes: int = 0
+    """Remove the oldest splits while the session's splits exceed this (0: keep everything)."""
+    max_channels: int = 1000
+    """Channels per session at most (each distinct topic, kind and version is one)."""
+    max_schemas: int = 200
+    """Schemas per session at most (each distinct kind and version is one)."""
+    quarantine_bytes: int = 64 << 20
+    """Bytes of quarantined frames kept whole per session; later ones are recorded without their bytes."""
 
     def __post_init__(self) -> None:
         if not 0 < self.chunk_seconds <= 1.0:
@@ -57,173 +73,503 @@ class WriterConfig:
             raise ValueError(f"--chunk-bytes: expected an integer >= 1024, got {self.chunk_bytes!r}")
         if self.compression not in ("zstd", "lz4"):
             raise ValueError(f"--compression: expected zstd or lz4, got {self.compression!r}")
+        if not isinstance(self.split_bytes, int) or not (self.split_bytes == 0 or self.split_bytes >= 1 << 20):
+            raise ValueError(f"--split-bytes: expected 0 (never) or at least 1 MiB (1048576), got {self.split_bytes!r}")
+        if not (self.split_seconds == 0 or self.split_seconds >= 1.0):
+            raise ValueError(f"--split-seconds: expected 0 (never) or at least 1 s, got {self.split_seconds!r}")
+        if not isinstance(self.budget_bytes, int) or self.budget_bytes < 0:
+            raise ValueError(f"--budget-bytes: expected 0 (no budget) or a number of bytes, got {self.budget_bytes!r}")
+        if self.budget_bytes and self.split_bytes and self.budget_bytes < 2 * self.split_bytes:
+            raise ValueError(f"--budget-bytes: expected at least twice --split-bytes ({2 * self.split_bytes}), "
+                             f"got {self.budget_bytes} (the split being written is never removed)")
+        if self.budget_bytes and not (self.split_bytes or self.split_seconds):
+            raise ValueError("--budget-bytes: needs --split-bytes or --split-seconds (only whole splits are removed)")
+        for name in ("max_channels", "max_schemas"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or not 16 <= v <= 60_000:
+                raise ValueError(f"--{name.replace('_', '-')}: expected 16..60000 (MCAP ids are 16-bit), got {v!r}")
+        if not isinstance(self.quarantine_bytes, int) or self.quarantine_bytes < 0:
+            raise ValueError(f"--quarantine-bytes: expected bytes >= 0, got {self.quarantine_bytes!r}")
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """What a frame's array layout implies, computed once per distinct layout."""
+
+    descr: dict[str, Any]
+    block: R.ArrayBlock | None
+    """CDR array block (None: a JSON kind)."""
+    end: int
+    """Bytes of body the arrays need."""
+    f8: int | None
+    """How many float64s the body holds, to check for finiteness at once (when every array is float64)."""
+    finite: tuple[tuple[str, Any, int, int], ...]
+    """Other float arrays (name, dtype, offset, count) to check one by one."""
+    gaps: tuple[tuple[int, int], ...]
+    """Body ranges that must be zeros for the frame to rebuild exactly (padding between arrays)."""
+    state: tuple[int, int, int] | None
+    """Body offsets of q, dq, tau (a state: its joint state). Every offset here is relative to the
+    body: the header's length, and so where the body starts, differs from frame to frame."""
+
+
+@dataclass
+class _Kind:
+    schema: codec.Schema
+    kind: R.Kind
+    arrays_check: Callable[[Any, str], str | None]
+    """The schema's check of the array descriptors (run once per distinct layout)."""
+    layouts: dict[bytes, _Layout] = field(default_factory=dict)
+    keys: dict[tuple[bytes, bytes], tuple[bytes, int]] = field(default_factory=dict)
+    """(layout key, bus key) -> the CDR bytes of the key after that layout's arrays."""
+
+
+class Channel:
+    """A channel of the session: its key (what registers it) and its id in the current file."""
+
+    __slots__ = ("ck", "cid", "gen")
+
+    def __init__(self, ck: tuple):
+        self.ck, self.cid, self.gen = ck, 0, -1
+
+
+Pending = tuple
+"""(channel, log time, publish time, data): a message of the chunk in progress, written again
+into the next file after a write error."""
+
+
+class Drops:
+    """What the writer could not record, by reason (reported by the recorder as ``/recorder/dropped``)."""
+
+    def __init__(self) -> None:
+        self.by_reason: dict[str, dict[str, int]] = {}
+        self.total = 0
+
+    def add(self, reason: str, key: str, n: int = 1) -> None:
+        keys = self.by_reason.setdefault(reason, {})
+        if key in keys or len(keys) < 100:
+            keys[key] = keys.get(key, 0) + n
+        else:
+            keys["(other keys)"] = keys.get("(other keys)", 0) + n
+        self.total += n
+
+    def take(self) -> list[dict[str, Any]]:
+        out = [{"count": sum(k.values()), "reason": r, "keys": k} for r, k in self.by_reason.items()]
+        self.by_reason = {}
+        return out
+
+
+class LogFile:
+    """One open MCAP file of the log (a split): schemas and channels registered as they are first used."""
+
+    generation = 0
+    """Counts the files opened in this process (a channel's id is valid in its file's generation)."""
+
+    def __init__(self, path: Path, session: str, index: int, config: WriterConfig, *, attach: bool = True):
+        self.path, self.index, self.config = Path(path), index, config
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "wb")
+        self.mcap = McapFile(self._fh, profile=R.PROFILE, library=f"ferl-recorder {R.FORMAT_VERSION}",
+                             compression=config.compression)
+        LogFile.generation += 1
+        self.gen = LogFile.generation
+        self.schemas: dict[tuple, int] = {}
+        self.channels: dict[tuple, int] = {}
+        self.opened = time.monotonic()
+        self.closed = False
+        self.mcap.add_metadata("ferl.recording", {
+            "format_version": R.FORMAT_VERSION, "session": session, "split": str(index),
+            "framing_version": str(codec.FRAMING_VERSION),
+            "schema_versions": json.dumps(codec.schema_versions(), sort_keys=True), "started": repr(time.time())})
+        if attach:
+            now = time.time_ns()
+            for name, sch in sorted(codec.schemas().items()):
+                self.mcap.add_attachment(now, now, f"schemas/{name}.json", "application/schema+json",
+                                         json.dumps(sch.document, indent=2).encode())
+        self._fh.flush()
+
+    def channel(self, ckey: tuple) -> int:
+        """The channel id of ``(topic, encoding, schema name, schema encoding, schema data, metadata)``."""
+        cid = self.channels.get(ckey)
+        if cid is None:
+            topic, encoding, sname, sencoding, sdata, meta = ckey
+            sid = self.schemas.get((sname, sdata))
+            if sid is None:
+                sid = self.schemas[(sname, sdata)] = self.mcap.register_schema(sname, sencoding, sdata)
+            cid = self.channels[ckey] = self.mcap.register_channel(topic, encoding, sid, dict(meta))
+        return cid
+
+    @property
+    def size(self) -> int:
+        return self._fh.tell()
+
+    def flush(self) -> None:
+        self.mcap.flush()
+        if self.config.fsync:
+            os.fsync(self._fh.fileno())
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self.mcap.finish()
+        os.fsync(self._fh.fileno())
+        self._fh.close()
+
+    def abandon(self) -> None:
+        self.closed = True
+        try:
+            self._fh.close()
+        except OSError:
+            pass
+
+
+_LOCAL = {t: Channel((t, "json", d["title"], "jsonschema", json.dumps(d).encode(), ())) for t, d in R.LOCAL_SCHEMAS.items()}
+_JOINT_STATES = Channel((R.JOINT_STATES, "cdr", "sensor_msgs/msg/JointState", "ros2msg", R.JOINT_STATE_MSG.encode(),
+                         (("joint_names", ",".join(R.JOINT_NAMES)), ("effort", "joint torques (N m)"))))
 
 
 class SessionWriter:
-    """An open ``session.mcap`` (not thread-safe: one writer thread owns it)."""
+    """A session's log (not thread-safe: one writer thread owns it)."""
 
-    def __init__(self, path: Path, session: str, config: WriterConfig, *, attach: bool = True):
-        self.path, self.session, self.config = Path(path), session, config
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "wb")
-        compression = CompressionType.ZSTD if config.compression == "zstd" else CompressionType.LZ4
-        self.mcap = Writer(self._fh, chunk_size=1 << 40, compression=compression)  # we close chunks ourselves
-        self.mcap.start(profile=R.PROFILE, library=f"ferl-recorder {R.FORMAT_VERSION}")
-        self._schemas: dict[tuple[str, str], int] = {}
-        self._channels: dict[tuple[str, str, str], int] = {}
-        self._channel_key: dict[int, tuple[str, str, str]] = {}
-        self.pending: list[PendingEntry] = []
+    def __init__(self, session_dir: Path, session: str, config: WriterConfig, *, index: int = 0, attach: bool = True,
+                 on_event: Callable[[dict[str, Any]], None] | None = None):
+        self.dir, self.session, self.config = Path(session_dir), session, config
+        self.prefix = f"{ROOT}/{session}/"
+        self.file = LogFile(self.dir / R.split_name(index), session, index, config, attach=attach)
+        self._kinds: dict[tuple[str, str], _Kind] = {}
+        self._channel_keys: dict[tuple, Channel] = {}
+        """(topic, schema, version) -> channel, for every bus channel this session has (the limit)."""
+        self._schema_keys: set[tuple[str, str]] = set()
+        self._topics: dict[str, tuple[bytes, str]] = {}
+        self.pending: list[Pending] = []
+        self.drops = Drops()
+        self.events: list[dict[str, Any]] = []
+        self._limit_said: set[str] = set()
         self.last_log_time = 0
-        """The messages of the chunk in progress (written again by the next file after a write error)."""
         self.chunk_started: float | None = None
-        self.chunk_bytes = 0
         self.chunk_messages = 0
         self.messages = 0
         self.quarantined = 0
+        self.quarantine_bytes = 0
         self.not_round_trip = 0
         self.chunks = 0
+        self.splits_removed = 0
         self.closed = False
-        if attach:
-            self.mcap.add_metadata("ferl.recording", {
-                "format_version": R.FORMAT_VERSION, "session": session, "framing_version": str(codec.FRAMING_VERSION),
-                "schema_versions": json.dumps(codec.schema_versions(), sort_keys=True), "started": repr(time.time())})
-            for name, sch in sorted(codec.schemas().items()):
-                self.mcap.add_attachment(time.time_ns(), time.time_ns(), f"schemas/{name}.json", "application/schema+json",
-                                         json.dumps(sch.document, indent=2).encode())
-            self._fh.flush()
+
+    @property
+    def path(self) -> Path:
+        return self.file.path
 
     # --- channels ------------------------------------------------------------------------------
-    def _schema_id(self, name: str, version: str) -> int:
-        sid = self._schemas.get((name, version))
-        if sid is None:
-            if name in codec.schemas():
-                doc, title = R.mcap_schema(name), R.schema_name(name, version)
-            else:
-                doc = next(d for d in R.LOCAL_SCHEMAS.values() if d["title"] == name)
-                title = f"ferl.{name}"
-            sid = self.mcap.register_schema(title, "jsonschema", json.dumps(doc).encode())
-            self._schemas[(name, version)] = sid
-        return sid
+    def _channel(self, topic: str, sname: str, version: str) -> Channel | None:
+        """The channel key of a bus kind's topic, or None over a limit (counted, said once)."""
+        ck = self._channel_keys.get((topic, sname, version))
+        if ck is not None:
+            return ck
+        if len(self._channel_keys) >= self.config.max_channels:
+            self._limit("channels", topic)
+            return None
+        if (sname, version) not in self._schema_keys:
+            if len(self._schema_keys) >= self.config.max_schemas:
+                self._limit("schemas", f"{sname} {version}")
+                return None
+            self._schema_keys.add((sname, version))
+        k = self._kinds[(sname, version)].kind
+        meta = (("ferl.schema", sname), ("ferl.version", version), ("ferl.encoding", k.encoding),
+                ("ferl.arrays", ",".join(f"{n}:{d}" for n, d in k.arrays)))
+        if k.encoding == "cdr":
+            ck = (topic, "cdr", k.type_name, "ros2msg", k.ros2msg(version).encode(), meta)
+        else:
+            ck = (topic, "json", f"ferl.{sname}/{version}", "jsonschema", json.dumps(k.json_schema()).encode(), meta)
+        ch = self._channel_keys[(topic, sname, version)] = Channel(ck)
+        return ch
 
-    def _channel_id(self, topic: str, schema: str, version: str) -> int:
-        cid = self._channels.get((topic, schema, version))
-        if cid is None:
-            cid = self.mcap.register_channel(topic, "json", self._schema_id(schema, version),
-                                             {"ferl.schema": schema, "ferl.version": version})
-            self._channels[(topic, schema, version)] = cid
-            self._channel_key[cid] = (topic, schema, version)
-        return cid
+    def _limit(self, what: str, key: str) -> None:
+        self.drops.add(what, key)
+        if what not in self._limit_said:
+            self._limit_said.add(what)
+            limit = self.config.max_channels if what == "channels" else self.config.max_schemas
+            self.events.append({"event": "limit", "limit": what, "max": limit, "first_dropped": key,
+                                "detail": f"the session has {limit} {what}, the most allowed; messages that would "
+                                          f"need another are dropped and counted in {R.DROPPED}"})
+
+    def _kind(self, name: Any, version: Any) -> _Kind | None:
+        k = self._kinds.get((name, version))
+        if k is None and isinstance(name, str) and isinstance(version, str):
+            try:
+                sch = codec.schema(name)
+            except codec.CodecError:
+                return None
+            parts = version.split(".")
+            if len(parts) != 2 or not all(p.isdigit() and len(p) < 9 for p in parts) or int(parts[0]) != sch.major:
+                return None
+            node = sch.document["properties"].get("arrays", {"type": "object", "additionalProperties": False})
+            k = self._kinds[(name, version)] = _Kind(sch, R.kind(name), codec.compile_schema(node, sch.document))
+        return k
 
     # --- messages ------------------------------------------------------------------------------
-    def _add(self, cid: int, data: bytes, log_ns: int, pub_ns: int, now: float) -> None:
+    def _add(self, ch: Channel, data: bytes, log_ns: int, pub_ns: int) -> None:
         if self.chunk_started is None:
-            self.chunk_started = now
-        self.pending.append(PendingEntry(*self._channel_key[cid], log_ns, pub_ns, data))
-        self.last_log_time = max(self.last_log_time, log_ns)
-        self.mcap.add_message(cid, log_time=log_ns, data=data, publish_time=pub_ns)
-        self.chunk_bytes += len(data)
+            self.chunk_started = time.monotonic()
+        f = self.file
+        if ch.gen != f.gen:
+            ch.cid, ch.gen = f.channel(ch.ck), f.gen
+        f.mcap.add_message(ch.cid, log_ns, data, pub_ns)
+        self.pending.append((ch, log_ns, pub_ns, data))
+        if log_ns > self.last_log_time:
+            self.last_log_time = log_ns
         self.chunk_messages += 1
         self.messages += 1
 
-    def write_frame(self, key: str, payload: bytes, log_ns: int, zenoh_ns: int | None = None) -> str:
-        """Record one bus frame; returns its schema name, or ``quarantine``."""
-        now = time.monotonic()
+    def _layout(self, k: _Kind, header: dict, akey: bytes) -> _Layout | None:
+        """The layout of a frame's arrays (None: not one this kind can record; the caller quarantines)."""
+        lay = k.layouts.get(akey)
+        if lay is not None:
+            return lay if header.get("arrays") == lay.descr else None
+        descr = header.get("arrays")
+        if not isinstance(descr, dict) or orjson.loads(akey[len(_ARRAYS):]) != descr:
+            return None
+        if k.arrays_check(descr, f"{k.schema.name}.arrays") is not None:  # once per layout
+            return None
         try:
-            msg = codec.decode(payload)
-        except codec.CodecError as exc:
-            self.write_local(R.QUARANTINE, {"key": key, "reason": exc.reason, "error": str(exc), "size": len(payload),
-                                            "frame_base64": base64.b64encode(payload).decode()}, log_ns)
-            self.quarantined += 1
-            return "quarantine"
-        data = R.record_bytes(msg, payload)
-        if R.frame_of(data) != payload:  # the record alone would not replay this frame exactly
-            rec = R.parse(data)
+            layout = codec._layout(k.schema.name, None, descr)
+        except codec.CodecError:
+            return None
+        items = {n: (off, cnt, dt.itemsize) for n, dt, _, off, cnt in layout.items}
+        spans = sorted((off, off + cnt * dt.itemsize) for _, dt, _, off, cnt in layout.items)
+        gaps, pos = [], 0
+        for a, b in spans:
+            if a < pos:
+                return None  # overlapping arrays: no exact rebuild from the arrays alone
+            if a > pos:
+                gaps.append((pos, a))
+            pos = b
+        f8 = layout.end // 8 if layout.all_f8 else None
+        finite = () if layout.all_f8 else tuple((n, dt, off, cnt) for n, dt, _, off, cnt in layout.items if dt.kind == "f")
+        block = R.array_block(k.kind, items) if k.kind.arrays else None
+        state = None
+        if k.schema.name == "state" and all(items.get(n, (0, 0, 0))[1] == 7 for n in ("q", "dq", "tau")):
+            state = tuple(items[n][0] for n in ("q", "dq", "tau"))
+        lay = _Layout(descr, block, layout.end, f8, finite, tuple(gaps), state)
+        if len(k.layouts) < 256:
+            k.layouts[akey] = lay
+        return lay
+
+    def _topic(self, key: str) -> tuple[bytes, str] | None:
+        t = self._topics.get(key)
+        if t is None:
+            if not key.startswith(self.prefix):
+                return None
+            rel = key[len(self.prefix):]
+            t = (rel.encode(), R.topic_of(rel))
+            if len(self._topics) < 10_000:
+                self._topics[key] = t
+        return t
+
+    def write_frame(self, key: str, payload: bytes, log_ns: int, zenoh_ns: int | None = None) -> str:
+        """Record one bus frame received on ``key``; returns its schema name, ``quarantine`` or ``dropped``."""
+        n = len(payload)
+        topic = self._topic(key)
+        if n < 12 or payload[:5] != _MAGIC or topic is None:
+            return self._reject(key, payload, log_ns, "not below this session's prefix" if topic is None else None)
+        (hlen,) = struct.unpack_from("<I", payload, 8)
+        if hlen > codec.MAX_HEADER or 12 + hlen > n:
+            return self._reject(key, payload, log_ns)
+        text = payload[12:12 + hlen]
+        try:
+            header = orjson.loads(text)
+            k = self._kind(header["schema"], header["version"])
+        except (orjson.JSONDecodeError, KeyError, TypeError):
+            return self._reject(key, payload, log_ns)
+        if k is None or n > k.schema.max_bytes:
+            return self._reject(key, payload, log_ns)
+        sch = k.schema
+        if text.count(b"[") + text.count(b"{") > sch.max_depth and not codec._depth_ok(header, sch.max_depth):
+            return self._reject(key, payload, log_ns)
+        cut = text.rfind(_ARRAYS)
+        start = 12 + hlen + (-(12 + hlen)) % 8
+        akey = text[cut:-1]
+        lay = self._layout(k, header, akey) if cut > 0 and text.endswith(b"}") else None
+        if lay is None:
+            return self._reject(key, payload, log_ns)
+        have = n - start
+        if lay.end > have or have > lay.end + (-lay.end) % 8 or (not lay.descr and have > 0):
+            return self._reject(key, payload, log_ns)
+        if lay.f8:
+            if not np.isfinite(np.frombuffer(payload, "<f8", lay.f8, start)).all():
+                if not self._finite_but_padding(payload, lay, start):
+                    return self._reject(key, payload, log_ns)
+        for _, dt, off, cnt in lay.finite:
+            if cnt and not np.isfinite(np.frombuffer(payload, dt, cnt, start + off)).all():
+                return self._reject(key, payload, log_ns)
+        exact = payload.count(0, 12 + hlen, start) == start - 12 - hlen and \
+            payload.count(0, start + lay.end, n) == n - start - lay.end and \
+            all(payload.count(0, start + a, start + b) == b - a for a, b in lay.gaps)
+        ck = self._channel(topic[1], sch.name, header["version"])
+        if ck is None:
+            return "dropped"
+        pub = R.publish_time_ns(header.get("fields"), zenoh_ns, log_ns)
+        if lay.block is not None:
+            kc = k.keys.get((akey, topic[0]))
+            if kc is None:
+                kc = R.cdr_key(lay.block, topic[0])
+                if len(k.keys) < 1024:
+                    k.keys[(akey, topic[0])] = kc
+            data = R.encode_cdr(lay.block, payload, start, kc, text, b"" if exact else payload)
+        elif exact:
+            data = R.json_record(orjson.dumps(topic[0].decode()), text)
+        else:
+            data = orjson.dumps({"key": topic[0].decode(), "frame_base64": base64.b64encode(payload).decode()})
+        self.not_round_trip += not exact
+        self._add(ck, data, log_ns, pub)
+        if lay.state is not None:
+            q, dq, tau = (start + o for o in lay.state)
+            self._add(_JOINT_STATES, R.joint_state_cdr(pub, payload[q:q + 56], payload[dq:dq + 56], payload[tau:tau + 56]),
+                      log_ns, pub)
+        return sch.name
+
+    @staticmethod
+    def _finite_but_padding(payload: bytes, lay: _Layout, start: int) -> bool:
+        """Whether every array is finite (non-finite bytes only in padding between arrays are harmless)."""
+        for name, d in lay.descr.items():
+            cnt = int(np.prod(d["shape"])) if d["shape"] else 1
+            if cnt and not np.isfinite(np.frombuffer(payload, "<f8", cnt, start + d["offset"])).all():
+                return False
+        return True
+
+    def _reject(self, key: str, payload: bytes, log_ns: int, why: str | None = None) -> str:
+        """Quarantine a frame with the reason a receiver would give (:func:`codec.decode`)."""
+        if why is None:
+            try:
+                codec.decode(payload)
+            except codec.CodecError as exc:
+                reason, why = exc.reason, str(exc)
+            else:  # valid for a receiver, but not in a layout this writer can store as its kind
+                reason, why = "layout", "the frame's arrays cannot be stored as its kind's message"
+        else:
+            reason = "foreign-key"
+        self.quarantine(key, payload, reason, why, log_ns)
+        return "quarantine"
+
+    def quarantine(self, key: str, payload: bytes | None, reason: str, error: str, log_ns: int, size: int | None = None) -> None:
+        """Record a frame that could not be recorded as its kind (its bytes within the budget)."""
+        size = len(payload) if payload is not None else int(size or 0)
+        rec: dict[str, Any] = {"key": key[:300], "reason": reason, "error": error[:500], "size": size}
+        if payload is not None and self.quarantine_bytes + size <= self.config.quarantine_bytes:
             rec["frame_base64"] = base64.b64encode(payload).decode()
-            data = R.encode(rec)
-            self.not_round_trip += 1
-        cid = self._channel_id(key, msg.schema, msg.version)
-        self._add(cid, data, log_ns, R.publish_time_ns(msg.fields, zenoh_ns, log_ns), now)
-        return msg.schema
+            self.quarantine_bytes += size
+        self.quarantined += 1
+        self.write_local(R.QUARANTINE, rec, log_ns)
 
-    def write_local(self, suffix: str, obj: Mapping[str, Any], log_ns: int) -> None:
-        """A recorder channel message (quarantine, liveliness, dropped)."""
-        title = R.LOCAL_SCHEMAS[suffix]["title"]
-        cid = self._channel_id(R.local_topic(self.session, suffix), title, "1.0")
-        self._add(cid, R.encode(obj), log_ns, log_ns, time.monotonic())
-
-    def write_entry(self, e: Any) -> None:
-        """A message read back from a recording (:class:`services.session.reader.Entry`), unchanged."""
-        cid = self._channel_id(e.topic, e.schema, e.version or "1.0")
-        self._add(cid, e.data, e.log_time, e.publish_time, time.monotonic())
+    def write_local(self, topic: str, obj: Mapping[str, Any], log_ns: int) -> None:
+        """A recorder channel message (quarantine, liveliness, dropped, events)."""
+        self._add(_LOCAL[topic], orjson.dumps(obj), log_ns, log_ns)
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
-        self.mcap.add_metadata(name, dict(data))
+        self.file.mcap.add_metadata(name, dict(data))
 
-    # --- chunks --------------------------------------------------------------------------------
+    # --- chunks and splits ---------------------------------------------------------------------
     def due(self, now: float | None = None) -> float | None:
         """Seconds until the chunk in progress must be closed (None: no chunk in progress)."""
         if self.chunk_started is None:
             return None
-        if self.chunk_bytes >= self.config.chunk_bytes:
+        if self.file.mcap.chunk_size >= self.config.chunk_bytes:
             return 0.0
         return self.chunk_started + self.config.chunk_seconds - (time.monotonic() if now is None else now)
 
     def flush(self) -> int:
-        """Close the chunk in progress: compress, write, flush (and fsync); returns its messages."""
+        """Close the chunk in progress (compress, write, fsync) and start a new split when one is due;
+        returns the chunk's messages."""
         n = self.chunk_messages
-        self.mcap.flush()
-        if self.config.fsync:
-            os.fsync(self._fh.fileno())
+        self.file.flush()
         if n:
             self.chunks += 1
-        self.chunk_started, self.chunk_bytes, self.chunk_messages = None, 0, 0
+        self.chunk_started, self.chunk_messages = None, 0
         self.pending = []
+        self._maybe_split()
         return n
+
+    def _maybe_split(self) -> None:
+        c = self.config
+        if not ((c.split_bytes and self.file.size >= c.split_bytes)
+                or (c.split_seconds and time.monotonic() - self.file.opened >= c.split_seconds)):
+            return
+        old = self.file
+        old.close()
+        self.file = LogFile(self.dir / R.split_name(old.index + 1), self.session, old.index + 1, c)
+        self.events.append({"event": "split", "closed": old.path.name, "bytes": old.path.stat().st_size,
+                            "opened": self.file.path.name})
+        if c.budget_bytes:
+            self._apply_budget()
+
+    def _apply_budget(self) -> None:
+        splits = R.split_files(self.dir)
+        total = sum(p.stat().st_size for _, p in splits)
+        for _, p in splits:
+            if total <= self.config.budget_bytes or p == self.file.path:
+                break
+            size = p.stat().st_size
+            p.unlink()
+            total -= size
+            self.splits_removed += 1
+            self.events.append({"event": "split-removed", "file": p.name, "bytes": size,
+                                "budget_bytes": self.config.budget_bytes,
+                                "detail": "the oldest split, removed to keep the session within its disk budget"})
 
     def close(self) -> None:
         """Write the last chunk, the index and the footer; fsync and close."""
         if self.closed:
             return
         self.closed = True
-        self.mcap.finish()
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
-        self._fh.close()
+        self.file.close()
 
-    def abandon(self) -> list["PendingEntry"]:
-        """Close the file handle without finishing (after a write error); returns the messages of the
-        chunk in progress, for the next file."""
+    def abandon(self) -> list[Pending]:
+        """Close the file without finishing (after a write error); returns the chunk in progress's messages."""
         self.closed = True
-        try:
-            self._fh.close()
-        except OSError:
-            pass
+        self.file.abandon()
         return self.pending
 
+    def rewrite(self, e: Pending) -> None:
+        """Write again a message of an abandoned chunk."""
+        ch, log_ns, pub_ns, data = e
+        self._add(ch, data, log_ns, pub_ns)
 
-def open_session_file(path: Path, session: str, config: WriterConfig, log: Any = None) -> tuple[SessionWriter, int]:
-    """A new :class:`SessionWriter` on ``path`` holding first whatever of an earlier file there was
-    readable; returns (writer, messages carried over).
 
-    The earlier file is renamed to ``<name>.resume`` before the copy and deleted only once the copy
-    is flushed; a ``.resume`` left by a copy that was itself interrupted is the one copied (the
-    partial copy in ``path`` holds nothing else)."""
-    from ..session.reader import RecordingError, copy_into, open_recording
+def open_session_log(session_dir: Path, session: str, config: WriterConfig, log: Any = None,
+) -> tuple[SessionWriter, int]:
+    """A :class:`SessionWriter` on the session's log; returns (writer, messages carried over).
 
-    path = Path(path)
+    A complete newest split stays as it is and the log goes on in the next one. A cut newest split
+    (or one whose copy was interrupted: ``<name>.resume``) is renamed to ``<name>.resume``, its
+    readable part copied into a new file of its name, and the ``.resume`` deleted once the copy is
+    flushed; an unreadable one is set aside, never deleted."""
+    from ..session.reader import RecordingError, open_recording
+
+    session_dir = Path(session_dir)
+    splits = R.split_files(session_dir) + R.split_files(session_dir, ".mcap.resume")
+    index = max((i for i, _ in splits), default=0)
+    path = session_dir / R.split_name(index)
     resume = path.with_name(path.name + ".resume")
-    if not resume.exists() and path.exists():
-        os.replace(path, resume)
     old = None
+    if not resume.exists() and path.exists():
+        try:
+            rec = open_recording(path, allow_cut=True)
+        except RecordingError:
+            rec = None
+        if rec is not None and rec.complete:
+            index += 1
+        else:
+            os.replace(path, resume)
     if resume.exists():
         try:
             old = open_recording(resume, allow_cut=True)
         except RecordingError as exc:  # not ours, or nothing readable: set aside, never deleted
             keep = resume.with_name(f"{path.name}.unreadable-{int(time.time())}")
             os.replace(resume, keep)
+            old = None
             if log is not None:
                 log.error("resume-failed", path=str(resume), error=str(exc), kept=str(keep))
-    writer = SessionWriter(path, session, config, attach=old is None)
+    writer = SessionWriter(session_dir, session, config, index=index)
     carried = 0
     if old is not None:
         try:
@@ -234,5 +580,23 @@ def open_session_file(path: Path, session: str, config: WriterConfig, log: Any =
             raise
         os.unlink(resume)
         if log is not None:
-            log.info("resumed", path=str(path), messages=carried, complete=old.complete, cut_at=old.cut_at)
+            log.info("resumed", path=str(writer.path), messages=carried, complete=old.complete, cut_at=old.cut_at)
     return writer, carried
+
+
+def copy_into(rec: Any, writer: SessionWriter) -> int:
+    """Write a (cut) recording's messages into ``writer``: bus messages as frames again (any layout),
+    the recorder's own channels as they are; returns how many messages."""
+    n = 0
+    for e in rec.entries():
+        if e.topic == R.JOINT_STATES:
+            continue  # written again with its state
+        if e.local:
+            writer.write_local(e.topic if e.topic in R.LOCAL_SCHEMAS else R.EVENTS, e.record(), e.log_time)
+        else:
+            writer.write_frame(writer.prefix + e.key, e.frame(), e.log_time, e.publish_time)
+        n += 1
+        due = writer.due()
+        if due is not None and due <= 0:
+            writer.flush()
+    return n

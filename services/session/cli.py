@@ -13,13 +13,17 @@ import time
 from pathlib import Path
 
 from ..common import recording as R
-from .reader import RecordingError, open_recording
+from .reader import RecordingError, open_session
 
 EXIT_BAD_INPUT = 2
 
 
-def _path(args: argparse.Namespace) -> Path:
-    return Path(args.recordings) / args.name / R.FILE_NAME
+def _dir(args: argparse.Namespace) -> Path:
+    return Path(args.recordings) / args.name
+
+
+def _open(args: argparse.Namespace, **kw):
+    return open_session(_dir(args), recordings=args.recordings, **kw)
 
 
 def _ls(args: argparse.Namespace) -> int:
@@ -32,7 +36,9 @@ def _ls(args: argparse.Namespace) -> int:
 def _info(args: argparse.Namespace) -> int:
     from .summary import channel_infos, format_info
 
-    rec = open_recording(_path(args))
+    rec = _open(args, allow_cut=True)
+    if not rec.complete and rec.recording is None:
+        _open(args)  # a cut file: the one-line error that says so and how to recover it
     print(format_info(rec, channel_infos(rec)))
     return 0
 
@@ -40,15 +46,20 @@ def _info(args: argparse.Namespace) -> int:
 def _recover(args: argparse.Namespace) -> int:
     from .reader import recover
 
-    cut, n = recover(_path(args))
-    print(f"recovered {n} messages into {_path(args)} (the cut original is kept as {cut})")
+    rec = _open(args, allow_cut=True)
+    cut_files = [f.path for f in rec.files if not f.complete]
+    if not cut_files:
+        raise RecordingError("complete", f"{_dir(args)}: nothing to recover: every file is complete")
+    for path in cut_files:
+        cut, n = recover(path)
+        print(f"recovered {n} messages into {path} (the cut original is kept as {cut})")
     return 0
 
 
 def _export(args: argparse.Namespace) -> int:
     from .export import export
 
-    rows = export(open_recording(_path(args)), Path(args.out), args.format)
+    rows = export(_open(args), Path(args.out), args.format)
     for name, n in rows.items():
         if n:
             print(f"{Path(args.out) / f'{name}.{args.format}'}: {n} rows")
@@ -58,7 +69,7 @@ def _export(args: argparse.Namespace) -> int:
 def _view(args: argparse.Namespace) -> int:
     from .view import view
 
-    return view(open_recording(_path(args)), dry_run=args.dry_run)
+    return view(_open(args), dry_run=args.dry_run)
 
 
 def _play(args: argparse.Namespace) -> int:
@@ -75,7 +86,7 @@ def _play(args: argparse.Namespace) -> int:
     except (ValueError, BadName, BusError) as exc:
         print(f"ferl session play: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    rec = open_recording(_path(args))
+    rec = _open(args)
     if new == recorded_session(rec):
         print(f"ferl session play: error: --as: the replay needs a new session name, not {new!r}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -90,7 +101,7 @@ def _play(args: argparse.Namespace) -> int:
                       f"within {args.wait_timeout:g} s", file=sys.stderr)
                 return 1
         write_session_config(Path(args.recordings) / new, "session-play", {
-            "source": args.name, "source_path": str(_path(args)), "keys": list(config.keys), "rate": config.rate,
+            "source": args.name, "source_path": str(_dir(args)), "keys": list(config.keys), "rate": config.rate,
             "switch_gap": config.switch_gap, "window": config.window, "topics": topics})
         print(f"playing {args.name} as {new}: {', '.join(topics)} at rate {config.rate:g}", file=sys.stderr)
         t = time.perf_counter()

@@ -22,7 +22,9 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from .reader import Recording
+from ..common import codec
+from ..common import recording as R
+from .reader import Session
 
 FORMATS = ("parquet", "csv")
 BATCH = 10_000
@@ -71,34 +73,46 @@ def _flat(name: str, values: Any) -> Iterable[tuple[str, Any]]:
         yield f"{name}_{'_'.join(map(str, idx))}", a[idx].item()
 
 
-def export(rec: Recording, out: Path, fmt: str) -> dict[str, int]:
-    """Write the three tables into ``out``; returns rows per table (tables without rows are not written)."""
+def export(rec: Session, out: Path, fmt: str) -> dict[str, int]:
+    """Write the three tables into ``out``; returns rows per table (tables without rows are not written).
+    A bus message that does not decode is an event with its error (never dropped silently)."""
     if fmt not in FORMATS:
         raise ValueError(f"--format: expected parquet or csv, got {fmt!r}")
     out.mkdir(parents=True, exist_ok=True)
     tables = {name: _Table(out / f"{name}.{fmt}", fmt) for name in ("states", "traces", "events")}
     for e in rec.entries():
-        r = e.record()
+        if e.topic == R.JOINT_STATES:
+            continue  # the state rows hold the same numbers
         times = {"log_time_ns": e.log_time, "publish_time_ns": e.publish_time}
-        if e.schema == "state":
+        if e.local:
+            fields = {k: v for k, v in e.record().items() if k != "frame_base64"}
+            tables["events"].add({**times, "topic": e.topic, "schema": e.schema, "version": e.version,
+                                  "fields": json.dumps(fields, sort_keys=True), "arrays": "{}"})
+            continue
+        try:
+            m = e.message()
+        except (codec.CodecError, ValueError) as exc:
+            tables["events"].add({**times, "topic": e.topic, "schema": e.schema, "version": e.version,
+                                  "fields": json.dumps({"error": str(exc)}), "arrays": "{}"})
+            continue
+        if m.schema == "state":
             row = dict(times)
-            for k, v in r["fields"].items():
+            for k, v in m.fields.items():
                 row[k] = json.dumps(v) if isinstance(v, (list, dict)) else v
-            for k, v in r["values"].items():
+            for k, v in m.arrays.items():
                 row.update(_flat(k, v))
             tables["states"].add(row)
-        elif e.schema == "trace":
-            f = r["fields"]
-            states = np.asarray(r["values"]["states"], dtype=float)
-            ts = r["values"].get("timestamps")
+        elif m.schema == "trace":
+            f = m.fields
+            states = np.asarray(m.arrays["states"], dtype=float)
+            ts = m.arrays.get("timestamps")
             for i, s in enumerate(states):
                 row = {**times, "trace_id": f["id"], "feature": f["feature"], "v0": f["v0"], "vn": f["vn"],
                        "source": f.get("source"), "index": i, "timestamp": float(ts[i]) if ts is not None else None}
                 row.update((f"s_{j}", float(x)) for j, x in enumerate(s))
                 tables["traces"].add(row)
         else:
-            fields = r.get("fields", {k: v for k, v in r.items() if k != "frame_base64"})
             tables["events"].add({**times, "topic": e.topic, "schema": e.schema, "version": e.version,
-                                  "fields": json.dumps(fields, sort_keys=True),
-                                  "arrays": json.dumps({k: d["shape"] for k, d in r.get("arrays", {}).items()})})
+                                  "fields": json.dumps(m.fields, sort_keys=True),
+                                  "arrays": json.dumps({k: list(a.shape) for k, a in m.arrays.items()})})
     return {name: t.close() for name, t in tables.items()}

@@ -1,7 +1,7 @@
 """``ferl session play``: republish a recording onto a live bus under a new session name, paced in time.
 
-Each recorded frame is rebuilt byte for byte (:func:`services.common.recording.frame`) and put on
-its key with the session chunk replaced (``ferl/<old>/sim/state`` -> ``ferl/<new>/sim/state``),
+Each recorded frame is rebuilt byte for byte (:meth:`services.session.reader.Entry.frame`, either
+layout) and put on its key below the new session (``sim/state`` -> ``ferl/<new>/sim/state``),
 reliably (congestion control BLOCK: a replay loses nothing), at the recorded intervals divided by
 ``rate`` (0: as fast as the bus takes them), in publish-time order: the senders' zenoh timestamps
 place a button press among the states as it was sent, not as it happened to reach the recorder,
@@ -23,9 +23,10 @@ from typing import Callable, Iterable, Iterator
 
 import zenoh
 
+from ..common import recording as R
 from ..common.bus import Bus
 from ..common.keys import check_name
-from .reader import Entry, Recording
+from .reader import Entry, Session
 
 DEFAULT_KEYS = ("sim/state", "sim/interaction", "capture/cmd", "feature/*/cmd", "reward/cmd")
 """Key expressions (relative to ``ferl/<session>/``) played by default: the inputs of capture and
@@ -61,16 +62,30 @@ class PlayConfig:
                 raise ValueError(f"--keys: {k!r} is not a key expression ({exc})") from None
 
 
-def recorded_session(rec: Recording) -> str:
-    return rec.meta("ferl.recording").get("session") or rec.path.parent.name
+def recorded_session(rec: Session) -> str:
+    return rec.session
 
 
-def selected(rec: Recording, keys: tuple[str, ...]) -> list[str]:
-    """Recorded topics (bus keys) that match ``keys``."""
-    old = recorded_session(rec)
-    exprs = [zenoh.KeyExpr(f"ferl/{old}/{k}") for k in keys]
-    topics = sorted({c.topic for c in rec.channels.values() if not c.topic.startswith(f"ferl/{old}/recorder/")})
-    return [t for t in topics if any(x.intersects(zenoh.KeyExpr(t)) for x in exprs)]
+def _matches(exprs: list, key: str) -> bool:
+    try:
+        k = zenoh.KeyExpr(f"ferl/s/{key}")
+    except zenoh.ZError:
+        return False
+    return any(x.intersects(k) for x in exprs)
+
+
+def selected(rec: Session, keys: tuple[str, ...]) -> list[str]:
+    """Recorded topics holding bus messages whose keys may match ``keys`` (``/capture/trace`` for
+    ``capture/trace/*``); :func:`play` checks each message's own key."""
+    exprs = [zenoh.KeyExpr(f"ferl/s/{k}") for k in keys]
+    out = []
+    for t in rec.topics():
+        if t.startswith("/recorder/") or t == R.JOINT_STATES:
+            continue
+        probe = t[1:] + "/x" if t == R.TRACE_TOPIC else t[1:]
+        if _matches(exprs, probe) or _matches(exprs, t[1:]):
+            out.append(t)
+    return out
 
 
 def in_publish_order(entries: Iterable[Entry], window: float) -> Iterator[Entry]:
@@ -85,12 +100,12 @@ def in_publish_order(entries: Iterable[Entry], window: float) -> Iterator[Entry]
         yield heapq.heappop(heap)[2]
 
 
-def play(rec: Recording, bus: Bus, config: PlayConfig, on_progress: Callable[[int], None] | None = None) -> dict[str, int]:
+def play(rec: Session, bus: Bus, config: PlayConfig, on_progress: Callable[[int], None] | None = None) -> dict[str, int]:
     """Replay ``rec`` onto ``bus`` (whose session is the new name); returns frames put per key (new)."""
-    old = recorded_session(rec)
     check_name("session", bus.keys.session)
     topics = selected(rec, config.keys)
-    old_prefix, new_prefix = f"ferl/{old}/", f"{bus.keys.prefix}/"
+    exprs = [zenoh.KeyExpr(f"ferl/s/{k}") for k in config.keys]
+    new_prefix = f"{bus.keys.prefix}/"
     pubs: dict[str, zenoh.Publisher] = {}
     counts: dict[str, int] = {}
     t0_rec: int | None = None
@@ -99,7 +114,10 @@ def play(rec: Recording, bus: Bus, config: PlayConfig, on_progress: Callable[[in
     previous = None
     entry: Entry
     for entry in in_publish_order(rec.entries(topics), config.window):
-        key = new_prefix + entry.topic[len(old_prefix):]
+        rel = entry.key
+        if entry.topic == R.TRACE_TOPIC and not _matches(exprs, rel):
+            continue
+        key = new_prefix + rel
         if previous is not None and key != previous and config.switch_gap > 0:
             time.sleep(config.switch_gap)
         previous = key

@@ -9,8 +9,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import orjson
+
+from ..common import codec
 from ..common import recording as R
-from .reader import Recording, RecordingError, open_recording
+from .reader import Session, RecordingError, open_session, recorder_holding
 
 _TRACE_FILE = re.compile(r"^\d{4,}-(.+)\.npz$")
 
@@ -46,24 +49,32 @@ class SessionRow:
     models: list[str]
     size: int
     recording: str
-    """``ok``, ``cut``, ``none`` or the problem (``foreign``, ``damaged``)."""
+    """``ok``, ``recording`` (a live recorder holds it), ``cut`` (no footer, no recorder), ``none`` or
+    the problem (``foreign``, ``damaged``); ``ok, 3 splits`` for a split log."""
     messages: int = 0
 
 
-def _times(rec: Recording) -> tuple[float | None, float | None]:
-    if rec.complete:
-        from mcap.reader import make_reader
-
-        with open(rec.path, "rb") as fh:
-            s = make_reader(fh).get_summary()
-        st = s.statistics if s is not None else None
-        if st is None or st.message_count == 0:
-            return None, None
-        return st.message_start_time / 1e9, (st.message_end_time - st.message_start_time) / 1e9
+def _times(rec: Session) -> tuple[float | None, float | None]:
     first = last = None
-    for e in rec.entries():
-        first = e.log_time if first is None else first
-        last = e.log_time
+    for f in rec.files:
+        if f.complete:
+            from mcap.reader import make_reader
+
+            with open(f.path, "rb") as fh:
+                st = make_reader(fh).get_summary()
+            st = st.statistics if st is not None else None
+            if st is None or st.message_count == 0:
+                continue
+            a, b = st.message_start_time, st.message_end_time
+        else:
+            a = b = None
+            for e in f.entries():
+                a = e.log_time if a is None else a
+                b = e.log_time
+            if a is None:
+                continue
+        first = a if first is None else min(first, a)
+        last = b if last is None else max(last, b)
     return (first / 1e9, (last - first) / 1e9) if first is not None else (None, None)
 
 
@@ -86,16 +97,17 @@ def session_row(session_dir: Path) -> SessionRow:
     models = sorted(p.stem for p in (session_dir / "features").glob("*.safetensors"))
     size = sum(p.stat().st_size for p in session_dir.rglob("*") if p.is_file())
     start, duration, status, n = cfg.get("created"), None, "none", 0
-    path = session_dir / R.FILE_NAME
-    if path.exists():
+    if R.split_files(session_dir):
         try:
-            rec = open_recording(path, allow_cut=True)
-            status = "ok" if rec.complete else "cut"
+            rec = open_session(session_dir, allow_cut=True)
+            status = "ok" if rec.complete else "recording" if rec.recording is not None else "cut"
+            if len(rec.files) > 1:
+                status += f", {len(rec.files)} splits"
             t0, duration = _times(rec)
             start = t0 or start
             n = rec.message_count
         except RecordingError as exc:
-            status = exc.kind
+            status = "recording" if recorder_holding(session_dir) is not None else exc.kind
     return SessionRow(session_dir.name, start, duration, scenario_of(session_dir, cfg), traces, models, size, status, n)
 
 
@@ -103,7 +115,7 @@ def list_sessions(recordings: Path) -> list[SessionRow]:
     """Every session folder (one with a config.json or a session.mcap), oldest first."""
     if not recordings.is_dir():
         raise RecordingError("missing", f"{recordings}: missing: no recordings folder")
-    dirs = [d for d in recordings.iterdir() if d.is_dir() and ((d / "config.json").exists() or (d / R.FILE_NAME).exists())]
+    dirs = [d for d in recordings.iterdir() if d.is_dir() and ((d / "config.json").exists() or R.split_files(d))]
     rows = [session_row(d) for d in dirs]
     return sorted(rows, key=lambda r: (r.start or 0.0, r.name))
 
@@ -131,6 +143,8 @@ class ChannelInfo:
     """Longest time between two consecutive messages (s, log time)."""
     seq_gaps: int = 0
     seq_missing: int = 0
+    invalid: int = 0
+    """Bus messages a receiver would reject (the recorder stores what the bus carried; receivers validate)."""
     _prev_seq: dict[str, int] = field(default_factory=dict)
 
     @property
@@ -142,8 +156,9 @@ class ChannelInfo:
         return (self.messages - 1) / self.duration if self.messages > 1 and self.duration > 0 else None
 
 
-def channel_infos(rec: Recording) -> list[ChannelInfo]:
-    """Counts, rates, longest interval and (for channels with a ``seq`` field) sequence gaps."""
+def channel_infos(rec: Session, check: bool = True) -> list[ChannelInfo]:
+    """Counts, rates, longest interval, (for channels with a ``seq`` field) sequence gaps and (``check``)
+    how many bus messages do not validate."""
     infos: dict[str, ChannelInfo] = {}
     for e in rec.entries():
         key = f"{e.topic}\0{e.schema}\0{e.version}"
@@ -155,35 +170,49 @@ def channel_infos(rec: Recording) -> list[ChannelInfo]:
         ci.first = e.log_time if ci.first is None else ci.first
         ci.last = e.log_time
         ci.messages += 1
-        if e.schema == "state":
-            f = R.parse(e.data)["fields"]
-            prev = ci._prev_seq.get(f["instance"])
-            if prev is not None and f["seq"] > prev + 1:
-                ci.seq_gaps += 1
-                ci.seq_missing += f["seq"] - prev - 1
-            ci._prev_seq[f["instance"]] = f["seq"]
+        if check and e.bus:
+            try:
+                msg = e.message()
+            except (codec.CodecError, ValueError):
+                ci.invalid += 1
+                continue
+            if e.schema == "state":
+                f = msg.fields
+                prev = ci._prev_seq.get(f["instance"])
+                if prev is not None and f["seq"] > prev + 1:
+                    ci.seq_gaps += 1
+                    ci.seq_missing += f["seq"] - prev - 1
+                ci._prev_seq[f["instance"]] = f["seq"]
     return sorted(infos.values(), key=lambda c: c.topic)
 
 
-def format_info(rec: Recording, infos: list[ChannelInfo]) -> str:
-    session_dir = rec.path.parent
+def format_info(rec: Session, infos: list[ChannelInfo]) -> str:
+    session_dir = rec.path
     meta = rec.meta("ferl.recording")
     total = sum(c.messages for c in infos)
     first = min((c.first for c in infos if c.first is not None), default=None)
     last = max((c.last for c in infos if c.last is not None), default=None)
     dur = (last - first) / 1e9 if first is not None and last is not None else 0.0
-    state = "complete" if rec.complete else f"cut at byte {rec.cut_at} (read up to the cut)"
+    if rec.complete:
+        state = "complete"
+    elif rec.recording is not None:
+        state = (f"recording: recorder {rec.recording.get('instance', '?')} (pid {rec.recording.get('pid', '?')}) "
+                 f"is writing it; read up to byte {rec.cut_at}")
+    else:
+        state = f"cut at byte {rec.cut_at} of {rec.files[-1].size} (read up to the cut)"
     comp = sorted({a for a in _compressions(rec)}) or ["-"]
-    lines = [f"session {meta.get('session', session_dir.name)}: {rec.path} ({_size(rec.size)}, {state}, "
-             f"{rec.chunks} chunks, {'/'.join(comp)}; {rec.library})",
+    files = ", ".join(f.path.name for f in rec.files)
+    lines = [f"session {meta.get('session', session_dir.name)}: {session_dir} ({files}: {_size(rec.size)}, {state}, "
+             f"{rec.chunks} chunks, {'/'.join(comp)}; {rec.library}; layout {', '.join(rec.format_versions)})",
              f"start {_when(first / 1e9 if first else None)} UTC, duration {dur:.1f} s, {total} messages, "
              f"scenario {scenario_of(session_dir, _config(session_dir))}",
              "",
-             f"{'channel':<44} {'schema':<24} {'messages':>8} {'rate Hz':>8} {'max gap s':>9}  seq gaps (lost)"]
+             f"{'channel':<30} {'schema':<30} {'messages':>8} {'rate Hz':>8} {'max gap s':>9} {'invalid':>7}  seq gaps (lost)"]
     for c in infos:
         rate = f"{c.rate:.1f}" if c.rate is not None else "-"
         seq = f"{c.seq_gaps} ({c.seq_missing})" if c.schema == "state" else ""
-        lines.append(f"{c.topic:<44} {c.schema + ' ' + c.version:<24} {c.messages:>8} {rate:>8} {c.max_interval:>9.3f}  {seq}")
+        lines.append(f"{c.topic:<30} {(c.schema + ' ' + c.version).strip():<30} {c.messages:>8} {rate:>8} "
+                     f"{c.max_interval:>9.3f} {c.invalid:>7}  {seq}")
     versions = json.loads(meta.get("schema_versions", "{}"))
     if versions:
         lines += ["", "schema versions: " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))]
@@ -196,11 +225,13 @@ def format_info(rec: Recording, infos: list[ChannelInfo]) -> str:
     return "\n".join(lines)
 
 
-def _compressions(rec: Recording) -> list[str]:
-    if not rec.complete:
-        return []
+def _compressions(rec: Session) -> list[str]:
     from mcap.reader import make_reader
 
-    with open(rec.path, "rb") as fh:
-        s = make_reader(fh).get_summary()
-    return [ci.compression for ci in s.chunk_indexes] if s is not None else []
+    out = []
+    for f in rec.files:
+        if f.complete:
+            with open(f.path, "rb") as fh:
+                s = make_reader(fh).get_summary()
+            out += [ci.compression for ci in s.chunk_indexes] if s is not None else []
+    return out

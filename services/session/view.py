@@ -14,25 +14,29 @@ from pathlib import Path
 
 import numpy as np
 
-from .reader import Recording
+from ..common import codec
+from .reader import Session
 
 STATES_RRD = "session-states.rrd"
 
 
-def states_rrd(rec: Recording, path: Path) -> int:
+def states_rrd(rec: Session, path: Path) -> int:
     """Write the state channel's q and dq as scalar series to ``path``; returns the states written."""
     import rerun as rr
 
     from ..common import viz
 
-    session = rec.meta("ferl.recording").get("session") or rec.path.parent.name
+    session = rec.session
     t, q, dq = [], [], []
     for e in rec.entries():
-        if e.schema == "state":
-            r = e.record()
-            t.append(r["fields"]["sim_time"])
-            q.append(r["values"]["q"])
-            dq.append(r["values"]["dq"])
+        if e.schema == "state" and e.bus:
+            try:
+                m = e.message()
+            except codec.CodecError:
+                continue
+            t.append(m.fields["sim_time"])
+            q.append(m.arrays["q"])
+            dq.append(m.arrays["dq"])
     stream = rr.RecordingStream(viz.APPLICATION_ID, recording_id=viz.recording_id(session))
     stream.save(path)
     if t:
@@ -47,16 +51,17 @@ def states_rrd(rec: Recording, path: Path) -> int:
     return len(t)
 
 
-def view_command(rec: Recording, states: Path | None) -> list[str]:
+def view_command(rec: Session, states: Path | None) -> list[str]:
     """The ``rerun`` command line that opens everything of the session."""
-    session_dir = rec.path.parent
+    session_dir = rec.path
     rrds = sorted(p for p in session_dir.glob("*.rrd") if p.name != STATES_RRD)
-    return [sys.executable, "-m", "rerun", *map(str, rrds), *([str(states)] if states else []), str(rec.path)]
+    return [sys.executable, "-m", "rerun", *map(str, rrds), *([str(states)] if states else []),
+            *(str(f.path) for f in rec.files)]
 
 
-def view(rec: Recording, *, dry_run: bool = False) -> int:
+def view(rec: Session, *, dry_run: bool = False) -> int:
     """Write the states file, then run the viewer (``dry_run``: print the command instead)."""
-    states = rec.path.parent / STATES_RRD
+    states = rec.path / STATES_RRD
     states_rrd(rec, states)
     cmd = view_command(rec, states)
     if dry_run:

@@ -20,7 +20,7 @@ from ferl.sim import EEVelocity, JointVelocity
 from services.common import codec, messages
 from services.common.bus import Bus, BusConfig, loopback_endpoint
 from services.common.supervisor import Collector, ServiceGroup, wait_until
-from services.session.reader import open_recording
+from services.session.reader import open_recording, open_session
 
 CAPTURE_ARGS = ("--feature", "table")
 
@@ -100,14 +100,17 @@ def test_info_shows_channels_counts_rates_gaps_schemas_and_services(original):
     hub, session_dir = original
     r = session_cli("info", hub.session, "--recordings", str(hub.recordings))
     assert r.returncode == 0, r.stderr
-    rec = open_recording(session_dir / "session.mcap")
-    times = [e.log_time for e in rec.entries([f"ferl/{hub.session}/sim/state"])]
-    row = next(x for x in r.stdout.splitlines() if x.startswith(f"ferl/{hub.session}/sim/state "))
+    rec = open_session(session_dir)
+    times = [e.log_time for e in rec.entries(["/sim/state"])]
+    row = next(x for x in r.stdout.splitlines() if x.startswith("/sim/state "))
     cols = row.split()
-    assert cols[1:4] == ["state", codec.schema("state").version, str(len(times))] and cols[6:8] == ["0", "(0)"]  # no sequence gaps
+    assert cols[1:4] == ["state", codec.schema("state").version, str(len(times))]
+    assert cols[6:9] == ["0", "0", "(0)"]  # none invalid, no sequence gaps
     assert cols[4] == f"{(len(times) - 1) / ((times[-1] - times[0]) / 1e9):.1f}"  # messages per second of log time
     assert cols[5] == f"{max(b - a for a, b in zip(times, times[1:])) / 1e9:.3f}"  # the longest interval
-    for text in ("complete", "capture/trace/0001-table", "capture/trace/0002-laptop", "recorder/quarantine",
+    trace_row = next(x for x in r.stdout.splitlines() if x.startswith("/capture/trace "))
+    assert trace_row.split()[3] == "2"  # both traces on one channel
+    for text in ("complete", "/joint_states ", "/recorder/quarantine", "layout 2.0",
                  "schema versions: ", f"state {codec.schema('state').version}", "services:", "capture ", "--feature table"):
         assert text in r.stdout, text
 
@@ -140,9 +143,9 @@ def test_play_into_a_new_session_rebuilds_the_same_traces_exactly(original):
     # the replayed session is recorded too, and says where it came from
     cfg = json.loads((replay_dir / "config.json").read_text())
     assert cfg["services"]["session-play"]["source"] == hub.session
-    replayed = open_recording(replay_dir / "session.mcap")
-    original_frames = [e.frame() for e in open_recording(session_dir / "session.mcap").entries([f"ferl/{hub.session}/sim/state"])]
-    assert [e.frame() for e in replayed.entries([f"ferl/{new}/sim/state"])] == original_frames
+    replayed = open_session(replay_dir)
+    original_frames = [e.frame() for e in open_session(session_dir).entries(["/sim/state"])]
+    assert [e.frame() for e in replayed.entries(["/sim/state"])] == original_frames
 
 
 @pytest.mark.parametrize("fmt", ["parquet", "csv"])
@@ -156,11 +159,10 @@ def test_export_writes_states_traces_and_events_tables(original, tmp_path, fmt):
         return np.column_stack([table.column(n).to_numpy() for n in names])
 
     states = read(tmp_path / f"states.{fmt}")
-    rec = open_recording(session_dir / "session.mcap")
-    recorded = [e.record() for e in rec.entries([f"ferl/{hub.session}/sim/state"])]
+    recorded = [e.message() for e in open_session(session_dir).entries(["/sim/state"])]
     assert states.num_rows == len(recorded)
-    assert states.column("seq").to_pylist() == [x["fields"]["seq"] for x in recorded]
-    assert np.array_equal(columns(states, [f"q_{j}" for j in range(7)]), [x["values"]["q"] for x in recorded])
+    assert states.column("seq").to_pylist() == [x.fields["seq"] for x in recorded]
+    assert np.array_equal(columns(states, [f"q_{j}" for j in range(7)]), [x.arrays["q"] for x in recorded])
     traces = read(tmp_path / f"traces.{fmt}")
     ids = np.array(traces.column("trace_id").to_pylist())
     for t in load_traces(session_dir / "traces"):
@@ -169,7 +171,7 @@ def test_export_writes_states_traces_and_events_tables(original, tmp_path, fmt):
         assert set(rows.column("feature").to_pylist()) == {t.feature} and set(rows.column("v0").to_pylist()) == {t.v0}
         assert np.array_equal(columns(rows, [f"s_{j}" for j in range(97)]), t.states)
     events = read(tmp_path / f"events.{fmt}")
-    assert {"capture-command", "trace-ack", "service-status", "recorder-quarantine"} <= set(events.column("schema").to_pylist())
+    assert {"capture-command", "trace-ack", "service-status", "ferl.recorder-quarantine"} <= set(events.column("schema").to_pylist())
 
 
 def test_view_writes_the_joint_angles_for_rerun_and_opens_everything(original):
@@ -180,7 +182,7 @@ def test_view_writes_the_joint_angles_for_rerun_and_opens_everything(original):
     from services.common.rrd import read_session
 
     rec = read_session(session_dir)
-    n_states = sum(1 for _ in open_recording(session_dir / "session.mcap").entries([f"ferl/{hub.session}/sim/state"]))
+    n_states = sum(1 for _ in open_session(session_dir).entries(["/sim/state"]))
     assert rec.count("mcap/state/q/joint_1", "Scalars:scalars") == n_states
 
 
@@ -205,7 +207,10 @@ def test_missing_cut_and_foreign_files_exit_2_with_one_line_naming_the_problem(o
             assert r.returncode == 2, (name, command, r.stderr)
             lines = r.stderr.strip().splitlines()
             assert len(lines) == 1 and f": {problem}" in lines[0] and "Traceback" not in r.stderr, r.stderr
-    assert "ferl session recover cut" in session_cli("info", "cut", "--recordings", str(tmp_path)).stderr
+    cut = session_cli("info", "cut", "--recordings", str(tmp_path)).stderr
+    assert f"ferl session recover cut --recordings {tmp_path}" in cut
+    at, size = map(int, cut.split("cut at byte ")[1].split(":")[0].split(" of "))
+    assert at <= size == len(data) // 2
     for args, what in ((["--keys", "ferl/x/sim/state"], "--keys"), (["--rate", "-1"], "--rate"),
                        (["--as", hub.session], "--as"), (["--keys", "nothing/here"], "nothing recorded matches")):
         r = session_cli("play", hub.session, *args, "--recordings", str(hub.recordings))
@@ -233,10 +238,10 @@ def test_play_order_is_publish_time_within_the_window():
     from services.session.reader import Entry
 
     def e(name: str, pub: float, log: float) -> Entry:
-        return Entry(f"ferl/s/{name}", "capture-command", "1.0", int(log * 1e9), int(pub * 1e9), b"{}")
+        return Entry(f"/{name}", "capture-command", "1.0", int(log * 1e9), int(pub * 1e9), b"{}", "json")
 
     # the press was sent at 1.05 s but reached the recorder after the states of 1.1 and 1.2 s
     received = [e("s1", 1.0, 1.0), e("s2", 1.1, 1.1), e("s3", 1.2, 1.2), e("press", 1.05, 1.3), e("s4", 1.3, 1.31)]
-    assert [x.topic[7:] for x in in_publish_order(received, 2.0)] == ["s1", "press", "s2", "s3", "s4"]
+    assert [x.topic[1:] for x in in_publish_order(received, 2.0)] == ["s1", "press", "s2", "s3", "s4"]
     # a window shorter than the lag: what was already let through (s2) stays before the press
-    assert [x.topic[7:] for x in in_publish_order(received, 0.01)] == ["s1", "s2", "press", "s3", "s4"]
+    assert [x.topic[1:] for x in in_publish_order(received, 0.01)] == ["s1", "s2", "press", "s3", "s4"]
