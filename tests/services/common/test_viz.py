@@ -287,3 +287,140 @@ def test_connect_mode_streams_to_a_running_rerun_server(tmp_path):
     s = read_rrd(out)
     assert s.recording_ids == {V.recording_id("live")}
     assert s.points("features/table/learned") == 500
+
+
+# -- splits ---------------------------------------------------------------------------------------
+SPLIT_BYTES = 200_000
+"""A split's size in these tests: the blueprint alone is ~71 kB of an open file."""
+
+
+def _texts(path: Path, service: str = "sim", component: str = "TextLog:text") -> list[str]:
+    return [str(x) for row in read_values(path, f"events/{service}", component) for x in np.atleast_1d(row)]
+
+
+def _log_split_session(root: Path, rows: int, **kw) -> tuple[V.Viz, list[V.Split], list[np.ndarray]]:
+    """A 'sim' that logs the scene, the arm's static parts and ``rows`` EE paths of 2,000 points
+    (24 kB each), flushing every row so that the file grows as it is logged."""
+    rng = np.random.default_rng(3)
+    q = sample_realistic_configs(2, 1)
+    rot, pos = fk(q)
+    splits: list[V.Split] = []
+    paths = [rng.random((2000, 3)).astype(np.float32) for _ in range(rows)]
+    with V.init_rerun("sim", "split", "save", root, **kw) as v:
+        v.on_split = splits.append
+        v.log_static_scene(DEFAULT_SCENE)
+        v.log_arm(rot[0], pos[0], sim_time=0.0, step=0)
+        v.log_arm_series(q[0], q[0], q[0], q[0], pos[0, -1], sim_time=0.0, step=0)
+        for i, p in enumerate(paths):
+            v.log_ee_path(p, sim_time=0.1 * i, step=i)
+            v.flush()
+    return v, splits, paths
+
+
+def test_a_small_split_bytes_gives_several_splits_each_a_standalone_recording(tmp_path, monkeypatch):
+    monkeypatch.setattr(V, "SPLIT_CHECK_S", 0.0)  # look at the file on every call (services: once a second)
+    v, splits, paths = _log_split_session(tmp_path, 30, split_bytes=SPLIT_BYTES)
+    session = tmp_path / "split"
+    names = sorted(p.name for p in session.glob("*.rrd"))
+    assert len(names) >= 4 and names[0] == "sim-0001.rrd" and names[-1] == "sim.rrd"
+    ordered = [V.split_path(session / "sim.rrd", k) for k in range(len(names))]
+    assert sorted(p.name for p in ordered) == names and v.files == ordered
+    assert [s.index for s in splits] == list(range(1, len(names))) and all("split_bytes" in s.reason for s in splits)
+    rows = []
+    for path in ordered:
+        s = read_rrd(path)  # each file alone
+        assert s.complete and s.application_ids == {"ferl"} and s.recording_ids == {V.recording_id("split")}, path
+        assert s.blueprints == 1 and read_blueprint(path).timeline == V.LOG_TIME, path
+        for entity in ("world/scene/table", "world/scene/legs", "world/objects/laptop/geom", "world/arm/link_3/geom"):
+            assert s.entities[f"/{entity}"].static, (path, entity)
+        assert read_values(path, "robot/q", "SeriesLines:names")[-1].tolist() == [f"j{k}" for k in range(1, 8)]
+        assert s.count("__properties", "RecordingInfo:name") >= 1, path
+        rows += [r.reshape(-1, 3) for r in read_values(path, "world/ee_path", "LineStrips3D:strips")]
+    assert len(rows) == len(paths)  # nothing lost, nothing twice, in order
+    for got, want in zip(rows, paths):
+        np.testing.assert_array_equal(got, want)
+    assert any(t.startswith("split 1 of sim: continued from sim.rrd") for t in _texts(ordered[1]))
+    assert any("continues in sim-0001.rrd" in t for t in _texts(ordered[0]))
+
+
+def test_a_budget_removes_the_oldest_splits_and_the_new_split_records_it(tmp_path, monkeypatch):
+    monkeypatch.setattr(V, "SPLIT_CHECK_S", 0.0)
+    budget = 3 * SPLIT_BYTES
+    v, splits, paths = _log_split_session(tmp_path, 30, split_bytes=SPLIT_BYTES, budget_bytes=budget)
+    session = tmp_path / "split"
+    left = sorted(session.glob("*.rrd"))
+    assert (session / "sim.rrd") not in left and sorted(v.files) == left and v.path == v.files[-1]
+    removed = [p for s in splits for p in s.removed]
+    assert removed[0].name == "sim.rrd" and len(removed) + len(left) == len(splits) + 1
+    assert all(s.total_bytes <= budget for s in splits if s.index >= 3)  # once there is enough to remove
+    last = splits[-1]  # the file being written: it says what its split removed
+    assert last.removed and last.path == v.path
+    (text,) = [t for t in _texts(last.path) if "budget_bytes" in t]
+    assert f"removed the oldest splits of sim {', '.join(p.name for p in last.removed)}" in text
+    assert _texts(last.path, component="TextLog:level")[_texts(last.path).index(text)] == "WARN"
+    rows = sum(len(read_values(p, "world/ee_path", "LineStrips3D:strips")) for p in left)
+    assert 0 < rows < len(paths)
+
+
+def test_split_seconds_splits_by_age(tmp_path):
+    with V.init_rerun("sim", "aged", "save", tmp_path, split_seconds=0.2) as v:
+        v.log_event("first")
+        time.sleep(0.25)
+        v.log_event("second")
+        assert v.split_index == 1 and "split_seconds" in v.last_split.reason
+    first, second = tmp_path / "aged" / "sim.rrd", tmp_path / "aged" / "sim-0001.rrd"
+    assert "first" in _texts(first) and "second" not in _texts(first)
+    assert "second" in _texts(second)
+
+
+def test_the_logging_path_looks_at_the_file_at_most_once_a_second(tmp_path, monkeypatch):
+    looked = []
+    real = V.os.stat
+    with V.init_rerun("sim", "cheap", "save", tmp_path, split_bytes=SPLIT_BYTES) as v:
+        monkeypatch.setattr(V.os, "stat", lambda p, *a, **k: (looked.append(Path(p)), real(p, *a, **k))[1])
+        start = time.monotonic()
+        for i in range(300):
+            v.log_ee_path(np.zeros((2, 3)), sim_time=i * 0.01, step=i)
+        elapsed = time.monotonic() - start
+        monkeypatch.undo()
+    assert looked.count(v.path) <= 1 + int(elapsed / V.SPLIT_CHECK_S)
+
+
+def test_a_restarted_service_replaces_the_splits_of_its_earlier_run(tmp_path):
+    with V.init_rerun("sim", "again", "save", tmp_path, split_seconds=100) as v:
+        v.split()
+        v.split()
+    assert sorted(p.name for p in (tmp_path / "again").glob("*.rrd")) == ["sim-0001.rrd", "sim-0002.rrd", "sim.rrd"]
+    with V.init_rerun("sim", "again", "save", tmp_path):
+        pass
+    assert [p.name for p in (tmp_path / "again").glob("*.rrd")] == ["sim.rrd"]
+    assert any("removed 2 splits of an earlier run" in t for t in _texts(tmp_path / "again" / "sim.rrd"))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [({"split_bytes": -1}, "split_bytes"), ({"split_bytes": 1.5}, "split_bytes"),
+     ({"split_seconds": float("nan")}, "split_seconds"), ({"split_seconds": -1.0}, "split_seconds"),
+     ({"budget_bytes": -5, "split_bytes": 10}, "budget_bytes"), ({"budget_bytes": 10}, "budget_bytes")],
+)
+def test_bad_split_options_are_rejected_naming_the_field(tmp_path, kwargs, field):
+    with pytest.raises(V.RerunConfigError, match=f"^{field}: "):
+        V.init_rerun("sim", "s", "save", tmp_path, **kwargs)
+
+
+def test_services_take_the_split_options_from_the_command_line():
+    import argparse
+
+    from services.common.options import ConfigError
+    from services.common.service import add_common_arguments, options_from_args
+
+    parser = argparse.ArgumentParser()
+    add_common_arguments(parser)
+    o = options_from_args("sim", parser.parse_args([]))
+    assert (o.rerun_split_bytes, o.rerun_split_seconds, o.rerun_budget_bytes) == (512_000_000, 0.0, 0)
+    o = options_from_args("sim", parser.parse_args(["--rerun-split-seconds", "3600", "--rerun-budget-bytes", "10000"]))
+    assert (o.rerun_split_seconds, o.rerun_budget_bytes) == (3600.0, 10_000)
+    with pytest.raises(ConfigError, match="--rerun-split-bytes"):
+        options_from_args("sim", parser.parse_args(["--rerun-split-bytes", "-1"]))
+    with pytest.raises(ConfigError, match="--rerun-budget-bytes"):
+        options_from_args("sim", parser.parse_args(["--rerun-split-bytes", "0", "--rerun-budget-bytes", "1"]))
