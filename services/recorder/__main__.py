@@ -341,9 +341,8 @@ class WriterThread(threading.Thread):
                     time.sleep(0.002)
             except OSError as exc:
                 self._failed("write", exc)
-                if self.stopping.is_set() and self.ctx.stop.wait(0):
-                    if not self._open():
-                        return
+                if self.stopping.is_set():
+                    return  # stopping on a write error: the file stays cut (`ferl session recover` keeps it)
 
 
 def _take_lock(ctx: ServiceContext) -> int:

@@ -21,9 +21,11 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
 import struct
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -59,10 +61,15 @@ class WriterConfig:
     """... or once it is this old (0: never; ``--max-bag-duration``)."""
     budget_bytes: int = 0
     """Remove the oldest splits while the session's splits exceed this (0: keep everything)."""
-    max_channels: int = 1000
-    """Channels per session at most (each distinct topic, kind and version is one)."""
+    max_channels: int = 2000
+    """Channels per session at most (each distinct topic, kind and version is one), besides those of
+    the keys a schema declares without a placeholder (``sim/state``: never refused)."""
+    max_channels_per_pattern: int = 64
+    """Channels per declared key pattern with a placeholder (``status/<service>``), and per kind on
+    keys no schema declares: a flood on one pattern never starves another."""
     max_schemas: int = 200
-    """Schemas per session at most (each distinct kind and version is one)."""
+    """Schemas per session at most (each distinct kind and version is one), besides the versions
+    this code speaks (never refused)."""
     quarantine_bytes: int = 64 << 20
     """Bytes of quarantined frames kept whole per session; later ones are recorded without their bytes."""
 
@@ -84,7 +91,7 @@ class WriterConfig:
                              f"got {self.budget_bytes} (the split being written is never removed)")
         if self.budget_bytes and not (self.split_bytes or self.split_seconds):
             raise ValueError("--budget-bytes: needs --split-bytes or --split-seconds (only whole splits are removed)")
-        for name in ("max_channels", "max_schemas"):
+        for name in ("max_channels", "max_channels_per_pattern", "max_schemas"):
             v = getattr(self, name)
             if not isinstance(v, int) or not 16 <= v <= 60_000:
                 raise ValueError(f"--{name.replace('_', '-')}: expected 16..60000 (MCAP ids are 16-bit), got {v!r}")
@@ -228,6 +235,28 @@ _JOINT_STATES = Channel((R.JOINT_STATES, "cdr", "sensor_msgs/msg/JointState", "r
                          (("joint_names", ",".join(R.JOINT_NAMES)), ("effort", "joint torques (N m)"))))
 
 
+@lru_cache(maxsize=None)
+def _patterns(schema: str) -> tuple[tuple[Any, bool], ...]:
+    """The keys ``schemas/<schema>.json`` declares (``x-ferl.keys``) as (regex below the session, has a placeholder)."""
+    declared = str(codec.schema(schema).document.get("x-ferl", {}).get("keys", ""))
+    out = []
+    for part in re.split(r"[,;]\s*", declared):
+        part = part.strip()
+        if part.startswith("ferl/<session>/"):
+            rel = part[len("ferl/<session>/"):]
+            out.append((re.compile(re.sub(r"<[a-z_]+>", "[^/]+", re.escape(rel).replace(r"\<", "<").replace(r"\>", ">"))),
+                        "<" in rel))
+    return tuple(out)
+
+
+def _pattern_group(schema: str, rel: str) -> tuple[str, str] | None:
+    """None for a declared key without a placeholder; else (schema, the pattern it matches or ``undeclared``)."""
+    for rx, placeholder in _patterns(schema):
+        if rx.fullmatch(rel):
+            return (schema, rx.pattern) if placeholder else None
+    return (schema, "undeclared")
+
+
 class SessionWriter:
     """A session's log (not thread-safe: one writer thread owns it)."""
 
@@ -240,7 +269,12 @@ class SessionWriter:
         self._channel_keys: dict[tuple, Channel] = {}
         """(topic, schema, version) -> channel, for every bus channel this session has (the limit)."""
         self._schema_keys: set[tuple[str, str]] = set()
-        self._topics: dict[str, tuple[bytes, str]] = {}
+        self._groups: dict[tuple[str, str], int] = {}
+        """Channels per (kind, key pattern or ``undeclared``)."""
+        self._fixed = 0
+        """Channels of declared keys without a placeholder (not counted against ``max_channels``)."""
+        self._topics: dict[str, tuple[bytes, str, str]] = {}
+        """bus key -> (key below the session as bytes, topic, key below the session)."""
         self.pending: list[Pending] = []
         self.drops = Drops()
         self.events: list[dict[str, Any]] = []
@@ -261,19 +295,29 @@ class SessionWriter:
         return self.file.path
 
     # --- channels ------------------------------------------------------------------------------
-    def _channel(self, topic: str, sname: str, version: str) -> Channel | None:
-        """The channel key of a bus kind's topic, or None over a limit (counted, said once)."""
-        ck = self._channel_keys.get((topic, sname, version))
-        if ck is not None:
-            return ck
-        if len(self._channel_keys) >= self.config.max_channels:
-            self._limit("channels", topic)
-            return None
+    def _channel(self, topic: str, rel: str, sname: str, version: str) -> Channel | None:
+        """The channel of a bus kind's topic, or None over a limit (counted, said once)."""
+        ch = self._channel_keys.get((topic, sname, version))
+        if ch is not None:
+            return ch
+        c = self.config
+        group = _pattern_group(sname, rel)
+        if group is not None:
+            if len(self._channel_keys) - self._fixed >= c.max_channels:
+                self._limit("channels", topic, c.max_channels)
+                return None
+            if self._groups.get(group, 0) >= c.max_channels_per_pattern:
+                self._limit("channels-per-pattern", topic, c.max_channels_per_pattern, pattern=group[1])
+                return None
         if (sname, version) not in self._schema_keys:
-            if len(self._schema_keys) >= self.config.max_schemas:
-                self._limit("schemas", f"{sname} {version}")
+            if version != codec.schema(sname).version and len(self._schema_keys) >= c.max_schemas:
+                self._limit("schemas", f"{sname} {version}", c.max_schemas)
                 return None
             self._schema_keys.add((sname, version))
+        if group is None:
+            self._fixed += 1
+        else:
+            self._groups[group] = self._groups.get(group, 0) + 1
         k = self._kinds[(sname, version)].kind
         meta = (("ferl.schema", sname), ("ferl.version", version), ("ferl.encoding", k.encoding),
                 ("ferl.arrays", ",".join(f"{n}:{d}" for n, d in k.arrays)))
@@ -284,14 +328,17 @@ class SessionWriter:
         ch = self._channel_keys[(topic, sname, version)] = Channel(ck)
         return ch
 
-    def _limit(self, what: str, key: str) -> None:
-        self.drops.add(what, key)
-        if what not in self._limit_said:
-            self._limit_said.add(what)
-            limit = self.config.max_channels if what == "channels" else self.config.max_schemas
+    def _limit(self, what: str, key: str, limit: int, pattern: str | None = None) -> None:
+        self.drops.add("schemas" if what == "schemas" else "channels", key)
+        said = (what, pattern)
+        if said not in self._limit_said:
+            self._limit_said.add(said)
+            where = f" on key pattern {pattern}" if pattern else ""
             self.events.append({"event": "limit", "limit": what, "max": limit, "first_dropped": key,
-                                "detail": f"the session has {limit} {what}, the most allowed; messages that would "
-                                          f"need another are dropped and counted in {R.DROPPED}"})
+                                **({"pattern": pattern} if pattern else {}),
+                                "detail": f"the session has {limit} {'schemas' if what == 'schemas' else 'channels'}"
+                                          f"{where}, the most allowed; messages that would need another are dropped "
+                                          f"and counted in {R.DROPPED}"})
 
     def _kind(self, name: Any, version: Any) -> _Kind | None:
         k = self._kinds.get((name, version))
@@ -355,13 +402,13 @@ class SessionWriter:
             k.layouts[akey] = lay
         return lay
 
-    def _topic(self, key: str) -> tuple[bytes, str] | None:
+    def _topic(self, key: str) -> tuple[bytes, str, str] | None:
         t = self._topics.get(key)
         if t is None:
             if not key.startswith(self.prefix):
                 return None
             rel = key[len(self.prefix):]
-            t = (rel.encode(), R.topic_of(rel))
+            t = (rel.encode(), R.topic_of(rel), rel)
             if len(self._topics) < 10_000:
                 self._topics[key] = t
         return t
@@ -405,7 +452,7 @@ class SessionWriter:
         exact = payload.count(0, 12 + hlen, start) == start - 12 - hlen and \
             payload.count(0, start + lay.end, n) == n - start - lay.end and \
             all(payload.count(0, start + a, start + b) == b - a for a, b in lay.gaps)
-        ck = self._channel(topic[1], sch.name, header["version"])
+        ck = self._channel(topic[1], topic[2], sch.name, header["version"])
         if ck is None:
             return "dropped"
         pub = R.publish_time_ns(header.get("fields"), zenoh_ns, log_ns)

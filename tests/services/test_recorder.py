@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -10,6 +11,7 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+import orjson
 import pytest
 from mcap.reader import make_reader
 
@@ -21,7 +23,7 @@ from services.common import recording as R
 from services.common.bus import Bus, BusConfig, loopback_endpoint
 from services.common.supervisor import Collector, ServiceGroup, wait_until
 from services.recorder.writer import SessionWriter, WriterConfig
-from services.session.reader import RecordingError, open_recording
+from services.session.reader import RecordingError, open_recording, open_session
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -47,57 +49,203 @@ def frames_of_every_kind() -> dict[str, bytes]:
     }
 
 
-def test_every_kind_of_frame_is_stored_as_json_and_rebuilt_byte_for_byte(tmp_path):
+def write(tmp_path, frames: dict[str, bytes], **config) -> Path:
+    w = SessionWriter(tmp_path, "s", WriterConfig(fsync=False, **config))
+    for name, payload in frames.items():
+        w.write_frame(f"ferl/s/{name}", payload, time.time_ns(), time.time_ns())
+    w.close()
+    return tmp_path / "session.mcap"
+
+
+def test_every_kind_is_stored_in_its_encoding_and_rebuilt_byte_for_byte(tmp_path):
     frames = frames_of_every_kind()
-    w = SessionWriter(tmp_path / "session.mcap", "s", WriterConfig(fsync=False))
+    w = SessionWriter(tmp_path, "s", WriterConfig(fsync=False))
     for name, payload in frames.items():
         assert w.write_frame(f"ferl/s/{name}", payload, time.time_ns()) == name
-    text = b'{"schema": "capture-command","version":"1.0","fields":{"action":"stop","id":5},"arrays":{}}'
+    text = b'{"schema": "capture-command","version":"1.1","fields":{"action":"stop","id":5},"arrays":{}}'
     # valid, but its padding is not zeros: no record rebuilds it, so the raw frame is kept too
     odd = b"FERL\x01\x00\x00\x00" + len(text).to_bytes(4, "little") + text + b"\x07" * (-(12 + len(text)) % 8)
     assert codec.decode(odd).fields["action"] == "stop"
     w.write_frame("ferl/s/odd", odd, time.time_ns())
     w.close()
     assert w.not_round_trip == 1
-    rec = open_recording(tmp_path / "session.mcap")
-    got = {e.topic.rsplit("/", 1)[-1]: e for e in rec.entries()}
+    rec = open_session(tmp_path)
+    got = {e.key: e for e in rec.entries() if e.bus}
     for name, payload in {**frames, "odd": odd}.items():
         assert got[name].frame() == payload, name
-    state = got["state"].record()
-    assert state["values"]["q"] == codec.decode(frames["state"]).arrays["q"].tolist()  # plain JSON numbers
-    assert "frame_base64" not in state and "frame_base64" in got["odd"].record()
+    assert {e.key: e.encoding for e in got.values()} == {
+        "state": "cdr", "trace": "cdr", "command": "cdr", "learned-feature": "cdr", "capture-command": "json", "odd": "json"}
+    assert got["capture-command"].record() == {"key": "capture-command", "frame": codec.decode(frames["capture-command"]) and
+                                               orjson.loads(frames["capture-command"][12:].rstrip(b"\x00"))}
 
 
-def test_a_standard_mcap_reader_finds_the_joint_angles_and_their_schema_without_ferl(tmp_path):
-    """Only the mcap package and json: what a tool that knows MCAP + JSON Schema sees."""
+def test_topics_are_session_independent_and_traces_share_one_channel(tmp_path):
     frames = frames_of_every_kind()
-    w = SessionWriter(tmp_path / "session.mcap", "s", WriterConfig(fsync=False))
-    w.write_frame("ferl/s/sim/state", frames["state"], time.time_ns())
+    w = SessionWriter(tmp_path, "up-20261222-122306-88a2", WriterConfig(fsync=False))
+    p = "ferl/up-20261222-122306-88a2"
+    for i in range(20):
+        w.write_frame(f"{p}/capture/trace/{i:04d}-laptop", frames["trace"], time.time_ns())
+    w.write_frame(f"{p}/sim/state", frames["state"], time.time_ns())
     w.close()
     with open(tmp_path / "session.mcap", "rb") as fh:
         reader = make_reader(fh)
-        assert reader.get_header().profile == "ferl"
-        ((schema, channel, message),) = list(reader.iter_messages())
-        attachments = {a.name for a in reader.iter_attachments()}
-    assert (schema.name, schema.encoding, channel.message_encoding) == (f"ferl.state/{codec.schema('state').version}", "jsonschema", "json")
-    doc = json.loads(schema.data)
-    assert doc["properties"]["values"]["properties"]["q"] == {
-        "type": "array", "items": {"type": "number"}, "description": "joint angles (rad, unwrapped)"}
-    assert doc["properties"]["values"]["properties"]["pos"]["items"]["type"] == "array"  # (links, 3)
-    q = json.loads(message.data)["values"]["q"]
-    assert len(q) == 7 and all(isinstance(x, float) for x in q)
-    assert "schemas/state.json" in attachments
+        summary = reader.get_summary()
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    topics = sorted(c.topic for c in summary.channels.values())
+    assert topics == ["/capture/trace", "/joint_states", "/sim/state"]
+    assert meta["ferl.recording"]["session"] == "up-20261222-122306-88a2" and meta["ferl.recording"]["format_version"] == "2.0"
+    keys = [e.key for e in open_session(tmp_path).entries(["/capture/trace"])]
+    assert keys == [f"capture/trace/{i:04d}-laptop" for i in range(20)]
+
+
+def test_standard_readers_decode_the_joint_state_and_the_full_state_without_ferl(tmp_path):
+    """Only mcap, its ROS 2 decoder and rosbags: what Foxglove-like tools see."""
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+
+    frames = frames_of_every_kind()
+    path = write(tmp_path, {"sim/state": frames["state"], "capture/trace/0001-laptop": frames["trace"]})
+    st = codec.decode(frames["state"])
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        decoded = {c.topic: (s, m) for s, c, _, m in reader.iter_decoded_messages()}
+    js_schema, js = decoded["/joint_states"]
+    assert (js_schema.name, js_schema.encoding) == ("sensor_msgs/msg/JointState", "ros2msg")
+    assert js.name == ["j1", "j2", "j3", "j4", "j5", "j6", "j7"] and js.header.frame_id == ""
+    assert js.position == st.arrays["q"].tolist() and js.velocity == st.arrays["dq"].tolist()
+    assert js.effort == st.arrays["tau"].tolist()
+    full_schema, full = decoded["/sim/state"]
+    assert full_schema.name == "ferl_msgs/msg/State" and full.key == "sim/state"
+    assert full.q == st.arrays["q"].tolist() and full.pos == st.arrays["pos"].ravel().tolist()
+    assert orjson.loads(full.header)["fields"]["seq"] == 7 and list(full.frame) == []
+    trace = decoded["/capture/trace"][1]
+    assert np.array_equal(np.reshape(trace.states, (30, 97)), codec.decode(frames["trace"]).arrays["states"])
+    # rosbags' CDR deserialiser, with the definitions embedded in the file
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        for schema, channel, message in reader.iter_messages():
+            if schema.name.startswith("ferl_msgs/"):
+                store.register(get_types_from_msg(schema.data.decode(), schema.name))
+            msg = store.deserialize_cdr(message.data, schema.name)
+            if channel.topic == "/joint_states":
+                assert np.array_equal(msg.position, st.arrays["q"]) and list(msg.name) == list(R.JOINT_NAMES)
+                assert msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == message.publish_time
+            elif channel.topic == "/sim/state":
+                assert np.array_equal(msg.tau_ext, st.arrays["tau_ext"])
 
 
 def test_rerun_mcap_cli_reads_a_recording(tmp_path):
     """A second, independent MCAP implementation (Rust, shipped with the rerun-sdk pin) checks the file."""
-    w = SessionWriter(tmp_path / "session.mcap", "s", WriterConfig(fsync=False))
-    w.write_frame("ferl/s/sim/state", frames_of_every_kind()["state"], time.time_ns())
-    w.close()
-    r = subprocess.run([sys.executable, "-m", "rerun", "mcap", "info", str(tmp_path / "session.mcap")],
-                       capture_output=True, text=True, timeout=60)
+    path = write(tmp_path, {"sim/state": frames_of_every_kind()["state"]})
+    r = subprocess.run([sys.executable, "-m", "rerun", "mcap", "info", str(path)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert "ferl/s/sim/state" in r.stdout and f"ferl.state/{codec.schema('state').version}" in r.stdout and "zstd" in r.stdout
+    assert "/sim/state" in r.stdout and "/joint_states" in r.stdout and "zstd" in r.stdout
+    assert "sensor_msgs/msg/JointState" in r.stdout and "ferl_msgs/msg/State" in r.stdout
+
+
+def test_the_fast_mcap_file_reads_back_like_the_mcap_writers(tmp_path):
+    """Indexed reading, streaming reading with CRCs, statistics and metadata of McapFile's output."""
+    from mcap.stream_reader import StreamReader
+
+    frames = frames_of_every_kind()
+    w = SessionWriter(tmp_path, "s", WriterConfig(fsync=False, chunk_bytes=4096))
+    for i in range(300):
+        w.write_frame("ferl/s/sim/state", frames["state"], 1_000 + i, 2_000 + i)
+        if w.due() == 0:
+            w.flush()
+    w.add_metadata("extra", {"a": "b"})
+    w.close()
+    with open(tmp_path / "session.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        msgs = list(reader.iter_messages(topics=["/joint_states"], log_time_order=True, reverse=True))
+        assert [m.log_time for _, _, m in msgs] == list(range(1_299, 999, -1))
+        assert summary.statistics.message_count == 600 and len(summary.chunk_indexes) > 10
+        assert {m.name for m in reader.iter_metadata()} == {"ferl.recording", "extra"}
+        assert len(list(reader.iter_attachments())) == len(codec.schemas())
+        fh.seek(0)
+        records = list(StreamReader(fh, validate_crcs=True).records)
+    assert sum(type(r).__name__ == "Message" for r in records) == 600
+
+
+def test_a_legacy_1_0_recording_still_reads_and_replays_its_exact_frames():
+    import hashlib
+
+    d = ROOT / "tests" / "data" / "legacy-1.0"
+    expected = json.loads((d / "frames.json").read_text())
+    rec = open_session(d)
+    assert rec.format_versions == ["1.0"] and rec.complete
+    got = [e for e in rec.entries() if e.bus]
+    assert [hashlib.sha256(e.frame()).hexdigest() for e in got] == [x["sha256"] for x in expected]
+    assert [e.message().fields["seq"] for e in got if e.schema == "state"] == list(range(60))
+    assert {e.topic for e in rec.entries()} >= {"/sim/state", "/capture/trace", "/recorder/quarantine"}
+    assert [e.key for e in got if e.topic == "/capture/trace"] == ["capture/trace/0001-laptop"]
+
+
+def test_a_flood_of_keys_or_versions_costs_its_own_budget_and_never_starves_the_rest(tmp_path):
+    frames = frames_of_every_kind()
+    status = codec.encode("service-status", {"service": "x", "instance": "x", "session": "s", "pid": 1,
+                                             "state": "ready", "uptime": 1.0, "counters": {}})
+    w = SessionWriter(tmp_path, "s", WriterConfig(fsync=False, max_channels=100, max_channels_per_pattern=16,
+                                                   max_schemas=20))
+    undeclared = [w.write_frame(f"ferl/s/flood/k{i}", frames["capture-command"], time.time_ns()) for i in range(200)]
+    statuses = [w.write_frame(f"ferl/s/status/svc{i}", status, time.time_ns()) for i in range(200)]
+    assert undeclared.count("capture-command") == 16 and undeclared.count("dropped") == 184
+    assert statuses.count("service-status") == 16
+    text = frames["capture-command"][12:].rstrip(b"\x00")
+    for minor in range(2, 40):  # distinct minor versions on a declared key: one schema each
+        t = text.replace(b'"version":"1.1"', b'"version":"1.%d"' % minor)
+        payload = b"FERL\x01\x00\x00\x00" + len(t).to_bytes(4, "little") + t + bytes(-(12 + len(t)) % 8)
+        w.write_frame("ferl/s/capture/cmd", payload, time.time_ns())
+    assert len(w._schema_keys) == 20
+    # what the session's own services send still finds its channel
+    assert w.write_frame("ferl/s/sim/state", frames["state"], time.time_ns()) == "state"
+    assert w.write_frame("ferl/s/feature/laptop/model", frames["learned-feature"], time.time_ns()) == "learned-feature"
+    assert w.write_frame("ferl/s/capture/cmd", frames["capture-command"], time.time_ns()) == "capture-command"
+    limits = sorted((e["limit"], e.get("pattern")) for e in w.events if e["event"] == "limit")
+    assert limits == [("channels-per-pattern", "status/[^/]+"), ("channels-per-pattern", "undeclared"),
+                      ("schemas", None)]  # each said once
+    w.close()
+    assert w.drops.total == 184 + 184 + (38 - (20 - 2))  # two schemas were there before the versions came
+    rec = open_session(tmp_path)
+    assert {"/sim/state", "/feature/laptop/model", "/capture/cmd"} <= set(rec.topics())
+
+
+def test_quarantined_frames_keep_their_bytes_within_the_budget(tmp_path):
+    w = SessionWriter(tmp_path, "s", WriterConfig(fsync=False, quarantine_bytes=3000))
+    for i in range(5):
+        assert w.write_frame("ferl/s/sim/cmd", b"\xff" * 1000, time.time_ns()) == "quarantine"
+    w.close()
+    q = [e.record() for e in open_session(tmp_path).entries([R.QUARANTINE])]
+    assert [("frame_base64" in x) for x in q] == [True, True, True, False, False]
+    assert all(x["size"] == 1000 and x["reason"] == "malformed" for x in q)
+
+
+def test_the_log_splits_by_size_each_split_complete_and_a_budget_removes_the_oldest(tmp_path):
+    frames = frames_of_every_kind()
+    w = SessionWriter(tmp_path, "s", WriterConfig(fsync=False, split_bytes=1 << 20, budget_bytes=3 << 20, chunk_bytes=64 << 10))
+    st, n, rng = Simulator().state(), 0, np.random.default_rng(0)
+    for i in range(16000):  # random joint values: about 0.4 kB a state once compressed
+        s = dataclasses.replace(st, q=rng.uniform(-3, 3, 7), dq=rng.uniform(-1, 1, 7), tau=rng.uniform(-9, 9, 7),
+                                tau_ext=rng.uniform(-9, 9, 7))
+        w.write_frame("ferl/s/sim/state", messages.encode_state(s, i, "sim-x"), 1_000_000 + i)
+        n += 1
+        if w.due() == 0:
+            w.flush()
+    for e in w.events:
+        w.write_local(R.EVENTS, e, 2_000_000)
+    w.close()
+    splits = R.split_files(tmp_path)
+    assert len(splits) >= 2 and splits[0][0] > 0  # the oldest were removed
+    removed = [e for e in w.events if e["event"] == "split-removed"]
+    assert removed and removed[0]["file"] == "session.mcap" and w.splits_removed == len(removed)
+    assert sum(p.stat().st_size for _, p in splits) <= 3 << 20
+    for _, p in splits:
+        assert open_recording(p).complete  # each split alone is a complete, indexed file
+    rec = open_session(tmp_path)
+    seqs = [e.message().fields["seq"] for e in rec.entries(["/sim/state"])]
+    assert seqs == list(range(seqs[0], n))  # what is kept is contiguous up to the end
 
 
 class Hub:
@@ -135,7 +283,7 @@ def hub(tmp_path):
 
 
 def state_seqs(rec) -> list[int]:
-    return [e.record()["fields"]["seq"] for e in rec.entries() if e.schema == "state"]
+    return [e.message().fields["seq"] for e in rec.entries(["/sim/state"])]
 
 
 def test_sigkill_loses_at_most_the_last_chunk_and_a_restarted_recorder_carries_on(hub):
@@ -165,21 +313,31 @@ def test_sigkill_loses_at_most_the_last_chunk_and_a_restarted_recorder_carries_o
 
 def test_invalid_frames_are_quarantined_byte_for_byte_and_the_recorder_goes_on(hub):
     hub.recorder()
-    garbage = [b"", b"FERL\x01\x00\x00\x00\xff\xff\xff\x7f", b"\x00" * 40,
-               codec.encode("capture-command", {"action": "explode"}, validate=False)]
+    garbage = [b"", b"FERL\x01\x00\x00\x00\xff\xff\xff\x7f", b"\x00" * 40]
     for g in garbage:
         hub.bus.zenoh.put(hub.bus.keys.capture_cmd, g)
+    # a well-formed frame whose fields break the schema: recorded as the bus carried it (receivers reject it)
+    explode = codec.encode("capture-command", {"action": "explode"}, validate=False)
+    hub.bus.zenoh.put(hub.bus.keys.capture_cmd, explode)
     hub.bus.put(hub.bus.keys.capture_cmd, "capture-command", {"action": "stop", "id": 9})
     assert wait_until(lambda: hub.status().get("counters", {}).get("quarantined", 0) == len(garbage), 10)
+    assert wait_until(lambda: hub.status().get("counters", {}).get("recorded", 0) >= 2, 10)
     hub.group.interrupt(30)
-    rec = open_recording(hub.path)
-    q = [e.record() for e in rec.entries([f"ferl/{hub.session}/{R.QUARANTINE}"])]
+    rec = open_session(hub.path.parent)
+    q = [e.record() for e in rec.entries([R.QUARANTINE])]
     import base64
 
     assert [base64.b64decode(x["frame_base64"]) for x in q] == garbage
-    assert [x["reason"] for x in q] == ["malformed"] * 3 + ["schema"] and all(x["key"].endswith("capture/cmd") for x in q)
-    (ok,) = [e.record() for e in rec.entries([hub.bus.keys.capture_cmd])]
-    assert ok["fields"] == {"action": "stop", "id": 9}
+    assert [x["reason"] for x in q] == ["malformed"] * 3 and all(x["key"].endswith("capture/cmd") for x in q)
+    cmds = list(rec.entries(["/capture/cmd"]))
+    assert [e.frame() for e in cmds][0] == explode
+    with pytest.raises(codec.SchemaViolation):
+        cmds[0].message()
+    assert cmds[1].message().fields == {"action": "stop", "id": 9}
+    info = subprocess.run([sys.executable, "-m", "services.session", "info", hub.session, "--recordings",
+                           str(hub.recordings)], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    row = next(x for x in info.stdout.splitlines() if x.startswith("/capture/cmd "))
+    assert row.split()[3] == "2" and row.split()[6] == "1"  # two messages, one a receiver rejects
 
 
 def test_a_write_error_is_reported_in_status_and_what_was_written_before_is_kept(hub):
