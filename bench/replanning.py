@@ -142,18 +142,17 @@ def run_session(recordings: Path, pushes: int, force: float, push_s: float, dura
 
 def latencies(session_dir: Path) -> dict:
     """Per push: end (sim s), the next trajectory's start (sim s), their difference; from the MCAP."""
-    from services.common import recording as R
-    from services.session.reader import open_recording
+    from services.session.reader import open_session
 
-    rec = open_recording(session_dir / "session.mcap", allow_cut=True)
+    rec = open_session(session_dir, allow_cut=True)
     ends, plans = [], []
-    for e in rec.entries():
+    for e in rec.entries(["/sim/interaction", "/reward/state"]):
         if e.schema == "interaction":
-            f = R.parse(e.data)["fields"]
+            f = e.message().fields
             if f["phase"] == "end" and f.get("end_time") is not None:
                 ends.append((float(f["end_time"]), int(f["id"]), e.log_time))
         elif e.schema == "reward-state":
-            f = R.parse(e.data)["fields"]
+            f = e.message().fields
             if f["phase"] == "executing" and f.get("start_time") is not None:
                 info = f.get("info") or {}
                 over = info.get("takes_over_at")

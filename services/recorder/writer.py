@@ -1,11 +1,16 @@
 """The recorder's files: bus frames -> ``session.mcap`` and its splits (layout in :mod:`services.common.recording`).
 
-:class:`SessionWriter` checks each frame as far as storing it needs and as a receiver would (the
-envelope, schema and version, size, nesting, the array layout, the fields against the schema,
-finite floats) and writes it as its kind's message; a frame that fails goes to the quarantine
-channel with the reason (its bytes while the quarantine budget lasts). Every check and encoding
-step that depends only on a frame's array layout is computed once per distinct layout, so a state
-costs one ``orjson`` parse, the field checks, a few slices and two MCAP writes.
+:class:`SessionWriter` checks of each frame what storing it as its kind's message needs: the
+envelope (magic, framing, header length), that the header is JSON naming a known schema and a
+version of its major, the size limit, the array layout against the body and the schema's array
+descriptors, finite floats. A frame that fails goes to the quarantine channel with the reason a
+receiver gives (its bytes while the quarantine budget lasts). The fields are stored as the bus
+carried them and not validated against the schema here (that took 13-22 us of a state's budget):
+receivers validate, and ``ferl session info`` counts the messages a receiver would reject. Every
+check and encoding step that depends only on a frame's array layout is computed once per
+distinct layout, so a state costs one ``orjson`` parse, a dot product, a few slices and two MCAP
+appends (``bench/recorder.py``: 20 us in one process against 6.6 us for ``mcap``'s plain Writer
+storing the raw frames).
 
 Bounded by construction: at most ``max_channels`` channels and ``max_schemas`` schemas per session
 (over the limit: dropped, counted, recorded once as an event). The chunk in progress is closed
@@ -37,7 +42,7 @@ from ..common import recording as R
 from ..common.keys import ROOT
 from .mcap_file import McapFile
 
-_PREFIX = struct.Struct("<4sB3xI")
+_U32 = struct.Struct("<I")
 _MAGIC = codec.MAGIC + bytes([codec.FRAMING_VERSION])
 _ARRAYS = b'"arrays":'
 
@@ -117,12 +122,16 @@ class _Layout:
     state: tuple[int, int, int] | None
     """Body offsets of q, dq, tau (a state: its joint state). Every offset here is relative to the
     body: the header's length, and so where the body starts, differs from frame to frame."""
+    zeros: Any = None
+    """``f8`` zeros (the finiteness check is one dot product)."""
 
 
 @dataclass
 class _Kind:
     schema: codec.Schema
     kind: R.Kind
+    name: str
+    max_bytes: int
     arrays_check: Callable[[Any, str], str | None]
     """The schema's check of the array descriptors (run once per distinct layout)."""
     layouts: dict[bytes, _Layout] = field(default_factory=dict)
@@ -351,7 +360,8 @@ class SessionWriter:
             if len(parts) != 2 or not all(p.isdigit() and len(p) < 9 for p in parts) or int(parts[0]) != sch.major:
                 return None
             node = sch.document["properties"].get("arrays", {"type": "object", "additionalProperties": False})
-            k = self._kinds[(name, version)] = _Kind(sch, R.kind(name), codec.compile_schema(node, sch.document))
+            k = self._kinds[(name, version)] = _Kind(sch, R.kind(name), name, sch.max_bytes,
+                                                     codec.compile_schema(node, sch.document))
         return k
 
     # --- messages ------------------------------------------------------------------------------
@@ -369,10 +379,10 @@ class SessionWriter:
         self.messages += 1
 
     def _layout(self, k: _Kind, header: dict, akey: bytes) -> _Layout | None:
-        """The layout of a frame's arrays (None: not one this kind can record; the caller quarantines)."""
-        lay = k.layouts.get(akey)
-        if lay is not None:
-            return lay if header.get("arrays") == lay.descr else None
+        """The layout of a frame's arrays, computed once per distinct layout (None: not one this kind
+        can record; the caller quarantines)."""
+        if akey in k.layouts:
+            return None  # the text names a known layout but the header's arrays differ
         descr = header.get("arrays")
         if not isinstance(descr, dict) or orjson.loads(akey[len(_ARRAYS):]) != descr:
             return None
@@ -397,7 +407,7 @@ class SessionWriter:
         state = None
         if k.schema.name == "state" and all(items.get(n, (0, 0, 0))[1] == 7 for n in ("q", "dq", "tau")):
             state = tuple(items[n][0] for n in ("q", "dq", "tau"))
-        lay = _Layout(descr, block, layout.end, f8, finite, tuple(gaps), state)
+        lay = _Layout(descr, block, layout.end, f8, finite, tuple(gaps), state, np.zeros(f8 or 0))
         if len(k.layouts) < 256:
             k.layouts[akey] = lay
         return lay
@@ -416,34 +426,34 @@ class SessionWriter:
     def write_frame(self, key: str, payload: bytes, log_ns: int, zenoh_ns: int | None = None) -> str:
         """Record one bus frame received on ``key``; returns its schema name, ``quarantine`` or ``dropped``."""
         n = len(payload)
-        topic = self._topic(key)
+        topic = self._topics.get(key) or self._topic(key)
         if n < 12 or payload[:5] != _MAGIC or topic is None:
             return self._reject(key, payload, log_ns, "not below this session's prefix" if topic is None else None)
-        (hlen,) = struct.unpack_from("<I", payload, 8)
+        (hlen,) = _U32.unpack_from(payload, 8)
         if hlen > codec.MAX_HEADER or 12 + hlen > n:
             return self._reject(key, payload, log_ns)
         text = payload[12:12 + hlen]
         try:
             header = orjson.loads(text)
-            k = self._kind(header["schema"], header["version"])
+            version = header["version"]
+            k = self._kinds.get((header["schema"], version)) or self._kind(header["schema"], version)
         except (orjson.JSONDecodeError, KeyError, TypeError):
             return self._reject(key, payload, log_ns)
-        if k is None or n > k.schema.max_bytes:
-            return self._reject(key, payload, log_ns)
-        sch = k.schema
-        if text.count(b"[") + text.count(b"{") > sch.max_depth and not codec._depth_ok(header, sch.max_depth):
+        if k is None or n > k.max_bytes:
             return self._reject(key, payload, log_ns)
         cut = text.rfind(_ARRAYS)
-        start = 12 + hlen + (-(12 + hlen)) % 8
         akey = text[cut:-1]
-        lay = self._layout(k, header, akey) if cut > 0 and text.endswith(b"}") else None
-        if lay is None:
-            return self._reject(key, payload, log_ns)
+        lay = k.layouts.get(akey)
+        if lay is None or header.get("arrays") != lay.descr:
+            lay = self._layout(k, header, akey) if cut > 0 and text[-1:] == b"}" else None
+            if lay is None:
+                return self._reject(key, payload, log_ns)
+        start = 12 + hlen + (-(12 + hlen)) % 8
         have = n - start
         if lay.end > have or have > lay.end + (-lay.end) % 8 or (not lay.descr and have > 0):
             return self._reject(key, payload, log_ns)
-        if lay.f8:
-            if not np.isfinite(np.frombuffer(payload, "<f8", lay.f8, start)).all():
+        if lay.f8:  # NaN or inf anywhere makes the dot product with zeros NaN (finite values give 0)
+            if np.frombuffer(payload, "<f8", lay.f8, start).dot(lay.zeros) != 0.0:
                 if not self._finite_but_padding(payload, lay, start):
                     return self._reject(key, payload, log_ns)
         for _, dt, off, cnt in lay.finite:
@@ -451,11 +461,11 @@ class SessionWriter:
                 return self._reject(key, payload, log_ns)
         exact = payload.count(0, 12 + hlen, start) == start - 12 - hlen and \
             payload.count(0, start + lay.end, n) == n - start - lay.end and \
-            all(payload.count(0, start + a, start + b) == b - a for a, b in lay.gaps)
-        ck = self._channel(topic[1], topic[2], sch.name, header["version"])
+            (not lay.gaps or all(payload.count(0, start + a, start + b) == b - a for a, b in lay.gaps))
+        ck = self._channel_keys.get((topic[1], k.name, version)) or self._channel(topic[1], topic[2], k.name, version)
         if ck is None:
             return "dropped"
-        pub = R.publish_time_ns(header.get("fields"), zenoh_ns, log_ns)
+        pub = zenoh_ns or R.publish_time_ns(header.get("fields"), None, log_ns)
         if lay.block is not None:
             kc = k.keys.get((akey, topic[0]))
             if kc is None:
@@ -464,16 +474,17 @@ class SessionWriter:
                     k.keys[(akey, topic[0])] = kc
             data = R.encode_cdr(lay.block, payload, start, kc, text, b"" if exact else payload)
         elif exact:
-            data = R.json_record(orjson.dumps(topic[0].decode()), text)
+            data = R.json_record(orjson.dumps(topic[2]), text)
         else:
-            data = orjson.dumps({"key": topic[0].decode(), "frame_base64": base64.b64encode(payload).decode()})
-        self.not_round_trip += not exact
+            data = orjson.dumps({"key": topic[2], "frame_base64": base64.b64encode(payload).decode()})
+            self.not_round_trip += 1
         self._add(ck, data, log_ns, pub)
         if lay.state is not None:
-            q, dq, tau = (start + o for o in lay.state)
-            self._add(_JOINT_STATES, R.joint_state_cdr(pub, payload[q:q + 56], payload[dq:dq + 56], payload[tau:tau + 56]),
-                      log_ns, pub)
-        return sch.name
+            q, dq, tau = lay.state
+            self._add(_JOINT_STATES, R.joint_state_cdr(pub, payload[start + q:start + q + 56],
+                                                       payload[start + dq:start + dq + 56],
+                                                       payload[start + tau:start + tau + 56]), log_ns, pub)
+        return k.name
 
     @staticmethod
     def _finite_but_padding(payload: bytes, lay: _Layout, start: int) -> bool:

@@ -80,15 +80,14 @@ def test_the_session_holds_the_config_the_history_and_the_rerun_recordings(run):
 
 
 def test_the_session_mcap_holds_the_pushes_queries_and_reward_states(run):
-    from services.session.reader import open_recording
+    from services.session.reader import open_session
 
     _, r = run
-    rec = open_recording(r.session_dir / "session.mcap")
-    topics = {rec.channels[c].topic: n for c, n in rec.counts().items()}
-    p = f"ferl/{r.session}"
-    assert rec.complete and topics[f"{p}/sim/interaction"] == 2 * len(r.interactions)  # start + end of each push
-    assert topics[f"{p}/reward/state"] == len(r.states) and topics[f"{p}/reward/query"] == len(r.queries)
-    assert topics[f"{p}/feature/laptop/model"] == len(r.models)
+    rec = open_session(r.session_dir)
+    topics = rec.topic_counts()
+    assert rec.complete and topics["/sim/interaction"] == 2 * len(r.interactions)  # start + end of each push
+    assert topics["/reward/state"] == len(r.states) and topics["/reward/query"] == len(r.queries)
+    assert topics["/feature/laptop/model"] == len(r.models)
 
 
 def test_every_service_exited_cleanly(run):

@@ -98,14 +98,14 @@ def test_the_terminal_gets_one_human_line_per_taught_trace_and_no_json(up_run):
 def test_the_session_mcap_holds_every_message_and_a_replay_rebuilds_the_traces_exactly(up_run):
     from services.common.bus import Bus, BusConfig, loopback_endpoint
     from services.common.supervisor import ServiceGroup, wait_until
-    from services.session.reader import open_recording
+    from services.session.reader import open_session
 
     r, session = up_run
-    rec = open_recording(session / "session.mcap")
-    topics = {rec.channels[c].topic: n for c, n in rec.counts().items()}
-    assert rec.complete and topics[f"ferl/{SESSION}/sim/state"] > 1000
-    assert len([t for t in topics if "/capture/trace/" in t]) == 6
-    assert {f"ferl/{SESSION}/feature/laptop/model", f"ferl/{SESSION}/feature/table/model"} <= set(topics)
+    rec = open_session(session)
+    topics = rec.topic_counts()
+    assert rec.complete and topics["/sim/state"] > 1000 and topics["/joint_states"] == topics["/sim/state"]
+    assert topics["/capture/trace"] == 6 and rec.session == SESSION
+    assert {"/feature/laptop/model", "/feature/table/model"} <= set(topics)
     assert {"capture", "sim", "feature-learner", "recorder"} <= set(rec.meta("ferl.services"))
     new = f"{SESSION}-replay"
     ep = loopback_endpoint()
