@@ -131,10 +131,15 @@ def publish(endpoint: str, session: str, rate: float, seconds: float) -> None:
     pub = bus.zenoh.declare_publisher(bus.keys.sim_state, congestion_control=zenoh.CongestionControl.BLOCK)
     print("ready", flush=True)
     sys.stdin.readline()
-    n = int(rate * seconds)
-    period = 1.0 / rate
+    burst = rate <= 0  # as fast as the bus takes them (BLOCK): ``seconds`` is then the number of frames / 1000
+    n = int(seconds * 1000) if burst else int(rate * seconds)
+    frames = [template[:at] + b"%07d" % (SEQ0 + i) + template[at + 7:] for i in range(n)] if burst else None
+    period = 1.0 / rate if not burst else 0.0
     t0 = time.perf_counter()
     for i in range(n):
+        if burst:
+            pub.put(frames[i])
+            continue
         delay = t0 + i * period - time.perf_counter()
         if delay > 0.0005:
             time.sleep(delay - 0.0003)
@@ -146,8 +151,10 @@ def publish(endpoint: str, session: str, rate: float, seconds: float) -> None:
 
 
 def run_stream(rate: float, seconds: float, root: Path) -> dict:
+    """The recorder fed ``rate`` Hz of states for ``seconds`` (``rate`` 0: a burst of ``seconds * 1000``
+    frames put as fast as the bus takes them)."""
     ep = loopback_endpoint()
-    session = f"bench-stream-{int(rate)}"
+    session = f"bench-stream-{int(rate)}" if rate > 0 else "bench-burst"
     bus = Bus(BusConfig(listen=(ep,)), session, "bench")
     with ServiceGroup() as group:
         rec = group.start("recorder", "--session", session, "--connect", ep, "--rerun", "off", "--recordings",
@@ -173,7 +180,7 @@ def run_stream(rate: float, seconds: float, root: Path) -> dict:
     bus.close()
     seqs = state_seqs(root / session)
     size = sum(p.stat().st_size for _, p in R.split_files(root / session))
-    return {"rate_hz": rate, "seconds": seconds, "put": put, "publisher_wall_s": done["wall_s"],
+    return {"rate_hz": rate, "seconds": done["wall_s"] if rate <= 0 else seconds, "put": put, "publisher_wall_s": done["wall_s"],
             "achieved_rate_hz": put / done["wall_s"], "recorded": len(seqs), "lost": put - len(seqs),
             "holes": int(seqs != list(range(SEQ0, SEQ0 + len(seqs)))), "recorder_exit_code": rc,
             "recorder_cpu_us_per_message": cpu / put * 1e6, "recorder_cpu_fraction": cpu / wall,
@@ -341,8 +348,9 @@ def main(argv: list[str] | None = None) -> int:
         publish(ep, session, float(rate), float(seconds))
         return 0
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--parts", nargs="+", default=["writers", "stream", "max", "kills", "flood"],
-                   choices=("writers", "stream", "max", "kills", "flood", "soak"))
+    p.add_argument("--parts", nargs="+", default=["writers", "burst", "stream", "max", "kills", "flood"],
+                   choices=("writers", "burst", "stream", "max", "kills", "flood", "soak"))
+    p.add_argument("--burst", type=int, default=20_000, help="frames of the burst (put as fast as the bus takes them)")
     p.add_argument("--rates", type=float, nargs="+", default=[1000.0, 10000.0])
     p.add_argument("--seconds", type=float, default=20.0, help="seconds of stream per rate")
     p.add_argument("--seconds-10k", type=float, default=30.0, help="seconds of stream at 10 kHz")
@@ -368,6 +376,9 @@ def main(argv: list[str] | None = None) -> int:
         if "writers" in args.parts:
             print("writers side by side ...", file=sys.stderr, flush=True)
             results["writers"] = writers_side_by_side()
+        if "burst" in args.parts:
+            print(f"a burst of {args.burst} states ...", file=sys.stderr, flush=True)
+            results["burst"] = run_stream(0.0, args.burst / 1000, Path(d) / "burst")
         if "stream" in args.parts:
             results["stream"] = {}
             for rate in args.rates:
@@ -410,11 +421,12 @@ def report(results: dict) -> None:
         print(f"| mcap Writer, the raw frames (plain) | {plain['us_per_message']:.1f} | {plain['bytes_per_message']:.0f} |")
         rm = w["plain_writer_recorder_messages"]
         print(f"| mcap Writer, the recorder's messages (per state) | {rm['us_per_message']:.1f} | {rm['bytes_per_message']:.0f} |")
-    if "stream" in results:
+    if "stream" in results or "burst" in results:
         plain = results.get("writers", {}).get("plain_writer_raw_frames", {}).get("us_per_message")
         print("\n| state rate | put | recorded | lost | recorder CPU / message | x plain writer | recorder CPU | bytes / state | queue high |")
         print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-        for r in results["stream"].values():
+        rows = ([results["burst"]] if "burst" in results else []) + list(results.get("stream", {}).values())
+        for r in rows:
             x = f"{r['recorder_cpu_us_per_message'] / plain:.1f}x" if plain else "-"
             print(f"| {r['achieved_rate_hz']:.0f} Hz x {r['seconds']:g} s | {r['put']} | {r['recorded']} | {r['lost']} | "
                   f"{r['recorder_cpu_us_per_message']:.1f} us | {x} | {r['recorder_cpu_fraction']:.1%} | "

@@ -40,6 +40,11 @@ from ..session.reader import LOCK_NAME
 from .writer import SessionWriter, WriterConfig, open_session_log
 
 
+IDLE_POLL = 0.01
+"""Seconds the writer sleeps when the inbox is empty: frames wait at most this long (chunks close every
+``--chunk-seconds`` anyway); polling costs the zenoh callbacks nothing, where a wake-up per frame would."""
+
+
 @dataclass(frozen=True)
 class RecorderConfig:
     """Options of the recorder service."""
@@ -131,9 +136,12 @@ class Inbox:
         self._lock = threading.Lock()
         self._dropped: dict[str, dict[str, list[int]]] = {}
         self.counters = counters
+        self.received = self.dropped = 0
+        """Frames and tokens the callbacks were given (counted here, under the lock they take anyway)."""
 
     def put(self, item: tuple, size: int, key: str) -> bool:
         with self._lock:
+            self.received += 1
             reason = "queue-bytes" if self.bytes + size > self.max_bytes else \
                 "queue-frames" if len(self.items) >= self.max_frames else None
             if reason is None:
@@ -148,7 +156,7 @@ class Inbox:
                 slot = keys[key if len(keys) < 100 else "(other keys)"] = [0, 0]
             slot[0] += 1
             slot[1] += size
-        self.counters.inc("dropped")
+            self.dropped += 1
         return False
 
     def take(self, most: int = 512) -> list[tuple]:
@@ -197,6 +205,9 @@ class WriterThread(threading.Thread):
         self.fatal: str | None = None
         """Why the writer stopped for good (a failure that is not a write error)."""
         self.closed = False
+        self.recorded = self.limit_dropped = 0
+        """Frames written as their kind, and dropped over a channel or schema limit (plain ints: only
+        this thread counts them; status shows them every ``chunk_seconds``)."""
         self._failures = 0
         self._unflushed: list = []
 
@@ -256,9 +267,9 @@ class WriterThread(threading.Thread):
         w = self.writer
         kind = item[0]
         if kind == "frame":
-            _, key, payload, log_ns, zns, _ = item
+            _, key, payload, log_ns, ts, _ = item
             try:
-                schema = w.write_frame(key, payload, log_ns, zns)
+                schema = w.write_frame(key, payload, log_ns, _zenoh_ns(ts))
             except OSError:
                 raise
             except Exception as exc:  # a frame this code cannot handle: kept, never fatal
@@ -268,9 +279,9 @@ class WriterThread(threading.Thread):
             if schema == "quarantine":
                 self.ctx.counters.inc("quarantined")
             elif schema == "dropped":
-                self.ctx.counters.inc("dropped")
+                self.limit_dropped += 1
             else:
-                self.ctx.counters.inc("recorded")
+                self.recorded += 1
         elif kind == "too-large":
             _, key, size, log_ns, _ = item
             w.quarantine(key, None, "too-large", f"frame of {size} bytes exceeds {codec.MAX_MESSAGE}", log_ns, size)
@@ -287,11 +298,19 @@ class WriterThread(threading.Thread):
         self._reported = now
         w = self.writer
         t = time.time_ns()
+        c = self.ctx.counters
+        c.set("recorded", self.recorded)
+        c.set("received", self.inbox.received)
+        c.set("dropped", self.inbox.dropped + self.limit_dropped)
         for d in self.inbox.drops() + w.drops.take():
             w.write_local(R.DROPPED, d, t)
         while w.events:
             e = w.events.pop(0)
-            self.ctx.log.warning("recorder-event", **e) if e["event"] != "split" else self.ctx.log.info("split", **e)
+            detail = {k: v for k, v in e.items() if k != "event"}
+            if e["event"] == "split":
+                self.ctx.log.info("split", **detail)
+            else:
+                self.ctx.log.warning(e["event"], **detail)
             w.write_local(R.EVENTS, e, t)
         self.ctx.info.update(messages=w.messages, chunks=w.chunks, quarantined=w.quarantined, queued=len(self.inbox),
                              queued_bytes=self.inbox.bytes, queue_high=self.inbox.high_frames,
@@ -338,7 +357,8 @@ class WriterThread(threading.Thread):
                         self.closed = True
                         self.ctx.info.update(chunks=self.writer.chunks, messages=self.writer.messages)
                         return
-                    time.sleep(0.002)
+                    due = self.writer.due()
+                    time.sleep(IDLE_POLL if due is None else min(IDLE_POLL, max(due, 0.0005)))
             except OSError as exc:
                 self._failed("write", exc)
                 if self.stopping.is_set():
@@ -380,15 +400,14 @@ def body(ctx: ServiceContext) -> int:
     counters = ctx.counters
     limit = codec.MAX_MESSAGE
 
-    def on_sample(sample: Any) -> None:
+    def on_sample(sample: Any) -> None:  # zenoh's thread: as little as possible (the writer converts the timestamp)
         key = str(sample.key_expr)
         z = sample.payload
         size = len(z)
-        counters.inc("received")
         if size > limit:  # never copied: recorded as its key and size
             inbox.put(("too-large", key, size, time.time_ns(), 64), 64, key)
             return
-        inbox.put(("frame", key, z.to_bytes(), time.time_ns(), _zenoh_ns(sample.timestamp), size), size, key)
+        inbox.put(("frame", key, z.to_bytes(), time.time_ns(), sample.timestamp, size), size, key)
 
     def on_token(sample: Any) -> None:
         parts = str(sample.key_expr).split("/")
