@@ -389,7 +389,10 @@ def _take_lock(ctx: ServiceContext) -> int:
 def body(ctx: ServiceContext) -> int:
     cfg: RecorderConfig = ctx.config
     bus = ctx.bus
-    others = [i for s, i in bus.alive("recorder", timeout=1.0) if i != bus.instance]
+    others = [i for _, i in bus.alive("recorder", timeout=1.0) if i != bus.instance]
+    deadline = time.monotonic() + 3.0  # a recorder killed a moment ago: its token goes when zenoh sees the link close
+    while others and time.monotonic() < deadline and not ctx.stop.wait(0.5):
+        others = [i for _, i in bus.alive("recorder", timeout=1.0) if i != bus.instance]
     if others:
         raise ConfigError(f"another recorder of session {ctx.options.session!r} is alive on the bus (instance "
                           f"{others[0]}); only one records a session", field="--session")

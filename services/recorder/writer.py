@@ -643,8 +643,12 @@ def open_session_log(session_dir: Path, session: str, config: WriterConfig, log:
 
 
 def copy_into(rec: Any, writer: SessionWriter) -> int:
-    """Write a (cut) recording's messages into ``writer``: bus messages as frames again (any layout),
-    the recorder's own channels as they are; returns how many messages."""
+    """Write a (cut) recording's metadata (the services' configurations) and messages into
+    ``writer``: bus messages as frames again (any layout), the recorder's own channels as they are;
+    returns how many messages."""
+    for m in getattr(rec, "metadata", []):
+        if m.name != "ferl.recording":
+            writer.add_metadata(m.name, dict(m.metadata))
     n = 0
     for e in rec.entries():
         if e.topic == R.JOINT_STATES:

@@ -369,3 +369,94 @@ def test_a_write_error_is_reported_in_status_and_what_was_written_before_is_kept
     assert r.returncode == 0, r.stderr
     seqs = state_seqs(open_recording(hub.path))
     assert len(seqs) > 50 and seqs == list(range(len(seqs)))
+
+
+def session_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.session", *args], capture_output=True, text=True,
+                          timeout=120, cwd=ROOT)
+
+
+def test_a_second_recorder_of_the_session_is_refused_and_the_first_records_on(hub):
+    first = hub.recorder()
+    sim = hub.group.start("sim", *hub.common, "--rate", "100", "--wait-for", "recorder")
+    assert hub.bus.wait_for("sim", 30) and wait_until(lambda: len(hub.states) >= 50, 30)
+    second = subprocess.run([sys.executable, "-m", "services.recorder", *hub.common, "--instance", "rec-second"],
+                            capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert second.returncode == 2 and "Traceback" not in second.stderr
+    assert "another recorder" in second.stderr and "--session" in second.stderr, second.stderr
+    # also from another recordings folder (a recorder elsewhere on the bus): liveliness says who records
+    other = subprocess.run([sys.executable, "-m", "services.recorder", *hub.common[:-4], "--recordings",
+                            str(hub.recordings / "elsewhere"), "--instance", "rec-third"],
+                           capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert other.returncode == 2 and "alive on the bus" in other.stderr, other.stderr
+    n = len(hub.states)
+    assert wait_until(lambda: len(hub.states) > n + 50, 30) and first.running
+    codes = hub.group.interrupt(30)
+    assert codes["recorder"] == 0 and sim.wait(5) == 0
+    seqs = state_seqs(open_session(hub.path.parent))
+    assert seqs == list(range(len(seqs))) and len(seqs) > n  # one writer, nothing lost, nothing interleaved
+
+
+def test_a_live_recording_reads_as_recording_and_a_killed_one_as_cut(hub):
+    rec = hub.recorder("--chunk-seconds", "0.2")
+    hub.group.start("sim", *hub.common, "--rate", "100", "--wait-for", "recorder")
+    assert hub.bus.wait_for("sim", 30) and wait_until(lambda: len(hub.states) >= 100, 30)
+    ls = session_cli("ls", "--recordings", str(hub.recordings))
+    assert next(x for x in ls.stdout.splitlines() if x.startswith(hub.session)).endswith(" recording"), ls.stdout
+    info = session_cli("info", hub.session, "--recordings", str(hub.recordings))
+    assert info.returncode == 0 and "recording: recorder rec-" in info.stdout and "/sim/state" in info.stdout, info.stderr
+    rec.kill()
+    ls = session_cli("ls", "--recordings", str(hub.recordings))
+    assert next(x for x in ls.stdout.splitlines() if x.startswith(hub.session)).endswith(" cut"), ls.stdout
+    info = session_cli("info", hub.session, "--recordings", str(hub.recordings))
+    assert info.returncode == 2 and len(info.stderr.strip().splitlines()) == 1
+    at, size = map(int, info.stderr.split("cut at byte ")[1].split(":")[0].split(" of "))
+    assert 0 < at <= size == hub.path.stat().st_size
+    assert f"ferl session recover {hub.session} --recordings {hub.recordings}" in info.stderr
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+@pytest.mark.slow
+def test_a_flood_of_keys_and_huge_frames_costs_its_budget_and_the_sim_is_still_recorded(hub):
+    """66,000 small valid messages on distinct keys, then 120 undecodable 8 MiB frames."""
+    import zenoh
+
+    rec = hub.recorder()
+    hub.group.start("sim", *hub.common, "--rate", "100", "--wait-for", "recorder")
+    assert hub.bus.wait_for("sim", 30) and wait_until(lambda: len(hub.states) >= 50, 30)
+    before, peak = rss_mb(rec.pid), 0.0
+    small = codec.encode("capture-command", {"action": "stop", "id": 1})
+    block = zenoh.CongestionControl.BLOCK
+    for i in range(66_000):
+        hub.bus.zenoh.put(f"{hub.bus.keys.prefix}/flood/k{i}", small, congestion_control=block)
+        if i % 3000 == 0:
+            peak = max(peak, rss_mb(rec.pid))
+    junk = bytes(range(256)) * (8 << 12)  # 8 MiB, not a ferl frame
+    for i in range(120):
+        hub.bus.zenoh.put(hub.bus.keys.capture_cmd, junk, congestion_control=block)
+        if i % 4 == 0:
+            peak = max(peak, rss_mb(rec.pid))
+    n = len(hub.states)
+    assert wait_until(lambda: len(hub.states) > n + 100, 30) and rec.running
+    peak = max(peak, rss_mb(rec.pid))
+    assert peak < before + 300, (before, peak)
+    st = hub.status()
+    assert st["state"] == "ready" and st["counters"]["dropped"] >= 66_000 - 64
+    codes = hub.group.interrupt(60)
+    assert codes["recorder"] == 0
+    session = open_session(hub.path.parent)
+    seqs = state_seqs(session)
+    assert seqs == list(range(len(seqs))) and len(seqs) > n  # the sim's states, all of them, throughout
+    drops = [e.record() for e in session.entries([R.DROPPED])]
+    assert sum(d["count"] for d in drops if d["reason"] == "channels") >= 66_000 - 64
+    quarantined = [e.record() for e in session.entries([R.QUARANTINE])]
+    kept = sum("frame_base64" in q for q in quarantined)
+    assert 0 < kept <= (64 << 20) // len(junk) and len(quarantined) + sum(
+        d["count"] for d in drops if d["reason"].startswith("queue")) == 120
+    assert [e.record()["limit"] for e in session.entries([R.EVENTS])].count("channels-per-pattern") == 1

@@ -18,6 +18,7 @@ import pytest
 from ferl.io.format import load_traces
 from ferl.sim import EEVelocity, JointVelocity
 from services.common import codec, messages
+from services.common import recording as R
 from services.common.bus import Bus, BusConfig, loopback_endpoint
 from services.common.supervisor import Collector, ServiceGroup, wait_until
 from services.session.reader import open_recording, open_session
@@ -63,7 +64,7 @@ def original(tmp_path_factory):
         hub.bus.subscribe(k.traces_pattern, "trace", traces)
         hub.bus.subscribe(k.sim_state, "state", states)
         hub.bus.subscribe(k.capture_ack, "trace-ack", acks)
-        hub.start("recorder", "--chunk-seconds", "0.2", "--scenario", "test")
+        hub.start("recorder", "--chunk-seconds", "0.2", "--scenario", "test", "--split-seconds", "1")  # several splits
         hub.start("capture", *CAPTURE_ARGS)
         for s in ("recorder", "capture"):
             assert hub.bus.wait_for(s, 30)
@@ -93,7 +94,8 @@ def test_ls_lists_the_session_with_its_traces_and_recording(original):
     r = session_cli("ls", "--recordings", str(hub.recordings))
     assert r.returncode == 0, r.stderr
     line = next(x for x in r.stdout.splitlines() if x.startswith(hub.session))
-    assert "table 1, laptop 1" in line and " test " in line and line.endswith(" ok")
+    n = len(list(session_dir.glob("session*.mcap")))
+    assert n >= 3 and "table 1, laptop 1" in line and " test " in line and line.endswith(f" ok, {n} splits")
 
 
 def test_info_shows_channels_counts_rates_gaps_schemas_and_services(original):
@@ -178,7 +180,8 @@ def test_view_writes_the_joint_angles_for_rerun_and_opens_everything(original):
     hub, session_dir = original
     r = session_cli("view", hub.session, "--dry-run", "--recordings", str(hub.recordings))
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split()[1:3] == ["-m", "rerun"] and r.stdout.split()[-1] == str(session_dir / "session.mcap")
+    splits = [str(p) for _, p in R.split_files(session_dir)]
+    assert r.stdout.split()[1:3] == ["-m", "rerun"] and r.stdout.split()[-len(splits):] == splits
     from services.common.rrd import read_session
 
     rec = read_session(session_dir)

@@ -106,6 +106,18 @@ def test_the_session_mcap_holds_every_message_and_a_replay_rebuilds_the_traces_e
     assert rec.complete and topics["/sim/state"] > 1000 and topics["/joint_states"] == topics["/sim/state"]
     assert topics["/capture/trace"] == 6 and rec.session == SESSION
     assert {"/feature/laptop/model", "/feature/table/model"} <= set(topics)
+    # the joint states decode with standard tools alone: mcap's ROS 2 decoder and Rerun's MCAP reader
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(session / "session.mcap", "rb") as fh:
+        js = [m for _, _, _, m in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+            topics=["/joint_states"])]
+    states = [e.message() for e in rec.files[0].entries(["/sim/state"])]
+    assert len(js) == len(states) > 1000 and js[-1].position == states[-1].arrays["q"].tolist()
+    info = subprocess.run([sys.executable, "-m", "rerun", "mcap", "info", str(session / "session.mcap")],
+                          capture_output=True, text=True, timeout=120)
+    assert info.returncode == 0 and "sensor_msgs/msg/JointState" in info.stdout, info.stderr
     assert {"capture", "sim", "feature-learner", "recorder"} <= set(rec.meta("ferl.services"))
     new = f"{SESSION}-replay"
     ep = loopback_endpoint()
