@@ -77,6 +77,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-schemas", type=int, default=d.max_schemas, help="schemas per session at most")
     p.add_argument("--quarantine-bytes", type=int, default=d.quarantine_bytes, metavar="B",
                    help="bytes of quarantined frames kept whole per session (later ones: key, reason and size only)")
+    p.add_argument("--quarantine-frame-bytes", type=int, default=d.quarantine_frame_bytes, metavar="B",
+                   help="largest quarantined frame kept whole (larger ones: their first bytes)")
+    p.add_argument("--max-channels-per-pattern", type=int, default=d.max_channels_per_pattern,
+                   help="channels per declared key pattern with a placeholder, and per kind on undeclared keys")
     p.add_argument("--queue", type=int, default=RecorderConfig.queue, help="frames waiting for the writer at most")
     p.add_argument("--queue-bytes", type=int, default=RecorderConfig.queue_bytes, metavar="B",
                    help="bytes of frames waiting for the writer at most")
@@ -89,7 +93,9 @@ def configure(args: argparse.Namespace) -> RecorderConfig:
                               compression=args.compression, fsync=not args.no_fsync, split_bytes=args.split_bytes,
                               split_seconds=args.split_seconds, budget_bytes=args.budget_bytes,
                               max_channels=args.max_channels, max_schemas=args.max_schemas,
-                              quarantine_bytes=args.quarantine_bytes)
+                              max_channels_per_pattern=args.max_channels_per_pattern,
+                              quarantine_bytes=args.quarantine_bytes,
+                              quarantine_frame_bytes=args.quarantine_frame_bytes)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     if args.queue < 100:
@@ -139,11 +145,19 @@ class Inbox:
         self.received = self.dropped = 0
         """Frames and tokens the callbacks were given (counted here, under the lock they take anyway)."""
 
-    def put(self, item: tuple, size: int, key: str) -> bool:
+    def fits(self, size: int, key: str) -> bool:
+        """Whether a frame of ``size`` bytes would fit now; if not it is counted as dropped here."""
+        if self.bytes + size <= self.max_bytes and len(self.items) < self.max_frames:
+            return True
+        return self.put(None, size, key)
+
+    def put(self, item: tuple | None, size: int, key: str) -> bool:
         with self._lock:
             self.received += 1
             reason = "queue-bytes" if self.bytes + size > self.max_bytes else \
                 "queue-frames" if len(self.items) >= self.max_frames else None
+            if item is None:  # fits() found no room a moment ago
+                reason = reason or "queue-bytes"
             if reason is None:
                 self.bytes += size
                 self.items.append(item)
@@ -344,6 +358,8 @@ class WriterThread(threading.Thread):
                 items = self.inbox.take()
                 for item in items:
                     self._write(item)
+                    if self.writer.chunk_full():  # a chunk never holds much more than --chunk-bytes
+                        self.writer.flush()
                 due = self.writer.due()
                 if due is not None and due <= 0:
                     self.writer.flush()
@@ -409,8 +425,8 @@ def body(ctx: ServiceContext) -> int:
         size = len(z)
         if size > limit:  # never copied: recorded as its key and size
             inbox.put(("too-large", key, size, time.time_ns(), 64), 64, key)
-            return
-        inbox.put(("frame", key, z.to_bytes(), time.time_ns(), sample.timestamp, size), size, key)
+        elif inbox.fits(size, key):  # (checked before the copy: a frame over the budget is never copied)
+            inbox.put(("frame", key, z.to_bytes(), time.time_ns(), sample.timestamp, size), size, key)
 
     def on_token(sample: Any) -> None:
         parts = str(sample.key_expr).split("/")

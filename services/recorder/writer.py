@@ -45,6 +45,8 @@ from .mcap_file import McapFile
 _U32 = struct.Struct("<I")
 _MAGIC = codec.MAGIC + bytes([codec.FRAMING_VERSION])
 _ARRAYS = b'"arrays":'
+QUARANTINE_HEAD = 4096
+"""Bytes kept of a quarantined frame that is not kept whole."""
 
 
 @dataclass(frozen=True)
@@ -76,7 +78,10 @@ class WriterConfig:
     """Schemas per session at most (each distinct kind and version is one), besides the versions
     this code speaks (never refused)."""
     quarantine_bytes: int = 64 << 20
-    """Bytes of quarantined frames kept whole per session; later ones are recorded without their bytes."""
+    """Bytes of quarantined frames kept whole per session; later ones are recorded with their first
+    bytes only (``head_base64``)."""
+    quarantine_frame_bytes: int = 1 << 20
+    """Largest quarantined frame kept whole (larger ones: key, reason, size and their first bytes)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.chunk_seconds <= 1.0:
@@ -100,6 +105,8 @@ class WriterConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or not 16 <= v <= 60_000:
                 raise ValueError(f"--{name.replace('_', '-')}: expected 16..60000 (MCAP ids are 16-bit), got {v!r}")
+        if not isinstance(self.quarantine_frame_bytes, int) or self.quarantine_frame_bytes < 0:
+            raise ValueError(f"--quarantine-frame-bytes: expected bytes >= 0, got {self.quarantine_frame_bytes!r}")
         if not isinstance(self.quarantine_bytes, int) or self.quarantine_bytes < 0:
             raise ValueError(f"--quarantine-bytes: expected bytes >= 0, got {self.quarantine_bytes!r}")
 
@@ -513,9 +520,12 @@ class SessionWriter:
         """Record a frame that could not be recorded as its kind (its bytes within the budget)."""
         size = len(payload) if payload is not None else int(size or 0)
         rec: dict[str, Any] = {"key": key[:300], "reason": reason, "error": error[:500], "size": size}
-        if payload is not None and self.quarantine_bytes + size <= self.config.quarantine_bytes:
-            rec["frame_base64"] = base64.b64encode(payload).decode()
-            self.quarantine_bytes += size
+        if payload is not None:
+            if size <= self.config.quarantine_frame_bytes and self.quarantine_bytes + size <= self.config.quarantine_bytes:
+                rec["frame_base64"] = base64.b64encode(payload).decode()
+                self.quarantine_bytes += size
+            else:  # its beginning, to see what it was
+                rec["head_base64"] = base64.b64encode(payload[:QUARANTINE_HEAD]).decode()
         self.quarantined += 1
         self.write_local(R.QUARANTINE, rec, log_ns)
 
@@ -527,6 +537,9 @@ class SessionWriter:
         self.file.mcap.add_metadata(name, dict(data))
 
     # --- chunks and splits ---------------------------------------------------------------------
+    def chunk_full(self) -> bool:
+        return self.file.mcap.chunk_size >= self.config.chunk_bytes
+
     def due(self, now: float | None = None) -> float | None:
         """Seconds until the chunk in progress must be closed (None: no chunk in progress)."""
         if self.chunk_started is None:

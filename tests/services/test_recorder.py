@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import dataclasses
 import json
 import subprocess
@@ -325,8 +326,6 @@ def test_invalid_frames_are_quarantined_byte_for_byte_and_the_recorder_goes_on(h
     hub.group.interrupt(30)
     rec = open_session(hub.path.parent)
     q = [e.record() for e in rec.entries([R.QUARANTINE])]
-    import base64
-
     assert [base64.b64decode(x["frame_base64"]) for x in q] == garbage
     assert [x["reason"] for x in q] == ["malformed"] * 3 and all(x["key"].endswith("capture/cmd") for x in q)
     cmds = list(rec.entries(["/capture/cmd"]))
@@ -456,7 +455,6 @@ def test_a_flood_of_keys_and_huge_frames_costs_its_budget_and_the_sim_is_still_r
     drops = [e.record() for e in session.entries([R.DROPPED])]
     assert sum(d["count"] for d in drops if d["reason"] == "channels") >= 66_000 - 64
     quarantined = [e.record() for e in session.entries([R.QUARANTINE])]
-    kept = sum("frame_base64" in q for q in quarantined)
-    assert 0 < kept <= (64 << 20) // len(junk) and len(quarantined) + sum(
-        d["count"] for d in drops if d["reason"].startswith("queue")) == 120
+    assert all("frame_base64" not in q and base64.b64decode(q["head_base64"]) == junk[:4096] for q in quarantined)
+    assert len(quarantined) + sum(d["count"] for d in drops if d["reason"].startswith("queue")) == 120
     assert [e.record()["limit"] for e in session.entries([R.EVENTS])].count("channels-per-pattern") == 1

@@ -222,12 +222,13 @@ def test_missing_cut_and_foreign_files_exit_2_with_one_line_naming_the_problem(o
 
 def test_recover_keeps_every_message_before_the_cut(original, tmp_path):
     hub, session_dir = original
-    data = (session_dir / "session.mcap").read_bytes()
+    largest = max((p for _, p in R.split_files(session_dir)), key=lambda p: p.stat().st_size)
+    data = largest.read_bytes()
     (tmp_path / "s").mkdir()
     (tmp_path / "s" / "session.mcap").write_bytes(data[: int(len(data) * 0.7)])
     readable = open_recording(tmp_path / "s" / "session.mcap", allow_cut=True)
     kept = [(e.topic, e.log_time, e.data) for e in readable.entries()]
-    assert 0 < len(kept) < open_recording(session_dir / "session.mcap").message_count
+    assert 0 < len(kept) < open_recording(largest).message_count
     r = session_cli("recover", "s", "--recordings", str(tmp_path))
     assert r.returncode == 0, r.stderr
     fixed = open_recording(tmp_path / "s" / "session.mcap")
