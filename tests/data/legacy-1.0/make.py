@@ -1,4 +1,7 @@
-"""Writes tests/data/legacy-1.0/session.mcap with the layout-1.0 writer (kept to test the readers)."""
+"""How tests/data/legacy-1.0/session.mcap was written: with the layout-1.0 ``SessionWriter`` (JSON
+records, one channel per bus key), before layout 2.0 replaced it; this script ran against that
+writer and no longer runs. ``frames.json`` holds the SHA-256 of every bus frame the 1.0 reader
+rebuilt from it, which the 2.0 readers must rebuild alike (tests/services/test_recorder.py)."""
 import sys, time
 sys.path.insert(0, '.')
 import numpy as np
