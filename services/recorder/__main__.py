@@ -246,6 +246,8 @@ class WriterThread(threading.Thread):
         self._config_seen = None
         self.error = None
         self.ctx.info.update(writing="ok", error=None, path=str(self.writer.path))
+        if self.ctx.state == "error":
+            self.ctx.state = "ready"
         if self._failures:
             self.ctx.log.info("writing-again", path=str(self.writer.path), carried_over=carried)
         return True
@@ -261,6 +263,7 @@ class WriterThread(threading.Thread):
         self._failures += 1
         self.ctx.counters.inc("write_errors")
         self.ctx.info.update(writing="error", error=msg)
+        self.ctx.state = "error"
 
     def _services_metadata(self, force: bool = False) -> None:
         now = time.monotonic()

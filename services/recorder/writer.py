@@ -276,8 +276,7 @@ def _pattern_group(schema: str, rel: str) -> tuple[str, str] | None:
 class SessionWriter:
     """A session's log (not thread-safe: one writer thread owns it)."""
 
-    def __init__(self, session_dir: Path, session: str, config: WriterConfig, *, index: int = 0, attach: bool = True,
-                 on_event: Callable[[dict[str, Any]], None] | None = None):
+    def __init__(self, session_dir: Path, session: str, config: WriterConfig, *, index: int = 0, attach: bool = True):
         self.dir, self.session, self.config = Path(session_dir), session, config
         self.prefix = f"{ROOT}/{session}/"
         self.file = LogFile(self.dir / R.split_name(index), session, index, config, attach=attach)
@@ -294,7 +293,7 @@ class SessionWriter:
         self.pending: list[Pending] = []
         self.drops = Drops()
         self.events: list[dict[str, Any]] = []
-        self._limit_said: set[str] = set()
+        self._limit_said: set[tuple[str, str | None]] = set()
         self.last_log_time = 0
         self.chunk_started: float | None = None
         self.chunk_messages = 0

@@ -353,8 +353,8 @@ def test_a_write_error_is_reported_in_status_and_what_was_written_before_is_kept
         # BLOCK: this test is about the recorder's write error, not about states a loaded machine drops in transit
         hub.group.start("sim", *hub.common, "--rate", "500", "--wait-for", "recorder", "--state-congestion", "block")
         assert wait_until(lambda: hub.status().get("info", {}).get("writing") == "error", 60)
-        info = hub.status()["info"]
-        assert "File too large" in info["error"] and str(hub.path) in info["error"]
+        st = hub.status()
+        assert st["state"] == "error" and "File too large" in st["info"]["error"] and str(hub.path) in st["info"]["error"]
         n = len(hub.states)
         assert wait_until(lambda: len(hub.states) > n + 200, 10)  # the sim goes on
         p.send_signal(2)
