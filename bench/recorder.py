@@ -245,7 +245,7 @@ def run_flood(root: Path, keys: int = 66_000, big: int = 120, big_mib: int = 8) 
     with ServiceGroup() as group:
         rec = group.start("recorder", *common, "--instance", "rec-flood")
         assert bus.wait_for("recorder", 60, instance="rec-flood"), rec.stderr()
-        sim = group.start("sim", *common, "--rate", "100", "--wait-for", "recorder")
+        group.start("sim", *common, "--rate", "100", "--wait-for", "recorder")
         assert bus.wait_for("sim", 60)
         time.sleep(2.0)
         t0 = time.perf_counter()

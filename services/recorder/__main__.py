@@ -36,7 +36,7 @@ from typing import Any
 from ..common import codec
 from ..common import recording as R
 from ..common.service import ConfigError, ServiceContext, run_service
-from ..session.reader import LOCK_NAME
+from ..session.reader import LOCK_NAME, lock_content
 from .writer import SessionWriter, WriterConfig, open_session_log
 
 
@@ -392,10 +392,7 @@ def _take_lock(ctx: ServiceContext) -> int:
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        try:
-            other = json.loads(os.pread(fd, 4096, 0) or b"{}")
-        except ValueError:
-            other = {}
+        other = lock_content(fd)
         os.close(fd)
         raise ConfigError(f"another recorder (instance {other.get('instance', '?')}, pid {other.get('pid', '?')}) "
                           f"is recording session {ctx.options.session!r} into {ctx.session_dir}; stop it first",

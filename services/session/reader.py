@@ -255,6 +255,15 @@ def _scan(path: Path, rec: Recording) -> None:
     rec.size = max(rec.size, path.stat().st_size)  # a live file grows while it is read
 
 
+def lock_content(fd: int) -> dict[str, Any]:
+    """What a recorder wrote into its lock file (pid, instance, start), {} when unreadable."""
+    try:
+        info = json.loads(os.pread(fd, 4096, 0) or b"{}")
+    except ValueError:
+        return {}
+    return info if isinstance(info, dict) else {}
+
+
 def recorder_holding(session_dir: Path) -> dict[str, Any] | None:
     """The recorder writing ``session_dir`` now (its lock file's content), or None."""
     path = Path(session_dir) / LOCK_NAME
@@ -266,11 +275,7 @@ def recorder_holding(session_dir: Path) -> dict[str, Any] | None:
         try:
             fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
         except BlockingIOError:
-            try:
-                info = json.loads(os.pread(fd, 4096, 0) or b"{}")
-            except ValueError:
-                info = {}
-            return info if isinstance(info, dict) else {}
+            return lock_content(fd)
         fcntl.flock(fd, fcntl.LOCK_UN)
         return None
     finally:

@@ -9,8 +9,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import orjson
-
 from ..common import codec
 from ..common import recording as R
 from .reader import Session, RecordingError, open_session, recorder_holding

@@ -224,7 +224,6 @@ def test_quarantined_frames_keep_their_bytes_within_the_budget(tmp_path):
 
 
 def test_the_log_splits_by_size_each_split_complete_and_a_budget_removes_the_oldest(tmp_path):
-    frames = frames_of_every_kind()
     w = SessionWriter(tmp_path, "s", WriterConfig(fsync=False, split_bytes=1 << 20, budget_bytes=3 << 20, chunk_bytes=64 << 10))
     st, n, rng = Simulator().state(), 0, np.random.default_rng(0)
     for i in range(16000):  # random joint values: about 0.4 kB a state once compressed
