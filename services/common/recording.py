@@ -28,12 +28,13 @@ publish time = the zenoh timestamp (the publisher's clock at the put), else the 
 
 from __future__ import annotations
 
+import base64
 import struct
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 from typing import Any, Mapping
 
-import numpy as np
 import orjson
 
 from . import codec
@@ -98,11 +99,9 @@ def split_name(index: int) -> str:
     return FILE_NAME if index == 0 else f"session_{index}.mcap"
 
 
-def split_files(session_dir: Any, suffix: str = ".mcap") -> list[tuple[int, Any]]:
+def split_files(session_dir: str | Path, suffix: str = ".mcap") -> list[tuple[int, Path]]:
     """The session's splits that exist, oldest first: (index, path) (``suffix`` ``.mcap.resume``:
     the splits a recorder was carrying over)."""
-    from pathlib import Path
-
     out = []
     for p in Path(session_dir).glob(f"session*{suffix}"):
         stem = p.name[:-len(suffix)]
@@ -374,8 +373,6 @@ def json_frame_of(data: bytes) -> tuple[str, bytes]:
         rec = orjson.loads(data)
         key = rec["key"]
         if "frame_base64" in rec:
-            import base64
-
             return key, base64.b64decode(rec["frame_base64"])
         head = b'{"key":' + orjson.dumps(key) + b',"frame":'
         if not data.startswith(head) or not data.endswith(b"}"):
@@ -384,13 +381,3 @@ def json_frame_of(data: bytes) -> tuple[str, bytes]:
     except (KeyError, TypeError, ValueError, orjson.JSONDecodeError) as exc:
         raise FrameMismatch(f"JSON record does not rebuild a frame: {type(exc).__name__}: {exc}") from None
     return key, _PREFIX.pack(codec.MAGIC, codec.FRAMING_VERSION, len(text)) + text + bytes(_pad(_PREFIX.size + len(text)))
-
-
-def array_values(header: bytes, arrays: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """The arrays of a CDR record as numpy arrays shaped by the header (read-only views)."""
-    descr = orjson.loads(header).get("arrays", {})
-    out = {}
-    for name, d in descr.items():
-        a = np.frombuffer(arrays[name], dtype=np.dtype(d["dtype"]))
-        out[name] = a.reshape(d["shape"])
-    return out
