@@ -403,6 +403,7 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
     ``log`` gets the human lines; the JSON event lines go to ``logs/teacher.jsonl`` (and to stderr
     with ``log_format="json"``)."""
     from ..common import viz as V
+    from ..common.service import ServiceOptions
     from ..teacher.up import up_logger
 
     t_start = time.perf_counter()
@@ -412,8 +413,9 @@ def play_online_scenario(config: OnlineScenarioConfig, log: Callable[[str], None
         f"zenoh on {endpoint}")
     bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "teacher",
               log=up_logger("teacher", session, logs / "teacher.jsonl", log_format))
-    viz = V.init_rerun("teacher", session, config.rerun, recordings,
-                       **({"url": config.rerun_url} if config.rerun_url else {}), features=(config.person.feature,))
+    viz = V.init_rerun("teacher", session, config.rerun, recordings,  # split like every service's .rrd
+                       **({"url": config.rerun_url} if config.rerun_url else {}), features=(config.person.feature,),
+                       split_bytes=ServiceOptions.rerun_split_bytes)
     common = local.service_args(config.rerun, config.rerun_url, config.zenoh_config)
     group = ServiceGroup()
 

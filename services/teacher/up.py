@@ -131,6 +131,7 @@ def up_logger(service: str, session: str, path: Path, log_format: str):
 def run_up(config: UpConfig) -> int:
     """Run the live system once (see the module docstring); returns the exit code."""
     from ..common import viz as V
+    from ..common.service import ServiceOptions
     from .teleop import Teacher, TeleopConfig
 
     t_start = time.perf_counter()
@@ -143,8 +144,9 @@ def run_up(config: UpConfig) -> int:
     say.__enter__()
     say(f"session {session}: {scenario.description}; zenoh on {endpoint} (this process listens, services connect)")
     bus = Bus(BusConfig(listen=(endpoint,), config_file=config.zenoh_config), session, "up", log=log)
-    viz = V.init_rerun("teacher", session, config.rerun, recordings,
-                       **({"url": config.rerun_url} if config.rerun_url else {}), features=features)
+    viz = V.init_rerun("teacher", session, config.rerun, recordings,  # split like every service's .rrd
+                       **({"url": config.rerun_url} if config.rerun_url else {}), features=features,
+                       split_bytes=ServiceOptions.rerun_split_bytes)
     common = local.service_args(config.rerun, config.rerun_url, config.zenoh_config)
     group = ServiceGroup()
     teacher = Teacher(bus, TeleopConfig(pace=config.pace), viz=viz)
