@@ -10,7 +10,8 @@ loses at most that), splitting the log by size and age and keeping it within a d
 
 Only one recorder writes a session: it holds ``<session>/recorder.lock`` (``flock``) and refuses to
 start when another recorder of the session is alive on the bus or holds the lock. A write error
-(disk full, permissions) is logged and shown in status (``info.writing: error``); the recorder
+(disk full, permissions) is logged and shown in status (``state: error``, ``info.writing: error``
+and the message); the recorder
 retries every second and, once it can write again, carries over what the file held and goes on.
 Any other failure of the writer is caught, shown in status (``state: error``, ``info.error``) and
 logged, and the service exits 1; it never exits 0 over a file it did not close.
