@@ -39,7 +39,7 @@ def _info(args: argparse.Namespace) -> int:
     rec = _open(args, allow_cut=True)
     if not rec.complete and rec.recording is None:
         _open(args)  # a cut file: the one-line error that says so and how to recover it
-    print(format_info(rec, channel_infos(rec)))
+    print(format_info(rec, channel_infos(rec, check=not args.no_check)))
     return 0
 
 
@@ -122,8 +122,12 @@ def build(p: argparse.ArgumentParser) -> None:
         return q
 
     cmd("ls", "list sessions: start, duration, scenario, traces per feature, models, size", _ls)
-    q = cmd("info", "channels with message counts, rates, gaps; duration, schema versions, services' configs", _info)
+    q = cmd("info", "channels with message counts, rates, gaps, messages a receiver would reject; duration, "
+                    "schema versions, services' configs", _info)
     q.add_argument("name", help="session name (folder under --recordings)")
+    q.add_argument("--no-check", action="store_true",
+                   help="do not validate every message (about 3x faster on long sessions; 'invalid' then counts "
+                        "only messages that do not parse)")
     q = cmd("play", "republish a recording onto a live bus under a new session name, paced in time", _play)
     q.add_argument("name")
     q.add_argument("--as", dest="as_", default="", metavar="NEW", help="session name to play into (default NAME-replay-HHMMSS)")

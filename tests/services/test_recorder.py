@@ -182,6 +182,12 @@ def test_a_legacy_1_0_recording_still_reads_and_replays_its_exact_frames():
     assert [e.message().fields["seq"] for e in got if e.schema == "state"] == list(range(60))
     assert {e.topic for e in rec.entries()} >= {"/sim/state", "/capture/trace", "/recorder/quarantine"}
     assert [e.key for e in got if e.topic == "/capture/trace"] == ["capture/trace/0001-laptop"]
+    from services.session.summary import channel_infos
+
+    checked, quick = channel_infos(rec), channel_infos(rec, check=False)
+    assert [(c.topic, c.messages, c.seq_gaps, c.invalid) for c in checked] == \
+        [(c.topic, c.messages, c.seq_gaps, c.invalid) for c in quick]
+    assert {c.topic: c.messages for c in checked}["/sim/state"] == 60
 
 
 def test_a_flood_of_keys_or_versions_costs_its_own_budget_and_never_starves_the_rest(tmp_path):
