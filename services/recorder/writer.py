@@ -668,7 +668,8 @@ def copy_into(rec: Any, writer: SessionWriter) -> int:
         if e.local:
             writer.write_local(e.topic if e.topic in R.LOCAL_SCHEMAS else R.EVENTS, e.record(), e.log_time)
         else:
-            writer.write_frame(writer.prefix + e.key, e.frame(), e.log_time, e.publish_time)
+            key, frame = e.keyed_frame()
+            writer.write_frame(writer.prefix + key, frame, e.log_time, e.publish_time)
         n += 1
         due = writer.due()
         if due is not None and due <= 0:

@@ -114,7 +114,7 @@ def play(rec: Session, bus: Bus, config: PlayConfig, on_progress: Callable[[int]
     previous = None
     entry: Entry
     for entry in in_publish_order(rec.entries(topics), config.window):
-        rel = entry.key
+        rel, frame = entry.keyed_frame()
         if entry.topic == R.TRACE_TOPIC and not _matches(exprs, rel):
             continue
         key = new_prefix + rel
@@ -131,7 +131,7 @@ def play(rec: Session, bus: Bus, config: PlayConfig, on_progress: Callable[[int]
             delay = t0 + (entry.publish_time - t0_rec) / 1e9 / config.rate - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
-        pub.put(entry.frame())
+        pub.put(frame)
         counts[key] = counts.get(key, 0) + 1
         n += 1
         if on_progress is not None and n % 1000 == 0:

@@ -68,6 +68,18 @@ class Entry:
         """A bus message (one that has a frame)."""
         return not self.local and self.topic != R.JOINT_STATES
 
+    def keyed_frame(self) -> tuple[str, bytes]:
+        """(the bus key below ``ferl/<session>/``, the bus frame byte for byte), from one decode."""
+        if self.encoding == "legacy":
+            return self.legacy_key, legacy.frame_of(self.data)
+        if self.encoding == "json":
+            return R.json_frame_of(self.data)
+        try:
+            arrays, key, header, raw = R.decode_cdr(R.kind(self.schema), self.data)
+        except codec.CodecError as exc:
+            raise R.FrameMismatch(f"{self.topic}: {exc}") from None
+        return key, raw if raw else R.frame_from(header, arrays)
+
     @property
     def key(self) -> str:
         """The bus key below ``ferl/<session>/`` (``capture/trace/0001-laptop``)."""
@@ -85,15 +97,7 @@ class Entry:
 
     def frame(self) -> bytes:
         """The bus frame, byte for byte."""
-        if self.encoding == "legacy":
-            return legacy.frame_of(self.data)
-        if self.encoding == "json":
-            return R.json_frame_of(self.data)[1]
-        try:
-            arrays, _, header, raw = R.decode_cdr(R.kind(self.schema), self.data)
-        except codec.CodecError as exc:
-            raise R.FrameMismatch(f"{self.topic}: {exc}") from None
-        return raw if raw else R.frame_from(header, arrays)
+        return self.keyed_frame()[1]
 
     def message(self) -> codec.Message:
         """The decoded, validated bus message (raises codec.CodecError as a receiver would)."""
